@@ -1,0 +1,43 @@
+# t2mem — developer entry points. Every target creates .venv on first use.
+PY        ?= python3
+VENV      := .venv
+BIN       := $(VENV)/bin
+PYTHON    := $(BIN)/python
+STAMP     := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+export OMP_NUM_THREADS ?= 2
+
+.PHONY: setup test lint bench-memory bench-policy bench-tasks bench-sessions clean
+
+$(STAMP): pyproject.toml
+	test -x $(PYTHON) || $(PY) -m venv $(VENV)
+	$(PYTHON) -m pip install --quiet --upgrade pip
+	# torch first: the CPU build from local disk, which the project's torch range accepts.
+	$(PYTHON) -m pip install --quiet torch==2.13.0
+	$(PYTHON) -m pip install --quiet -e '.[server,sim,dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+test: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+	$(BIN)/ruff format --check .
+
+bench-memory: $(STAMP)
+	$(PYTHON) -m t2mem.bench_memory
+
+bench-policy: $(STAMP)
+	$(PYTHON) -m t2mem.bench_policy
+
+bench-tasks: $(STAMP)
+	$(PYTHON) -m client.tasks.bench
+
+bench-sessions: $(STAMP)
+	$(PYTHON) -m sessions.bench
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,631 @@
+"""The session store: episode ID -> session, its fast state on one of three tiers, under budgets.
+
+Tiers and budget (see ``sessions.placement`` for the eviction rule): the device tier is a
+preallocated slot pool; when it is full, the least recently used idle episode moves to host
+memory, and from there to spill files on disk. ``store.use(episode_id)`` brings an episode back
+to the device tier, bit-exact. A busy episode is never moved. When no room can be made, a typed
+``ResourceExhausted`` names the tier, its capacity and how many episodes are busy. A state is
+never reset or recomputed behind the caller's back: it is freed only by ``end``, by a TTL expiry
+(the next use raises ``Expired``), or overwritten by ``reset`` / ``import_snapshot``.
+
+Concurrency:
+
+* Every operation on an episode (``use``, ``reset``, ``end``, ``export_snapshot``,
+  ``import_snapshot``) first *holds* it; holders of one episode are served one at a time in
+  arrival order (a FIFO hand-off), different episodes in parallel. ``use`` is the request body:
+  it holds the episode, brings it to the device tier and marks it busy until the block exits.
+* ``reset`` and ``end`` arriving while a request is in flight wait for it to finish, then apply;
+  the in-flight request completes normally. Operations queued behind an ``end`` get ``NotFound``.
+* A thread that already holds an episode and asks for it again gets ``InvalidArgument`` (instead
+  of a deadlock), so do not call store methods for an episode inside its own ``use`` block. A
+  thread may hold several episodes at once (a batch: nested ``use`` blocks); threads whose sets
+  may overlap must enter them in one global order (e.g. sorted IDs).
+* One store lock guards the bookkeeping and is never held during a copy or file I/O. A request
+  on a device-resident episode takes it three times on entry and once on exit. Moves between
+  tiers are serialized by a second lock (one mover at a time); requests that move nothing, and
+  new or host-resident episodes that find a free slot, never take it.
+* Calls block: run them in worker threads, not on an event loop.
+
+On CUDA, tier moves copy on the calling thread's current stream and wait for their own
+completion; work that a request enqueued on another stream must be synchronized before its
+``use`` block exits.
+"""
+
+from __future__ import annotations
+
+import heapq
+import threading
+import time
+from collections import OrderedDict, deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from sessions.budget import StoreConfig, capacities
+from sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted
+from sessions.host import HostBuffer, HostPool
+from sessions.metrics import StoreMetrics
+from sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
+from sessions.pool import SlotPool, Staging
+from sessions.session import Session
+from sessions.snapshot import decode_snapshot, encode_snapshot
+from sessions.spec import StateSpec
+from sessions.spill import SpillDir
+from t2mem.memory import FastState
+
+
+class _Status(Enum):
+    ACTIVE = "active"
+    ENDED = "ended"
+    EXPIRED = "expired"
+
+
+class _Entry:
+    """Bookkeeping of one episode: where its state lives and who holds it (guarded by the store lock)."""
+
+    __slots__ = ("session", "status", "tier", "slot", "host", "file", "held", "owner", "waiters")
+
+    def __init__(self, session: Session) -> None:
+        self.session = session
+        self.status = _Status.ACTIVE
+        self.tier: Tier | None = None  # None: no storage yet (being created)
+        self.slot: int | None = None
+        self.host: HostBuffer | None = None
+        self.file: Path | None = None
+        self.held = False
+        self.owner: int | None = None  # thread ident of the holder
+        self.waiters: deque[tuple[threading.Lock, int]] = deque()
+
+
+class SessionStore:
+    """Budgeted, tiered, thread-safe store of per-episode fast states.
+
+    Args:
+        spec: state sizes, dtype, device and the model's config fingerprint.
+        init: W0, one ``FastState`` per layer with fields ``[1,...]``; the store keeps its own copy
+            on the device, and reset copies that into the episode's slot.
+        config: tier budgets and the idle TTL.
+        clock: seconds, monotonic (injectable for tests).
+    """
+
+    def __init__(
+        self,
+        spec: StateSpec,
+        init: Sequence[FastState],
+        config: StoreConfig,
+        *,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        spec.check_states(init, batch=1, name="init")
+        caps = capacities(spec, config)
+        self.spec = spec
+        self.config = config
+        self._caps = caps
+        self._clock = clock
+        self._init = _init_blocks(spec, init)
+        self._pool = SlotPool(spec, caps.device_slots)
+        # A min-heap: the lowest free slot goes first, so batches tend to be consecutive slots.
+        self._free_slots = list(range(caps.device_slots))
+        self._host = HostPool(spec, list(caps.host_chunks), pinned=spec.device.type == "cuda")
+        if config.preallocate_host:
+            self._host.preallocate()
+        self._disk = (
+            SpillDir(config.spill_dir, caps.disk_capacity, spec.nbytes) if caps.disk_capacity else None
+        )
+        self._lock = threading.Lock()
+        self._transfer = threading.Lock()
+        self._entries: dict[str, _Entry] = {}
+        self._lru: dict[Tier, OrderedDict[_Entry, None]] = {tier: OrderedDict() for tier in Tier}
+        self._expired: OrderedDict[str, float] = OrderedDict()  # episode ID -> expiry time
+        self._metrics = StoreMetrics()
+        self._closed = False
+
+    # =========================================================================================
+    # Public API
+
+    @contextmanager
+    def use(self, episode_id: str) -> Iterator[Session]:
+        """Hold ``episode_id``, bring its state to the device tier and yield its session (busy until exit).
+
+        Raises ``NotFound``, ``Expired``, ``ResourceExhausted`` (nothing changed in the session).
+        """
+        entry = self._hold_active(episode_id, create=False)
+        try:
+            self._bring_to_device(entry)
+            with self._lock:
+                entry.session.attach(entry.slot, self._pool.view(entry.slot))
+                self._lru[Tier.DEVICE].move_to_end(entry)
+        except BaseException:
+            self._release(entry)
+            raise
+        try:
+            yield entry.session
+        finally:
+            self._release(entry)
+
+    def reset(self, episode_id: str, *, writes_enabled: bool = True, keep_step: bool = False) -> None:
+        """State <- W0 (creating the episode if unknown). Step 0 and no cached reply unless ``keep_step``.
+
+        ``keep_step=True`` is the "empty memory" intervention: only the state changes.
+        """
+        self._overwrite(
+            episode_id,
+            lambda slot: self._pool.load_blocks(slot, self._init),
+            keep_step,
+            lambda s: s.restart(writes_enabled),
+        )
+
+    def end(self, episode_id: str) -> None:
+        """Free the episode's state; later calls get ``NotFound``. Waits for an in-flight request.
+
+        Ending an expired episode succeeds and forgets it.
+        """
+        try:
+            entry = self._hold(episode_id, create=False)
+        except Expired:
+            with self._lock:
+                self._expired.pop(episode_id, None)
+            return
+        doomed = None
+        try:
+            with self._lock:
+                self._check_status_locked(entry)
+                doomed = self._remove_locked(entry, _Status.ENDED)
+                self._metrics.ended += 1
+        except Expired:
+            with self._lock:
+                self._expired.pop(episode_id, None)
+        finally:
+            self._release(entry)
+        self._release_file(doomed)
+
+    def export_snapshot(self, episode_id: str) -> bytes:
+        """Safetensors bytes of the episode's state, next step, cached reply (if bytes) and flags."""
+        with self.use(episode_id) as session:
+            reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
+            return encode_snapshot(self.spec, session.state, session.next_step, reply, session.writes_enabled)
+
+    def import_snapshot(self, episode_id: str, data: bytes, *, keep_step: bool = False) -> None:
+        """Load a snapshot into ``episode_id`` (created if unknown); on a mismatch nothing changes.
+
+        ``keep_step=False`` also takes the snapshot's next step, reply and flags (migration);
+        ``keep_step=True`` replaces only the state (donor-memory intervention).
+        """
+        snapshot = decode_snapshot(self.spec, data)
+        self._overwrite(
+            episode_id,
+            lambda slot: self._pool.load(slot, snapshot.states),
+            keep_step,
+            lambda s: s.restore(snapshot.next_step, snapshot.reply, snapshot.writes_enabled),
+        )
+
+    def expire_idle(self) -> int:
+        """Expire every episode idle longer than the TTL now (frees storage); returns how many."""
+        with self._lock:
+            before = self._metrics.expirations
+            doomed = self._sweep_locked(self._clock())
+            expired = self._metrics.expirations - before
+        for path in doomed:
+            self._release_file(path)
+        return expired
+
+    def tier_of(self, episode_id: str) -> Tier | None:
+        """Where the episode's state lives now (None while it is being created)."""
+        with self._lock:
+            entry = self._entries.get(episode_id)
+            if entry is None:
+                raise self._missing_locked(episode_id)
+            return entry.tier
+
+    def __contains__(self, episode_id: object) -> bool:
+        with self._lock:
+            return episode_id in self._entries
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    @property
+    def pool(self) -> SlotPool:
+        """The device slot pool (zero-copy views by slot index; see ``Session.slot``)."""
+        return self._pool
+
+    def new_staging(self, capacity: int) -> Staging:
+        """Preallocated gather/scatter buffers for batches of up to ``capacity`` slots (one per worker)."""
+        return Staging(self._pool, capacity)
+
+    def stats(self) -> dict[str, Any]:
+        """Episodes and bytes per tier, capacities, busy count, moves, restore latency, expirations."""
+        nbytes = self.spec.nbytes
+        caps = self._caps
+        with self._lock:
+            counts = {tier.value: len(self._lru[tier]) for tier in Tier}
+            busy = sum(entry.held for entry in self._entries.values())
+            out = {
+                "episodes": {**counts, "total": len(self._entries), "expired_markers": len(self._expired)},
+                "busy": busy,
+                "bytes": {tier: n * nbytes for tier, n in counts.items()},
+                "capacity": {
+                    "device": {"episodes": caps.device_slots, "bytes": caps.device_slots * nbytes},
+                    "host": {"episodes": caps.host_capacity, "bytes": caps.host_capacity * nbytes},
+                    "disk": {"episodes": caps.disk_capacity, "bytes": caps.disk_capacity * nbytes},
+                },
+                "allocated_bytes": {
+                    "device_pool": self._pool.nbytes,
+                    "host_pool": self._host.allocated_bytes,
+                    "disk_files": counts["disk"] * nbytes,
+                },
+                "episode_bytes": nbytes,
+                **self._metrics.snapshot(),
+            }
+        return out
+
+    def close(self) -> None:
+        """Drop every episode and remove the spill directory. The store is unusable afterwards."""
+        with self._lock:
+            self._closed = True
+            self._entries.clear()
+            for lru in self._lru.values():
+                lru.clear()
+            self._host.close()
+        if self._disk is not None:
+            self._disk.close()
+
+    def __enter__(self) -> SessionStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # =========================================================================================
+    # Holding an episode (FIFO hand-off per episode)
+
+    def _hold(self, episode_id: str, *, create: bool) -> _Entry:
+        """Become the episode's holder (waiting behind earlier holders). Creates it when asked."""
+        if not isinstance(episode_id, str) or not episode_id:
+            raise InvalidArgument("episode_id", "a non-empty string", episode_id)
+        me = threading.get_ident()
+        with self._lock:
+            if self._closed:
+                raise InvalidArgument("store", "an open store", "a closed store")
+            entry = self._entries.get(episode_id)
+            if entry is None:
+                if not create:
+                    raise self._missing_locked(episode_id)
+                return self._create_locked(episode_id, me)
+            if not entry.held:
+                entry.held, entry.owner = True, me
+                return entry
+            if entry.owner == me:
+                raise InvalidArgument("episode_id", "an episode this thread is not already using", episode_id)
+            turn = threading.Lock()
+            turn.acquire()
+            entry.waiters.append((turn, me))
+        turn.acquire()  # released by the previous holder, who made us the owner
+        return entry
+
+    def _hold_active(self, episode_id: str, *, create: bool) -> _Entry:
+        """Hold a live entry: raises NotFound / Expired, or (``create``) replaces a dead one."""
+        while True:
+            entry = self._hold(episode_id, create=create)
+            doomed = None
+            try:
+                with self._lock:
+                    if entry.status is _Status.ACTIVE and self._is_stale(entry, self._clock()):
+                        doomed = self._expire_locked(entry)
+                    if entry.status is _Status.ACTIVE:
+                        return entry
+                    if not create:
+                        self._check_status_locked(entry)
+            except BaseException:
+                self._release(entry)
+                raise
+            finally:
+                self._release_file(doomed)
+            self._release(entry)  # a dead entry and create=True: look the ID up again
+
+    def _release(self, entry: _Entry) -> None:
+        """Stop holding: note the last use and hand the episode to the next waiter, if any."""
+        with self._lock:
+            entry.session.detach()
+            entry.session.last_used_at = self._clock()
+            if entry.status is _Status.ACTIVE and entry.tier is not None:
+                self._lru[entry.tier].move_to_end(entry)
+            self._unhold_locked(entry)
+
+    @staticmethod
+    def _unhold_locked(entry: _Entry) -> None:
+        if entry.waiters:
+            turn, owner = entry.waiters.popleft()
+            entry.owner = owner
+            turn.release()
+        else:
+            entry.held, entry.owner = False, None
+
+    def _create_locked(self, episode_id: str, owner: int) -> _Entry:
+        entry = _Entry(Session(episode_id, self.spec, self._clock()))
+        entry.held, entry.owner = True, owner
+        self._entries[episode_id] = entry
+        self._expired.pop(episode_id, None)
+        return entry
+
+    def _missing_locked(self, episode_id: str) -> Exception:
+        if episode_id in self._expired:
+            return Expired(episode_id, self.config.idle_ttl_s or 0.0)
+        return NotFound(episode_id)
+
+    def _check_status_locked(self, entry: _Entry) -> None:
+        if entry.status is _Status.ENDED:
+            raise NotFound(entry.session.episode_id)
+        if entry.status is _Status.EXPIRED:
+            raise Expired(entry.session.episode_id, self.config.idle_ttl_s or 0.0)
+
+    # =========================================================================================
+    # Overwrites (reset, import)
+
+    def _overwrite(
+        self,
+        episode_id: str,
+        write_state: Callable[[int], None],
+        keep_step: bool,
+        set_protocol: Callable[[Session], None],
+    ) -> None:
+        """Hold (or create) the episode, bring it to the device, ``write_state(slot)``, set its protocol."""
+        entry = self._hold_active(episode_id, create=True)
+        created = entry.tier is None
+        try:
+            self._bring_to_device(entry)
+            write_state(entry.slot)
+            if created or not keep_step:
+                set_protocol(entry.session)
+        except BaseException:
+            if created:
+                with self._lock:
+                    self._remove_locked(entry, _Status.ENDED)
+            raise
+        finally:
+            self._release(entry)
+        if created:
+            with self._lock:
+                self._metrics.created += 1
+
+    # =========================================================================================
+    # Moves between tiers
+
+    def _bring_to_device(self, entry: _Entry) -> None:
+        """Give the held entry a device slot holding its state (any content for a new entry)."""
+        source = entry.tier
+        if source is Tier.DEVICE:
+            return
+        started = time.perf_counter()
+        if source is Tier.DISK or not self._place_in_free_slot(entry):
+            with self._transfer:
+                self._promote(entry)
+        if source is not None:
+            with self._lock:
+                self._metrics.record_restore(source.value, time.perf_counter() - started)
+
+    def _place_in_free_slot(self, entry: _Entry) -> bool:
+        """Fast path without the transfer lock: a free slot and no file to read."""
+        with self._lock:
+            if not self._free_slots:
+                return False
+            slot = heapq.heappop(self._free_slots)
+        try:
+            if entry.host is not None:
+                self._copy_host_to_slot(entry.host, slot)
+            old_file = self._commit_on_device(entry, slot, staged=None)
+        except BaseException:
+            with self._lock:
+                heapq.heappush(self._free_slots, slot)
+            raise
+        self._release_file(old_file)
+        return True
+
+    def _promote(self, entry: _Entry) -> None:
+        """Make room (planned from counts, victims held up front), then move the entry in.
+
+        Called with the transfer lock held.
+        """
+        source = entry.tier
+        doomed: list[Path] = []
+        try:
+            with self._lock:
+                doomed = self._sweep_locked(self._clock())
+                plan = self._plan_locked(source)
+                slot = None if plan.evict_device else heapq.heappop(self._free_slots)
+                victim = self._take_lru_idle_locked(Tier.DEVICE) if plan.evict_device else None
+                demoted = self._take_lru_idle_locked(Tier.HOST) if plan.demote_host else None
+        finally:
+            for path in doomed:
+                self._release_file(path)
+        staged = None
+        try:
+            if source is Tier.DISK:
+                staged = self._read_from_disk(entry)
+            if demoted is not None:
+                self._move_host_to_disk(demoted)
+            if victim is not None:
+                slot = self._move_device_to_host(victim)
+            source_buffer = staged or entry.host
+            if source_buffer is not None:
+                self._copy_host_to_slot(source_buffer, slot)
+            old_file = self._commit_on_device(entry, slot, staged)
+        except BaseException:
+            with self._lock:
+                if staged is not None:
+                    self._host.release(staged)
+                if slot is not None:
+                    heapq.heappush(self._free_slots, slot)
+            raise
+        finally:
+            with self._lock:
+                for taken in (victim, demoted):
+                    if taken is not None:
+                        self._unhold_locked(taken)
+        self._release_file(old_file)
+
+    def _plan_locked(self, source: Tier | None) -> MovePlan:
+        try:
+            return plan_promotion(source, self._occupancy_locked())
+        except ResourceExhausted as exc:
+            self._metrics.exhausted[exc.tier] += 1
+            raise
+
+    def _commit_on_device(self, entry: _Entry, slot: int, staged: HostBuffer | None) -> Path | None:
+        """The state is in ``slot``: record that, free its host buffer; returns its old spill file."""
+        with self._lock:
+            old_file = entry.file
+            if entry.host is not None:
+                self._host.release(entry.host)
+            if staged is not None:
+                self._host.release(staged)
+            if entry.tier is not None:
+                del self._lru[entry.tier][entry]
+            entry.tier, entry.slot, entry.host, entry.file = Tier.DEVICE, slot, None, None
+            self._lru[Tier.DEVICE][entry] = None
+        return old_file
+
+    def _read_from_disk(self, entry: _Entry) -> HostBuffer:
+        with self._lock:
+            staged = self._host.acquire()
+        started = time.perf_counter()
+        try:
+            self._disk.read_into(entry.file, staged)
+        except BaseException:
+            with self._lock:
+                self._host.release(staged)
+            raise
+        with self._lock:
+            self._metrics.record_move("disk", "host", time.perf_counter() - started)
+        return staged
+
+    def _move_host_to_disk(self, entry: _Entry) -> None:
+        started = time.perf_counter()
+        try:
+            path = self._disk.write(entry.host)
+        except ResourceExhausted:  # the file system filled up before the disk budget did
+            with self._lock:
+                self._metrics.exhausted["disk"] += 1
+            raise
+        with self._lock:
+            self._host.release(entry.host)
+            entry.host, entry.file = None, path
+            self._retier_locked(entry, Tier.DISK)
+            self._metrics.record_move("host", "disk", time.perf_counter() - started)
+
+    def _move_device_to_host(self, entry: _Entry) -> int:
+        """Copy the entry's slot to a host buffer; returns the slot, now free for the caller."""
+        with self._lock:
+            buffer = self._host.acquire()
+        started = time.perf_counter()
+        try:
+            self._pool.copy_to_host(entry.slot, buffer.blocks)
+        except BaseException:
+            with self._lock:
+                self._host.release(buffer)
+            raise
+        with self._lock:
+            slot = entry.slot
+            entry.slot, entry.host = None, buffer
+            self._retier_locked(entry, Tier.HOST)
+            self._metrics.record_move("device", "host", time.perf_counter() - started)
+        return slot
+
+    def _copy_host_to_slot(self, buffer: HostBuffer, slot: int) -> None:
+        started = time.perf_counter()
+        self._pool.copy_from_host(slot, buffer.blocks)
+        with self._lock:
+            self._metrics.record_move("host", "device", time.perf_counter() - started)
+
+    def _retier_locked(self, entry: _Entry, tier: Tier) -> None:
+        del self._lru[entry.tier][entry]
+        entry.tier = tier
+        self._lru[tier][entry] = None
+
+    def _take_lru_idle_locked(self, tier: Tier) -> _Entry:
+        """Hold the least recently used idle entry of ``tier`` (the plan guarantees there is one)."""
+        for entry in self._lru[tier]:
+            if not entry.held:
+                entry.held, entry.owner = True, threading.get_ident()
+                return entry
+        raise AssertionError(f"no idle entry on the {tier.value} tier despite the plan")
+
+    def _occupancy_locked(self) -> Occupancy:
+        device, host, disk = (self._lru[t] for t in (Tier.DEVICE, Tier.HOST, Tier.DISK))
+        return Occupancy(
+            free_slots=len(self._free_slots),
+            device_slots=self._caps.device_slots,
+            device_busy=sum(e.held for e in device),
+            host_count=len(host),
+            host_capacity=self._caps.host_capacity,
+            host_busy=sum(e.held for e in host),
+            disk_count=len(disk),
+            disk_capacity=self._caps.disk_capacity,
+            episode_bytes=self.spec.nbytes,
+        )
+
+    # =========================================================================================
+    # Freeing storage (end, expiry)
+
+    def _remove_locked(self, entry: _Entry, status: _Status) -> Path | None:
+        """Free the entry's storage and forget it; returns a spill file for the caller to unlink."""
+        doomed = entry.file
+        if entry.slot is not None:
+            heapq.heappush(self._free_slots, entry.slot)
+        if entry.host is not None:
+            self._host.release(entry.host)
+        if entry.tier is not None:
+            del self._lru[entry.tier][entry]
+        entry.tier, entry.slot, entry.host, entry.file = None, None, None, None
+        entry.status = status
+        if self._entries.get(entry.session.episode_id) is entry:
+            del self._entries[entry.session.episode_id]
+        return doomed
+
+    def _release_file(self, path: Path | None) -> None:
+        if path is not None:
+            self._disk.release(path)
+
+    def _is_stale(self, entry: _Entry, now: float) -> bool:
+        ttl = self.config.idle_ttl_s
+        return ttl is not None and now - entry.session.last_used_at > ttl
+
+    def _expire_locked(self, entry: _Entry) -> Path | None:
+        doomed = self._remove_locked(entry, _Status.EXPIRED)
+        self._expired[entry.session.episode_id] = self._clock()
+        self._metrics.expirations += 1
+        return doomed
+
+    def _sweep_locked(self, now: float) -> list[Path]:
+        """Expire idle entries past the TTL (oldest first per tier); forget markers older than one TTL."""
+        ttl = self.config.idle_ttl_s
+        if ttl is None:
+            return []
+        doomed = []
+        for lru in self._lru.values():
+            stale = []
+            for entry in lru:
+                if entry.held:
+                    continue
+                if not self._is_stale(entry, now):
+                    break
+                stale.append(entry)
+            doomed.extend(self._expire_locked(entry) for entry in stale)
+        while self._expired and now - next(iter(self._expired.values())) > ttl:
+            self._expired.popitem(last=False)
+        return [path for path in doomed if path is not None]
+
+
+def _init_blocks(spec: StateSpec, init: Sequence[FastState]) -> FastState:
+    """A device copy of W0 as field blocks ``[L,...]`` (one allocation), so a reset is four copies."""
+    flat = torch.empty(spec.numel, dtype=spec.dtype, device=spec.device)
+    blocks = spec.flat_blocks(flat)
+    for layer, state in enumerate(init):
+        for block, tensor in zip(blocks, state):
+            block[layer].copy_(tensor[0])
+    return blocks

@@ -1,0 +1,241 @@
+"""Benchmark of the fast-weight memory at reference size: ``make bench-memory``.
+
+Per episode (all 18 memory layers), FP32, 2 threads, B = 1, 8, 32, medians over repeats:
+
+- read: R = f_W(Q) at every layer;
+- write: the closed-form adaptive write (``t2mem.memory.write``) committed in place into the
+  episodes' states, as the server does; and the same preceded by the K/V projections
+  (biased 1024 -> 1024 projections, per-head RMSNorm, RoPE on K) of the policy's memory layer;
+- autograd: a plain per-head implementation of the same rule (a Python loop over heads,
+  ``torch.autograd.grad`` for g, ``torch.func.jvp`` for J_f g, the probe at a materialised
+  W - q g, W - W0 formed explicitly), checked against the closed form before it is timed;
+- copy: one copy of the 36.35 MiB episode state into a preallocated buffer.
+
+It prints a table and the ratios the targets are stated in: the write at least 2x faster than
+the autograd baseline at B = 1 and no slower at B = 32, and within 8x of the state copy.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from torch.func import jvp
+
+from t2mem import memory
+from t2mem.config import MemoryConfig, get_config
+from t2mem.interface import MemoryLayer
+from t2mem.memory import FastState
+from t2mem.runtime import tune_allocator
+
+
+def autograd_write(state: FastState, init: FastState, k: torch.Tensor, v: torch.Tensor, rho: torch.Tensor):
+    """The write rule done plainly with autograd, one head at a time (batched over episodes).
+
+    Args: state fields [B,H,...], init [1,H,...], k, v [B,H,N,d], rho scalar.
+    Returns: the new state (fields [B,H,...]) and beta [B,H].
+    """
+    bsz, heads, tokens, width = k.shape
+    scale = 1.0 / (heads * tokens * width)
+    new_heads, betas = [], []
+    for h in range(heads):
+        p = [t[:, h].detach().requires_grad_(True) for t in state]  # w1 [B,d,hid] ...
+        p0 = [t[:, h] for t in init]
+        kh, vh = k[:, h], v[:, h]  # [B,N,d]
+
+        def f(w1, b1, w2, b2, x=kh):
+            return F.gelu(x @ w1 + b1[:, None]) @ w2 + b2[:, None]  # [B,N,d]
+
+        def head_loss(params, x=kh, y=vh):
+            return ((f(*params, x=x) - y) ** 2).sum(dim=(-2, -1)) * scale  # [B]
+
+        loss = head_loss(p)
+        g = torch.autograd.grad(loss.sum(), p)
+        with torch.no_grad():
+            gsq = sum((t * t).flatten(1).sum(-1) for t in g)  # [B]
+            _, jg = jvp(f, tuple(t.detach() for t in p), tuple(g))
+            curv = 2.0 * (jg * jg).sum(dim=(-2, -1)) * scale
+            q = (gsq / curv.clamp_min(1e-30)).clamp(1e-12, 1e3)
+            shifted = [t - _rows(q, t) * gt for t, gt in zip(p, g)]
+            b = (head_loss(shifted) - loss + gsq * q) / (q * q)
+            ell = torch.where(b > 0, gsq / (2 * b).clamp_min(1e-30), q).clamp_max(1e3)
+            eta = 0.5 * F.softplus(rho) * ell
+            delta = [t - t0 for t, t0 in zip(p, p0)]
+            dsq = sum((t * t).flatten(1).sum(-1) for t in delta)
+            dot = sum((-gt * dt).flatten(1).sum(-1) for gt, dt in zip(g, delta))
+            align = dot / (gsq.sqrt() * dsq.sqrt()).clamp_min(1e-12)
+            err = f(*p) - vh
+            rms_v = vh.pow(2).mean((-2, -1)).sqrt()
+            r = (err.pow(2).mean((-2, -1)).sqrt() / rms_v.clamp_min(1e-8)).clamp(0, 1)
+            n = 1 - align.clamp(0, 1)
+            n = torch.where(dsq <= 1e-24, torch.ones_like(n), n)
+            n = torch.where(gsq <= 1e-24, torch.zeros_like(n), n)
+            z = n * (1 + r) / 2
+            beta = 0.1 + 0.9 * (3 * z**2 - 2 * z**3)
+            new_heads.append([t - _rows(beta * eta, t) * gt for t, gt in zip(p, g)])
+            betas.append(beta)
+    fields = [torch.stack([nh[i] for nh in new_heads], dim=1) for i in range(4)]
+    return FastState(*fields), torch.stack(betas, dim=1)
+
+
+def _rows(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """[B] -> [B,1,...] matching ``like``."""
+    return x.reshape(-1, *([1] * (like.dim() - 1)))
+
+
+def median_ms(fn: Callable[[], object], warmup: int, repeats: int) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def drifted_states(init: list[FastState], batch: int, gen: torch.Generator) -> list[FastState]:
+    """Episode states that have moved away from W0, as after a few writes."""
+    return [
+        memory.expand_state(w0, batch).map(lambda t: t.add_(0.01 * torch.randn(t.shape, generator=gen)))
+        for w0 in init
+    ]
+
+
+def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
+    cfg, depth = _reference_memory()
+    gen = torch.Generator().manual_seed(0)
+    layers = [MemoryLayer(cfg) for _ in range(depth)]
+    for layer in layers:
+        layer.init_weights(gen)
+    init = [layer.init_state().map(torch.Tensor.detach) for layer in layers]
+    rhos = [layer.rho.detach() for layer in layers]
+    pos = torch.arange(cfg.num_tokens)
+    cos, sin = _rope(pos, cfg)
+    episode_bytes = memory.state_nbytes(cfg.heads, cfg.head_dim, cfg.hidden, depth)
+    src = torch.randn(episode_bytes // 4, generator=gen)
+    dst = torch.empty_like(src)
+    copy_ms = median_ms(lambda: dst.copy_(src), 5, max(repeats, 20))
+    rows = []
+    for batch in batches:
+        states = drifted_states(init, batch, gen)
+        u = torch.randn(batch, cfg.num_tokens, cfg.width, generator=gen)  # interface summary U
+        with torch.no_grad():
+            kv = [layer.bindings(u, cos, sin) for layer in layers]
+        q = [torch.randn(batch, cfg.heads, cfg.num_tokens, cfg.head_dim, generator=gen) for _ in layers]
+        _check_agreement(states[0], init[0], *kv[0], rhos[0])
+
+        def read_all(states=states, q=q):
+            for st, qq in zip(states, q):
+                memory.read(st, qq)
+
+        def write_all(states=states, kv=kv):
+            for st, w0, (k, v), rho in zip(states, init, kv, rhos):
+                memory.write(st, w0, k, v, rho, out=st)
+
+        def project_and_write_all(states=states, u=u):
+            for st, w0, layer, rho in zip(states, init, layers, rhos):
+                k, v = layer.bindings(u, cos, sin)
+                memory.write(st, w0, k, v, rho, out=st)
+
+        def autograd_all(states=states, kv=kv):
+            for st, w0, (k, v), rho in zip(states, init, kv, rhos):
+                autograd_write(st, w0, k, v, rho)
+
+        with torch.no_grad():
+            row = {
+                "batch": batch,
+                "read_ms": median_ms(read_all, 3, repeats) / batch,
+                "write_ms": median_ms(write_all, 3, repeats) / batch,
+                "write_with_kv_ms": median_ms(project_and_write_all, 3, repeats) / batch,
+            }
+        row["autograd_write_ms"] = median_ms(autograd_all, 1, autograd_repeats) / batch
+        row["copy_ms"] = copy_ms
+        row["autograd_over_write"] = row["autograd_write_ms"] / row["write_ms"]
+        row["write_over_copy"] = row["write_ms"] / copy_ms
+        rows.append(row)
+        print(_format_row(row), flush=True)
+    return rows
+
+
+def _reference_memory() -> tuple[MemoryConfig, int]:
+    """The reference memory (16 heads of 64 -> 256 -> 64) and its number of layers (18)."""
+    ref = get_config("reference")
+    return ref.memory, ref.expert.depth
+
+
+def _rope(pos: torch.Tensor, cfg: MemoryConfig) -> tuple[torch.Tensor, torch.Tensor]:
+    from t2mem.blocks import rope_angles
+
+    return rope_angles(pos, cfg.head_dim, cfg.rope_base)
+
+
+def _check_agreement(state: FastState, init: FastState, k, v, rho) -> None:
+    """The autograd baseline computes the same write as the closed form (FP32 tolerance)."""
+    with torch.no_grad():
+        want, stats = memory.write(state, init, k, v, rho)
+    got, beta = autograd_write(state, init, k, v, rho)
+    for name, a, b in zip(FastState._fields, got, want):
+        err = ((a - b).abs().max() / b.abs().max().clamp_min(1e-30)).item()
+        if not err < 1e-4:
+            raise AssertionError(f"autograd baseline disagrees on {name}: relative error {err:.2e}")
+    if not torch.allclose(beta, stats.beta, rtol=1e-3, atol=1e-4):
+        raise AssertionError("autograd baseline disagrees on beta")
+
+
+HEADER = (
+    f"{'B':>3} | {'read':>8} | {'write':>8} | {'write+K/V':>9} | {'autograd':>9} | {'copy':>6} |"
+    f" {'autograd/write':>14} | {'write/copy':>10}\n"
+)
+
+
+def _format_row(r: dict) -> str:
+    return (
+        f"{r['batch']:>3} | {r['read_ms']:>8.2f} | {r['write_ms']:>8.2f} | {r['write_with_kv_ms']:>9.2f} |"
+        f" {r['autograd_write_ms']:>9.2f} | {r['copy_ms']:>6.2f} | {r['autograd_over_write']:>13.2f}x |"
+        f" {r['write_over_copy']:>9.2f}x"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batches", type=int, nargs="+", default=[1, 8, 32])
+    ap.add_argument("--repeats", type=int, default=15)
+    ap.add_argument("--autograd-repeats", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=str, default=None, help="also write the rows to this JSON file")
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    allocator = tune_allocator()
+    cfg, depth = _reference_memory()
+    mib = memory.state_nbytes(cfg.heads, cfg.head_dim, cfg.hidden, depth) / 2**20
+    print(
+        f"fast-weight memory, reference size: {depth} layers x {cfg.heads} heads x "
+        f"{cfg.head_dim}->{cfg.hidden}->{cfg.head_dim}, {cfg.num_tokens} tokens, FP32, "
+        f"{mib:.2f} MiB per episode; threads={torch.get_num_threads()}; allocator: {allocator}"
+    )
+    print("median ms per episode (all layers)")
+    print(HEADER)
+    rows = run(args.batches, args.repeats, args.autograd_repeats)
+    by_b = {r["batch"]: r for r in rows}
+    print("targets:")
+    if 1 in by_b:
+        print(f"  B=1  autograd/write = {by_b[1]['autograd_over_write']:.2f}x (target >= 2x)")
+    if 32 in by_b:
+        print(f"  B=32 autograd/write = {by_b[32]['autograd_over_write']:.2f}x (target >= 1x)")
+    worst = max(r["write_over_copy"] for r in rows)
+    print(f"  write/copy, worst over B = {worst:.2f}x (target <= 8x)")
+    if args.json:
+        with open(args.json, "w") as fh:
+            report = {"rows": rows, "allocator": allocator, "threads": torch.get_num_threads()}
+            json.dump(report, fh, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

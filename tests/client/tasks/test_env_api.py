@@ -1,0 +1,149 @@
+"""The Gymnasium-style API: registry, validation, observation spec, clipping, determinism."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from client.tasks import ACTION_HIGH, ACTION_LOW, DIFFICULTIES, TASKS, make, make_expert
+from client.tasks.video_unmask import OCCLUSION_FRAME
+
+TASK_NAMES = ["VideoUnmask", "ButtonUnmask", "SwingXtimes", "StopCube", "PickHighlight", "MoveCube"]
+
+
+def test_registry_holds_the_six_tasks():
+    assert sorted(TASKS) == sorted(TASK_NAMES)
+    assert all(TASKS[name].name == name for name in TASKS)
+
+
+def test_unknown_task_name_is_rejected():
+    with pytest.raises(ValueError, match=r"name: expected one of .*'VideoUnmask'"):
+        make("VideoUnmasked")
+
+
+@pytest.mark.parametrize(
+    ("action", "message"),
+    [
+        ([0.0, 0.0, 0.1, 0.0], r"action: expected shape \(5,\) holding \['x', 'y', 'z', 'yaw', 'gripper'\]"),
+        (np.zeros((1, 5)), r"action: expected shape \(5,\)"),
+        ([0.0, 0.0, math.nan, 0.0, 1.0], r"action\[2\] \(z\): expected a finite value, got nan"),
+        ([0.0, 0.0, 0.1, 0.0, math.inf], r"action\[4\] \(gripper\): expected a finite value, got inf"),
+        (["a", 0.0, 0.1, 0.0, 1.0], r"action: expected 5 numbers"),
+    ],
+)
+def test_bad_actions_raise_naming_the_field(action, message, make_env):
+    env = make_env("SwingXtimes")
+    env.reset(0)
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+
+
+def test_bad_reset_arguments_raise_naming_the_argument(make_env):
+    env = make_env("StopCube")
+    expected = r"difficulty: expected one of \('easy', 'medium', 'hard'\), got 'extreme'"
+    with pytest.raises(ValueError, match=expected):
+        env.reset(0, "extreme")
+    with pytest.raises(ValueError, match=r"seed: expected a non-negative int, got -1"):
+        env.reset(-1)
+
+
+def test_step_outside_an_episode_raises(make_env, run_episode):
+    env = make_env("VideoUnmask")
+    with pytest.raises(RuntimeError, match="reset"):
+        env.step(np.zeros(5))
+    run_episode(env, 0, "easy")
+    with pytest.raises(RuntimeError, match="finished episode"):
+        env.step(env.hold_action())
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_physics_only_observation_spec(task, make_env):
+    env = make_env(task)
+    obs, info = env.reset(1, "medium")
+    assert set(obs) == {"images", "state", "prompt"}
+    assert obs["images"] == {}
+    assert obs["state"].dtype == np.float32 and obs["state"].shape == (5,)
+    assert isinstance(obs["prompt"], str) and obs["prompt"]
+    assert {"demo", "success", "failure", "reason"} <= set(info)
+    obs, reward, terminated, truncated, info = env.step(env.hold_action())
+    assert (reward, terminated, truncated) == (0.0, False, False)
+    assert (info["success"], info["failure"], info["reason"]) == (False, False, "")
+
+
+def test_video_prefixes_exist_only_where_the_task_has_one(make_env):
+    lengths = {}
+    for task in TASK_NAMES:
+        _, info = make_env(task).reset(0, "easy")
+        lengths[task] = len(info["demo"])
+    assert lengths["VideoUnmask"] == 66 and OCCLUSION_FRAME == 32
+    assert lengths["MoveCube"] > 20
+    assert all(lengths[task] == 0 for task in ("ButtonUnmask", "SwingXtimes", "StopCube", "PickHighlight"))
+
+
+def test_prompts_state_what_to_do(make_env):
+    env = make_env("VideoUnmask")
+    env.reset(0, "easy")
+    assert env.prompt == f"lift the cup hiding the {env.colors[env.target_cup]} cube"
+    env = make_env("SwingXtimes")
+    env.reset(0, "hard")
+    assert f" {env.required_swings} times" in env.prompt
+    env = make_env("StopCube")
+    env.reset(0, "hard")
+    assert env.prompt.endswith(f"on its {env.required_pass}{'rd' if env.required_pass == 3 else 'th'} pass")
+
+
+def test_actions_are_clipped_to_the_workspace(make_env):
+    env = make_env("SwingXtimes")
+    env.reset(0, "easy")
+    far_corner = np.array([5.0, -5.0, 5.0, 3.0, 7.0])
+    for _ in range(30):
+        obs, *_ = env.step(far_corner)
+    corner = [ACTION_HIGH[0], ACTION_LOW[1], ACTION_HIGH[2], ACTION_HIGH[3]]
+    np.testing.assert_allclose(obs["state"][:4], corner, atol=0.01)
+    assert obs["state"][4] == pytest.approx(0.08, abs=0.002)
+
+
+def test_the_gripper_follows_commanded_poses(make_env):
+    env = make_env("PickHighlight")
+    env.reset(0, "easy")
+    command = np.array([0.1, -0.05, 0.12, 0.4, -1.0])
+    for _ in range(15):
+        obs, *_ = env.step(command)
+    np.testing.assert_allclose(obs["state"][:4], command[:4], atol=0.005)
+    assert obs["state"][4] < 0.002
+
+
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_seeds_reproduce_episodes_exactly(task, make_env, run_episode):
+    env = make_env(task)
+    first = run_episode(env, 7, "hard")
+    other = run_episode(env, 8, "hard")
+    again = run_episode(make_env(task), 7, "hard")
+    assert first[0] == again[0]
+    assert len(first[1]) == len(again[1])
+    assert all(np.array_equal(a, b) for a, b in zip(first[1], again[1]))
+    assert all(np.array_equal(a["state"], b["state"]) for a, b in zip(first[2], again[2]))
+    assert len(first[1]) != len(other[1]) or any(not np.array_equal(a, b) for a, b in zip(first[1], other[1]))
+
+
+def test_difficulties_change_the_scene(make_env):
+    env = make_env("VideoUnmask")
+    counts = {}
+    for difficulty in DIFFICULTIES:
+        env.reset(0, difficulty)
+        counts[difficulty] = (len(env.colors), len(env.layout.swaps))
+    assert counts == {"easy": (3, 0), "medium": (3, 1), "hard": (4, 2)}
+
+
+def test_an_expert_made_before_reset_follows_each_new_episode(make_env):
+    env = make_env("VideoUnmask")
+    expert = make_expert(env)
+    for seed in (0, 1):
+        obs, info = env.reset(seed, "easy")
+        while True:
+            obs, _, terminated, truncated, info = env.step(expert.act(obs, info))
+            if terminated or truncated:
+                break
+        assert info["success"], info
