@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup test lint bench-memory bench-policy bench-tasks bench-sessions clean
+.PHONY: setup demo test lint bench-memory bench-policy bench-tasks bench-sessions clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -18,6 +18,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 setup: $(STAMP)
+
+# A local t2mem-serve on the bundled checkpoint (free ports), 3 VideoUnmask episodes, then stop.
+demo: $(STAMP)
+	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 3 --video out/demo.gif
 
 test: $(STAMP)
 	$(BIN)/ruff check .

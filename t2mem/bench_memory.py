@@ -7,7 +7,7 @@ Per episode (all 18 memory layers), FP32, 2 threads, B = 1, 8, 32, medians over 
   episodes' states, as the server does; and the same preceded by the K/V projections
   (biased 1024 -> 1024 projections, per-head RMSNorm, RoPE on K) of the policy's memory layer;
 - autograd: a plain per-head implementation of the same rule (a Python loop over heads,
-  ``torch.autograd.grad`` for g, ``torch.func.jvp`` for J_f g, the probe at a materialised
+  ``torch.autograd.grad`` for g, forward-mode AD for J_f g, the probe at a materialised
   W - q g, W - W0 formed explicitly), checked against the closed form before it is timed;
 - copy: one copy of the 36.35 MiB episode state into a preallocated buffer.
 
@@ -24,8 +24,8 @@ import time
 from collections.abc import Callable
 
 import torch
+import torch.autograd.forward_ad as fwad
 import torch.nn.functional as F
-from torch.func import jvp
 
 from t2mem import memory
 from t2mem.config import MemoryConfig, get_config
@@ -58,7 +58,9 @@ def autograd_write(state: FastState, init: FastState, k: torch.Tensor, v: torch.
         g = torch.autograd.grad(loss.sum(), p)
         with torch.no_grad():
             gsq = sum((t * t).flatten(1).sum(-1) for t in g)  # [B]
-            _, jg = jvp(f, tuple(t.detach() for t in p), tuple(g))
+            with fwad.dual_level():
+                duals = [fwad.make_dual(t.detach(), gt) for t, gt in zip(p, g)]
+                jg = fwad.unpack_dual(f(*duals)).tangent  # J_f g [B,N,d]
             curv = 2.0 * (jg * jg).sum(dim=(-2, -1)) * scale
             q = (gsq / curv.clamp_min(1e-30)).clamp(1e-12, 1e3)
             shifted = [t - _rows(q, t) * gt for t, gt in zip(p, g)]

@@ -1,0 +1,235 @@
+"""Checkpoints: a directory of ``config.json``, ``model.safetensors`` and ``norm_stats.json``.
+
+    config.json        {"format": "t2mem-checkpoint", "version": 1, "weights_dtype": "float32"
+                        | "bfloat16", "config": PolicyConfig.to_dict()}
+    model.safetensors  every parameter by name; weights in ``weights_dtype``, except the fast-state
+                       initialization W0 and the step multipliers rho, which are always FP32
+    norm_stats.json    see t2mem.normalize
+
+No pickle anywhere: JSON and safetensors only. ``load`` validates everything before any weight
+is used and raises ``CheckpointError`` naming the file, the field and what was expected: a
+missing file, malformed JSON, an unknown config field, a tensor missing from / unknown to the
+config, a shape that does not match the config, a wrong dtype.
+
+CLI: ``t2mem-init --config tiny --seed 0 --out DIR`` writes a randomly initialized checkpoint.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
+
+from t2mem.config import PolicyConfig, get_config, names
+from t2mem.normalize import NormStats, NormStatsError
+from t2mem.policy import T2MemPolicy
+
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+NORM_FILE = "norm_stats.json"
+FORMAT = "t2mem-checkpoint"
+VERSION = 1
+WEIGHT_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+_SAFETENSORS_DTYPES = {
+    "F32": torch.float32,
+    "BF16": torch.bfloat16,
+    "F16": torch.float16,
+    "F64": torch.float64,
+}
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be loaded. ``path``, ``field``, ``expected``, ``got`` say why."""
+
+    def __init__(self, path: Path | str, field: str, expected: str, got: str):
+        self.path, self.field, self.expected, self.got = str(path), field, expected, got
+        super().__init__(f"{path}: {field}: expected {expected}, got {got}")
+
+
+def _dtype_name(dtype: torch.dtype) -> str:
+    for k, v in WEIGHT_DTYPES.items():
+        if v == dtype:
+            return k
+    raise ValueError(f"weights_dtype: expected one of {list(WEIGHT_DTYPES)}, got {dtype}")
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save(
+    policy: T2MemPolicy,
+    directory: str | Path,
+    *,
+    weights_dtype: torch.dtype = torch.float32,
+    norm_stats: NormStats | None = None,
+) -> Path:
+    """Write ``policy`` (and its norm stats, or ``norm_stats``) to ``directory``. Returns the path.
+
+    ``weights_dtype`` is float32 or bfloat16; W0 and rho are stored in FP32 regardless.
+    Each file is written to a temporary name and renamed into place.
+    """
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    name = _dtype_name(weights_dtype)
+    keep = policy.fp32_names()
+    tensors = {
+        n: p.detach().to("cpu", torch.float32 if n in keep else weights_dtype).contiguous()
+        for n, p in policy.named_parameters()
+    }
+    meta = {"format": FORMAT, "version": str(VERSION), "config_name": policy.cfg.name, "weights_dtype": name}
+    _write_atomic(out / WEIGHTS_FILE, lambda p: save_file(tensors, str(p), metadata=meta))
+    os.chmod(out / WEIGHTS_FILE, 0o644)  # readable like the JSON files (a serving user may differ)
+    doc = {"format": FORMAT, "version": VERSION, "weights_dtype": name, "config": policy.cfg.to_dict()}
+    _write_atomic(out / CONFIG_FILE, lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
+    stats = (norm_stats or policy.norm_stats).to_dict()
+    _write_atomic(out / NORM_FILE, lambda p: p.write_text(json.dumps(stats, indent=2) + "\n"))
+    return out
+
+
+def _read_json(path: Path) -> Any:
+    if not path.is_file():
+        raise CheckpointError(path, "file", "an existing file", "missing")
+    try:
+        return json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise CheckpointError(path, "json", "valid JSON", f"a parse error ({err})") from None
+
+
+def read_config(directory: str | Path) -> tuple[PolicyConfig, str]:
+    """The checkpoint's config and weights dtype name, validated."""
+    path = Path(directory) / CONFIG_FILE
+    doc = _read_json(path)
+    if not isinstance(doc, dict):
+        raise CheckpointError(path, "document", "an object", type(doc).__name__)
+    if doc.get("format") != FORMAT:
+        raise CheckpointError(path, "format", repr(FORMAT), repr(doc.get("format")))
+    if doc.get("version") != VERSION:
+        raise CheckpointError(path, "version", str(VERSION), repr(doc.get("version")))
+    wd = doc.get("weights_dtype")
+    if wd not in WEIGHT_DTYPES:
+        raise CheckpointError(path, "weights_dtype", f"one of {list(WEIGHT_DTYPES)}", repr(wd))
+    if "config" not in doc:
+        raise CheckpointError(path, "config", "an object", "missing")
+    try:
+        cfg = PolicyConfig.from_dict(doc["config"])
+    except (ValueError, TypeError) as err:
+        raise CheckpointError(path, "config", "a valid PolicyConfig", str(err)) from None
+    return cfg, wd
+
+
+def read_norm_stats(directory: str | Path, cfg: PolicyConfig) -> NormStats:
+    path = Path(directory) / NORM_FILE
+    try:
+        return NormStats.from_dict(_read_json(path), cfg.proprio_dim, cfg.action_dim)
+    except NormStatsError as err:
+        raise CheckpointError(path, "norm stats", "fields matching the config", str(err)) from None
+
+
+def load(
+    directory: str | Path,
+    *,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype | None = None,
+) -> T2MemPolicy:
+    """Load a checkpoint into a new policy in eval mode.
+
+    ``dtype`` None keeps the stored weights dtype; float32 / bfloat16 casts the weights
+    (W0 and rho stay FP32). Raises ``CheckpointError`` on any mismatch.
+    """
+    root = Path(directory)
+    if not root.is_dir():
+        raise CheckpointError(root, "directory", "an existing checkpoint directory", "missing")
+    cfg, wd = read_config(root)
+    norm = read_norm_stats(root, cfg)
+    path = root / WEIGHTS_FILE
+    if not path.is_file():
+        raise CheckpointError(path, "file", "an existing file", "missing")
+    model = T2MemPolicy(cfg, device="meta", norm_stats=norm)
+    keep = model.fp32_names()
+    expected = {n: tuple(p.shape) for n, p in model.named_parameters()}
+    state: dict[str, torch.Tensor] = {}
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            stored = set(f.keys())
+            for n in sorted(expected):
+                if n not in stored:
+                    raise CheckpointError(
+                        path, f"tensor {n!r}", f"shape {list(expected[n])} (from {CONFIG_FILE})", "missing"
+                    )
+            unknown = sorted(stored - set(expected))
+            if unknown:
+                raise CheckpointError(
+                    path,
+                    f"tensor {unknown[0]!r}",
+                    f"no such tensor in config {cfg.name!r}",
+                    f"{len(unknown)} unknown tensor(s)",
+                )
+            for n, shape in expected.items():
+                sl = f.get_slice(n)
+                got_shape, got_dtype = tuple(sl.get_shape()), _SAFETENSORS_DTYPES.get(sl.get_dtype())
+                if got_shape != shape:
+                    raise CheckpointError(
+                        path,
+                        f"tensor {n!r}",
+                        f"shape {list(shape)} (from {CONFIG_FILE})",
+                        f"shape {list(got_shape)}",
+                    )
+                want = torch.float32 if n in keep else WEIGHT_DTYPES[wd]
+                if got_dtype != want:
+                    raise CheckpointError(path, f"tensor {n!r}", f"dtype {want}", f"dtype {sl.get_dtype()}")
+            for n in expected:
+                t = f.get_tensor(n)
+                target = torch.float32 if n in keep else (dtype if dtype is not None else t.dtype)
+                state[n] = t.to(device=device, dtype=target)
+    except SafetensorError as err:
+        raise CheckpointError(path, "safetensors", "a readable safetensors file", str(err)) from None
+    model.load_state_dict(state, strict=True, assign=True)
+    return model.eval()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``t2mem-init``: write a randomly initialized checkpoint."""
+    parser = argparse.ArgumentParser(
+        prog="t2mem-init", description="Write a randomly initialized T2Mem checkpoint."
+    )
+    parser.add_argument("--config", required=True, choices=names(), help="named config variant")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", required=True, help="checkpoint directory to create")
+    parser.add_argument("--bf16", action="store_true", help="store weights in bfloat16 (W0, rho stay FP32)")
+    parser.add_argument("--norm-stats", help="a norm_stats.json to include (default: identity stats)")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing checkpoint")
+    args = parser.parse_args(argv)
+    out = Path(args.out)
+    if (out / WEIGHTS_FILE).exists() and not args.force:
+        parser.error(f"{out} already holds a checkpoint (use --force to overwrite)")
+    cfg = get_config(args.config)
+    norm = None
+    if args.norm_stats:
+        try:
+            norm = NormStats.from_dict(
+                json.loads(Path(args.norm_stats).read_text()), cfg.proprio_dim, cfg.action_dim
+            )
+        except (OSError, json.JSONDecodeError, NormStatsError) as err:
+            parser.error(f"--norm-stats {args.norm_stats}: {err}")
+    policy = T2MemPolicy(cfg, norm_stats=norm, seed=args.seed)
+    save(policy, out, weights_dtype=torch.bfloat16 if args.bf16 else torch.float32)
+    n = sum(p.numel() for p in policy.parameters())
+    print(
+        f"wrote {out} (config {cfg.name!r}, seed {args.seed}, {n:,} parameters, "
+        f"weights {'bfloat16' if args.bf16 else 'float32'})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
