@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test lint bench-memory bench-policy bench-tasks bench-sessions clean
+.PHONY: setup demo test lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -42,6 +42,14 @@ bench-tasks: $(STAMP)
 
 bench-sessions: $(STAMP)
 	$(PYTHON) -m sessions.bench
+
+bench-server: $(STAMP)
+	$(PYTHON) -m server.bench
+
+# Regenerate protos/t2mem_pb2{,_grpc}.py and .pyi (commit them; tests/protos checks they are current).
+# The proto is compiled from the repo root, so the generated grpc module imports `protos.t2mem_pb2`.
+protos: $(STAMP)
+	$(PYTHON) -m grpc_tools.protoc -I . --python_out=. --grpc_python_out=. --pyi_out=. protos/t2mem.proto
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

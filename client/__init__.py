@@ -1,0 +1,60 @@
+"""The T2Mem client SDK: ``T2MemClient(address).act(obs)`` from any robot loop (no torch).
+
+    from client import T2MemClient
+
+    with T2MemClient("127.0.0.1:50051", transport="grpc") as policy:
+        policy.reset(prompt="lift the cup hiding the red cube")
+        policy.observe_demo(prefix_frames)
+        action = policy.act(obs)                       # float32 [action_dim], one per control step
+
+Modules: ``sdk`` (the client), ``schedule`` (when to replan and write), ``transports`` (gRPC,
+HTTP), ``errors`` (one exception per protocol error), ``retry``, ``messages`` (reply types),
+``wire`` (the array codec shared with the server), ``rollout`` (``run_episode`` and the
+``t2mem-rollout`` CLI), ``local_server``, ``video``; ``client.tasks``: the MuJoCo memory tasks
+(needs the ``sim`` extra).
+"""
+
+from client.errors import (
+    DeadlineExceeded,
+    EpisodeExpired,
+    EpisodeNotFound,
+    InternalError,
+    InvalidArgument,
+    Overloaded,
+    PayloadTooLarge,
+    SessionBudgetExhausted,
+    T2MemError,
+    Unauthenticated,
+    Unavailable,
+    UnsupportedMediaType,
+    WrongStep,
+)
+from client.messages import Metadata
+from client.retry import RetryPolicy
+from client.rollout import EpisodeResult, run_episode
+from client.schedule import Horizons, WriteSchedule
+from client.sdk import CallRecord, T2MemClient
+
+__all__ = [
+    "CallRecord",
+    "DeadlineExceeded",
+    "EpisodeExpired",
+    "EpisodeNotFound",
+    "EpisodeResult",
+    "Horizons",
+    "InternalError",
+    "InvalidArgument",
+    "Metadata",
+    "Overloaded",
+    "PayloadTooLarge",
+    "RetryPolicy",
+    "SessionBudgetExhausted",
+    "T2MemClient",
+    "T2MemError",
+    "Unauthenticated",
+    "Unavailable",
+    "UnsupportedMediaType",
+    "WriteSchedule",
+    "WrongStep",
+    "run_episode",
+]

@@ -155,8 +155,9 @@ def _bias_rows(b: torch.Tensor) -> torch.Tensor:
 
 
 def _dot_hw(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """<x, y> over the last two dims without a product temporary: [*,H,N,k] x2 -> [*,H]."""
-    return torch.einsum("...ij,...ij->...", x, y)
+    """<x, y> over the last two dims: [*,H,N,k] x2 -> [*,H] (a product and a sum: on CPU this
+    is ~5x faster than the same contraction as a batched matrix-vector product)."""
+    return (x * y).sum(dim=(-2, -1))
 
 
 def _sq_hw(x: torch.Tensor) -> torch.Tensor:
@@ -185,10 +186,23 @@ def forward(state: FastState, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tens
     Returns: y [*,H,N,d], z [*,H,N,h] (pre-activation), a [*,H,N,h] (= gelu(z)).
     Cost: 2 H N d h multiply-adds per episode; reads the state once.
     """
-    z = torch.matmul(x, state.w1) + _bias_rows(state.b1)  # [*,H,N,h]
+    z = affine(x, state.w1, state.b1)  # [*,H,N,h]
     a = F.gelu(z)  # [*,H,N,h]
-    y = torch.matmul(a, state.w2) + _bias_rows(state.b2)  # [*,H,N,d]
+    y = affine(a, state.w2, state.b2)  # [*,H,N,d]
     return y, z, a
+
+
+def affine(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """x @ w + b per head: x [*,H,N,i], w [*,H,i,o], b [*,H,o] -> [*,H,N,o]. Differentiable.
+
+    One fused ``baddbmm`` when x and w share their (contiguous) leading dims, the serving and
+    training case; broadcasting otherwise (e.g. W0 with a leading 1 against a batch).
+    """
+    if x.shape[:-2] == w.shape[:-2] and x.is_contiguous() and w.is_contiguous():
+        n, i, o = x.shape[-2], x.shape[-1], w.shape[-1]
+        out = torch.baddbmm(b.reshape(-1, 1, o), x.reshape(-1, n, i), w.reshape(-1, i, o))
+        return out.view(*x.shape[:-1], o)
+    return torch.matmul(x, w) + _bias_rows(b)
 
 
 def read(state: FastState, q: torch.Tensor) -> torch.Tensor:
@@ -341,12 +355,48 @@ def residual_ratio(err_sq: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 def displacement_terms(
     state: FastState, init: FastState, k: torch.Tensor, bw: Backward
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """<g, Delta> and ||Delta||^2 per head for Delta = W - W0, formed exactly, one field at a time.
+    """<g, Delta> and ||Delta||^2 per head for Delta = W - W0, formed exactly.
 
-    <g_w1, D1> = <K^T dz, D1> = <dz, K D1> and <g_w2, D2> = <dy, a D2>. Only one field-sized
-    temporary is alive at a time. Returns ([*,H], [*,H]). Cost: 2 H N d h per episode plus a
-    read of W and W0.
+    <g_w1, D1> = <K^T dz, D1> = <dz, K D1> and <g_w2, D2> = <dy, a D2>. Delta is formed one
+    field and one block of episodes at a time (``_DISP_CHUNK_BYTES``), so the temporary stays
+    cache-resident and is never a fresh state-sized allocation. Returns ([*,H], [*,H]).
+    Cost: 2 H N d h multiply-adds per episode plus a read of W and W0.
     """
+    lead = state.w1.shape[:-3]
+    rows = math.prod(lead)
+    row_bytes = state.w1[0].nbytes // math.prod(lead[1:]) if lead else state.w1.nbytes
+    chunk = max(1, _DISP_CHUNK_BYTES // row_bytes)
+    if rows <= chunk:
+        return _displacement_block(state, init, k, bw)
+
+    def rows_of(t: torch.Tensor) -> torch.Tensor:  # [*,H,...] -> [rows,H,...] (init broadcast)
+        return t.expand(*lead, *t.shape[len(lead) :]).reshape(rows, *t.shape[len(lead) :])
+
+    st, kk = state.map(rows_of), rows_of(k)
+    bwr = Backward(*(rows_of(t) for t in bw))
+    shared = all(n == 1 for n in init.w1.shape[: len(lead)])  # one W0 for every row: broadcast it
+    w0 = init.map(lambda t: t.reshape(1, *t.shape[len(lead) :])) if shared else init.map(rows_of)
+    parts = [
+        _displacement_block(
+            st.map(lambda t, i=i: t[i : i + chunk]),
+            w0 if shared else w0.map(lambda t, i=i: t[i : i + chunk]),
+            kk[i : i + chunk],
+            Backward(*(t[i : i + chunk] for t in bwr)),
+        )
+        for i in range(0, rows, chunk)
+    ]
+    dot = torch.cat([p[0] for p in parts]).reshape(*lead, -1)  # [*,H]
+    sq = torch.cat([p[1] for p in parts]).reshape(*lead, -1)  # [*,H]
+    return dot, sq
+
+
+_DISP_CHUNK_BYTES = 2 * 2**20  # keep each W - W0 temporary within a core's L2
+
+
+def _displacement_block(
+    state: FastState, init: FastState, k: torch.Tensor, bw: Backward
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``displacement_terms`` for one block of episodes (init broadcast)."""
     d1 = state.w1 - init.w1  # [*,H,d,h]
     dot = _dot_hw(bw.dz, torch.matmul(k, d1))
     sq = _sq_hw(d1)

@@ -187,7 +187,7 @@ def test_probe_loss_matches_materialised_step():
 def test_read_is_the_mlp():
     state, _, k, _, _ = make_case(6)
     want = F.gelu(k @ state.w1 + state.b1[:, :, None]) @ state.w2 + state.b2[:, :, None]
-    torch.testing.assert_close(memory.read(state, k), want, rtol=0, atol=0)
+    torch.testing.assert_close(memory.read(state, k), want, rtol=1e-12, atol=1e-14)
     assert memory.read(state, k).shape == (B, H, N, D)
 
 
@@ -413,3 +413,15 @@ def test_layers_fuse_into_leading_dims():
         one, st1 = memory.write(s, i0, kk, vv, r)
         assert_state_close(FastState(*(t[layer] for t in fused)), one, 1e-12)
         torch.testing.assert_close(st.beta[layer], st1.beta, rtol=1e-12, atol=0)
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 2])
+def test_displacement_in_blocks_equals_one_block(monkeypatch, chunk_rows):
+    state, init, k, v, rho = make_case(18)
+    want, st_want = memory.write(state, init, k, v, rho)
+    row_bytes = state.w1[0].nbytes
+    monkeypatch.setattr(memory, "_DISP_CHUNK_BYTES", chunk_rows * row_bytes)
+    got, st_got = memory.write(state, init, k, v, rho)
+    torch.testing.assert_close(st_got.align, st_want.align, rtol=1e-13, atol=1e-15)
+    torch.testing.assert_close(st_got.beta, st_want.beta, rtol=1e-13, atol=1e-15)
+    assert_state_close(got, want, 1e-13)

@@ -1,0 +1,201 @@
+"""The replies of the protocol as frozen dataclasses, built from a gRPC message or an HTTP body.
+
+Field names are the proto's (``protos/t2mem.proto``); the HTTP front-end uses the same names, so
+one ``reply_from_proto`` / ``reply_from_mapping`` pair covers both transports. ``timings`` is a
+``{stage: ms}`` dict (``queue_ms`` ... ``total_ms``); ``actions`` a float32
+``[prediction_horizon, action_dim]`` array.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+
+from client.wire import WireError, tensor_from_proto
+from protos import t2mem_pb2 as pb
+
+TIMING_FIELDS: tuple[str, ...] = tuple(f.name for f in pb.Timings.DESCRIPTOR.fields)
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    name: str
+    height: int  # the model's input size; other sizes are resized with padding by the server
+    width: int
+    channels: int = 3
+    dtype: str = "uint8"
+
+
+@dataclass(frozen=True)
+class SessionBudget:
+    device_sessions: int = 0
+    host_sessions: int = 0
+    disk_sessions: int = 0
+    idle_ttl_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class Metadata:
+    """What the server serves: model, cameras, dims, horizons, limits."""
+
+    protocol_version: int
+    server_version: str
+    model_name: str
+    model_fingerprint: str
+    cameras: tuple[CameraSpec, ...]
+    proprio_dim: int
+    action_dim: int
+    prediction_horizon: int
+    execution_horizon: int
+    write_stride: int
+    max_prompt_tokens: int
+    state_bytes: int
+    session_budget: SessionBudget
+    max_batch: int
+    max_request_bytes: int
+    max_restore_bytes: int
+    max_episode_id_length: int
+    action_pad_dim: int = 0  # width of an Act's initial noise (the noise_seed recipe)
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ResetReply:
+    episode_id: str
+    next_step: int
+    writes_enabled: bool
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ObserveReply:
+    episode_id: str
+    step: int
+    wrote: bool
+    replayed: bool
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class ActReply:
+    episode_id: str
+    step: int
+    actions: np.ndarray  # float32 [prediction_horizon, action_dim]
+    wrote: bool
+    replayed: bool
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class EndReply:
+    episode_id: str
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SnapshotReply:
+    episode_id: str
+    data: bytes  # safetensors bytes (t2mem.sessions.snapshot)
+    next_step: int
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RestoreReply:
+    episode_id: str
+    next_step: int
+    writes_enabled: bool
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class SetWritesReply:
+    episode_id: str
+    enabled: bool
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+R = TypeVar("R")
+
+REPLIES: dict[str, type] = {
+    "Metadata": Metadata,
+    "Reset": ResetReply,
+    "Observe": ObserveReply,
+    "Act": ActReply,
+    "End": EndReply,
+    "Snapshot": SnapshotReply,
+    "Restore": RestoreReply,
+    "SetWrites": SetWritesReply,
+}
+
+
+def _timings_from_proto(msg: pb.Timings) -> dict[str, float]:
+    return {name: float(getattr(msg, name)) for name in TIMING_FIELDS}
+
+
+def _timings_from_mapping(value: Mapping[str, Any]) -> dict[str, float]:
+    return {name: float(value.get(name, 0.0)) for name in TIMING_FIELDS}
+
+
+def _actions_from_mapping(value: object) -> np.ndarray:
+    if not isinstance(value, np.ndarray):
+        raise WireError("actions", "a float32 [prediction_horizon, action_dim] array", type(value).__name__)
+    return value
+
+
+def _nested(cls: type[R]) -> Callable[[Any], R]:
+    def build(value: Any) -> R:
+        if isinstance(value, Mapping):
+            return cls(**{f.name: value[f.name] for f in dataclasses.fields(cls) if f.name in value})
+        return cls(**{f.name: getattr(value, f.name) for f in dataclasses.fields(cls)})
+
+    return build
+
+
+def _cameras(value: Any) -> tuple[CameraSpec, ...]:
+    return tuple(_nested(CameraSpec)(c) for c in value)
+
+
+_FROM_PROTO: dict[str, Callable[[Any], Any]] = {
+    "timings": _timings_from_proto,
+    "actions": lambda t: tensor_from_proto(t, "actions"),
+    "cameras": _cameras,
+    "session_budget": _nested(SessionBudget),
+    "data": bytes,
+}
+_FROM_MAPPING: dict[str, Callable[[Any], Any]] = {
+    "timings": _timings_from_mapping,
+    "actions": _actions_from_mapping,
+    "cameras": _cameras,
+    "session_budget": _nested(SessionBudget),
+    "data": bytes,
+}
+
+
+def reply_from_proto(method: str, msg: Any) -> Any:
+    """The reply dataclass of ``method`` from its gRPC response message."""
+    cls = REPLIES[method]
+    return cls(
+        **{f.name: _FROM_PROTO.get(f.name, _same)(getattr(msg, f.name)) for f in dataclasses.fields(cls)}
+    )
+
+
+def reply_from_mapping(method: str, body: Mapping[str, Any]) -> Any:
+    """The reply dataclass of ``method`` from a decoded HTTP body (a missing field: its proto default)."""
+    cls = REPLIES[method]
+    default = getattr(pb, f"{method}Response")()
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name in body:
+            values[f.name] = _FROM_MAPPING.get(f.name, _same)(body[f.name])
+        else:
+            values[f.name] = _FROM_PROTO.get(f.name, _same)(getattr(default, f.name))
+    return cls(**values)
+
+
+def _same(value: Any) -> Any:
+    return value

@@ -1,0 +1,279 @@
+"""The wire codec shared by the client SDK and the server (numpy only; never torch, never pickle).
+
+Arrays travel as a dtype name, a shape and the raw bytes (C order, little-endian):
+
+* msgpack (HTTP, ``application/msgpack``): ``{"__ndarray__": True, "dtype": "uint8",
+  "shape": [224, 224, 3], "data": <bin>}``; everything else is plain msgpack.
+* JSON (HTTP, ``application/json``): the same object with ``data`` as a base64 string.
+* protobuf (gRPC): the ``t2mem.v1.Tensor`` message (``dtype``, ``shape``, ``data``).
+
+Only boolean, integer and floating dtypes are accepted; object, void (structured), complex,
+string and datetime dtypes are refused with a ``WireError`` naming the field. Decoded arrays own
+their memory (they are writable copies of the received bytes).
+
+Observations (one per request) are ``{"images": {camera: uint8 [H,W,3]}, "state": float32
+[proprio_dim], "prompt": str}``; ``check_observation`` validates one against an
+``ObservationSpec`` (built from the server's Metadata) and names the first offending field.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from protos import t2mem_pb2 as pb
+
+NDARRAY_KEY = "__ndarray__"
+ALLOWED_KINDS = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "floating"}
+_EXPECTED_DTYPE = "a bool, integer or floating dtype (not object, void or complex)"
+
+
+class WireError(ValueError):
+    """A value that cannot travel or does not match what was expected: names field, expected, got."""
+
+    def __init__(self, field: str, expected: str, got: object) -> None:
+        super().__init__(f"{field}: expected {expected}, got {got}")
+        self.field = field
+        self.expected = expected
+        self.got = got
+
+
+# ---------------------------------------------------------------------------------------------
+# dtypes and single arrays
+
+
+def wire_dtype(dtype: object, field: str) -> np.dtype:
+    """The little-endian numpy dtype for ``dtype`` (a dtype or its name); refuses the others."""
+    try:
+        dt = np.dtype(dtype)
+    except TypeError:
+        raise WireError(field, _EXPECTED_DTYPE, repr(dtype)) from None
+    if dt.kind not in ALLOWED_KINDS or dt.fields is not None or dt.subdtype is not None:
+        raise WireError(field, _EXPECTED_DTYPE, dt.name if dt.kind != "V" else f"void {dt.descr}")
+    return dt.newbyteorder("<") if dt.byteorder == ">" else dt
+
+
+def _shape(shape: object, field: str) -> tuple[int, ...]:
+    if not isinstance(shape, Sequence) or isinstance(shape, (str, bytes)):
+        raise WireError(f"{field}.shape", "a list of integers >= 0", repr(shape))
+    out = []
+    for n in shape:
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise WireError(f"{field}.shape", "a list of integers >= 0", list(shape))
+        out.append(int(n))
+    return tuple(out)
+
+
+def _from_bytes(dtype: object, shape: object, data: object, field: str) -> np.ndarray:
+    dt = wire_dtype(dtype, f"{field}.dtype")
+    dims = _shape(shape, field)
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise WireError(f"{field}.data", "bytes", type(data).__name__)
+    expected = math.prod(dims) * dt.itemsize
+    if len(data) != expected:
+        raise WireError(f"{field}.data", f"{expected} bytes ({dt.name} {list(dims)})", f"{len(data)} bytes")
+    return np.frombuffer(data, dtype=dt).reshape(dims).copy()
+
+
+def _as_array(value: object, field: str) -> np.ndarray:
+    arr = np.asarray(value)
+    dt = wire_dtype(arr.dtype, field)
+    return np.asarray(arr, dtype=dt, order="C")
+
+
+def array_to_wire(value: object, field: str = "array", *, as_text: bool = False) -> dict[str, Any]:
+    """The marker object of one array (``data`` as bytes, or base64 text for JSON)."""
+    arr = _as_array(value, field)
+    raw = arr.tobytes()
+    return {
+        NDARRAY_KEY: True,
+        "dtype": arr.dtype.name,
+        "shape": list(arr.shape),
+        "data": base64.b64encode(raw).decode("ascii") if as_text else raw,
+    }
+
+
+def array_from_wire(obj: Mapping[str, Any], field: str = "array") -> np.ndarray:
+    """Inverse of ``array_to_wire`` (``data`` bytes, or a base64 string from JSON)."""
+    if not isinstance(obj, Mapping) or obj.get(NDARRAY_KEY) is not True:
+        raise WireError(field, f"an array object with {NDARRAY_KEY!r}: true", type(obj).__name__)
+    unknown = sorted(set(obj) - {NDARRAY_KEY, "dtype", "shape", "data"})
+    if unknown:
+        raise WireError(field, "only the keys __ndarray__, dtype, shape, data", unknown)
+    data = obj.get("data")
+    if isinstance(data, str):
+        try:
+            data = base64.b64decode(data, validate=True)
+        except ValueError:
+            raise WireError(f"{field}.data", "base64 text", "invalid base64") from None
+    return _from_bytes(obj.get("dtype"), obj.get("shape"), data, field)
+
+
+def tensor_to_proto(value: object, field: str = "tensor", out: pb.Tensor | None = None) -> pb.Tensor:
+    """An array as a ``t2mem.v1.Tensor`` (filled into ``out`` when given)."""
+    arr = _as_array(value, field)
+    msg = pb.Tensor() if out is None else out
+    msg.dtype = arr.dtype.name
+    msg.shape[:] = arr.shape
+    msg.data = arr.tobytes()
+    return msg
+
+
+def tensor_from_proto(msg: pb.Tensor, field: str = "tensor") -> np.ndarray:
+    return _from_bytes(msg.dtype, list(msg.shape), msg.data, field)
+
+
+# ---------------------------------------------------------------------------------------------
+# Whole messages (msgpack and JSON)
+
+
+def _encode_tree(obj: Any, field: str, as_text: bool) -> Any:
+    if isinstance(obj, np.ndarray):
+        return array_to_wire(obj, field, as_text=as_text)
+    if isinstance(obj, np.generic):
+        if obj.dtype.kind not in ALLOWED_KINDS:
+            raise WireError(field, _EXPECTED_DTYPE, obj.dtype.name)
+        return obj.item()
+    if isinstance(obj, Mapping):
+        return {k: _encode_tree(v, f"{field}.{k}" if field else str(k), as_text) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_encode_tree(v, f"{field}[{i}]", as_text) for i, v in enumerate(obj)]
+    if isinstance(obj, complex):
+        raise WireError(field, "a real number", "complex")
+    return obj
+
+
+def _decode_tree(obj: Any, field: str) -> Any:
+    if isinstance(obj, dict):
+        if NDARRAY_KEY in obj:
+            return array_from_wire(obj, field or "body")
+        return {k: _decode_tree(v, f"{field}.{k}" if field else str(k)) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_decode_tree(v, f"{field}[{i}]") for i, v in enumerate(obj)]
+    return obj
+
+
+def packb(obj: Any) -> bytes:
+    """msgpack bytes of ``obj`` (dicts, lists, str, bytes, numbers, numpy arrays)."""
+    tree = _encode_tree(obj, "", as_text=False)
+    try:
+        return msgpack.packb(tree, use_bin_type=True)
+    except TypeError as err:
+        raise WireError(
+            "body", "msgpack-encodable values (dict, list, str, bytes, numbers, arrays)", err
+        ) from None
+
+
+def unpackb(data: bytes) -> Any:
+    """Inverse of ``packb``: array objects become numpy arrays."""
+    try:
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except (ValueError, msgpack.UnpackException) as err:
+        raise WireError("body", "a msgpack document", f"undecodable bytes ({err})") from None
+    return _decode_tree(obj, "")
+
+
+def dumps_json(obj: Any) -> bytes:
+    """JSON bytes of ``obj``; arrays as array objects with base64 ``data``."""
+    tree = _encode_tree(obj, "", as_text=True)
+    try:
+        return json.dumps(tree, allow_nan=False).encode()
+    except (TypeError, ValueError) as err:
+        raise WireError("body", "JSON-encodable values (finite numbers; bytes only as arrays)", err) from None
+
+
+def loads_json(data: bytes) -> Any:
+    """Inverse of ``dumps_json``."""
+    try:
+        obj = json.loads(data)
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise WireError("body", "a JSON document", f"unparsable text ({err})") from None
+    return _decode_tree(obj, "")
+
+
+# ---------------------------------------------------------------------------------------------
+# Observations
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """What one observation must hold: every camera, the proprio dim (from the server's Metadata)."""
+
+    cameras: tuple[str, ...]
+    proprio_dim: int
+
+    @classmethod
+    def from_metadata(cls, meta: pb.MetadataResponse | Mapping[str, Any]) -> ObservationSpec:
+        if isinstance(meta, pb.MetadataResponse):
+            return cls(tuple(c.name for c in meta.cameras), meta.proprio_dim)
+        return cls(tuple(c["name"] for c in meta["cameras"]), int(meta["proprio_dim"]))
+
+
+def check_observation(obs: object, spec: ObservationSpec, field: str = "observation") -> dict[str, Any]:
+    """Validate one observation; returns ``{"images", "state", "prompt"}`` with numpy arrays.
+
+    Raises ``WireError`` for: a non-mapping, unknown keys, an unknown or missing camera, an image
+    that is not uint8 [H,W,3] with H, W >= 1, a state that is not finite float32
+    [proprio_dim], a prompt that is not a string.
+    """
+    if not isinstance(obs, Mapping):
+        raise WireError(field, "an object with images, state, prompt", type(obs).__name__)
+    unknown = sorted(set(obs) - {"images", "state", "prompt"})
+    if unknown:
+        raise WireError(field, "only the keys images, state, prompt", unknown)
+    images = obs.get("images")
+    if not isinstance(images, Mapping):
+        raise WireError(f"{field}.images", "a mapping camera -> uint8 [H,W,3]", type(images).__name__)
+    extra = sorted(set(images) - set(spec.cameras))
+    if extra:
+        raise WireError(f"{field}.images", f"cameras {list(spec.cameras)}", f"unknown camera(s) {extra}")
+    missing = [c for c in spec.cameras if c not in images]
+    if missing:
+        raise WireError(f"{field}.images", f"every camera of {list(spec.cameras)}", f"missing {missing}")
+    out_images = {}
+    for name in spec.cameras:
+        img = images[name]
+        where = f"{field}.images.{name}"
+        if not isinstance(img, np.ndarray):
+            raise WireError(where, "a uint8 [H,W,3] array", type(img).__name__)
+        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3 or 0 in img.shape:
+            raise WireError(where, "uint8 [H,W,3] with H, W >= 1", f"{img.dtype.name} {list(img.shape)}")
+        out_images[name] = img
+    state = obs.get("state")
+    where = f"{field}.state"
+    if not isinstance(state, np.ndarray):
+        raise WireError(where, f"a float32 [{spec.proprio_dim}] array", type(state).__name__)
+    if state.dtype != np.float32 or state.shape != (spec.proprio_dim,):
+        raise WireError(where, f"float32 [{spec.proprio_dim}]", f"{state.dtype.name} {list(state.shape)}")
+    bad = np.flatnonzero(~np.isfinite(state))
+    if bad.size:
+        raise WireError(where, "finite values", f"{state[bad[0]]} at index {int(bad[0])}")
+    prompt = obs.get("prompt", "")
+    if not isinstance(prompt, str):
+        raise WireError(f"{field}.prompt", "a string", type(prompt).__name__)
+    return {"images": out_images, "state": state, "prompt": prompt}
+
+
+def observation_to_proto(obs: Mapping[str, Any], out: pb.Observation | None = None) -> pb.Observation:
+    """An observation dict as a ``t2mem.v1.Observation`` (filled into ``out`` when given)."""
+    msg = pb.Observation() if out is None else out
+    for name, img in obs["images"].items():
+        tensor_to_proto(img, f"observation.images.{name}", msg.images[name])
+    tensor_to_proto(obs["state"], "observation.state", msg.state)
+    msg.prompt = obs.get("prompt", "")
+    return msg
+
+
+def observation_from_proto(msg: pb.Observation, field: str = "observation") -> dict[str, Any]:
+    """A ``t2mem.v1.Observation`` as an observation dict (not yet validated: see ``check_observation``)."""
+    images = {name: tensor_from_proto(t, f"{field}.images.{name}") for name, t in msg.images.items()}
+    if not msg.HasField("state"):
+        raise WireError(f"{field}.state", "a float32 tensor", "nothing")
+    return {"images": images, "state": tensor_from_proto(msg.state, f"{field}.state"), "prompt": msg.prompt}

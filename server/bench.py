@@ -1,0 +1,333 @@
+"""Serving benchmark: ``make bench-server`` (``python -m server.bench``).
+
+Two ``t2mem-serve`` processes of the same checkpoint on loopback: batching on
+(``--max-batch 16``) and off (``--max-batch 1``). Every request is an Act with its scheduled
+write and a two-camera 224x224 uint8 observation (resized by the model to its input size).
+
+* Server overhead, gRPC and HTTP (batching-on server, one episode, sequential requests spaced
+  like a robot executing its chunk so each write lands before the next call): the client's
+  round-trip time minus the model compute the reply reports (prepare + prefix + interface +
+  denoise). p50 and p99, with the median of each part.
+  Beside it, the "floor": the round trip of a Metadata call (no payload, no model) with the same
+  spacing, which every call pays on the machine (loopback, thread wake-ups).
+* Throughput at 1, 4 and 16 concurrent episodes (each sends its next Act as soon as the previous
+  reply arrives), batching off and on, alternating between the two servers run by run (medians),
+  and their ratio; the mean batch size from /metrics.
+
+Targets: overhead p50 <= 2 ms and p99 <= 5 ms; batching at 16 episodes >= 1.5x batching off.
+Figures depend on the machine's load: the script prints the load average beside them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import re
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import grpc
+import httpx
+import numpy as np
+
+from client import wire
+from protos import t2mem_pb2 as pb
+from protos import t2mem_pb2_grpc as pb_grpc
+
+IMAGE_SIZE = 224
+MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
+CONCURRENCY = (1, 4, 16)
+
+
+@dataclass(frozen=True)
+class Server:
+    grpc_target: str
+    http_url: str
+
+
+@contextmanager
+def serving(ckpt: Path | None, threads: int, *extra: str) -> Iterator[Server]:
+    cmd = [sys.executable, "-m", "server.cli", "--grpc-port", "0", "--http-port", "0", *extra]
+    if ckpt is not None:
+        cmd += ["--ckpt", str(ckpt)]
+    if threads:
+        cmd += ["--threads", str(threads)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    grpc_target = http_url = None
+    lines = []
+    try:
+        for line in proc.stdout:
+            lines.append(line)
+            if m := re.search(r"grpc listening on (\S+:\d+)", line):
+                grpc_target = m.group(1)
+            if m := re.search(r"http listening on (https?://\S+:\d+)", line):
+                http_url = m.group(1)
+            if "t2mem-serve: ready" in line:
+                break
+        else:
+            raise RuntimeError("t2mem-serve exited:\n" + "".join(lines))
+        yield Server(grpc_target, http_url)
+    finally:
+        proc.terminate()
+        proc.wait(60)
+
+
+def observation(meta: pb.MetadataResponse, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    return {
+        "images": {
+            c.name: rng.integers(0, 256, (IMAGE_SIZE, IMAGE_SIZE, 3), dtype=np.uint8) for c in meta.cameras
+        },
+        "state": rng.normal(size=meta.proprio_dim).astype(np.float32),
+        "prompt": "pick up the red cube",
+    }
+
+
+class SyncGrpcEpisode:
+    """A robot-style client: blocking calls from one thread."""
+
+    def __init__(self, stub: pb_grpc.PolicyServiceStub, episode_id: str, obs: dict) -> None:
+        self.stub, self.episode_id, self.step = stub, episode_id, 0
+        self.request = pb.ActRequest(episode_id=episode_id, write=True)
+        wire.observation_to_proto(obs, self.request.observation)
+
+    def reset(self) -> None:
+        self.stub.Reset(pb.ResetRequest(episode_id=self.episode_id))
+        self.step = 0
+
+    def act(self) -> dict[str, float]:
+        self.request.step = self.step
+        reply = self.stub.Act(self.request)
+        self.step += 1
+        return {f.name: getattr(reply.timings, f.name) for f in pb.Timings.DESCRIPTOR.fields}
+
+
+class SyncHttpEpisode:
+    def __init__(self, http: httpx.Client, episode_id: str, obs: dict) -> None:
+        self.http, self.episode_id, self.step, self.obs = http, episode_id, 0, obs
+
+    def reset(self) -> None:
+        self.http.post("/v1/reset", json={"episode_id": self.episode_id}).raise_for_status()
+        self.step = 0
+
+    def act(self) -> dict[str, float]:
+        body = wire.packb(
+            {"episode_id": self.episode_id, "step": self.step, "observation": self.obs, "write": True}
+        )
+        r = self.http.post("/v1/act", content=body, headers={"content-type": "application/msgpack"})
+        r.raise_for_status()
+        self.step += 1
+        return wire.unpackb(r.content)["timings"]
+
+
+class GrpcEpisode:
+    def __init__(self, stub: pb_grpc.PolicyServiceStub, episode_id: str, obs: dict) -> None:
+        self.stub, self.episode_id, self.step = stub, episode_id, 0
+        self.request = pb.ActRequest(episode_id=episode_id, write=True)
+        wire.observation_to_proto(obs, self.request.observation)
+
+    async def reset(self) -> None:
+        await self.stub.Reset(pb.ResetRequest(episode_id=self.episode_id))
+        self.step = 0
+
+    async def act(self) -> dict[str, float]:
+        self.request.step = self.step
+        reply = await self.stub.Act(self.request)
+        self.step += 1
+        return {f.name: getattr(reply.timings, f.name) for f in pb.Timings.DESCRIPTOR.fields}
+
+
+def _pct(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+
+
+def overhead(episode: SyncGrpcEpisode | SyncHttpEpisode, requests: int, warmup: int, gap_s: float) -> dict:
+    episode.reset()
+    rows = []
+    for i in range(warmup + requests):
+        started = time.perf_counter()
+        t = episode.act()
+        rtt = (time.perf_counter() - started) * 1e3
+        if i >= warmup:
+            compute = sum(t[k] for k in MODEL_STAGES)
+            rows.append(
+                {
+                    "overhead": rtt - compute,
+                    "compute": compute,
+                    "prepare": t["prepare_ms"],
+                    "queue": t["queue_ms"],
+                    "decode": t["decode_ms"],
+                    "in_server": t["total_ms"] - compute - t["queue_ms"] - t["decode_ms"],
+                    "outside": rtt - t["total_ms"],
+                    "rtt": rtt,
+                }
+            )
+        time.sleep(gap_s)
+    out = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    out["p50"] = _pct([r["overhead"] for r in rows], 0.50)
+    out["p99"] = _pct([r["overhead"] for r in rows], 0.99)
+    return out
+
+
+async def throughput(
+    server: Server, meta: pb.MetadataResponse, episodes: int, acts_each: int
+) -> tuple[float, float]:
+    """Acts per second with ``episodes`` concurrent episodes, and the mean batch size the server ran."""
+    async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+        stub = pb_grpc.PolicyServiceStub(channel)
+        eps = [GrpcEpisode(stub, f"tp-{episodes}-{i}", observation(meta, i)) for i in range(episodes)]
+        for e in eps:
+            await e.reset()
+        await asyncio.gather(*(e.act() for e in eps))  # warm-up round
+        batches0, rows0 = _batch_counters(server)
+
+        async def loop(e: GrpcEpisode) -> None:
+            for _ in range(acts_each):
+                await e.act()
+
+        started = time.perf_counter()
+        await asyncio.gather(*(loop(e) for e in eps))
+        elapsed = time.perf_counter() - started
+        batches, rows = _batch_counters(server)
+        for e in eps:
+            await stub.End(pb.EndRequest(episode_id=e.episode_id))
+    return episodes * acts_each / elapsed, (rows - rows0) / max(1.0, batches - batches0)
+
+
+def _batch_counters(server: Server) -> tuple[float, float]:
+    text = httpx.get(f"{server.http_url}/metrics").text
+    values = {}
+    for name in ("t2mem_batch_size_count", "t2mem_batch_size_sum"):
+        m = re.search(rf"^{name} (\S+)$", text, re.MULTILINE)
+        values[name] = float(m.group(1)) if m else 0.0
+    return values["t2mem_batch_size_count"], values["t2mem_batch_size_sum"]
+
+
+async def _metadata(server: Server) -> pb.MetadataResponse:
+    async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+        return await pb_grpc.PolicyServiceStub(channel).Metadata(pb.MetadataRequest())
+
+
+def _overheads(server: Server, meta: pb.MetadataResponse, args: argparse.Namespace) -> dict[str, dict]:
+    obs = observation(meta, 0)
+    gap_s = args.gap_ms / 1e3
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        episode = SyncGrpcEpisode(pb_grpc.PolicyServiceStub(channel), "overhead-grpc", obs)
+        grpc_figures = overhead(episode, args.requests, args.warmup, gap_s)
+    with httpx.Client(base_url=server.http_url) as http:
+        http_figures = overhead(
+            SyncHttpEpisode(http, "overhead-http", obs), args.requests, args.warmup, gap_s
+        )
+    return {"grpc": grpc_figures, "http": http_figures}
+
+
+def floor(server: Server, requests: int, gap_s: float) -> dict[str, float]:
+    """p50 round trip of Metadata (no model, no payload) with the same spacing: the loopback and
+    wake-up cost every call pays on this machine, whatever the server does."""
+    out = {}
+    with grpc.insecure_channel(server.grpc_target) as channel:
+        stub = pb_grpc.PolicyServiceStub(channel)
+        out["grpc"] = _timed(lambda: stub.Metadata(pb.MetadataRequest()), requests, gap_s)
+    with httpx.Client(base_url=server.http_url) as http:
+        out["http"] = _timed(lambda: http.get("/v1/metadata").raise_for_status(), requests, gap_s)
+    return out
+
+
+def _timed(fn, requests: int, gap_s: float) -> float:
+    times = []
+    for _ in range(requests):
+        started = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - started) * 1e3)
+        time.sleep(gap_s)
+    return statistics.median(times)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m server.bench", description=__doc__.splitlines()[0])
+    p.add_argument("--ckpt", type=Path, help="checkpoint directory (default: the bundled one)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the servers (0: torch's choice)")
+    p.add_argument("--requests", type=int, default=150, help="timed sequential requests per front-end")
+    p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--gap-ms", type=float, default=20.0, help="pause between sequential requests")
+    p.add_argument(
+        "--acts-each", type=int, default=6, help="Acts per episode in a throughput run (>= 24 in all)"
+    )
+    p.add_argument("--repeats", type=int, default=3, help="throughput runs per setting, alternating (median)")
+    args = p.parse_args(argv)
+
+    print(f"load average at start: {os.getloadavg()[0]:.2f} (machine: {os.cpu_count()} CPUs)")
+    runs: dict[tuple[int, str], list[tuple[float, float]]] = {}
+    with (
+        serving(args.ckpt, args.threads, "--max-batch", "16") as on,
+        serving(args.ckpt, args.threads, "--max-batch", "1") as off,
+    ):
+        meta = asyncio.run(_metadata(on))
+        cams = ", ".join(c.name for c in meta.cameras)
+        print(
+            f"model {meta.model_name!r}; {len(meta.cameras)} cameras ({cams}) "
+            f"{IMAGE_SIZE}x{IMAGE_SIZE} uint8 "
+            f"(model input {meta.cameras[0].height}^2); server torch threads {args.threads}"
+        )
+        print()
+        over = _overheads(on, meta, args)
+        base = floor(on, args.requests // 2, args.gap_ms / 1e3)
+        for _ in range(args.repeats):
+            for n in CONCURRENCY:
+                for name, server in (("off", off), ("on", on)):
+                    result = asyncio.run(throughput(server, meta, n, max(args.acts_each, 24 // n)))
+                    runs.setdefault((n, name), []).append(result)
+    tp = {
+        key: (statistics.median(r[0] for r in v), statistics.median(r[1] for r in v))
+        for key, v in runs.items()
+    }
+
+    print(
+        f"Server overhead per Act = round trip - model compute (prepare+prefix+interface+denoise); "
+        f"{args.requests} sequential requests, {args.gap_ms:g} ms apart; medians of the parts:"
+    )
+    header = (
+        f"{'front-end':<10}{'p50 ms':>8}{'p99 ms':>8} | {'round trip':>10}{'compute':>9}{'(prepare)':>10}"
+        f"{'queue':>7}{'decode':>8}{'in server':>10}{'wire+client':>12}{'floor':>7}"
+    )
+    print(header)
+    print("-" * len(header))
+    for name, o in over.items():
+        print(
+            f"{name:<10}{o['p50']:>8.2f}{o['p99']:>8.2f} | {o['rtt']:>10.2f}{o['compute']:>9.2f}"
+            f"{o['prepare']:>10.2f}{o['queue']:>7.2f}{o['decode']:>8.2f}{o['in_server']:>10.2f}"
+            f"{o['outside']:>12.2f}{base[name]:>7.2f}"
+        )
+    print("(floor: p50 round trip of Metadata with the same spacing - no payload, no model)")
+    print()
+    print(
+        f"Throughput (Acts with their writes per second, gRPC; each episode sends back to back; "
+        f"median of {args.repeats} alternating runs):"
+    )
+    header = f"{'episodes':>8}{'batching off':>14}{'batching on':>13}{'ratio':>8}{'mean batch (on)':>17}"
+    print(header)
+    print("-" * len(header))
+    for n in CONCURRENCY:
+        (off_rate, _), (on_rate, batch) = tp[(n, "off")], tp[(n, "on")]
+        print(f"{n:>8}{off_rate:>14.1f}{on_rate:>13.1f}{on_rate / off_rate:>7.2f}x{batch:>17.1f}")
+    print()
+    g, h = over["grpc"], over["http"]
+    ratio = tp[(16, "on")][0] / tp[(16, "off")][0]
+    print(
+        f"targets: overhead p50 <= 2 ms (grpc {g['p50']:.2f}, http {h['p50']:.2f}), "
+        f"p99 <= 5 ms (grpc {g['p99']:.2f}, http {h['p99']:.2f}); "
+        f"batching at 16 episodes >= 1.5x ({ratio:.2f}x)"
+    )
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,565 @@
+"""The serving engine: one model, one scheduler, one worker thread; both front-ends submit here.
+
+Threads. Front-ends run on the asyncio event loop; they validate a request, then ``submit`` it
+(non-blocking: a full queue raises "overloaded" at once) and await its future. One worker
+thread owns the model and every session-store call: it takes batches from the ``BatchQueue``
+and settles each request's future through ``loop.call_soon_threadsafe``. The loop never waits
+for the model.
+
+Batches. Requests of different episodes are batched (never two of one episode: the queue hands
+out the oldest request per episode), up to ``max_batch``, waiting at most
+``max_queue_delay_ms`` after the first (default 0: a lone robot pays nothing). Control calls
+(reset, end, snapshot, restore, set_writes) run one by one in the same worker, so every call of
+an episode executes in arrival order. A batch runs:
+
+1. hold every episode (``store.use``), classify its step: a repeat is answered from the cached
+   reply, a wrong step fails, the rest run;
+2. prepare observations; gather the states (zero-copy when the slots are consecutive);
+3. Act rows: actions with W held fixed; the replies are sent now;
+4. Observe rows: read-then-write, states scattered back, steps committed, replies sent;
+5. the Act rows' scheduled writes: committed, scattered back, steps committed; only then are the
+   episodes released.
+
+So an Act's write is off its reply's path, and the episode's next request (it waits in the queue
+while the worker is busy) always sees it. A failed request changes nothing in its session: the
+step is committed (with the reply, as msgpack bytes that snapshots carry) only after the state
+is stored.
+
+Fixed noise: an Act with ``noise_seed`` uses ``seeded_noise(seed, horizon, action_pad_dim)``
+(documented in protos/README.md), so batched and unbatched runs are comparable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Sequence
+from contextlib import ExitStack
+from dataclasses import dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+import numpy as np
+import torch
+from torch.profiler import record_function
+
+from client import wire
+from server.batching import BatchQueue, QueueClosed, QueueFull
+from server.errors import ErrorCode, ServeError, as_serve_error, invalid
+from server.metrics import ServerMetrics
+from server.profiling import TraceWindow
+from sessions import Session, SessionStore, StateSpec, StepKind, contiguous_range
+from t2mem.memory import FastState
+from t2mem.observation import Observation
+from t2mem.policy import PendingWrite, T2MemPolicy
+from t2mem.timing import StageTimer
+
+log = logging.getLogger("t2mem.server")
+
+PROTOCOL_VERSION = 1
+MAX_EPISODE_ID_LENGTH = 256
+IDLE_SWEEP_S = 1.0  # how often an idle worker expires episodes past the TTL
+
+
+def server_version() -> str:
+    try:
+        return version("t2mem")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+def config_fingerprint(policy: T2MemPolicy) -> str:
+    """Hash of the model config: snapshots carry it and refuse to load into another model."""
+    text = json.dumps(policy.cfg.to_dict(), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def seeded_noise(
+    seed: int, horizon: int, action_pad_dim: int, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The initial noise of an Act with ``noise_seed``: float32 [horizon, action_pad_dim] on the CPU."""
+    generator = torch.Generator(device="cpu").manual_seed(seed)
+    return torch.randn((horizon, action_pad_dim), generator=generator, out=out)
+
+
+class Call(enum.Enum):
+    RESET = "reset"
+    OBSERVE = "observe"
+    ACT = "act"
+    END = "end"
+    SNAPSHOT = "snapshot"
+    RESTORE = "restore"
+    SET_WRITES = "set_writes"
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    max_batch: int = 16
+    max_queue_delay_ms: float = 0.0
+    max_queue: int = 256  # requests waiting for a batch; more are refused as overloaded
+    execution_horizon: int = 32
+    write_stride: int = 16
+    sync_timings: bool = False  # synchronize the device at stage boundaries (on while profiling)
+
+    def __post_init__(self) -> None:
+        if self.max_batch < 1:
+            raise ValueError(f"max_batch: expected >= 1, got {self.max_batch}")
+        if self.max_queue_delay_ms < 0:
+            raise ValueError(f"max_queue_delay_ms: expected >= 0, got {self.max_queue_delay_ms}")
+        if self.max_queue < 1:
+            raise ValueError(f"max_queue: expected >= 1, got {self.max_queue}")
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What Metadata answers (besides the front-end's own limits)."""
+
+    model_name: str
+    fingerprint: str
+    cameras: tuple[str, ...]
+    image_size: int
+    proprio_dim: int
+    action_dim: int
+    action_pad_dim: int
+    prediction_horizon: int
+    execution_horizon: int
+    write_stride: int
+    max_prompt_tokens: int
+    state_bytes: int
+    device_sessions: int
+    host_sessions: int
+    disk_sessions: int
+    idle_ttl_s: float | None
+    max_batch: int
+
+
+@dataclass
+class Outcome:
+    """The result of one call; front-ends turn it into their reply."""
+
+    next_step: int | None = None
+    writes_enabled: bool | None = None
+    wrote: bool = False
+    replayed: bool = False
+    actions: np.ndarray | None = None  # [horizon, action_dim] float32
+    data: bytes | None = None  # a snapshot
+    timings: dict[str, float] = field(default_factory=dict)  # ms, keys "<stage>_ms"
+
+
+@dataclass(frozen=True)
+class _Reset:
+    writes_enabled: bool
+    keep_step: bool
+
+
+@dataclass(frozen=True)
+class _Step:
+    step: int
+    observation: dict[str, Any]
+    write: bool = False
+    noise_seed: int | None = None
+
+
+@dataclass(frozen=True)
+class _Restore:
+    data: bytes
+    keep_step: bool
+
+
+@dataclass(frozen=True)
+class _Writes:
+    enabled: bool
+
+
+@dataclass(eq=False)
+class _Work:
+    call: Call
+    episode_id: str
+    args: Any
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future[Outcome]
+    admitted: float
+    settled: bool = False
+    timings: dict[str, float] = field(default_factory=dict)
+    reply: bytes | None = None  # the encoded reply, cached at commit
+    session: Session | None = None
+
+
+class Engine:
+    def __init__(
+        self,
+        policy: T2MemPolicy,
+        store: SessionStore,
+        config: EngineConfig,
+        metrics: ServerMetrics,
+        *,
+        trace: TraceWindow | None = None,
+    ) -> None:
+        cfg = policy.cfg
+        if not 1 <= config.execution_horizon <= cfg.horizon:
+            raise ValueError(f"execution_horizon: expected 1..{cfg.horizon}, got {config.execution_horizon}")
+        self.policy = policy
+        self.store = store
+        self.config = config
+        self.metrics = metrics
+        self._trace = trace
+        self._sync = config.sync_timings or trace is not None
+        self._spec = wire.ObservationSpec(tuple(cfg.cameras), cfg.proprio_dim)
+        self._queue: BatchQueue[_Work] = BatchQueue(config.max_queue, key=lambda w: w.episode_id)
+        self._staging = store.new_staging(config.max_batch)
+        self._generator = torch.Generator(device="cpu").manual_seed(int.from_bytes(os.urandom(8), "little"))
+        self._thread = threading.Thread(target=self._worker, name="t2mem-engine", daemon=True)
+        caps = store.stats()["capacity"]
+        self.info = ModelInfo(
+            model_name=cfg.name,
+            fingerprint=store.spec.fingerprint,
+            cameras=tuple(cfg.cameras),
+            image_size=cfg.vision.image_size,
+            proprio_dim=cfg.proprio_dim,
+            action_dim=cfg.action_dim,
+            action_pad_dim=cfg.action_pad_dim,
+            prediction_horizon=cfg.horizon,
+            execution_horizon=config.execution_horizon,
+            write_stride=config.write_stride,
+            max_prompt_tokens=cfg.max_prompt_tokens,
+            state_bytes=store.spec.nbytes,
+            device_sessions=caps["device"]["episodes"],
+            host_sessions=caps["host"]["episodes"],
+            disk_sessions=caps["disk"]["episodes"],
+            idle_ttl_s=store.config.idle_ttl_s,
+            max_batch=config.max_batch,
+        )
+
+    @staticmethod
+    def state_spec(policy: T2MemPolicy) -> StateSpec:
+        """The session store's spec for this model's fast state (W0's shapes, device, fingerprint)."""
+        return StateSpec.from_init(policy.init_states(), fingerprint=config_fingerprint(policy))
+
+    # -----------------------------------------------------------------------------------------
+    # Lifecycle
+
+    def start(self) -> None:
+        self._thread.start()
+
+    @property
+    def accepting(self) -> bool:
+        return self._thread.is_alive() and not self._queue.closed
+
+    async def drain(self) -> None:
+        """Stop accepting, finish every queued request and pending write, stop the worker."""
+        self._queue.close()
+        if self._thread.is_alive():
+            await asyncio.to_thread(self._thread.join)
+
+    # -----------------------------------------------------------------------------------------
+    # Validation (front-ends call these before submitting)
+
+    def check_observation(self, observation: object, field: str = "observation") -> dict[str, Any]:
+        """Validate one observation (cameras, shapes, dtypes, finite state, prompt length)."""
+        obs = wire.check_observation(observation, self._spec, field)
+        n = len(self.policy.tokenizer.encode(obs["prompt"]))
+        limit = self.policy.cfg.max_prompt_tokens
+        if n > limit:
+            raise invalid(f"{field}.prompt", f"at most {limit} tokens", f"{n} tokens")
+        return obs
+
+    # -----------------------------------------------------------------------------------------
+    # Calls
+
+    async def reset(
+        self, episode_id: str, *, writes_enabled: bool = True, keep_step: bool = False
+    ) -> Outcome:
+        return await self._submit(Call.RESET, episode_id, _Reset(writes_enabled, keep_step))
+
+    async def observe(self, episode_id: str, step: int, observation: dict[str, Any]) -> Outcome:
+        return await self._submit(Call.OBSERVE, episode_id, _Step(step, observation))
+
+    async def act(
+        self,
+        episode_id: str,
+        step: int,
+        observation: dict[str, Any],
+        *,
+        write: bool = False,
+        noise_seed: int | None = None,
+    ) -> Outcome:
+        return await self._submit(Call.ACT, episode_id, _Step(step, observation, write, noise_seed))
+
+    async def end(self, episode_id: str) -> Outcome:
+        return await self._submit(Call.END, episode_id, None)
+
+    async def snapshot(self, episode_id: str) -> Outcome:
+        return await self._submit(Call.SNAPSHOT, episode_id, None)
+
+    async def restore(self, episode_id: str, data: bytes, *, keep_step: bool = False) -> Outcome:
+        return await self._submit(Call.RESTORE, episode_id, _Restore(data, keep_step))
+
+    async def set_writes(self, episode_id: str, enabled: bool) -> Outcome:
+        return await self._submit(Call.SET_WRITES, episode_id, _Writes(enabled))
+
+    async def _submit(self, call: Call, episode_id: str, args: Any) -> Outcome:
+        if not isinstance(episode_id, str) or not 1 <= len(episode_id) <= MAX_EPISODE_ID_LENGTH:
+            raise invalid(
+                "episode_id", f"a string of 1 to {MAX_EPISODE_ID_LENGTH} characters", repr(episode_id)
+            )
+        loop = asyncio.get_running_loop()
+        work = _Work(call, episode_id, args, loop, loop.create_future(), time.perf_counter())
+        try:
+            depth = self._queue.put(work)
+        except QueueFull as full:
+            raise ServeError(
+                ErrorCode.OVERLOADED,
+                f"queue: expected fewer than {full.limit} waiting requests, got {full.depth}; retry later",
+                retry_after_s=1,
+                field="queue",
+                depth=full.depth,
+                limit=full.limit,
+            ) from None
+        except QueueClosed:
+            raise ServeError(
+                ErrorCode.UNAVAILABLE, "server: shutting down, accepting no new requests"
+            ) from None
+        self.metrics.set_queue_depth(depth)
+        return await work.future
+
+    # -----------------------------------------------------------------------------------------
+    # Worker thread
+
+    def _worker(self) -> None:
+        delay = self.config.max_queue_delay_ms / 1e3
+        if self._trace is not None:
+            self._trace.start()
+        try:
+            while True:
+                batch = self._queue.take(self.config.max_batch, delay, idle_timeout_s=IDLE_SWEEP_S)
+                if batch is None:
+                    return
+                self.metrics.set_queue_depth(len(self._queue))
+                if not batch:
+                    self.store.expire_idle()
+                    continue
+                self._run_batch(batch)
+                if self._trace is not None:
+                    self._trace.step()
+        finally:
+            if self._trace is not None:
+                self._trace.stop()
+
+    def _run_batch(self, batch: list[_Work]) -> None:
+        started = time.perf_counter()
+        self.metrics.observe_batch(len(batch))
+        for w in batch:
+            w.timings["queue_ms"] = (started - w.admitted) * 1e3
+        steps = []
+        for w in batch:
+            if w.call in (Call.OBSERVE, Call.ACT):
+                steps.append(w)
+            else:
+                self._control(w)
+        if not steps:
+            return
+        try:
+            with ExitStack() as held:
+                self._step_batch(steps, held)
+        except BaseException as exc:  # a bug: log it once, fail what is unsettled, keep the worker alive
+            log.error("batch of %d requests failed", len(steps), exc_info=exc)
+            err = ServeError(ErrorCode.INTERNAL, f"internal error ({type(exc).__name__}); see the server log")
+            for w in steps:
+                if not w.settled:
+                    self._fail(w, err)
+            if not isinstance(exc, Exception):
+                raise
+
+    # -- control calls ---------------------------------------------------------------------------
+
+    def _control(self, w: _Work) -> None:
+        store, ep = self.store, w.episode_id
+        try:
+            with record_function("t2mem.control"):
+                out = Outcome(timings=w.timings)
+                if w.call is Call.RESET:
+                    store.reset(ep, writes_enabled=w.args.writes_enabled, keep_step=w.args.keep_step)
+                    self._read_status(ep, out)
+                elif w.call is Call.END:
+                    store.end(ep)
+                elif w.call is Call.SNAPSHOT:
+                    self._read_status(ep, out)
+                    out.data = store.export_snapshot(ep)
+                elif w.call is Call.RESTORE:
+                    store.import_snapshot(ep, w.args.data, keep_step=w.args.keep_step)
+                    self._read_status(ep, out)
+                elif w.call is Call.SET_WRITES:
+                    with store.use(ep) as session:
+                        # Session has no setter for the flag alone; restore() with its own
+                        # step and reply changes nothing else.
+                        reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
+                        session.restore(session.next_step, reply, w.args.enabled)
+                        out.writes_enabled = session.writes_enabled
+                        out.next_step = session.next_step
+        except Exception as exc:
+            self._fail(w, exc)
+            return
+        self._settle(w, out)
+
+    def _read_status(self, episode_id: str, out: Outcome) -> None:
+        with self.store.use(episode_id) as session:
+            out.next_step = session.next_step
+            out.writes_enabled = session.writes_enabled
+
+    # -- observe / act ---------------------------------------------------------------------------
+
+    def _step_batch(self, steps: list[_Work], held: ExitStack) -> None:
+        rows: list[_Work] = []
+        for w in steps:
+            try:
+                session = held.enter_context(self.store.use(w.episode_id))
+                kind = session.classify(w.args.step)
+                if kind is StepKind.REPEAT:
+                    self._settle(w, self._replay(w, session))
+                    continue
+            except Exception as exc:
+                self._fail(w, exc)
+                continue
+            w.session = session
+            rows.append(w)
+        prepared = self._prepare(rows)
+        acts = [(w, o) for w, o in prepared if w.call is Call.ACT]
+        observes = [(w, o) for w, o in prepared if w.call is Call.OBSERVE]
+        ordered = acts + observes  # acts first: their states are the first rows of the gather
+        if not ordered:
+            return
+        obs = Observation.cat([o for _, o in ordered])
+        slots = [w.session.slot for w, _ in ordered]
+        span = contiguous_range(slots)
+        states = self.store.pool.range_view(*span) if span else self._staging.gather(slots)
+        na = len(acts)
+        act_rows = [w for w, _ in acts]
+        pending, writes = None, []
+        if act_rows:
+            pending, writes = self._act(act_rows, obs.rows(slice(0, na)), _rows(states, 0, na))
+        if observes:
+            observe_rows = [w for w, _ in observes]
+            try:
+                self._observe(observe_rows, obs.rows(slice(na, None)), _rows(states, na, len(ordered)))
+            except Exception as exc:  # the Act rows' writes still land
+                for w in observe_rows:
+                    if not w.settled:
+                        self._fail(w, exc)
+        if pending is not None:
+            self._commit_act_writes(act_rows, pending, writes)
+
+    def _prepare(self, rows: list[_Work]) -> list[tuple[_Work, Observation]]:
+        """Model inputs per row; a row that fails is settled with its error and left out."""
+        timer = StageTimer(self._sync, self.policy.device)
+        kept = []
+        with record_function("t2mem.prepare"), timer.stage("prepare"):
+            for w in rows:
+                try:
+                    kept.append((w, self.policy.prepare(w.args.observation)))
+                except Exception as exc:
+                    self._fail(w, exc)
+        for w, _ in kept:
+            w.timings["prepare_ms"] = timer.ms["prepare"]
+        return kept
+
+    def _act(
+        self, rows: list[_Work], obs: Observation, states: list[FastState]
+    ) -> tuple[PendingWrite | None, list[bool]]:
+        """Actions for the rows; replies sent at once. Returns the pending write and who writes."""
+        cfg = self.policy.cfg
+        noise = torch.empty(len(rows), cfg.horizon, cfg.action_pad_dim)
+        for i, w in enumerate(rows):
+            if w.args.noise_seed is None:
+                torch.randn((cfg.horizon, cfg.action_pad_dim), generator=self._generator, out=noise[i])
+            else:
+                seeded_noise(w.args.noise_seed, cfg.horizon, cfg.action_pad_dim, out=noise[i])
+        writes = [w.args.write and w.session.writes_enabled for w in rows]
+        mask = torch.tensor(writes, dtype=torch.bool)
+        with record_function("t2mem.act"):
+            res = self.policy.act(
+                obs, states, noise=noise, write=mask if any(writes) else False, sync=self._sync
+            )
+        actions = res.actions.detach().to("cpu", torch.float32).numpy()
+        for i, w in enumerate(rows):
+            w.timings.update({f"{k}_ms": v for k, v in res.timings.items()})
+            w.timings["write_ms"] = 0.0  # the write lands after the reply
+            out = Outcome(wrote=writes[i], actions=actions[i].copy(), timings=w.timings)
+            self._settle(w, out)
+            w.reply = wire.packb({"call": "act", "actions": out.actions, "wrote": out.wrote})
+            if not writes[i]:
+                w.session.commit(w.args.step, w.reply)
+        return res.pending, writes
+
+    def _observe(self, rows: list[_Work], obs: Observation, states: list[FastState]) -> None:
+        writes = [w.session.writes_enabled for w in rows]
+        with record_function("t2mem.observe"):
+            res = self.policy.observe(
+                obs, states, mask=torch.tensor(writes, dtype=torch.bool), sync=self._sync
+            )
+            self._store_rows(rows, res.states, writes)
+        for i, w in enumerate(rows):
+            w.timings.update({f"{k}_ms": v for k, v in res.timings.items()})
+            w.reply = wire.packb({"call": "observe", "wrote": writes[i]})
+            w.session.commit(w.args.step, w.reply)
+            self._settle(w, Outcome(wrote=writes[i], timings=w.timings))
+
+    def _commit_act_writes(self, rows: list[_Work], pending: PendingWrite, writes: list[bool]) -> None:
+        with record_function("t2mem.write"):
+            res = self.policy.commit_write(pending, sync=self._sync)
+            self._store_rows(rows, res.states, writes)
+        self.metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
+        for w, wrote in zip(rows, writes):
+            if wrote:
+                w.session.commit(w.args.step, w.reply)
+
+    def _store_rows(self, rows: list[_Work], states: list[FastState], keep: Sequence[bool]) -> None:
+        """Scatter the rows of ``states`` whose ``keep`` is set back into their slots."""
+        idx = [i for i, k in enumerate(keep) if k]
+        if not idx:
+            return
+        if len(idx) < len(rows):
+            index = torch.tensor(idx, device=states[0].w1.device)
+            states = [s.map(lambda t: t.index_select(0, index)) for s in states]
+        self._staging.scatter([rows[i].session.slot for i in idx], states)
+
+    def _replay(self, w: _Work, session: Session) -> Outcome:
+        cached = wire.unpackb(session.cached_reply)
+        if cached["call"] != w.call.value:
+            raise ServeError(
+                ErrorCode.WRONG_STEP,
+                f"step: step {w.args.step} of episode {w.episode_id!r} was a call to {cached['call']}; "
+                f"repeat it with {cached['call']}, or send step {session.next_step}",
+                field="step",
+                expected=session.next_step,
+                got=w.args.step,
+            )
+        return Outcome(wrote=cached["wrote"], replayed=True, actions=cached.get("actions"), timings=w.timings)
+
+    # -- settling futures (worker thread -> event loop) -------------------------------------------
+
+    def _settle(self, w: _Work, out: Outcome) -> None:
+        w.settled = True
+        w.loop.call_soon_threadsafe(_resolve, w.future, out, None)
+
+    def _fail(self, w: _Work, exc: BaseException) -> None:
+        w.settled = True
+        w.loop.call_soon_threadsafe(_resolve, w.future, None, as_serve_error(exc))
+
+
+def _resolve(future: asyncio.Future[Outcome], out: Outcome | None, err: ServeError | None) -> None:
+    if future.done():  # the client went away
+        return
+    if err is not None:
+        future.set_exception(err)
+    else:
+        future.set_result(out)
+
+
+def _rows(states: list[FastState], start: int, stop: int) -> list[FastState]:
+    return [s.map(lambda t: t[start:stop]) for s in states]

@@ -1,0 +1,75 @@
+"""Prometheus metrics of one server process (its own registry, served at ``GET /metrics``).
+
+t2mem_requests_total{frontend, call, code}     finished calls (code "ok" or an error code)
+t2mem_stage_seconds{call, stage}               per-stage latency (the reply's timings; an
+                                               Act's write when it lands)
+t2mem_queue_depth                              requests waiting for a batch
+t2mem_batch_size                               requests per batch run by the worker
+t2mem_sessions_*                               the session store (episodes per tier, moves,
+                                               restores, refusals; see sessions.metrics)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    disable_created_metrics,
+    generate_latest,
+)
+from prometheus_client.exposition import CONTENT_TYPE_LATEST
+
+from sessions.metrics import prometheus_collector
+from sessions.store import SessionStore
+
+LATENCY_BUCKETS_S = (
+    0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0,
+)  # fmt: skip
+BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 128)
+
+
+class ServerMetrics:
+    def __init__(self, store: SessionStore) -> None:
+        disable_created_metrics()  # no *_created series: one process, its start time is enough
+        self.registry = CollectorRegistry()
+        self._requests = Counter(
+            "t2mem_requests", "Finished calls", ["frontend", "call", "code"], registry=self.registry
+        )
+        self._stages = Histogram(
+            "t2mem_stage_seconds",
+            "Per-stage server latency",
+            ["call", "stage"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self._queue = Gauge("t2mem_queue_depth", "Requests waiting for a batch", registry=self.registry)
+        self._batch = Histogram(
+            "t2mem_batch_size", "Requests per batch", buckets=BATCH_BUCKETS, registry=self.registry
+        )
+        self.registry.register(prometheus_collector(store))
+
+    def count(self, frontend: str, call: str, code: str) -> None:
+        self._requests.labels(frontend, call, code).inc()
+
+    def observe_timings(self, call: str, timings_ms: Mapping[str, float]) -> None:
+        """Record the non-zero stages of a reply's timings (keys ``<stage>_ms``)."""
+        for key, ms in timings_ms.items():
+            if ms > 0:
+                self._stages.labels(call, key.removesuffix("_ms")).observe(ms / 1e3)
+
+    def observe_stage(self, call: str, stage: str, seconds: float) -> None:
+        self._stages.labels(call, stage).observe(seconds)
+
+    def set_queue_depth(self, depth: int) -> None:
+        self._queue.set(depth)
+
+    def observe_batch(self, size: int) -> None:
+        self._batch.observe(size)
+
+    def render(self) -> tuple[bytes, str]:
+        """The exposition text and its content type."""
+        return generate_latest(self.registry), CONTENT_TYPE_LATEST
