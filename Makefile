@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server clean
+.PHONY: setup demo test lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -23,9 +23,11 @@ setup: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 3 --video out/demo.gif
 
+# Tests run torch single-threaded: results do not depend on it, and a shared machine's other
+# processes cannot stall a two-thread barrier.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
@@ -45,6 +47,14 @@ bench-sessions: $(STAMP)
 
 bench-server: $(STAMP)
 	$(PYTHON) -m server.bench
+
+# The paper's latency comparison in process (small scale on a CPU), then a concurrency sweep
+# against a local tiny t2mem-serve; both write their tables and figures under out/.
+bench-profile: $(STAMP)
+	$(PYTHON) loadtest/profile.py
+
+bench-load: $(STAMP)
+	$(PYTHON) loadtest/load.py
 
 # Regenerate protos/t2mem_pb2{,_grpc}.py and .pyi (commit them; tests/protos checks they are current).
 # The proto is compiled from the repo root, so the generated grpc module imports `protos.t2mem_pb2`.

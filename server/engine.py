@@ -16,14 +16,17 @@ an episode executes in arrival order. A batch runs:
    reply, a wrong step fails, the rest run;
 2. prepare observations; gather the states (zero-copy when the slots are consecutive);
 3. Act rows: actions with W held fixed; the replies are sent now;
-4. Observe rows: read-then-write, states scattered back, steps committed, replies sent;
-5. the Act rows' scheduled writes: committed, scattered back, steps committed; only then are the
-   episodes released.
+4. Observe rows: read-then-write, steps committed, replies sent;
+5. the Act rows' scheduled writes: committed, steps committed; only then are the episodes
+   released.
+
+Writes are committed in place (no state-sized allocation): straight into the slots when they are
+consecutive, else into the staging buffers, which are then scattered back.
 
 So an Act's write is off its reply's path, and the episode's next request (it waits in the queue
 while the worker is busy) always sees it. A failed request changes nothing in its session: the
 step is committed (with the reply, as msgpack bytes that snapshots carry) only after the state
-is stored.
+is stored; requests are validated before any state is touched.
 
 Fixed noise: an Act with ``noise_seed`` uses ``seeded_noise(seed, horizon, action_pad_dim)``
 (documented in protos/README.md), so batched and unbatched runs are comparable.
@@ -438,6 +441,7 @@ class Engine:
         slots = [w.session.slot for w, _ in ordered]
         span = contiguous_range(slots)
         states = self.store.pool.range_view(*span) if span else self._staging.gather(slots)
+        in_pool = span is not None  # writes land in the slots themselves: nothing to scatter
         na = len(acts)
         act_rows = [w for w, _ in acts]
         pending, writes = None, []
@@ -446,13 +450,15 @@ class Engine:
         if observes:
             observe_rows = [w for w, _ in observes]
             try:
-                self._observe(observe_rows, obs.rows(slice(na, None)), _rows(states, na, len(ordered)))
+                self._observe(
+                    observe_rows, obs.rows(slice(na, None)), _rows(states, na, len(ordered)), in_pool
+                )
             except Exception as exc:  # the Act rows' writes still land
                 for w in observe_rows:
                     if not w.settled:
                         self._fail(w, exc)
         if pending is not None:
-            self._commit_act_writes(act_rows, pending, writes)
+            self._commit_act_writes(act_rows, pending, writes, in_pool)
 
     def _prepare(self, rows: list[_Work]) -> list[tuple[_Work, Observation]]:
         """Model inputs per row; a row that fails is settled with its error and left out."""
@@ -496,23 +502,29 @@ class Engine:
                 w.session.commit(w.args.step, w.reply)
         return res.pending, writes
 
-    def _observe(self, rows: list[_Work], obs: Observation, states: list[FastState]) -> None:
+    def _observe(
+        self, rows: list[_Work], obs: Observation, states: list[FastState], in_pool: bool
+    ) -> None:
         writes = [w.session.writes_enabled for w in rows]
         with record_function("t2mem.observe"):
             res = self.policy.observe(
-                obs, states, mask=torch.tensor(writes, dtype=torch.bool), sync=self._sync
+                obs, states, mask=torch.tensor(writes, dtype=torch.bool), in_place=True, sync=self._sync
             )
-            self._store_rows(rows, res.states, writes)
+            if not in_pool:
+                self._store_rows(rows, res.states, writes)
         for i, w in enumerate(rows):
             w.timings.update({f"{k}_ms": v for k, v in res.timings.items()})
             w.reply = wire.packb({"call": "observe", "wrote": writes[i]})
             w.session.commit(w.args.step, w.reply)
             self._settle(w, Outcome(wrote=writes[i], timings=w.timings))
 
-    def _commit_act_writes(self, rows: list[_Work], pending: PendingWrite, writes: list[bool]) -> None:
+    def _commit_act_writes(
+        self, rows: list[_Work], pending: PendingWrite, writes: list[bool], in_pool: bool
+    ) -> None:
         with record_function("t2mem.write"):
-            res = self.policy.commit_write(pending, sync=self._sync)
-            self._store_rows(rows, res.states, writes)
+            res = self.policy.commit_write(pending, in_place=True, sync=self._sync)
+            if not in_pool:
+                self._store_rows(rows, res.states, writes)
         self.metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
         for w, wrote in zip(rows, writes):
             if wrote:

@@ -332,9 +332,11 @@ def adaptive_scale(
     n = 1 - clip(a, 0, 1), except n = 0 if ||u||^2 <= 1e-24, else n = 1 if ||Delta||^2 <= 1e-24
     z = n (1 + r) / 2,  beta = 0.1 + 0.9 (3 z^2 - 2 z^3)
     """
+    at_init = disp_sq <= NORM_SQ_ZERO  # Delta = 0 (a reset): <u, Delta> = 0 exactly
     align = -grad_dot_disp / (grad_sq.sqrt() * disp_sq.sqrt()).clamp_min(ALIGN_EPS)
+    align = torch.where(at_init, torch.zeros_like(align), align)
     novelty = 1.0 - align.clamp(0.0, 1.0)
-    novelty = torch.where(disp_sq <= NORM_SQ_ZERO, torch.ones_like(novelty), novelty)
+    novelty = torch.where(at_init, torch.ones_like(novelty), novelty)
     novelty = torch.where(grad_sq <= NORM_SQ_ZERO, torch.zeros_like(novelty), novelty)
     zz = novelty * (1.0 + residual) * 0.5
     beta = BETA_MIN + (1.0 - BETA_MIN) * (zz * zz * (3.0 - 2.0 * zz))
@@ -353,63 +355,77 @@ def residual_ratio(err_sq: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 
 
 def displacement_terms(
-    state: FastState, init: FastState, k: torch.Tensor, bw: Backward
+    state: FastState, init: FastState, k: torch.Tensor, v: torch.Tensor, bw: Backward
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """<g, Delta> and ||Delta||^2 per head for Delta = W - W0, formed exactly.
+    """<g, Delta> and ||Delta||^2 per head for Delta = W - W0.
 
-    <g_w1, D1> = <K^T dz, D1> = <dz, K D1> and <g_w2, D2> = <dy, a D2>. Delta is formed one
-    field and one block of episodes at a time (``_DISP_CHUNK_BYTES``), so the temporary stays
-    cache-resident and is never a fresh state-sized allocation. Returns ([*,H], [*,H]).
-    Cost: 2 H N d h multiply-adds per episode plus a read of W and W0.
+    <g, Delta> = <g, W> - <g, W0>, both in token space: <g_w1, X> = <K^T dz, X> = <dz, K X> and
+    <g_w2, X> = <dy, a X>, where K W1 = z - b1 and a W2 = y - b2 are the forward's own products,
+    so only K W0_1 and a W0_2 are new, one matrix product per head shared by all episodes. The
+    difference loses about eps |W| / |Delta| relative accuracy, which is harmless: the first
+    write (Delta = 0) takes n = 1 from ||Delta||^2, which is formed exactly, and after it
+    |Delta| is a sizeable fraction of |W|. Returns ([*,H], [*,H]).
+    Cost: 2 H N d h multiply-adds per head (not per episode) plus one read of W and W0.
     """
-    lead = state.w1.shape[:-3]
-    rows = math.prod(lead)
-    row_bytes = state.w1[0].nbytes // math.prod(lead[1:]) if lead else state.w1.nbytes
-    chunk = max(1, _DISP_CHUNK_BYTES // row_bytes)
-    if rows <= chunk:
-        return _displacement_block(state, init, k, bw)
+    y = bw.err + v  # [*,H,N,d] f_W(K)
+    dot_w = (
+        _dot_hw(bw.dz, bw.z - _bias_rows(state.b1))
+        + _dot_hw(bw.dy, y - _bias_rows(state.b2))
+        + (bw.gb1 * state.b1).sum(-1)
+        + (bw.gb2 * state.b2).sum(-1)
+    )
+    dot_w0 = (
+        _dot_hw(bw.dz, _shared_matmul(k, init.w1))
+        + _dot_hw(bw.dy, _shared_matmul(bw.a, init.w2))
+        + (bw.gb1 * init.b1).sum(-1)
+        + (bw.gb2 * init.b2).sum(-1)
+    )
+    sq = (
+        _sq_dist(state.w1, init.w1)
+        + _sq_dist(state.w2, init.w2)
+        + (state.b1 - init.b1).square().sum(-1)
+        + (state.b2 - init.b2).square().sum(-1)
+    )
+    return dot_w - dot_w0, sq
 
-    def rows_of(t: torch.Tensor) -> torch.Tensor:  # [*,H,...] -> [rows,H,...] (init broadcast)
-        return t.expand(*lead, *t.shape[len(lead) :]).reshape(rows, *t.shape[len(lead) :])
 
-    st, kk = state.map(rows_of), rows_of(k)
-    bwr = Backward(*(rows_of(t) for t in bw))
-    shared = all(n == 1 for n in init.w1.shape[: len(lead)])  # one W0 for every row: broadcast it
-    w0 = init.map(lambda t: t.reshape(1, *t.shape[len(lead) :])) if shared else init.map(rows_of)
-    parts = [
-        _displacement_block(
-            st.map(lambda t, i=i: t[i : i + chunk]),
-            w0 if shared else w0.map(lambda t, i=i: t[i : i + chunk]),
-            kk[i : i + chunk],
-            Backward(*(t[i : i + chunk] for t in bwr)),
-        )
-        for i in range(0, rows, chunk)
-    ]
-    dot = torch.cat([p[0] for p in parts]).reshape(*lead, -1)  # [*,H]
-    sq = torch.cat([p[1] for p in parts]).reshape(*lead, -1)  # [*,H]
-    return dot, sq
+def _shared_matmul(x: torch.Tensor, w0: torch.Tensor) -> torch.Tensor:
+    """x @ w0 for x [*,H,N,i] and a W0 field w0 [1..,H,i,o] shared by every row of *.
+
+    Folds all rows into the token dim: one [H, R N, i] @ [H, i, o] product per head instead of
+    R products of N rows each (and no broadcast copy of w0). Returns [*,H,N,o] (a view).
+    """
+    lead = x.shape[:-3]
+    if any(n != 1 for n in w0.shape[:-3]) or not lead:
+        return torch.matmul(x, w0)
+    heads, n, i = x.shape[-3:]
+    folded = x.movedim(-3, 0).reshape(heads, -1, i)  # [H, R*N, i]
+    out = torch.bmm(folded, w0.reshape(heads, i, w0.shape[-1]))  # [H, R*N, o]
+    return out.view(heads, *lead, n, w0.shape[-1]).movedim(0, -3)  # [*,H,N,o]
 
 
 _DISP_CHUNK_BYTES = 2 * 2**20  # keep each W - W0 temporary within a core's L2
 
 
-def _displacement_block(
-    state: FastState, init: FastState, k: torch.Tensor, bw: Backward
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``displacement_terms`` for one block of episodes (init broadcast)."""
-    d1 = state.w1 - init.w1  # [*,H,d,h]
-    dot = _dot_hw(bw.dz, torch.matmul(k, d1))
-    sq = _sq_hw(d1)
-    del d1
-    d2 = state.w2 - init.w2  # [*,H,h,d]
-    dot = dot + _dot_hw(bw.dy, torch.matmul(bw.a, d2))
-    sq = sq + _sq_hw(d2)
-    del d2
-    db1 = state.b1 - init.b1  # [*,H,h]
-    db2 = state.b2 - init.b2  # [*,H,d]
-    dot = dot + (bw.gb1 * db1).sum(-1) + (bw.gb2 * db2).sum(-1)
-    sq = sq + db1.square().sum(-1) + db2.square().sum(-1)
-    return dot, sq
+def _sq_dist(w: torch.Tensor, w0: torch.Tensor) -> torch.Tensor:
+    """||w - w0||^2 over the last two dims, exactly: [*,H,i,o] -> [*,H].
+
+    The difference is formed in blocks of rows of * (``_DISP_CHUNK_BYTES``), so the temporary
+    stays cache-resident and is never a fresh state-sized allocation.
+    """
+    lead = w.shape[:-3]
+    rows = math.prod(lead)
+    row_bytes = w.nbytes // max(rows, 1)
+    chunk = max(1, _DISP_CHUNK_BYTES // max(row_bytes, 1))
+    if rows <= chunk:
+        return _sq_hw(w - w0)
+    flat = w.reshape(rows, *w.shape[-3:])  # [R,H,i,o]
+    shared = all(n == 1 for n in w0.shape[:-3])
+    w0f = w0.reshape(1, *w0.shape[-3:]) if shared else w0.expand_as(w).reshape(rows, *w.shape[-3:])
+    parts = [
+        _sq_hw(flat[r : r + chunk] - (w0f if shared else w0f[r : r + chunk])) for r in range(0, rows, chunk)
+    ]
+    return torch.cat(parts).reshape(*lead, w.shape[-3])
 
 
 def sq_norm(state: FastState) -> torch.Tensor:
@@ -518,7 +534,7 @@ def write(
         )
         residual = residual_ratio(loss_c / _loss_scale(k), v_c)
         if adaptive:
-            dot, disp_sq = displacement_terms(st_c, init.map(torch.Tensor.detach), k_c, bw_c)
+            dot, disp_sq = displacement_terms(st_c, init.map(torch.Tensor.detach), k_c, v_c, bw_c)
             align, novelty, beta = adaptive_scale(grad_sq, dot, disp_sq, residual)
         else:
             align, novelty, beta = torch.zeros_like(loss_c), torch.ones_like(loss_c), torch.ones_like(loss_c)

@@ -210,6 +210,7 @@ def test_first_write_from_init_has_novelty_one():
     state = memory.expand_state(init, B)
     new, stats = memory.write(state, init, k, v, rho)
     assert torch.equal(stats.novelty, torch.ones(B, H, dtype=torch.float64))
+    assert torch.equal(stats.align, torch.zeros(B, H, dtype=torch.float64))
     z = (1 + stats.residual) / 2
     torch.testing.assert_close(stats.beta, 0.1 + 0.9 * (3 * z**2 - 2 * z**3), rtol=1e-12, atol=0)
     ref_new, ref = reference_write(state, init, k, v, rho)

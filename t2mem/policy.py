@@ -490,19 +490,25 @@ class T2MemPolicy(nn.Module):
         keys: Sequence[torch.Tensor],
         values: Sequence[torch.Tensor],
         mask: torch.Tensor | None,
+        *,
+        adaptive: bool | None = None,
+        in_place: bool = False,
     ) -> tuple[list[FastState], list[WriteStats]]:
         """One adaptive write per layer (``t2mem.memory.write``) with the layer's W0 and rho.
 
         Args: per-layer states (batch B, or 1 to broadcast), bindings K, V [B,Hm,N,dm] FP32,
-        mask [B] bool or None. Returns new states (inputs untouched) and per-layer stats.
-        Differentiable when called with grad enabled (training).
+        mask [B] bool or None; ``adaptive`` overrides the config's (False: the beta = 1 control);
+        ``in_place`` commits into the given states (batch B; serving: no state-sized allocation,
+        not differentiable). Otherwise returns new states (inputs untouched); differentiable
+        when called with grad enabled (training). Returns the states and per-layer stats.
         """
         new, stats = [], []
-        adaptive = self.cfg.memory.adaptive
+        adaptive = self.cfg.memory.adaptive if adaptive is None else adaptive
         for s, w0, mem, k, v in zip(states, self.init_states(), self.interface.memory, keys, values):
-            if s.batch != k.shape[0]:
+            if s.batch != k.shape[0] and not in_place:
                 s = memory.expand_state(s, k.shape[0]) if s.batch == 1 else s
-            ns, st = memory.write(s, w0, k, v, mem.rho, adaptive=adaptive, mask=mask)
+            out = s if in_place else None
+            ns, st = memory.write(s, w0, k, v, mem.rho, adaptive=adaptive, mask=mask, out=out)
             new.append(ns)
             stats.append(st)
         return new, stats
@@ -569,18 +575,26 @@ class T2MemPolicy(nn.Module):
 
     @torch.no_grad()
     def commit_write(
-        self, pending: PendingWrite, *, states: Sequence[FastState] | None = None, sync: bool = False
+        self,
+        pending: PendingWrite,
+        *,
+        states: Sequence[FastState] | None = None,
+        in_place: bool = False,
+        sync: bool = False,
     ) -> StateResult:
         """Apply a pending write: W' = W - mask * beta * eta * g at every layer.
 
         ``states`` defaults to the states the actions were computed with. Returns new states
-        (the inputs are not modified) and per-layer ``WriteStats``; timings: write (ms).
+        (the inputs are not modified; with ``in_place`` the inputs themselves, written) and
+        per-layer ``WriteStats``; timings: write (ms).
         """
         states = list(pending.states if states is None else states)
         self._check_states(states, pending.keys[0].shape[0])
         timer = StageTimer(sync, self.device)
         with timer.stage("write"):
-            new, stats = self.apply_write(states, pending.keys, pending.values, pending.mask)
+            new, stats = self.apply_write(
+                states, pending.keys, pending.values, pending.mask, in_place=in_place
+            )
         return StateResult(new, stats, timer.ms)
 
     @torch.no_grad()
@@ -590,12 +604,14 @@ class T2MemPolicy(nn.Module):
         states: Sequence[FastState],
         *,
         mask: torch.Tensor | None = None,
+        in_place: bool = False,
         sync: bool = False,
     ) -> StateResult:
         """Read-then-write of one observation per episode (demonstration prefix, midpoint writes).
 
-        ``mask`` [B] bool selects the episodes that write (all if None). Timings: prefix,
-        interface, write (ms).
+        ``mask`` [B] bool selects the episodes that write (all if None); ``in_place`` commits
+        into ``states`` (batch B) instead of returning new ones. Timings: prefix, interface,
+        write (ms).
         """
         obs = self._as_obs(obs)
         b = obs.batch
@@ -607,7 +623,7 @@ class T2MemPolicy(nn.Module):
         with timer.stage("interface"):
             iface = self.run_interface(prefix, states)
         with timer.stage("write"):
-            new, stats = self.apply_write(states, iface.mem_k, iface.mem_v, mask)
+            new, stats = self.apply_write(states, iface.mem_k, iface.mem_v, mask, in_place=in_place)
         return StateResult(new, stats, timer.ms)
 
     # -----------------------------------------------------------------------------------------

@@ -251,6 +251,25 @@ def test_per_episode_write_mask(policy):
         policy.act(obs, states, write=torch.tensor([True, False]))
 
 
+def test_in_place_writes_equal_functional_writes(policy):
+    """The serving path commits into the given states, with the same result and the mask kept."""
+    obs = make_obs(policy, 3, 65)
+    states = written_states(policy, 3, 65)
+    mask = torch.tensor([True, False, True])
+    r = policy.act(obs, states, noise=make_noise(policy, 3, 66), write=mask)
+    want = policy.commit_write(r.pending).states
+    buf = [s.map(torch.clone) for s in states]
+    ptrs = [t.data_ptr() for s in buf for t in s]
+    got = policy.commit_write(r.pending, states=buf, in_place=True).states
+    assert [t.data_ptr() for s in got for t in s] == ptrs
+    assert all(torch.allclose(x, y, atol=1e-6) for sa, sb in zip(got, want) for x, y in zip(sa, sb))
+    assert states_equal(row(got, 1), row(states, 1))
+    observed = [s.map(torch.clone) for s in states]
+    policy.observe(obs, observed, mask=mask, in_place=True)
+    want_obs = policy.observe(obs, states, mask=mask).states
+    assert all(torch.allclose(x, y, atol=1e-6) for sa, sb in zip(observed, want_obs) for x, y in zip(sa, sb))
+
+
 # ---------------------------------------------------------------------------------------------
 # Batching
 
