@@ -14,14 +14,15 @@ One observation flows through four stages:
     write      one adaptive write per layer from the same pass's bindings (reads precede it)
 
 Public API (all batched over B episodes; ``states`` is ``list[FastState]``, one per layer, each
-of batch B, owned by the caller and never modified in place):
+of batch B, owned by the caller and modified in place only where a call says ``in_place=True``,
+the serving path that commits writes into the caller's slots):
 
     new_state(batch)                     -> states (copies of W0)
     reset_rows(states, rows)             -> states with W0 at ``rows``
     prepare(obs_dicts)                   -> Observation
     act(obs, states, noise=, write=)     -> ActResult(actions, pending, timings); W fixed
-    commit_write(pending)                -> StateResult(states, stats, timings)
-    observe(obs, states, mask=)          -> StateResult: read-then-write of one observation
+    commit_write(pending, in_place=)     -> StateResult(states, stats, timings)
+    observe(obs, states, mask=, in_place=) -> StateResult: read-then-write of one observation
     loss(obs, states, actions, valid, write=) -> LossResult; differentiable (training)
 
 ``act`` never writes: with ``write=True`` (or a [B] bool mask) it returns a ``PendingWrite``
