@@ -399,10 +399,7 @@ class Engine:
                     self._read_status(ep, out)
                 elif w.call is Call.SET_WRITES:
                     with store.use(ep) as session:
-                        # Session has no setter for the flag alone; restore() with its own
-                        # step and reply changes nothing else.
-                        reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
-                        session.restore(session.next_step, reply, w.args.enabled)
+                        session.set_writes(w.args.enabled)
                         out.writes_enabled = session.writes_enabled
                         out.next_step = session.next_step
         except Exception as exc:

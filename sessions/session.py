@@ -76,6 +76,13 @@ class Session:
         """Whether scheduled memory writes apply to this episode (set by reset or a snapshot)."""
         return self._writes_enabled
 
+    def set_writes(self, enabled: bool) -> None:
+        """Enable or disable this episode's memory writes (the "disable writing" intervention).
+
+        Nothing else changes: state, next step and cached reply stay as they are.
+        """
+        self._writes_enabled = bool(enabled)
+
     def classify(self, step: int) -> StepKind:
         """NEW for the expected step, REPEAT for the last completed one (with a cached reply)."""
         _check_step(step)

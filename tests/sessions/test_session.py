@@ -96,3 +96,19 @@ def test_state_is_only_reachable_inside_use(make_store):
         _ = session.state
     with pytest.raises(InvalidArgument, match="inside store.use"):
         _ = session.slot
+
+
+def test_set_writes_changes_only_the_flag(make_store, read_state, states_equal):
+    store = make_store(device=2)
+    store.reset("e")
+    with store.use("e") as session:
+        session.commit(0, b"a0")
+    before = read_state(store, "e")
+    with store.use("e") as session:
+        session.set_writes(False)
+    with store.use("e") as session:
+        assert not session.writes_enabled
+        assert session.next_step == 1 and session.cached_reply == b"a0"
+        session.set_writes(True)
+        assert session.writes_enabled
+    assert states_equal(read_state(store, "e"), before)
