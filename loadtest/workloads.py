@@ -10,7 +10,6 @@ measured call at batch 1; inputs are never rebuilt inside a call.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,6 +22,7 @@ from loadtest.memer import QwenVL
 from loadtest.scaling import MemERConfig, ModulConfig, scaled_baselines
 from t2mem.bench_policy import build
 from t2mem.config import PolicyConfig, get_config
+from t2mem.initialization import initialize_module
 from t2mem.memory import FastState
 from t2mem.observation import Observation
 from t2mem.policy import T2MemPolicy
@@ -33,25 +33,9 @@ SUBGOAL = "open the top drawer, then pick up the red cube"  # the low-level poli
 
 
 def initialize(module: nn.Module, seed: int) -> nn.Module:
-    """Random init in place (the policy's rule): Linear N(0, 1/fan_in) with zero biases, Embedding
-    N(0, 1/width), LayerNorm (1, 0), then each submodule's ``init_weights`` (zero LoRA ups, zero
-    modulations, norm scales, positions)."""
-    g = torch.Generator(device=next(module.parameters()).device).manual_seed(seed)
-    with torch.no_grad():
-        for m in module.modules():
-            if isinstance(m, nn.Linear):
-                m.weight.normal_(0.0, 1.0 / math.sqrt(m.in_features), generator=g)
-                if m.bias is not None:
-                    m.bias.zero_()
-            elif isinstance(m, nn.Embedding):
-                m.weight.normal_(0.0, 1.0 / math.sqrt(m.embedding_dim), generator=g)
-            elif isinstance(m, nn.LayerNorm):
-                m.weight.fill_(1.0)
-                m.bias.zero_()
-        for m in module.modules():
-            if hasattr(m, "init_weights"):
-                m.init_weights(g)
-    return module
+    """Random init in place with the policy's rule (``t2mem.initialization``)."""
+    device = next(module.parameters()).device
+    return initialize_module(module, torch.Generator(device=device).manual_seed(seed))
 
 
 def _materialize(module: nn.Module, device: torch.device, dtype: torch.dtype, seed: int) -> nn.Module:

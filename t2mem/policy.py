@@ -56,6 +56,7 @@ from torch import nn
 from t2mem import flow, masks, memory
 from t2mem.blocks import AdaRMSNorm, DecoderLayer, fold_mask, mq_attention, rope_half_tables, upcast
 from t2mem.config import PolicyConfig
+from t2mem.initialization import initialize_module
 from t2mem.interface import Interface, interface_update
 from t2mem.memory import FastState, WriteStats
 from t2mem.normalize import NormStats
@@ -209,22 +210,7 @@ class T2MemPolicy(nn.Module):
         biases, LayerNorms (1, 0); then each module's own rule (zero modulations and adapter
         up-projections, Gemma norm scales 0, W0 N(0, 0.02^2) / 0, tanh(alpha) = 0.01, rho)."""
         dev = next(self.parameters()).device
-        g = torch.Generator(device=dev).manual_seed(seed)
-        with torch.no_grad():
-            for m in self.modules():
-                if isinstance(m, (nn.Linear, nn.Conv2d)):
-                    fan_in = m.weight[0].numel()
-                    m.weight.normal_(0.0, 1.0 / math.sqrt(fan_in), generator=g)
-                    if m.bias is not None:
-                        m.bias.zero_()
-                elif isinstance(m, nn.Embedding):
-                    m.weight.normal_(0.0, 1.0 / math.sqrt(m.embedding_dim), generator=g)
-                elif isinstance(m, nn.LayerNorm):
-                    m.weight.fill_(1.0)
-                    m.bias.zero_()
-            for m in self.modules():
-                if m is not self and hasattr(m, "init_weights"):
-                    m.init_weights(g)
+        initialize_module(self, torch.Generator(device=dev).manual_seed(seed))
         return self
 
     def fp32_names(self) -> set[str]:
