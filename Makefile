@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load clean
+.PHONY: setup demo test lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -60,6 +60,26 @@ bench-load: $(STAMP)
 # The proto is compiled from the repo root, so the generated grpc module imports `protos.t2mem_pb2`.
 protos: $(STAMP)
 	$(PYTHON) -m grpc_tools.protoc -I . --python_out=. --grpc_python_out=. --pyi_out=. protos/t2mem.proto
+
+# The bundled checkpoint's two steps (checkpoints/tiny-videounmask/README.md), 2 processes
+# (DistributedDataParallel, gloo), each resumable: the tiny recipe (t2mem/train/recipe.py) on
+# VideoUnmask easy episodes recorded without a tail, then 400 policy (2B) updates on the same
+# episodes with the expert's plan recorded 32 steps past the success (t2mem/train/data.py).
+TRAIN_OUT ?= out/runs/tiny-videounmask
+TRAIN_RUN := $(BIN)/torchrun --standalone --nproc_per_node 2 -m t2mem.train.cli --config tiny --threads 1
+train-tiny: $(STAMP)
+	$(BIN)/t2mem-collect --task VideoUnmask --difficulty easy --episodes 120 --tail-steps 0 --out out/data/vu-easy-64
+	$(TRAIN_RUN) --data out/data/vu-easy-64 --out $(TRAIN_OUT) --probe-every 50 --save-every 200 --resume
+	$(BIN)/t2mem-collect --task VideoUnmask --difficulty easy --episodes 120 --tail-steps 32 --out out/data/vu-easy-64-tail
+	$(TRAIN_RUN) --data out/data/vu-easy-64-tail --out $(TRAIN_OUT)-tail --init $(TRAIN_OUT) --resume \
+		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
+		--probe-every 100 --save-every 100
+
+# The memory interventions on the bundled checkpoint: 50 held-out episodes x 3 sampling seeds,
+# through a local t2mem-serve and the SDK; tables and figure under out/eval/.
+EVAL_CKPT ?= checkpoints/tiny-videounmask
+bench-eval: $(STAMP)
+	$(BIN)/t2mem-eval --ckpt $(EVAL_CKPT) --task VideoUnmask --episodes 50 --seeds 3
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -31,7 +31,7 @@ from sessions import SessionError, SessionStore, StoreConfig
 from t2mem.checkpoint import CheckpointError, load
 from t2mem.runtime import tune_allocator
 
-DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-random"
+DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-videounmask"
 TOKEN_ENV = "T2MEM_TOKEN"
 _MIB = 1 << 20
 

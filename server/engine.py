@@ -499,9 +499,7 @@ class Engine:
                 w.session.commit(w.args.step, w.reply)
         return res.pending, writes
 
-    def _observe(
-        self, rows: list[_Work], obs: Observation, states: list[FastState], in_pool: bool
-    ) -> None:
+    def _observe(self, rows: list[_Work], obs: Observation, states: list[FastState], in_pool: bool) -> None:
         writes = [w.session.writes_enabled for w in rows]
         with record_function("t2mem.observe"):
             res = self.policy.observe(

@@ -1,0 +1,12 @@
+"""Data collection and evaluation on the MuJoCo memory tasks (the simulator side of training).
+
+This package may import the simulator (``client.tasks``), the SDK and ``t2mem``; ``t2mem`` never
+imports it. Modules:
+
+    collect        ``t2mem-collect``: expert episodes in the ``t2mem.train.data`` format
+    conditions     the paper's memory interventions as episode protocols over the SDK
+    runner         episodes of many conditions against one ``t2mem-serve`` (worker threads)
+    retention      the adaptive-writing diagnostic (NMSE of early bindings, beta vs beta = 1)
+    report         tables (markdown, JSON) and the figure
+    cli            ``t2mem-eval``
+"""

@@ -1,0 +1,226 @@
+"""``t2mem-eval``: success under the memory interventions, through a real server and the SDK.
+
+    t2mem-eval --ckpt CKPT --task VideoUnmask --episodes 50 --seeds 3 [--out DIR]
+               [--conditions normal no_writes ...] [--first-seed 100000] [--workers 2]
+               [--server HOST:PORT] [--retention-episodes 20] [--data DIR]
+
+Without ``--server`` a local ``t2mem-serve --ckpt CKPT`` runs for the evaluation. Environment
+seeds ``first-seed ..`` (held out: training data starts at seed 0) are the target episodes of
+every condition; ``--seeds`` sampling seeds per episode. Writes ``eval.md``, ``eval.json`` and
+``eval.png`` to ``--out`` (default ``out/eval/<checkpoint name>``). ``--data`` reports how many
+target episodes share their (colour order, target) configuration with a training episode.
+``--privileged-prompt`` (sanity check of a model trained with ``t2mem-train
+--privileged-prompt``) replaces every prompt by one naming the target cup.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from client.local_server import LocalServer
+from evaluation import report
+from evaluation.conditions import CONDITIONS, SANITY, Outcome, conflicting_donors
+from evaluation.runner import Job, run_jobs
+
+
+class PrivilegedPrompt:
+    """A task env whose observations (prefix included) carry a prompt naming the target cup."""
+
+    def __init__(self, env: Any):
+        self.env = env
+
+    def _text(self) -> str:
+        from t2mem.train.batches import privileged_text
+
+        return privileged_text(int(self.env.target_cup))
+
+    def reset(self, seed: int, difficulty: str = "easy") -> tuple[dict, dict]:
+        obs, info = self.env.reset(seed=seed, difficulty=difficulty)
+        text = self._text()
+        return {**obs, "prompt": text}, {**info, "demo": [{**f, "prompt": text} for f in info["demo"]]}
+
+    def step(self, action: Any) -> tuple:
+        obs, *rest = self.env.step(action)
+        return ({**obs, "prompt": self._text()}, *rest)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(
+        prog="t2mem-eval", description="Evaluate a checkpoint under memory interventions."
+    )
+    p.add_argument("--ckpt", type=Path, required=True)
+    p.add_argument("--task", default="VideoUnmask")
+    p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seeds", type=int, default=3, help="sampling seeds per episode")
+    p.add_argument("--first-seed", type=int, default=100_000)
+    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS + SANITY)
+    p.add_argument("--workers", type=int, default=2, help="concurrent episodes (worker threads)")
+    p.add_argument("--server", help="host:port of a running server with this checkpoint")
+    p.add_argument("--transport", choices=("grpc", "http"), default="grpc")
+    p.add_argument("--server-threads", type=int, default=1, help="torch threads of the local server")
+    p.add_argument(
+        "--retention-episodes", type=int, default=20, help="0: skip the adaptive-writing diagnostic"
+    )
+    p.add_argument("--data", type=Path, help="training data, to report configuration overlap")
+    p.add_argument("--privileged-prompt", action="store_true")
+    p.add_argument("--out", type=Path)
+    p.add_argument("--no-progress", action="store_true")
+    args = p.parse_args(argv)
+    if args.episodes < 1 or args.seeds < 1:
+        p.error("--episodes and --seeds: expected >= 1")
+    return args
+
+
+def task_facts(task: str, difficulty: str, seeds: Sequence[int]) -> dict[int, dict[str, Any]]:
+    """Prompt colour, target cup and colour order of each seed (physics only, no rendering)."""
+    from client.tasks import make
+
+    env = make(task, render=False)
+    try:
+        out = {}
+        for s in seeds:
+            env.reset(seed=s, difficulty=difficulty)
+            out[s] = {"colour": env.prompt_color, "cup": int(env.target_cup), "colors": list(env.colors)}
+        return out
+    finally:
+        env.close()
+
+
+def build_jobs(args: argparse.Namespace, seeds: list[int]) -> tuple[list[Job], dict[int, int]]:
+    donors: dict[int, int] = {}
+    if "conflict" in args.conditions:
+        pool = list(range(seeds[-1] + 1, seeds[-1] + 1 + 60))
+        facts = task_facts(args.task, args.difficulty, seeds + pool)
+        donors = conflicting_donors(seeds, lambda s: (facts[s]["colour"], facts[s]["cup"]), pool)
+    jobs = [
+        Job(c, s, k, donors.get(s) if c == "conflict" else None)
+        for c in args.conditions
+        for k in range(args.seeds)
+        for s in seeds
+    ]
+    return jobs, donors
+
+
+def overlap(data_dir: Path, facts: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    from t2mem.train.data import read_manifest
+
+    train = {(tuple(e.meta["colors"]), e.meta["target_cup"]) for e in read_manifest(data_dir).episodes}
+    seen = sum((tuple(f["colors"]), f["cup"]) in train for f in facts.values())
+    configs = {(tuple(f["colors"]), f["cup"]) for f in facts.values()}
+    return {
+        "targets_with_seen_configuration": seen,
+        "targets": len(facts),
+        "distinct_configurations": len(configs),
+    }
+
+
+def evaluate(args: argparse.Namespace, address: str) -> tuple[list[Outcome], dict[int, int], int]:
+    """Every job against the server at ``address``: (outcomes, donors, the server's write stride)."""
+    from client.sdk import T2MemClient
+    from client.tasks import make
+
+    with T2MemClient(address, args.transport) as probe:
+        size, stride = probe.metadata.cameras[0].height, probe.horizons.write_stride
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    jobs, donors = build_jobs(args, seeds)
+
+    def make_env() -> Any:
+        env = make(args.task, image_size=size)
+        return PrivilegedPrompt(env) if args.privileged_prompt else env
+
+    bar = tqdm(total=len(jobs), unit="ep", disable=args.no_progress, dynamic_ncols=True)
+    done: dict[str, list[bool]] = {}
+
+    def on_done(o: Outcome) -> None:
+        done.setdefault(o.condition, []).append(o.success)
+        bar.update(1)
+        bar.set_postfix_str(" ".join(f"{c} {100 * sum(v) / len(v):.0f}%" for c, v in done.items()))
+
+    try:
+        outcomes = run_jobs(
+            jobs,
+            address,
+            make_env,
+            difficulty=args.difficulty,
+            workers=args.workers,
+            transport=args.transport,
+            on_done=on_done,
+        )
+    finally:
+        bar.close()
+    return outcomes, donors, stride
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    out = args.out or Path("out/eval") / args.ckpt.resolve().name
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    if args.server:
+        outcomes, donors, write_stride = evaluate(args, args.server)
+    else:
+        with LocalServer.start(args.ckpt, ["--threads", str(args.server_threads)]) as server:
+            outcomes, donors, write_stride = evaluate(args, server.address(args.transport))
+    retention = None
+    if args.retention_episodes > 0:
+        retention = run_retention(args)
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    meta: dict[str, Any] = {
+        "ckpt": str(args.ckpt),
+        "task": args.task,
+        "difficulty": args.difficulty,
+        "episodes": args.episodes,
+        "seeds": seeds,
+        "sample_seeds": args.seeds,
+        "transport": args.transport,
+        "write_stride": write_stride,
+        "wall_s": round(time.perf_counter() - started, 1),
+        "privileged_prompt": args.privileged_prompt,
+    }
+    if args.data:
+        meta["training_overlap"] = overlap(args.data, task_facts(args.task, args.difficulty, seeds))
+    summary = report.summarize(outcomes)
+    doc = {
+        "meta": meta,
+        "summary": summary,
+        "retention": retention,
+        "donors": {str(k): v for k, v in donors.items()},
+        "outcomes": [o.to_dict() for o in outcomes],
+    }
+    (out / "eval.json").write_text(json.dumps(doc, indent=1) + "\n")
+    table = report.markdown(summary, retention, meta)
+    (out / "eval.md").write_text(table)
+    report.figure(summary, retention, out / "eval.png", f"{args.task} {args.difficulty}: {args.ckpt.name}")
+    print(table)
+    print(f"t2mem-eval: wrote {out}/eval.md, eval.json, eval.png in {meta['wall_s']:.0f} s")
+    return 0
+
+
+def run_retention(args: argparse.Namespace) -> dict[str, Any]:
+    from client.tasks import make
+    from evaluation.retention import retention
+    from t2mem.checkpoint import load
+
+    policy = load(args.ckpt)
+    env = make(args.task, image_size=policy.cfg.vision.image_size)
+    try:
+        seeds = list(range(args.first_seed, args.first_seed + args.retention_episodes))
+        return retention(policy, env, seeds, args.difficulty).to_dict()
+    finally:
+        env.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

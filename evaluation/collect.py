@@ -1,0 +1,160 @@
+"""``t2mem-collect``: scripted-expert episodes of a memory task in the ``t2mem.train.data`` format.
+
+    t2mem-collect --task VideoUnmask --difficulty easy --episodes 120 --out data/vu-easy
+                  [--image-size 64] [--seed-start 0] [--tail-steps 32]
+
+Episode i uses seed ``seed-start + i``. Images are rendered at ``--image-size`` directly (the
+tiny model's 64 x 64 by default). The manifest is rewritten after every episode, so an
+interrupted run resumes where it stopped: entries whose files verify are kept, bad or missing
+ones are reported and collected again. Episodes the expert fails are recorded (and reported)
+but never used for training. Norm stats are computed over all good episodes at the end.
+
+A task ends the step its success predicate first holds; ``--tail-steps`` more actions of the
+expert's plan (finishing the motion, then holding) are recorded after a success as chunk targets
+without observations (``tail_actions``, see ``t2mem.train.data``). Kept entries recorded with
+another tail length are collected again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from t2mem.train import data
+
+
+def run_expert(env: Any, expert: Any, seed: int, difficulty: str, tail_steps: int = 0) -> dict[str, Any]:
+    """One expert episode: prefix frames, execution observations and actions, outcome, and after
+    a success ``tail_steps`` further actions of the expert's plan (the env is not stepped)."""
+    obs, info = env.reset(seed=seed, difficulty=difficulty)
+    demo = info["demo"]
+    frames, actions = [], []
+    while True:
+        action = expert.act(obs, info)
+        frames.append(obs)
+        actions.append(np.asarray(action, np.float32))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    extra = tail_steps if info["success"] else 0
+    tail = [np.asarray(expert.act(obs, info), np.float32) for _ in range(extra)]
+    return {
+        "demo": demo,
+        "frames": frames,
+        "actions": actions,
+        "tail": tail,
+        "success": info["success"],
+        "reason": info["reason"],
+    }
+
+
+def task_meta(env: Any) -> dict[str, Any]:
+    """Privileged task facts worth keeping with an episode (for pairing and sanity checks)."""
+    meta: dict[str, Any] = {}
+    for key in ("colors", "target_cup", "method", "required_swings", "required_pass", "highlighted"):
+        value = getattr(env, key, None)
+        if value is not None:
+            meta[key] = value.tolist() if isinstance(value, np.ndarray) else value
+    return meta
+
+
+def collect(
+    task: str,
+    difficulty: str,
+    episodes: int,
+    out: Path,
+    image_size: int = 64,
+    seed_start: int = 0,
+    tail_steps: int = 32,
+) -> data.Manifest:
+    """Collect (or complete) a dataset; returns its manifest. Prints what it reuses and redoes."""
+    from client.tasks import ACTION_FIELDS, CAMERAS, make, make_expert  # the simulator: only here
+
+    out.mkdir(parents=True, exist_ok=True)
+    env = make(task, image_size=image_size)
+    proprio_dim = len(env.reset(seed=seed_start, difficulty=difficulty)[0]["state"])
+    fresh = data.Manifest(task, difficulty, image_size, tuple(CAMERAS), proprio_dim, len(ACTION_FIELDS))
+    manifest = fresh
+    kept: dict[int, data.EpisodeInfo] = {}
+    if (out / data.MANIFEST).exists():
+        manifest, good, problems = data.verify(out)
+        if not manifest.same_kind(fresh):
+            raise SystemExit(f"t2mem-collect: {out} holds another kind of dataset ({manifest.task})")
+        kept = {e.seed: e for e in good if e.tail_steps == (tail_steps if e.success else 0)}
+        if len(kept) < len(good):
+            redo = len(good) - len(kept)
+            print(f"t2mem-collect: {redo} episode(s) with another tail length, collecting again")
+        for p in problems:
+            print(f"t2mem-collect: bad episode, collecting it again: {p}", file=sys.stderr)
+    seeds = range(seed_start, seed_start + episodes)
+    todo = [s for s in seeds if s not in kept]
+    print(
+        f"t2mem-collect: {task} {difficulty} at {image_size}px -> {out}: "
+        f"{len(seeds) - len(todo)} kept, {len(todo)} to collect"
+    )
+    expert = make_expert(env)
+    try:
+        for seed in tqdm(todo, desc="episodes", unit="ep"):
+            ep = run_expert(env, expert, seed, difficulty, tail_steps)
+            info = data.write_episode(
+                out,
+                seed,
+                ep["demo"],
+                ep["frames"],
+                ep["actions"],
+                cameras=CAMERAS,
+                success=ep["success"],
+                reason=ep["reason"],
+                meta=task_meta(env),
+                tail_actions=ep["tail"],
+            )
+            if not info.success:
+                tqdm.write(f"t2mem-collect: seed {seed}: the expert failed ({info.reason}); never used")
+            kept[seed] = info
+            manifest.episodes = sorted(kept.values(), key=lambda e: e.seed)
+            data.write_manifest(out, manifest)
+    finally:
+        env.close()
+    manifest.episodes = sorted(kept.values(), key=lambda e: e.seed)
+    data.write_manifest(out, manifest)
+    usable = [data.read_episode(out, e, manifest) for e in manifest.episodes if e.success]
+    stats = data.compute_norm_stats([e.state for e in usable], [e.actions for e in usable])
+    data.write_norm_stats(out, stats)
+    steps = sum(e.steps for e in usable)
+    print(
+        f"t2mem-collect: {len(usable)} usable episodes, {steps} execution steps; "
+        f"norm stats in {out / data.NORM_FILE}"
+    )
+    return manifest
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="t2mem-collect", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", default="VideoUnmask")
+    p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--image-size", type=int, default=64, help="render size (the model's; tiny: 64)")
+    p.add_argument("--seed-start", type=int, default=0)
+    p.add_argument(
+        "--tail-steps", type=int, default=32, help="plan actions recorded past a success (chunk targets)"
+    )
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error("--episodes: expected >= 1")
+    if args.tail_steps < 0:
+        p.error("--tail-steps: expected >= 0")
+    collect(
+        args.task, args.difficulty, args.episodes, args.out, args.image_size, args.seed_start, args.tail_steps
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

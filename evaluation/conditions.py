@@ -1,0 +1,180 @@
+"""The paper's memory interventions (Appendix D) as episode protocols over the SDK.
+
+Every condition plays one episode of the task through a ``T2MemClient`` (a real server) with the
+episode's environment seed and sampling seed fixed, so conditions differ only in what the memory
+is given:
+
+    normal       the demonstration prefix observed at the client's schedule, execution writes on
+    no_writes    the same calls, every write skipped server-side from reset ("disable writing":
+                 W0, reads and the call / RNG cadence retained)
+    conflict     the memory built from a *donor* episode's prefix (same prompt, the prompted colour
+                 under another cup), restored into the target episode, then the act loop
+    empty        no prefix observed: the learned W0 (execution writes on)
+    prefix_all   writes restricted to the prefix frames of the schedule (execution writes off)
+    prefix_pre   ... to those before the occlusion (frame 32): the binding is visible
+    prefix_post  ... to those from the occlusion on: equal budget, nothing to remember
+
+Sanity check (not a memory intervention): ``view`` replaces the images of the first observation
+by prefix frame 8 (the binding visible, the gripper at the same start pose), with every write
+disabled: whether the policy acts correctly when the binding is in plain sight.
+
+``prefix_*`` take the frames the client would observe (``demo_frames`` at the server's write
+stride) and split them at the occlusion, so the pre and post windows have equal write budgets
+under the default stride-16 schedule ({8, 24} vs {40, 56}).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from client.rollout import run_episode
+from client.schedule import WriteSchedule, demo_frames
+from client.sdk import T2MemClient
+
+OCCLUSION_FRAME = 32  # VideoUnmask: the cups cover the cubes completely from this prefix frame
+VIEW_FRAME = 8  # the prefix frame shown by the privileged "view" check (cubes uncovered)
+CONDITIONS = ("normal", "no_writes", "conflict", "empty", "prefix_all", "prefix_pre", "prefix_post")
+SANITY = ("view",)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    condition: str
+    seed: int  # environment seed (the target episode)
+    sample_seed: int  # evaluation seed index
+    success: bool
+    failure: bool
+    reason: str
+    steps: int
+    donor: int | None = None
+    wall_s: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+
+def prefix_window(
+    n_frames: int, stride: int, which: str, occlusion: int = OCCLUSION_FRAME
+) -> tuple[int, ...]:
+    """The schedule's prefix frames (``demo_frames``), all / before / from the occlusion."""
+    frames = demo_frames(n_frames, stride)
+    if which == "all":
+        return tuple(frames)
+    if which == "pre":
+        return tuple(f for f in frames if f < occlusion)
+    if which == "post":
+        return tuple(f for f in frames if f >= occlusion)
+    raise ValueError(f"which: expected 'all', 'pre' or 'post', got {which!r}")
+
+
+def play(
+    env: Any, client: T2MemClient, obs: dict[str, Any], info: dict[str, Any]
+) -> tuple[dict[str, Any], int]:
+    """The act loop from ``obs`` until the episode ends: (last info, steps)."""
+    steps = 0
+    while True:
+        obs, _, terminated, truncated, info = env.step(client.act(obs))
+        steps += 1
+        if terminated or truncated:
+            return info, steps
+
+
+def with_donor_memory(
+    env: Any, client: T2MemClient, seed: int, donor: int, difficulty: str, noise_seed: int
+) -> tuple[dict[str, Any], int]:
+    """Build the donor's prefix memory, snapshot it, restore it into the target episode, play."""
+    _, donor_info = env.reset(seed=donor, difficulty=difficulty)
+    obs, info = env.reset(seed=seed, difficulty=difficulty)
+    prompt = obs["prompt"]
+    client.reset(prompt=prompt)
+    client.observe_demo([{**f, "prompt": prompt} for f in donor_info["demo"]])
+    memory = client.snapshot().data
+    client.reset(prompt=prompt, noise_seed=noise_seed)
+    client.restore(memory, keep_step=True)
+    try:
+        return play(env, client, obs, info)
+    finally:
+        client.end()
+
+
+def with_privileged_view(
+    env: Any, client: T2MemClient, seed: int, difficulty: str, noise_seed: int
+) -> tuple[dict[str, Any], int]:
+    """Writes disabled; the first act sees prefix frame ``VIEW_FRAME``'s images, then normal play."""
+    obs, info = env.reset(seed=seed, difficulty=difficulty)
+    client.reset(prompt=obs["prompt"], disable_writes=True, noise_seed=noise_seed)
+    try:
+        action = client.act({**obs, "images": info["demo"][VIEW_FRAME]["images"]})
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            return info, 1
+        info, steps = play(env, client, obs, info)
+        return info, steps + 1
+    finally:
+        client.end()
+
+
+def run_condition(
+    condition: str,
+    env: Any,
+    client: T2MemClient,
+    seed: int,
+    sample_seed: int,
+    noise_seed: int,
+    *,
+    difficulty: str = "easy",
+    donor: int | None = None,
+) -> Outcome:
+    """One episode of ``condition`` (see the module docstring)."""
+    started = time.perf_counter()
+    if condition == "conflict":
+        if donor is None:
+            raise ValueError("conflict: needs a donor seed")
+        info, steps = with_donor_memory(env, client, seed, donor, difficulty, noise_seed)
+        success, failure, reason = bool(info["success"]), bool(info["failure"]), str(info["reason"])
+    elif condition == "view":
+        info, steps = with_privileged_view(env, client, seed, difficulty, noise_seed)
+        success, failure, reason = bool(info["success"]), bool(info["failure"]), str(info["reason"])
+    else:
+        kwargs: dict[str, Any] = {}
+        if condition == "no_writes":
+            kwargs["disable_writes"] = True
+        elif condition == "empty":
+            kwargs["schedule"] = WriteSchedule(demo=())
+        elif condition.startswith("prefix_"):
+            n = len(env.reset(seed=seed, difficulty=difficulty)[1]["demo"])
+            frames = prefix_window(n, client.horizons.write_stride, condition.removeprefix("prefix_"))
+            kwargs["schedule"] = WriteSchedule(demo=frames, execution=False)
+        elif condition != "normal":
+            raise ValueError(f"condition: expected one of {list(CONDITIONS + SANITY)}, got {condition!r}")
+        r = run_episode(env, client, seed, difficulty, noise_seed=noise_seed, **kwargs)
+        success, failure, reason, steps = r.success, r.failure, r.reason, r.steps
+    return Outcome(
+        condition, seed, sample_seed, success, failure, reason, steps, donor, time.perf_counter() - started
+    )
+
+
+def conflicting_donors(
+    seeds: Sequence[int], facts: Callable[[int], tuple[str, int]], pool: Sequence[int]
+) -> dict[int, int]:
+    """A donor for every target seed: same prompted colour, that colour under another cup.
+
+    ``facts(seed) -> (prompt colour, target cup)``. Donors come from ``seeds`` first (so that
+    pairs run in both directions), then from ``pool``. Raises if a seed has no possible donor.
+    """
+    info = {s: facts(s) for s in (*seeds, *pool)}
+    donors: dict[int, int] = {}
+    for s in seeds:
+        colour, cup = info[s]
+        candidates = [d for d in (*seeds, *pool) if d != s and info[d][0] == colour and info[d][1] != cup]
+        paired = [d for d in candidates if donors.get(d) == s]
+        choice = paired[0] if paired else next((d for d in candidates if d not in donors.values()), None)
+        if choice is None:
+            choice = candidates[0] if candidates else None
+        if choice is None:
+            raise ValueError(f"seed {s}: no donor with colour {colour!r} under another cup")
+        donors[s] = choice
+    return donors

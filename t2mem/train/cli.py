@@ -1,0 +1,126 @@
+"""``t2mem-train``: train a T2Mem policy on collected episodes (``t2mem-collect``).
+
+    t2mem-train --config tiny --data DIR --out CKPT [--recipe tiny] [--set FIELD=VALUE ...]
+                [--resume] [--init CKPT] [--threads N] [--device auto|cpu|cuda]
+
+    torchrun --nproc_per_node 2 -m t2mem.train.cli --config tiny --data DIR --out CKPT ...
+
+The recipe defaults to the config's name when it names one (``tiny``), else ``paper``;
+``--set`` overrides recipe fields (``--set cycles=1 --set demo_offset=none``), ``--model-set``
+top-level config fields (``--model-set horizon=16``). ``--resume`` continues the run saved in
+``CKPT/training`` bit-exactly (same recipe and data); ``--init`` starts a fresh run from another
+checkpoint's weights (same config); with both, ``--init`` applies only while there is nothing to
+resume. ``CKPT`` is a loadable checkpoint after every save.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+
+from t2mem import checkpoint
+from t2mem.config import get_config, names
+from t2mem.policy import T2MemPolicy
+from t2mem.train import batches, data, recipe, state
+from t2mem.train.trainer import Trainer, init_distributed
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="t2mem-train", description="Train T2Mem (Stage 1, alternating 2A/2B).")
+    p.add_argument("--config", required=True, choices=names())
+    p.add_argument("--data", type=Path, required=True, help="a dataset directory written by t2mem-collect")
+    p.add_argument("--out", type=Path, required=True, help="checkpoint directory (created)")
+    p.add_argument(
+        "--recipe", choices=recipe.names(), help="default: the config's name if a recipe, else paper"
+    )
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--model-set", dest="model_overrides", action="append", default=[], metavar="FIELD=VALUE")
+    p.add_argument("--resume", action="store_true", help="continue the run saved under --out")
+    p.add_argument("--init", type=Path, help="start from this checkpoint's weights")
+    p.add_argument("--threads", type=int, help="torch intra-op threads per process")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--save-every", type=int, default=200, help="updates between saves")
+    p.add_argument("--log-every", type=int, default=10, help="updates between metrics lines")
+    p.add_argument("--probe-every", type=int, default=0, help="updates between memory probes (0: none)")
+    p.add_argument(
+        "--privileged-prompt", action="store_true", help="sanity check: prompts name the target cup"
+    )
+    p.add_argument(
+        "--skip-bad", action="store_true", help="leave out bad episode files (listed) instead of failing"
+    )
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def _model_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise SystemExit(f"t2mem-train: --model-set {item!r}: expected FIELD=VALUE")
+        out[key] = json.loads(text)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dist_info, device = init_distributed(args.device)
+    try:
+        r = recipe.get_recipe(
+            args.recipe or (args.config if args.config in recipe.names() else "paper"),
+            **recipe.parse_overrides(args.overrides),
+        )
+        dataset = data.load(args.data, skip_bad=args.skip_bad)
+    except (ValueError, KeyError) as err:
+        print(f"t2mem-train: {err}", file=sys.stderr)
+        return 2
+    for problem in dataset.skipped:
+        print(f"t2mem-train: skipped {problem}", file=sys.stderr)
+    cfg = get_config(args.config, **_model_overrides(args.model_overrides))
+    policy = T2MemPolicy(cfg, device=device, norm_stats=dataset.norm_stats, seed=r.seed)
+    if args.init and not (args.resume and state.latest(args.out) is not None):
+        source = checkpoint.load(args.init, device=device)
+        if source.cfg != cfg:
+            print(f"t2mem-train: --init {args.init}: another config ({source.cfg.name})", file=sys.stderr)
+            return 2
+        policy.load_state_dict(source.state_dict())
+    policy.train()
+    trainer = Trainer(
+        policy,
+        dataset,
+        r,
+        args.out,
+        resume=args.resume,
+        save_every=args.save_every,
+        log_every=args.log_every,
+        probe_every=args.probe_every,
+        progress=not args.no_progress,
+        prompt_fn=batches.privileged_prompt if args.privileged_prompt else batches.task_prompt,
+        dist_info=dist_info,
+    )
+    if dist_info.main:
+        n = sum(p.numel() for p in policy.parameters())
+        print(
+            f"t2mem-train: {cfg.name} ({n:,} parameters) on {len(dataset.episodes)} episodes of "
+            f"{dataset.manifest.task} {dataset.manifest.difficulty}; recipe {r.name} ({r.mode}): "
+            + ", ".join(f"{p} {k}" for p, k in r.schedule())
+            + f"; {dist_info.world} process(es) on {device}, from update {trainer.update}",
+            flush=True,
+        )
+    trainer.run()
+    if dist_info.main:
+        print(f"t2mem-train: wrote {args.out} after {trainer.update} updates", flush=True)
+    if dist_info.world > 1:
+        torch.distributed.destroy_process_group()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

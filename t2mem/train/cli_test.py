@@ -1,0 +1,41 @@
+"""``t2mem-train --init``: a fresh run starts from another checkpoint's weights, also under
+``--resume`` while there is nothing to resume (the bundled checkpoint's second step)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+from safetensors.torch import load_file
+
+BASE = ["--recipe", "test", "--set", "stage1_batch=4", "--set", "demo_offset=2"]
+POLICY_ONLY = ["--set", "stage1_updates=0", "--set", "memory_updates=0", "--set", "policy_updates=1"]
+
+
+def run_cli(*args: str) -> None:
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
+    cmd = [sys.executable, "-m", "t2mem.train.cli", "--config", "tiny", "--threads", "1", "--no-progress"]
+    run = subprocess.run(
+        [*cmd, *args], capture_output=True, text=True, timeout=240, env={**env, "OMP_NUM_THREADS": "1"}
+    )
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
+
+
+def test_init_applies_under_resume_until_a_state_exists(synthetic_data: Path, tmp_path: Path):
+    first, second = tmp_path / "first", tmp_path / "second"
+    run_cli("--data", str(synthetic_data), "--out", str(first), *BASE)
+    run_cli(
+        "--data", str(synthetic_data), "--out", str(second), "--init", str(first), "--resume",
+        *BASE, *POLICY_ONLY,
+    )  # fmt: skip
+    a = load_file(str(first / "model.safetensors"))
+    b = load_file(str(second / "model.safetensors"))
+    memory = [k for k in a if k.startswith("interface.")]  # phi: interface, memory, gates
+    assert memory, sorted(a)[:20]
+    # one policy-only update: the memory mechanism is exactly the initializing checkpoint's ...
+    assert all((a[k] == b[k]).all() for k in memory)
+    # ... and the policy moved from it (not a fresh random init: that would differ everywhere)
+    moved = [k for k in a if not (a[k] == b[k]).all()]
+    assert moved and not set(moved) & set(memory)

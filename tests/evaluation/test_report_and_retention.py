@@ -1,0 +1,74 @@
+"""Tables, figures and the adaptive-writing diagnostic."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from client.tasks import make
+from evaluation import report
+from evaluation.conditions import Outcome
+from evaluation.retention import retention
+from t2mem.testing import tiny_policy, torch_threads
+
+
+def outcome(cond: str, seed: int, k: int, success: bool, reason: str = "") -> Outcome:
+    return Outcome(
+        cond, seed, k, success, not success, reason or ("ok" if success else "lifted wrong cup (red)"), 30
+    )
+
+
+def test_summary_pools_seeds_and_counts_outcome_kinds(tmp_path: Path):
+    rows = [outcome("normal", s, k, s % 2 == 0) for s in range(4) for k in range(2)]
+    rows += [outcome("no_writes", s, 0, False, "step limit reached") for s in range(4)]
+    summary = report.summarize(rows)
+    assert list(summary) == ["normal", "no_writes"]
+    n = summary["normal"]
+    assert (n["successes"], n["episodes"], n["per_seed"]) == (4, 8, [0.5, 0.5])
+    assert n["outcomes"] == {"success": 4, "wrong cup": 4}
+    lo, hi = n["ci95"]
+    assert lo < 0.5 < hi
+    assert summary["no_writes"]["outcomes"] == {"step limit": 4}
+    md = report.markdown(
+        summary,
+        None,
+        {
+            "task": "T",
+            "difficulty": "easy",
+            "ckpt": "c",
+            "episodes": 4,
+            "seeds": [0, 3],
+            "sample_seeds": 2,
+            "transport": "grpc",
+            "write_stride": 16,
+        },
+    )
+    assert "| normal (demo memory) | 4/8 | 50.0% |" in md
+    report.figure(summary, None, tmp_path / "f.png", "t")
+    assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_wilson_interval():
+    assert report.wilson(0, 10)[0] == 0.0 and report.wilson(10, 10)[1] == 1.0
+    lo, hi = report.wilson(35, 50)
+    assert lo == pytest.approx(0.5617, abs=1e-3) and hi == pytest.approx(0.8092, abs=1e-3)
+
+
+def test_retention_starts_from_one_state_and_only_beta_differs():
+    with torch_threads(1):
+        policy = tiny_policy(0)
+        env = make("VideoUnmask", image_size=64)
+        try:
+            r = retention(policy, env, [100_000], every=5, max_writes=10)
+        finally:
+            env.close()
+    assert r.writes == [0, 5, 10] and r.offsets == [0, 20, 40]
+    assert r.adaptive.shape == r.beta_one.shape == (1, 3)
+    assert r.adaptive[0, 0] == r.beta_one[0, 0]  # the common state
+    assert not np.allclose(r.adaptive[0, 1:], r.beta_one[0, 1:])  # beta matters
+    doc = r.to_dict()
+    json.dumps(doc)
+    assert doc["episodes"] == 1 and len(doc["adaptive_wins"]) == 3
