@@ -19,9 +19,11 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# A local t2mem-serve on the bundled checkpoint (free ports), 3 VideoUnmask episodes, then stop.
+# A local t2mem-serve on the bundled checkpoint (free ports): 6 held-out VideoUnmask episodes
+# (seeds 100000..; training used 0..119), then the same 6 with the memory's writes disabled.
 demo: $(STAMP)
-	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 3 --video out/demo.gif
+	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --video out/demo.gif
+	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --disable-writes
 
 # Tests run torch single-threaded: results do not depend on it, and a shared machine's other
 # processes cannot stall a two-thread barrier.
