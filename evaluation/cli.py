@@ -25,7 +25,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from client.local_server import LocalServer
+from client.local_server import LocalServer, LocalServerError
 from evaluation import report
 from evaluation.conditions import CONDITIONS, SANITY, Outcome, conflicting_donors
 from evaluation.runner import Job, run_jobs
@@ -60,7 +60,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         prog="t2mem-eval", description="Evaluate a checkpoint under memory interventions."
     )
     p.add_argument("--ckpt", type=Path, required=True)
-    p.add_argument("--task", default="VideoUnmask")
+    p.add_argument(
+        "--task",
+        default="VideoUnmask",
+        choices=("VideoUnmask",),
+        help="the conditions (occlusion window, donor pairing) are defined for VideoUnmask",
+    )
     p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seeds", type=int, default=3, help="sampling seeds per episode")
@@ -80,6 +85,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if args.episodes < 1 or args.seeds < 1:
         p.error("--episodes and --seeds: expected >= 1")
+    if not args.server and not (args.ckpt / "config.json").is_file():
+        p.error(f"--ckpt {args.ckpt}: expected a checkpoint directory (with config.json)")
     return args
 
 
@@ -168,11 +175,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = args.out or Path("out/eval") / args.ckpt.resolve().name
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
-    if args.server:
-        outcomes, donors, write_stride = evaluate(args, args.server)
-    else:
-        with LocalServer.start(args.ckpt, ["--threads", str(args.server_threads)]) as server:
-            outcomes, donors, write_stride = evaluate(args, server.address(args.transport))
+    try:
+        if args.server:
+            outcomes, donors, write_stride = evaluate(args, args.server)
+        else:
+            with LocalServer.start(args.ckpt, ["--threads", str(args.server_threads)]) as server:
+                outcomes, donors, write_stride = evaluate(args, server.address(args.transport))
+    except LocalServerError as err:
+        print(f"t2mem-eval: {err}", file=sys.stderr)
+        return 2
     retention = None
     if args.retention_episodes > 0:
         retention = run_retention(args)

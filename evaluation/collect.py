@@ -136,7 +136,9 @@ def collect(
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="t2mem-collect", description=__doc__.split("\n\n")[0])
-    p.add_argument("--task", default="VideoUnmask")
+    from client.tasks import TASKS
+
+    p.add_argument("--task", default="VideoUnmask", choices=sorted(TASKS))
     p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
     p.add_argument("--episodes", type=int, required=True)
     p.add_argument("--out", type=Path, required=True)

@@ -45,6 +45,7 @@ import time
 from collections.abc import Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
+from functools import cache
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
@@ -70,6 +71,7 @@ MAX_EPISODE_ID_LENGTH = 256
 IDLE_SWEEP_S = 1.0  # how often an idle worker expires episodes past the TTL
 
 
+@cache  # a distribution lookup costs ~0.3 ms: not on every Metadata call
 def server_version() -> str:
     try:
         return version("t2mem")
