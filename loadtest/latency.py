@@ -238,7 +238,9 @@ def stage_lines(measured: dict[str, Any]) -> list[str]:
     return [
         f"- T²Mem stages (median ms): {stages}; end-to-end minus the backbone, same round: "
         f"{t2['end_to_end_minus_backbone']['median_ms']:.2f} ms",
-        f"- FrameSamp+Modul: backbone alone {_cell(fs['backbone'])} ms",
+        f"- FrameSamp+Modul: backbone alone {_cell(fs['backbone'])} ms; its memory-only figure is the "
+        "per-round difference of two timings (with and without the memory), so its spread can go "
+        "below zero on a noisy machine",
         f"- MemER: high level {_cell(me['high_level'])} ms, low level {_cell(me['low_level'])} ms",
     ]
 

@@ -42,6 +42,8 @@ GIB = 1 << 30
 MIB = 1 << 20
 D2H, H2D, H2F, F2H = "device -> host", "host -> device", "host -> disk", "disk -> host"
 
+MOVE_TARGET = 2.0  # moves and restores within this factor of a plain copy of the same bytes
+
 
 def main(argv: list[str] | None = None) -> None:
     args = _parse(argv)
@@ -151,6 +153,9 @@ def _bench_moves(spec: StateSpec, spill_root: Path, repeats: int, plain: PlainCo
     print("move of one state     store (ms)   plain copy (ms)   ratio")
     for name, ours, base in rows:
         print(f"{name:<20} {ours:>10.2f}   {base:>15.2f}   {ours / base:>5.2f}x")
+    worst = max(ours / base for _, ours, base in rows)
+    verdict = "met" if worst <= MOVE_TARGET else "not met"
+    print(f"target: every move within {MOVE_TARGET:g}x of its plain copy: worst {worst:.2f}x ({verdict})")
     print("  (host -> disk: the store overwrites a spare spill file; the plain write creates a new file)")
     print(f"first device -> host into a never-used host buffer: {cold_ms:.2f} ms (page faults;")
     print("  StoreConfig(preallocate_host=True) pays them at startup; buffers are reused afterwards)")
@@ -174,8 +179,10 @@ def _bench_store(spec: StateSpec, spill_root: Path, repeats: int, plain: PlainCo
     ):
         ours, base = _restore_vs_plain(spec, init, spill_root, repeats, moves, plain, **sizes)
         ratio = ours / base
+        verdict = "within" if ratio <= MOVE_TARGET else "over"
         print(
-            f"  from {source}: {ours:6.2f} ms   plain {base:6.2f} ms   {ratio:4.2f}x   ({', '.join(moves)})"
+            f"  from {source}: {ours:6.2f} ms   plain {base:6.2f} ms   {ratio:4.2f}x   ({', '.join(moves)}; "
+            f"{verdict} the {MOVE_TARGET:g}x target)"
         )
     with SessionStore(spec, init, StoreConfig(max_sessions=1)) as store:
         store.reset("resident")

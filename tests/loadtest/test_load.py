@@ -18,10 +18,13 @@ from loadtest import load
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_quick_sweep_against_a_local_server(tmp_path, capsys):
+@pytest.mark.parametrize("transport", ["grpc", "http"])
+def test_quick_sweep_against_a_local_server(tmp_path, capsys, transport):
     out = tmp_path / "load"
     argv = [
         "--quick",
+        "--transport",
+        transport,
         "--timeout-s",
         "60",
         "--server-args",
@@ -48,7 +51,7 @@ def test_quick_sweep_against_a_local_server(tmp_path, capsys):
         assert int(r["level_errors"]) == 0
 
     data = json.loads((out / "load.json").read_text())
-    assert data["server"]["model"] == "tiny" and data["server"]["transport"] == "grpc"
+    assert data["server"]["model"] == "tiny" and data["server"]["transport"] == transport
     assert [lv["concurrency"] for lv in data["levels"]] == [1, 2]
     for lv in data["levels"]:
         assert lv["errors"] == {}

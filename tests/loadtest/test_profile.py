@@ -20,6 +20,10 @@ def _positive(value: object) -> bool:
     return isinstance(value, (int, float)) and math.isfinite(value) and value > 0
 
 
+def _finite(value) -> bool:
+    return isinstance(value, (int, float)) and math.isfinite(value)
+
+
 def test_quick_profile_writes_table_json_and_figure(tmp_path):
     out = tmp_path / "profile"
     proc = subprocess.run(
@@ -52,15 +56,20 @@ def test_quick_profile_writes_table_json_and_figure(tmp_path):
         entry = data["measured"][name]
         assert set(entry["definition"]) == {"memory_only", "end_to_end"}
         for kind in ("memory_only", "end_to_end"):
+            # FrameSamp+Modul's memory-only figure is a difference of two noisy timings: it may
+            # come out negative on a loaded machine, so it is only required to be finite
+            check = _finite if (name, kind) == ("framesamp_modul", "memory_only") else _positive
             for key in ("median_ms", "p10_ms", "p90_ms", "q1_ms", "q3_ms"):
-                assert _positive(entry[kind][key]), (name, kind, key)
+                assert check(entry[kind][key]), (name, kind, key)
             assert entry[kind]["p10_ms"] <= entry[kind]["median_ms"] <= entry[kind]["p90_ms"]
     assert set(data["measured"]["t2mem"]["stages"]) == {"prefix", "interface", "denoise", "write"}
     assert (
         data["measured"]["memer"]["end_to_end"]["n"] == 9
     )  # every pair of 3 high-level and 3 low-level calls
+    assert all(_positive(v) for v in data["ratios"]["end_to_end"].values())
+    assert all(_finite(v) for v in data["ratios"]["memory_only"].values())
+    assert _positive(data["ratios"]["memory_only"]["memer"])
     for kind in ("memory_only", "end_to_end"):
-        assert all(_positive(v) for v in data["ratios"][kind].values())
         for scale in ("reference", "tiny"):
             for name in ("t2mem", "framesamp_modul", "memer"):
                 assert all(_positive(v) for v in data["analytic"][scale][name][kind].values())
