@@ -27,6 +27,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from sessions.budget import StoreConfig
@@ -97,6 +98,10 @@ class PlainCopies:
         self.host_flat.copy_(self.device_flat)
         _sync(self._device)
 
+    def memcpy(self) -> None:
+        """The same bytes host to host with one thread (NumPy), as the store copies on a CPU."""
+        np.copyto(self.host_flat.numpy(), self.device_flat.numpy())
+
     def host_to_device(self) -> None:
         self.device_flat.copy_(self.host_flat)
         _sync(self._device)
@@ -153,6 +158,13 @@ def _bench_moves(spec: StateSpec, spill_root: Path, repeats: int, plain: PlainCo
     print("move of one state     store (ms)   plain copy (ms)   ratio")
     for name, ours, base in rows:
         print(f"{name:<20} {ours:>10.2f}   {base:>15.2f}   {ours / base:>5.2f}x")
+    if spec.device.type == "cpu":
+        one, torch_copy = _paired_ms(plain.memcpy, plain.device_to_host, repeats)
+        print(
+            f"  (the store's CPU copies use one thread, a NumPy memcpy per block, so as not to disturb "
+            f"inference;\n   the same bytes as one flat memcpy with one thread: {one:.2f} ms, "
+            f"with torch's {torch.get_num_threads()} threads: {torch_copy:.2f} ms)"
+        )
     worst = max(ours / base for _, ours, base in rows)
     verdict = "met" if worst <= MOVE_TARGET else "not met"
     print(f"target: every move within {MOVE_TARGET:g}x of its plain copy: worst {worst:.2f}x ({verdict})")
