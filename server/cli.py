@@ -36,6 +36,18 @@ TOKEN_ENV = "T2MEM_TOKEN"
 _MIB = 1 << 20
 
 
+def default_threads() -> int:
+    """torch intra-op threads without ``--threads``: every core this process may use but one,
+    which the front-ends keep (event loop, gRPC and HTTP I/O); at least 1. When inference takes
+    every core, its OpenMP workers and the front-end threads contend: measured on a 2-core CPU
+    with the bundled tiny checkpoint, an Act took 130 ms (p50) at 2 threads and 52 ms at 1."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, cores - 1)
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="t2mem-serve", description="Serve a T2Mem checkpoint (gRPC and HTTP).")
     p.add_argument("--ckpt", type=Path, default=DEFAULT_CKPT, help="checkpoint directory (default: bundled)")
@@ -43,7 +55,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--http-port", type=int, default=8000, help="0: a free port")
     p.add_argument("--grpc-port", type=int, default=50051, help="0: a free port")
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    p.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        help="torch intra-op threads (default: every usable core but one, at least 1)",
+    )
     p.add_argument("--max-sessions", type=int, default=64, help="episodes in the device slot pool")
     p.add_argument("--host-mb", type=float, default=0.0, help="host-memory tier for idle episodes (0: off)")
     p.add_argument("--disk-mb", type=float, default=0.0, help="spill-file tier (0: off; needs --spill-dir)")
@@ -80,8 +96,7 @@ def _device(name: str) -> torch.device:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     allocator = tune_allocator()
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    torch.set_num_threads(args.threads or default_threads())
     device = _device(args.device)
     try:
         policy = load(args.ckpt, device=device)
