@@ -25,12 +25,7 @@ import asyncio
 import os
 import re
 import statistics
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
 import grpc
@@ -38,6 +33,7 @@ import httpx
 import numpy as np
 
 from client import wire
+from client.local_server import LocalServer
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
 
@@ -46,37 +42,9 @@ MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_
 CONCURRENCY = (1, 4, 16)
 
 
-@dataclass(frozen=True)
-class Server:
-    grpc_target: str
-    http_url: str
-
-
-@contextmanager
-def serving(ckpt: Path | None, threads: int, *extra: str) -> Iterator[Server]:
-    cmd = [sys.executable, "-m", "server.cli", "--grpc-port", "0", "--http-port", "0", *extra]
-    if ckpt is not None:
-        cmd += ["--ckpt", str(ckpt)]
-    if threads:
-        cmd += ["--threads", str(threads)]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    grpc_target = http_url = None
-    lines = []
-    try:
-        for line in proc.stdout:
-            lines.append(line)
-            if m := re.search(r"grpc listening on (\S+:\d+)", line):
-                grpc_target = m.group(1)
-            if m := re.search(r"http listening on (https?://\S+:\d+)", line):
-                http_url = m.group(1)
-            if "t2mem-serve: ready" in line:
-                break
-        else:
-            raise RuntimeError("t2mem-serve exited:\n" + "".join(lines))
-        yield Server(grpc_target, http_url)
-    finally:
-        proc.terminate()
-        proc.wait(60)
+def serving(ckpt: Path | None, threads: int, *extra: str) -> LocalServer:
+    """A local ``t2mem-serve`` on free ports (``client.local_server``), stopped on exit."""
+    return LocalServer.start(ckpt, [*extra, *(["--threads", str(threads)] if threads else [])])
 
 
 def observation(meta: pb.MetadataResponse, seed: int) -> dict:
@@ -178,10 +146,10 @@ def overhead(episode: SyncGrpcEpisode | SyncHttpEpisode, requests: int, warmup: 
 
 
 async def throughput(
-    server: Server, meta: pb.MetadataResponse, episodes: int, acts_each: int
+    server: LocalServer, meta: pb.MetadataResponse, episodes: int, acts_each: int
 ) -> tuple[float, float]:
     """Acts per second with ``episodes`` concurrent episodes, and the mean batch size the server ran."""
-    async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+    async with grpc.aio.insecure_channel(server.grpc_address) as channel:
         stub = pb_grpc.PolicyServiceStub(channel)
         eps = [GrpcEpisode(stub, f"tp-{episodes}-{i}", observation(meta, i)) for i in range(episodes)]
         for e in eps:
@@ -202,8 +170,8 @@ async def throughput(
     return episodes * acts_each / elapsed, (rows - rows0) / max(1.0, batches - batches0)
 
 
-def _batch_counters(server: Server) -> tuple[float, float]:
-    text = httpx.get(f"{server.http_url}/metrics").text
+def _batch_counters(server: LocalServer) -> tuple[float, float]:
+    text = httpx.get(f"{server.http_address}/metrics").text
     values = {}
     for name in ("t2mem_batch_size_count", "t2mem_batch_size_sum"):
         m = re.search(rf"^{name} (\S+)$", text, re.MULTILINE)
@@ -211,32 +179,32 @@ def _batch_counters(server: Server) -> tuple[float, float]:
     return values["t2mem_batch_size_count"], values["t2mem_batch_size_sum"]
 
 
-async def _metadata(server: Server) -> pb.MetadataResponse:
-    async with grpc.aio.insecure_channel(server.grpc_target) as channel:
+async def _metadata(server: LocalServer) -> pb.MetadataResponse:
+    async with grpc.aio.insecure_channel(server.grpc_address) as channel:
         return await pb_grpc.PolicyServiceStub(channel).Metadata(pb.MetadataRequest())
 
 
-def _overheads(server: Server, meta: pb.MetadataResponse, args: argparse.Namespace) -> dict[str, dict]:
+def _overheads(server: LocalServer, meta: pb.MetadataResponse, args: argparse.Namespace) -> dict[str, dict]:
     obs = observation(meta, 0)
     gap_s = args.gap_ms / 1e3
-    with grpc.insecure_channel(server.grpc_target) as channel:
+    with grpc.insecure_channel(server.grpc_address) as channel:
         episode = SyncGrpcEpisode(pb_grpc.PolicyServiceStub(channel), "overhead-grpc", obs)
         grpc_figures = overhead(episode, args.requests, args.warmup, gap_s)
-    with httpx.Client(base_url=server.http_url) as http:
+    with httpx.Client(base_url=server.http_address) as http:
         http_figures = overhead(
             SyncHttpEpisode(http, "overhead-http", obs), args.requests, args.warmup, gap_s
         )
     return {"grpc": grpc_figures, "http": http_figures}
 
 
-def floor(server: Server, requests: int, gap_s: float) -> dict[str, float]:
+def floor(server: LocalServer, requests: int, gap_s: float) -> dict[str, float]:
     """p50 round trip of Metadata (no model, no payload) with the same spacing: the loopback and
     wake-up cost every call pays on this machine, whatever the server does."""
     out = {}
-    with grpc.insecure_channel(server.grpc_target) as channel:
+    with grpc.insecure_channel(server.grpc_address) as channel:
         stub = pb_grpc.PolicyServiceStub(channel)
         out["grpc"] = _timed(lambda: stub.Metadata(pb.MetadataRequest()), requests, gap_s)
-    with httpx.Client(base_url=server.http_url) as http:
+    with httpx.Client(base_url=server.http_address) as http:
         out["http"] = _timed(lambda: http.get("/v1/metadata").raise_for_status(), requests, gap_s)
     return out
 
@@ -254,7 +222,9 @@ def _timed(fn, requests: int, gap_s: float) -> float:
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m server.bench", description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", type=Path, help="checkpoint directory (default: the bundled one)")
-    p.add_argument("--threads", type=int, default=1, help="torch threads of the servers (0: torch's choice)")
+    p.add_argument(
+        "--threads", type=int, default=1, help="torch threads of the servers (0: the server's default)"
+    )
     p.add_argument("--requests", type=int, default=150, help="timed sequential requests per front-end")
     p.add_argument("--warmup", type=int, default=10)
     p.add_argument("--gap-ms", type=float, default=20.0, help="pause between sequential requests")

@@ -39,6 +39,7 @@ import os
 import zipfile
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -70,9 +71,9 @@ class Episode:
     info: EpisodeInfo
     tail_actions: np.ndarray | None = None  # float32 [K,A]: the plan past the end (chunk targets only)
 
-    @property
+    @cached_property
     def targets(self) -> np.ndarray:
-        """Every supervised action: execution steps then the tail, float32 [T+K,A]."""
+        """Every supervised action: execution steps then the tail, float32 [T+K,A] (formed once)."""
         if self.tail_actions is None or not len(self.tail_actions):
             return self.actions
         return np.concatenate([self.actions, self.tail_actions])

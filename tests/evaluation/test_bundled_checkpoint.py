@@ -8,6 +8,7 @@ import json
 from client.local_server import LocalServer
 from client.sdk import T2MemClient
 from client.tasks import make
+from evaluation.cli import task_facts
 from evaluation.conditions import conflicting_donors, run_condition
 from evaluation.runner import noise_seed
 from server.cli import DEFAULT_CKPT
@@ -29,13 +30,9 @@ def test_bundled_checkpoint_is_small_and_documented():
 
 
 def test_bundled_memory_carries_the_binding():
-    env = make("VideoUnmask", render=False)
-    facts = {}
-    for s in [*SEEDS, *range(100_100, 100_130)]:
-        env.reset(seed=s, difficulty="easy")
-        facts[s] = (env.prompt_color, int(env.target_cup))
-    env.close()
-    donors = conflicting_donors(SEEDS, facts.__getitem__, list(range(100_100, 100_130)))
+    pool = list(range(100_100, 100_130))
+    facts = task_facts("VideoUnmask", "easy", [*SEEDS, *pool])
+    donors = conflicting_donors(SEEDS, lambda s: (facts[s]["colour"], facts[s]["cup"]), pool)
     env = make("VideoUnmask", image_size=64)
     with LocalServer.start(None, ["--threads", "1"]) as server:  # no --ckpt: the bundled default
         with T2MemClient(server.address("grpc"), "grpc") as client:
