@@ -14,10 +14,12 @@ ENV PIP_EXTRA_INDEX_URL=${TORCH_INDEX} \
     PIP_NO_CACHE_DIR=1 \
     PYTHONUNBUFFERED=1
 
-# CUDA base images carry no Python; the python image does.
-RUN command -v python3 >/dev/null || (apt-get update \
-    && apt-get install -y --no-install-recommends python3 python3-venv \
-    && rm -rf /var/lib/apt/lists/*)
+# CUDA base images carry no Python; the python image does. gcc builds the fused CPU memory
+# write (t2mem/kernels/cpu_write.c) at start-up; without it serving writes use the torch form.
+RUN (command -v python3 >/dev/null || (apt-get update \
+    && apt-get install -y --no-install-recommends python3 python3-venv)) \
+    && (command -v cc >/dev/null || (apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev)) \
+    && rm -rf /var/lib/apt/lists/*
 
 WORKDIR /app
 COPY . /app

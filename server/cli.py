@@ -144,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{allocator})",
             flush=True,
         )
+        print(f"t2mem-serve: memory writes: {policy.write_kernel()}", flush=True)
         ttl = f"{info.idle_ttl_s:g} s" if info.idle_ttl_s else "never"
         mib = info.state_bytes / _MIB
         print(

@@ -3,16 +3,21 @@
 Per episode (all 18 memory layers), FP32, 2 threads, B = 1, 8, 32, medians over repeats:
 
 - read: R = f_W(Q) at every layer;
-- write: the closed-form adaptive write (``t2mem.memory.write``) committed in place into the
-  episodes' states, as the server does; and the same preceded by the K/V projections
-  (biased 1024 -> 1024 projections, per-head RMSNorm, RoPE on K) of the policy's memory layer;
+- write: the serving write, committed in place into the episodes' states as the server does:
+  the fused CPU kernel (``t2mem.kernels.cpu_write``, all layers in one call); and the same
+  preceded by the K/V projections (biased 1024 -> 1024 projections, per-head RMSNorm, RoPE on K)
+  of the policy's memory layer;
+- torch write: the closed form in torch (``t2mem.memory.write``, one call per layer), the
+  reference and training path, in place;
 - autograd: a plain per-head implementation of the same rule (a Python loop over heads,
   ``torch.autograd.grad`` for g, forward-mode AD for J_f g, the probe at a materialised
   W - q g, W - W0 formed explicitly), checked against the closed form before it is timed;
 - copy: one copy of the 36.35 MiB episode state into a preallocated buffer.
 
-It prints a table and the ratios the targets are stated in: the write at least 2x faster than
-the autograd baseline at B = 1 and no slower at B = 32, and within 8x of the state copy.
+It prints a table and the ratios the targets are stated in, for the serving write (and, for
+comparison, the torch closed form): at least 2x faster than the autograd baseline at B = 1 and
+no slower at B = 32, and within 8x of the state copy. Where the fused kernel cannot be built the
+serving write is the torch closed form, and the table says so.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import torch.nn.functional as F
 from t2mem import memory
 from t2mem.config import MemoryConfig, get_config
 from t2mem.interface import MemoryLayer
+from t2mem.kernels import cpu_write
 from t2mem.memory import FastState
 from t2mem.runtime import tune_allocator
 
@@ -117,6 +123,8 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
         layer.init_weights(gen)
     init = [layer.init_state().map(torch.Tensor.detach) for layer in layers]
     rhos = [layer.rho.detach() for layer in layers]
+    mults = torch.stack([0.5 * F.softplus(r) for r in rhos])
+    fused = cpu_write.available()
     pos = torch.arange(cfg.num_tokens)
     cos, sin = _rope(pos, cfg)
     episode_bytes = memory.state_nbytes(cfg.heads, cfg.head_dim, cfg.hidden, depth)
@@ -131,35 +139,51 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
             kv = [layer.bindings(u, cos, sin) for layer in layers]
         q = [torch.randn(batch, cfg.heads, cfg.num_tokens, cfg.head_dim, generator=gen) for _ in layers]
         _check_agreement(states[0], init[0], *kv[0], rhos[0])
+        ks, vs = [k for k, _ in kv], [v for _, v in kv]
 
         def read_all(states=states, q=q):
             for st, qq in zip(states, q):
                 memory.read(st, qq)
 
-        def write_all(states=states, kv=kv):
+        def torch_write_all(states=states, kv=kv):
             for st, w0, (k, v), rho in zip(states, init, kv, rhos):
                 memory.write(st, w0, k, v, rho, out=st)
 
+        def fused_write_all(states=states, ks=ks, vs=vs):
+            cpu_write.write_layers(states, init, ks, vs, mults)
+
+        serving_write_all = fused_write_all if fused else torch_write_all
+
         def project_and_write_all(states=states, u=u):
-            for st, w0, layer, rho in zip(states, init, layers, rhos):
-                k, v = layer.bindings(u, cos, sin)
-                memory.write(st, w0, k, v, rho, out=st)
+            bindings = [layer.bindings(u, cos, sin) for layer in layers]
+            if fused:
+                cpu_write.write_layers(
+                    states, init, [k for k, _ in bindings], [v for _, v in bindings], mults
+                )
+            else:
+                for st, w0, (k, v), rho in zip(states, init, bindings, rhos):
+                    memory.write(st, w0, k, v, rho, out=st)
 
         def autograd_all(states=states, kv=kv):
             for st, w0, (k, v), rho in zip(states, init, kv, rhos):
                 autograd_write(st, w0, k, v, rho)
 
         with torch.no_grad():
+            if fused:
+                _check_fused(states, init, ks, vs, rhos, mults)
             row = {
                 "batch": batch,
                 "read_ms": median_ms(read_all, 3, repeats) / batch,
-                "write_ms": median_ms(write_all, 3, repeats) / batch,
+                "write_ms": median_ms(serving_write_all, 3, repeats) / batch,
                 "write_with_kv_ms": median_ms(project_and_write_all, 3, repeats) / batch,
+                "torch_write_ms": median_ms(torch_write_all, 3, repeats) / batch,
             }
         row["autograd_write_ms"] = median_ms(autograd_all, 1, autograd_repeats) / batch
         row["copy_ms"] = copy_ms
         row["autograd_over_write"] = row["autograd_write_ms"] / row["write_ms"]
         row["write_over_copy"] = row["write_ms"] / copy_ms
+        row["autograd_over_torch_write"] = row["autograd_write_ms"] / row["torch_write_ms"]
+        row["torch_write_over_copy"] = row["torch_write_ms"] / copy_ms
         rows.append(row)
         print(_format_row(row), flush=True)
     return rows
@@ -190,17 +214,32 @@ def _check_agreement(state: FastState, init: FastState, k, v, rho) -> None:
         raise AssertionError("autograd baseline disagrees on beta")
 
 
+def _check_fused(states, init, ks, vs, rhos, mults) -> None:
+    """The fused kernel commits the same write as the torch closed form (FP32 tolerance)."""
+    want = [st.map(torch.clone) for st in states]
+    for st, w0, k, v, rho in zip(want, init, ks, vs, rhos):
+        memory.write(st, w0, k, v, rho, out=st)
+    got = [st.map(torch.clone) for st in states]
+    cpu_write.write_layers(got, init, ks, vs, mults)
+    for before, a, b in zip(states, got, want):
+        for name, x, y, x0 in zip(FastState._fields, a, b, before):
+            err = (((x - x0) - (y - x0)).abs().max() / (y - x0).abs().max().clamp_min(1e-30)).item()
+            if not err < 1e-3:
+                raise AssertionError(f"fused write disagrees on {name}: relative error {err:.2e}")
+
+
 HEADER = (
-    f"{'B':>3} | {'read':>8} | {'write':>8} | {'write+K/V':>9} | {'autograd':>9} | {'copy':>6} |"
-    f" {'autograd/write':>14} | {'write/copy':>10}\n"
+    f"{'B':>3} | {'read':>7} | {'write':>7} | {'write+K/V':>9} | {'torch write':>11} | {'autograd':>9} |"
+    f" {'copy':>6} | {'autograd/write':>14} | {'write/copy':>10} | {'torch write/copy':>16}\n"
 )
 
 
 def _format_row(r: dict) -> str:
     return (
-        f"{r['batch']:>3} | {r['read_ms']:>8.2f} | {r['write_ms']:>8.2f} | {r['write_with_kv_ms']:>9.2f} |"
-        f" {r['autograd_write_ms']:>9.2f} | {r['copy_ms']:>6.2f} | {r['autograd_over_write']:>13.2f}x |"
-        f" {r['write_over_copy']:>9.2f}x"
+        f"{r['batch']:>3} | {r['read_ms']:>7.2f} | {r['write_ms']:>7.2f} | {r['write_with_kv_ms']:>9.2f} |"
+        f" {r['torch_write_ms']:>11.2f} | {r['autograd_write_ms']:>9.2f} | {r['copy_ms']:>6.2f} |"
+        f" {r['autograd_over_write']:>13.2f}x | {r['write_over_copy']:>9.2f}x |"
+        f" {r['torch_write_over_copy']:>15.2f}x"
     )
 
 
@@ -221,6 +260,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{cfg.head_dim}->{cfg.hidden}->{cfg.head_dim}, {cfg.num_tokens} tokens, FP32, "
         f"{mib:.2f} MiB per episode; threads={torch.get_num_threads()}; allocator: {allocator}"
     )
+    kernel = "fused CPU kernel" if cpu_write.available() else f"torch ({cpu_write.unavailable_reason()})"
+    print(f"serving write: {kernel}")
     print("median ms per episode (all layers)")
     print(HEADER)
     rows = run(args.batches, args.repeats, args.autograd_repeats)
@@ -232,9 +273,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  B=32 autograd/write = {by_b[32]['autograd_over_write']:.2f}x (target >= 1x)")
     worst = max(r["write_over_copy"] for r in rows)
     print(f"  write/copy, worst over B = {worst:.2f}x (target <= 8x)")
+    worst_torch = max(r["torch_write_over_copy"] for r in rows)
+    print(f"  (torch closed form: write/copy, worst over B = {worst_torch:.2f}x)")
     if args.json:
         with open(args.json, "w") as fh:
-            report = {"rows": rows, "allocator": allocator, "threads": torch.get_num_threads()}
+            report = {
+                "rows": rows,
+                "allocator": allocator,
+                "threads": torch.get_num_threads(),
+                "serving_write": kernel,
+            }
             json.dump(report, fh, indent=2)
     return 0
 

@@ -58,6 +58,7 @@ from t2mem.blocks import AdaRMSNorm, DecoderLayer, fold_mask, mq_attention, rope
 from t2mem.config import PolicyConfig
 from t2mem.initialization import initialize_module
 from t2mem.interface import Interface, interface_update
+from t2mem.kernels import cpu_write
 from t2mem.memory import FastState, WriteStats
 from t2mem.normalize import NormStats
 from t2mem.observation import Observation, prepare
@@ -199,6 +200,9 @@ class T2MemPolicy(nn.Module):
         self.action_out = nn.Linear(e.width, cfg.action_pad_dim, **kw)
         self.time_mlp_in = nn.Linear(e.width, e.width, **kw)
         self.time_mlp_out = nn.Linear(e.width, e.width, **kw)
+        # In-place (serving) writes of FP32 CPU states run in the fused kernel when it builds
+        # here; False keeps them in the torch closed form (``write_kernel`` says which runs).
+        self.use_fused_write = True
         if seed is not None and torch.device(device or "cpu").type != "meta":
             self.initialize(seed)
 
@@ -491,6 +495,14 @@ class T2MemPolicy(nn.Module):
         """
         new, stats = [], []
         adaptive = self.cfg.memory.adaptive if adaptive is None else adaptive
+        if in_place and self._fused_write(states, keys):
+            multipliers = torch.stack(
+                [0.5 * F.softplus(mem.rho.detach().float()) for mem in self.interface.memory]
+            )
+            stats = cpu_write.write_layers(
+                states, self.init_states(), keys, values, multipliers, adaptive=adaptive, mask=mask
+            )
+            return list(states), stats
         for s, w0, mem, k, v in zip(states, self.init_states(), self.interface.memory, keys, values):
             if s.batch != k.shape[0] and not in_place:
                 s = memory.expand_state(s, k.shape[0]) if s.batch == 1 else s
@@ -499,6 +511,24 @@ class T2MemPolicy(nn.Module):
             new.append(ns)
             stats.append(st)
         return new, stats
+
+    def _fused_write(self, states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> bool:
+        """Whether an in-place write of these states runs in the fused CPU kernel."""
+        return self.use_fused_write and cpu_write.supports(states, keys) and cpu_write.available()
+
+    def write_kernel(self) -> str:
+        """What performs serving (in-place) writes on this policy's device, in words. On the CPU
+        this builds the fused kernel if needed, so a server calls it before taking requests."""
+        if not self.use_fused_write:
+            return "torch closed form (fused kernel switched off for this policy)"
+        if self.device.type != "cpu":
+            return f"torch closed form ({self.device.type})"
+        if not cpu_write.available():
+            return f"torch closed form (fused CPU kernel unavailable: {cpu_write.unavailable_reason()})"
+        m = self.cfg.memory
+        if m.num_tokens % cpu_write.LANES or m.head_dim % cpu_write.LANES or m.hidden % cpu_write.LANES:
+            return f"torch closed form (N, d, h not multiples of {cpu_write.LANES})"
+        return "fused CPU kernel (t2mem/kernels/cpu_write.c)"
 
     @staticmethod
     def _write_mask(write: WriteArg, batch: int, device: torch.device) -> tuple[bool, torch.Tensor | None]:

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from t2mem import flow
+from t2mem.kernels import cpu_write
 from t2mem.memory import FastState
 from t2mem.policy import T2MemPolicy
 from t2mem.testing import random_observation, tiny_policy, torch_threads
@@ -268,6 +269,33 @@ def test_in_place_writes_equal_functional_writes(policy):
     policy.observe(obs, observed, mask=mask, in_place=True)
     want_obs = policy.observe(obs, states, mask=mask).states
     assert all(torch.allclose(x, y, atol=1e-6) for sa, sb in zip(observed, want_obs) for x, y in zip(sa, sb))
+
+
+def test_in_place_writes_run_in_the_fused_kernel(policy):
+    """On the CPU the serving write is the fused kernel: bit-equal to calling it directly, and
+    within FP32 rounding of the torch closed form, which ``use_fused_write = False`` selects."""
+    assert policy.write_kernel().startswith("fused CPU kernel")
+    obs = make_obs(policy, 2, 80)
+    states = written_states(policy, 2, 80)
+    pending = policy.act(obs, states, noise=make_noise(policy, 2, 81), write=True).pending
+    fused = [s.map(torch.clone) for s in states]
+    policy.commit_write(pending, states=fused, in_place=True)
+    direct = [s.map(torch.clone) for s in states]
+    rho = torch.stack([0.5 * torch.nn.functional.softplus(m.rho.detach()) for m in policy.interface.memory])
+    with torch.no_grad():
+        cpu_write.write_layers(direct, policy.init_states(), pending.keys, pending.values, rho)
+    assert states_equal(fused, direct)
+    plain = [s.map(torch.clone) for s in states]
+    policy.use_fused_write = False
+    try:
+        assert policy.write_kernel().startswith("torch closed form")
+        policy.commit_write(pending, states=plain, in_place=True)
+    finally:
+        policy.use_fused_write = True
+    assert not states_equal(fused, plain)
+    for sa, sb in zip(fused, plain):
+        for x, y in zip(sa, sb):
+            torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-5)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -148,6 +148,7 @@ def test_sigterm_finishes_in_flight_requests(serve, make_obs, tmp_path):
     assert server.proc.wait(30) == 0
     channel.close()
     assert "t2mem-serve: stopped" in server.output
+    assert "t2mem-serve: memory writes: fused CPU kernel" in server.output  # built before "ready"
     trace = json.loads((profile / f"t2mem-trace-{server.proc.pid}.json").read_text())
     names = {e.get("name") for e in trace["traceEvents"]}
     assert {"t2mem.act", "t2mem.write"} <= names

@@ -1,0 +1,215 @@
+"""The fused CPU write against the torch closed form and the float64 per-head reference.
+
+These run the real compiled kernel: on a machine without a C compiler ``test_builds_here``
+fails rather than the rest being skipped.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from t2mem import memory
+from t2mem.kernels import cpu_write
+from t2mem.memory import FastState, WriteStats
+from t2mem.memory_test import reference_write
+
+SIZES = {"small": (2, 16, 32), "tiny": (4, 32, 128)}  # heads, d, h
+TOKENS = 16
+
+
+def make_layers(layers=3, batch=3, size="small", seed=0, drift=0.05):
+    """Drifted FP32 states, their W0 (non-zero biases), bindings and per-layer rho."""
+    heads, d, h = SIZES[size]
+    gen = torch.Generator().manual_seed(seed)
+    inits, states, ks, vs, rhos = [], [], [], [], []
+    for _ in range(layers):
+        w0 = memory.init_state(heads, d, h, std=0.3, generator=gen)
+        w0 = FastState(
+            w0.w1,
+            0.1 * torch.randn(w0.b1.shape, generator=gen),
+            w0.w2,
+            0.1 * torch.randn(w0.b2.shape, generator=gen),
+        )
+        inits.append(w0)
+        states.append(
+            memory.expand_state(w0, batch).map(lambda t: t.add_(drift * torch.randn(t.shape, generator=gen)))
+        )
+        ks.append(torch.randn(batch, heads, TOKENS, d, generator=gen))
+        vs.append(torch.randn(batch, heads, TOKENS, d, generator=gen))
+        rhos.append(torch.tensor(math.log(math.e - 1.0) + 0.3 * len(rhos)))
+    return states, inits, ks, vs, rhos
+
+
+def multipliers(rhos):
+    return torch.stack([0.5 * F.softplus(r) for r in rhos])
+
+
+def clone(states):
+    return [s.map(torch.clone) for s in states]
+
+
+def torch_writes(states, inits, ks, vs, rhos, **kw):
+    out = clone(states)
+    stats = [memory.write(s, w0, k, v, r, out=s, **kw)[1] for s, w0, k, v, r in zip(out, inits, ks, vs, rhos)]
+    return out, stats
+
+
+def fused_writes(states, inits, ks, vs, rhos, **kw):
+    out = clone(states)
+    stats = cpu_write.write_layers(out, inits, ks, vs, multipliers(rhos), **kw)
+    return out, stats
+
+
+def assert_update_close(got, want, before, rtol):
+    """The change each write made agrees, relative to the largest change of the field."""
+    for name, g, w, b in zip(FastState._fields, got, want, before):
+        scale = (w - b).abs().max().clamp_min(1e-12)
+        err = ((g - b) - (w - b)).abs().max() / scale
+        assert err < rtol, f"{name}: update differs by {err:.2e} of its size"
+
+
+def test_builds_here():
+    assert shutil.which(os.environ.get("CC") or "cc"), "no C compiler: the fused write cannot be built"
+    assert cpu_write.available(), cpu_write.unavailable_reason()
+    assert cpu_write.unavailable_reason() is None
+
+
+@pytest.mark.parametrize("size", ["small", "tiny"])
+@pytest.mark.parametrize("adaptive", [True, False])
+@torch.no_grad()
+def test_matches_torch_closed_form(size, adaptive):
+    states, inits, ks, vs, rhos = make_layers(size=size)
+    want, want_stats = torch_writes(states, inits, ks, vs, rhos, adaptive=adaptive)
+    got, got_stats = fused_writes(states, inits, ks, vs, rhos, adaptive=adaptive)
+    for layer in range(len(states)):
+        assert_update_close(got[layer], want[layer], states[layer], 1e-4)
+        for name in WriteStats._fields:
+            a, b = getattr(got_stats[layer], name), getattr(want_stats[layer], name)
+            assert a.shape == b.shape == (3, SIZES[size][0]), name
+            torch.testing.assert_close(a, b, rtol=2e-4, atol=1e-6, msg=f"layer {layer} {name}")
+
+
+@torch.no_grad()
+def test_matches_float64_reference():
+    states, inits, ks, vs, rhos = make_layers(layers=2, batch=2)
+    got, got_stats = fused_writes(states, inits, ks, vs, rhos)
+    for layer in range(2):
+        f64 = [s.map(torch.Tensor.double) for s in (states[layer], inits[layer])]
+        want, ref = reference_write(*f64, ks[layer].double(), vs[layer].double(), rhos[layer].double())
+        assert_update_close([t.double() for t in got[layer]], want, f64[0], 1e-4)
+        for name in ("loss", "grad_sq", "curvature", "q", "ell", "eta", "beta"):
+            a = getattr(got_stats[layer], name).double()
+            torch.testing.assert_close(a, ref[name], rtol=2e-4, atol=1e-7, msg=f"layer {layer} {name}")
+
+
+@torch.no_grad()
+def test_masked_rows_are_bit_exact_and_others_unaffected():
+    states, inits, ks, vs, rhos = make_layers()
+    mask = torch.tensor([True, False, True])
+    got, stats = fused_writes(states, inits, ks, vs, rhos, mask=mask)
+    full, _ = fused_writes(states, inits, ks, vs, rhos)
+    for layer in range(len(states)):
+        for g, f, b in zip(got[layer], full[layer], states[layer]):
+            assert torch.equal(g[1], b[1])
+            assert not torch.equal(g[0], b[0])
+            assert torch.equal(g[0], f[0]) and torch.equal(g[2], f[2])
+        assert torch.all(stats[layer].step[1] == 0) and torch.all(stats[layer].step[0] > 0)
+
+
+@torch.no_grad()
+def test_first_write_from_init_has_novelty_one():
+    states, inits, ks, vs, rhos = make_layers(drift=0.0)
+    _, stats = fused_writes(states, inits, ks, vs, rhos)
+    for st in stats:
+        assert torch.all(st.novelty == 1.0) and torch.all(st.align == 0.0)
+
+
+@torch.no_grad()
+def test_consistent_bindings_barely_move_the_state():
+    """V = f_W(K): the loss is at rounding level, so is the step times the gradient."""
+    states, inits, ks, _, rhos = make_layers()
+    vs = [memory.read(s, k) for s, k in zip(states, ks)]
+    got, stats = fused_writes(states, inits, ks, vs, rhos)
+    for g, b, st in zip(got, states, stats):
+        assert torch.all(st.loss < 1e-12)
+        for x, y in zip(g, b):
+            assert (x - y).abs().max() <= 1e-6 * y.abs().max()
+
+
+@torch.no_grad()
+def test_write_lowers_loss_on_written_bindings():
+    states, inits, ks, vs, rhos = make_layers()
+    got, before = fused_writes(states, inits, ks, vs, rhos)
+    _, after = fused_writes(got, inits, ks, vs, rhos)
+    for b, a in zip(before, after):
+        assert torch.all(a.loss < b.loss)
+
+
+@torch.no_grad()
+def test_threads_do_not_change_results():
+    states, inits, ks, vs, rhos = make_layers(layers=4, batch=4)
+    one, s1 = fused_writes(states, inits, ks, vs, rhos, threads=1)
+    two, s2 = fused_writes(states, inits, ks, vs, rhos, threads=3)
+    for a, b in zip(one + [tuple(s1[0])], two + [tuple(s2[0])]):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_supports_only_what_the_kernel_handles():
+    states, inits, ks, vs, rhos = make_layers(layers=1)
+    with torch.no_grad():
+        assert cpu_write.supports(states, ks)
+        assert not cpu_write.supports([s.map(torch.Tensor.double) for s in states], ks)
+        strided = [FastState(s.w1.transpose(0, 1).contiguous().transpose(0, 1), *s[1:]) for s in states]
+        assert not cpu_write.supports(strided, ks)
+        n8 = make_layers(layers=1)[0]
+        assert not cpu_write.supports(n8, [k[:, :, :8] for k in ks])
+    assert not cpu_write.supports(states, ks)  # autograd on: the training path stays in torch
+
+
+@torch.no_grad()
+def test_bad_input_is_refused_and_changes_nothing():
+    states, inits, ks, vs, rhos = make_layers()
+    before = clone(states)
+    with pytest.raises(ValueError, match="values"):
+        cpu_write.write_layers(states, inits, ks, [v[:, :, :8] for v in vs], multipliers(rhos))
+    with pytest.raises(ValueError, match="mask"):
+        cpu_write.write_layers(states, inits, ks, vs, multipliers(rhos), mask=torch.ones(3))
+    with pytest.raises(ValueError, match="length"):
+        cpu_write.write_layers(states, inits[:1], ks, vs, multipliers(rhos))
+    for a, b in zip(states, before):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def _probe_availability(env: dict[str, str]) -> str:
+    code = "from t2mem.kernels import cpu_write as c; print(c.available(), c.unavailable_reason())"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env={**os.environ, **env}, capture_output=True, text=True
+    )
+    assert out.returncode == 0, out.stderr
+    return out.stdout.strip()
+
+
+def test_switch_off_and_missing_compiler_fall_back(tmp_path):
+    assert _probe_availability({"T2MEM_FUSED_WRITE": "0"}).startswith("False switched off")
+    missing = _probe_availability({"CC": "no-such-compiler", "T2MEM_KERNEL_CACHE": str(tmp_path)})
+    assert missing.startswith("False no C compiler")
+    broken = _probe_availability({"CC": "false", "T2MEM_KERNEL_CACHE": str(tmp_path)})
+    assert broken.startswith("False") and "failed to build" in broken
+
+
+def test_build_is_cached_per_source(tmp_path):
+    env = {"T2MEM_KERNEL_CACHE": str(tmp_path)}
+    assert _probe_availability(env) == "True None"
+    built = list(tmp_path.glob("cpu_write-*.so"))
+    assert len(built) == 1
+    stamp = built[0].stat().st_mtime_ns
+    assert _probe_availability(env) == "True None"
+    assert [p.stat().st_mtime_ns for p in tmp_path.glob("cpu_write-*.so")] == [stamp]
