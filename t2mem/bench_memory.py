@@ -14,6 +14,11 @@ Per episode (all 18 memory layers), FP32, 2 threads, B = 1, 8, 32, medians over 
   W - q g, W - W0 formed explicitly), checked against the closed form before it is timed;
 - copy: one copy of the 36.35 MiB episode state into a preallocated buffer.
 
+The copy and the serving write are timed in alternating blocks of back-to-back calls within
+each B (4 rounds of 10 calls each, the first 5 of a block not counted: each is timed warm, as
+in a loop of its own), so a change in the machine's load moves both alike and their ratio
+holds; the other columns are timed one after another.
+
 It prints a table and the ratios the targets are stated in, for the serving write (and, for
 comparison, the torch closed form): at least 2x faster than the autograd baseline at B = 1 and
 no slower at B = 32, and within 8x of the state copy. Where the fused kernel cannot be built the
@@ -96,6 +101,27 @@ def _rows(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
     return x.reshape(-1, *([1] * (like.dim() - 1)))
 
 
+def interleaved_medians_ms(
+    fns: dict[str, Callable[[], object]], rounds: int, block: int = 10, settle: int = 5
+) -> dict[str, float]:
+    """Median ms of each function, timed in alternating blocks of ``block`` back-to-back calls.
+
+    The first ``settle`` calls of a block are not counted: after the other function ran, a
+    state-sized copy takes several repeats to reach its fastest (the caches fill back up), so
+    each function is timed at its warm best, as in a loop of its own. Alternating the blocks
+    means a change in the machine's load during the run moves both alike, and the ratio holds.
+    """
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for i in range(block):
+                t0 = time.perf_counter()
+                fn()
+                if i >= settle:
+                    times[name].append(time.perf_counter() - t0)
+    return {name: statistics.median(ts) * 1e3 for name, ts in times.items()}
+
+
 def median_ms(fn: Callable[[], object], warmup: int, repeats: int) -> float:
     for _ in range(warmup):
         fn()
@@ -130,7 +156,6 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
     episode_bytes = memory.state_nbytes(cfg.heads, cfg.head_dim, cfg.hidden, depth)
     src = torch.randn(episode_bytes // 4, generator=gen)
     dst = torch.empty_like(src)
-    copy_ms = median_ms(lambda: dst.copy_(src), 5, max(repeats, 20))
     rows = []
     for batch in batches:
         states = drifted_states(init, batch, gen)
@@ -171,19 +196,22 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
         with torch.no_grad():
             if fused:
                 _check_fused(states, init, ks, vs, rhos, mults)
+            pair = interleaved_medians_ms(
+                {"copy": lambda: dst.copy_(src), "write": serving_write_all}, 3, repeats
+            )
             row = {
                 "batch": batch,
                 "read_ms": median_ms(read_all, 3, repeats) / batch,
-                "write_ms": median_ms(serving_write_all, 3, repeats) / batch,
+                "write_ms": pair["write"] / batch,
                 "write_with_kv_ms": median_ms(project_and_write_all, 3, repeats) / batch,
                 "torch_write_ms": median_ms(torch_write_all, 3, repeats) / batch,
+                "copy_ms": pair["copy"],
             }
         row["autograd_write_ms"] = median_ms(autograd_all, 1, autograd_repeats) / batch
-        row["copy_ms"] = copy_ms
         row["autograd_over_write"] = row["autograd_write_ms"] / row["write_ms"]
-        row["write_over_copy"] = row["write_ms"] / copy_ms
+        row["write_over_copy"] = row["write_ms"] / row["copy_ms"]
         row["autograd_over_torch_write"] = row["autograd_write_ms"] / row["torch_write_ms"]
-        row["torch_write_over_copy"] = row["torch_write_ms"] / copy_ms
+        row["torch_write_over_copy"] = row["torch_write_ms"] / row["copy_ms"]
         rows.append(row)
         print(_format_row(row), flush=True)
     return rows
