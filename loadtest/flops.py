@@ -18,6 +18,8 @@ H/K heads of dim D, MLP M / Me, memory heads Hm of dim d and hidden h):
     write, /layer      Hm [9 N d h + 4 N^2 (d + h)]: forward at K (2Ndh), the gradient through w2
                        (Ndh), the JVP (Ndh), the line probe (Ndh), the displacement terms (2Ndh),
                        the factored update (2Ndh) and the N x N Gram products of the closed form
+                       (the GPU path; on the CPU the fused kernel, t2mem/kernels/cpu_write.c, does
+                       Hm [7 N d h + 3 N^2 (d + h)] and moves W once each way, W0 once)
 
     FrameSamp+Modul    the backbone (denoise with N = 0) + memory K/V once: L 2 T_m Wv K_m D_m;
                        per step and layer: 64 We H_m D_m (q) + 2 64 T_m H_m D_m + 64 H_m D_m We (o)

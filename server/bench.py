@@ -8,8 +8,9 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   like a robot executing its chunk so each write lands before the next call): the client's
   round-trip time minus the model compute the reply reports (prepare + prefix + interface +
   denoise). p50 and p99, with the median of each part.
-  Beside it, the "floor": the round trip of a Metadata call (no payload, no model) with the same
-  spacing, which every call pays on the machine (loopback, thread wake-ups).
+  Beside it, two floors with the same spacing: the round trip of a Metadata call (no payload, no
+  model), and that of the same Act request through a bare ``grpc.aio`` echo server with no
+  t2mem code (``server.bench_floor``): what any Python gRPC server pays for it on the machine.
 * Throughput at 1, 4 and 16 concurrent episodes (each sends its next Act as soon as the previous
   reply arrives), batching off and on, alternating between the two servers run by run (medians),
   and their ratio; the mean batch size from /metrics.
@@ -34,8 +35,10 @@ import numpy as np
 
 from client import wire
 from client.local_server import LocalServer
+from client.transports import GRPC_OPTIONS
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
+from server.bench_floor import echo_floor
 
 IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
@@ -74,6 +77,7 @@ class SyncGrpcEpisode:
         self.request.step = self.step
         reply = self.stub.Act(self.request)
         self.step += 1
+        self.reply_bytes = reply.ByteSize()
         return {f.name: getattr(reply.timings, f.name) for f in pb.Timings.DESCRIPTOR.fields}
 
 
@@ -184,17 +188,23 @@ async def _metadata(server: LocalServer) -> pb.MetadataResponse:
         return await pb_grpc.PolicyServiceStub(channel).Metadata(pb.MetadataRequest())
 
 
-def _overheads(server: LocalServer, meta: pb.MetadataResponse, args: argparse.Namespace) -> dict[str, dict]:
+def _overheads(
+    server: LocalServer, meta: pb.MetadataResponse, args: argparse.Namespace
+) -> tuple[dict[str, dict], dict[str, float]]:
+    """Overhead figures per front-end, and the bare gRPC echo floor for the same request."""
     obs = observation(meta, 0)
     gap_s = args.gap_ms / 1e3
-    with grpc.insecure_channel(server.grpc_address) as channel:
+    with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
         episode = SyncGrpcEpisode(pb_grpc.PolicyServiceStub(channel), "overhead-grpc", obs)
         grpc_figures = overhead(episode, args.requests, args.warmup, gap_s)
     with httpx.Client(base_url=server.http_address) as http:
         http_figures = overhead(
             SyncHttpEpisode(http, "overhead-http", obs), args.requests, args.warmup, gap_s
         )
-    return {"grpc": grpc_figures, "http": http_figures}
+    bare = echo_floor(
+        episode.request.SerializeToString(), episode.reply_bytes, args.requests, args.warmup, gap_s
+    )
+    return {"grpc": grpc_figures, "http": http_figures}, bare
 
 
 def floor(server: LocalServer, requests: int, gap_s: float) -> dict[str, float]:
@@ -248,7 +258,7 @@ def main(argv: list[str] | None = None) -> None:
             f"(model input {meta.cameras[0].height}^2); server torch threads {args.threads}"
         )
         print()
-        over = _overheads(on, meta, args)
+        over, bare = _overheads(on, meta, args)
         base = floor(on, args.requests // 2, args.gap_ms / 1e3)
         for _ in range(args.repeats):
             for n in CONCURRENCY:
@@ -277,6 +287,10 @@ def main(argv: list[str] | None = None) -> None:
             f"{o['outside']:>12.2f}{base[name]:>7.2f}"
         )
     print("(floor: p50 round trip of Metadata with the same spacing - no payload, no model)")
+    print(
+        f"bare grpc.aio echo of the same Act request (server.bench_floor: no t2mem code, same spacing): "
+        f"p50 {bare['p50']:.2f} ms, p99 {bare['p99']:.2f} ms"
+    )
     print()
     print(
         f"Throughput (Acts with their writes per second, gRPC; each episode sends back to back; "
@@ -295,6 +309,10 @@ def main(argv: list[str] | None = None) -> None:
         f"targets: overhead p50 <= 2 ms (grpc {g['p50']:.2f}, http {h['p50']:.2f}), "
         f"p99 <= 5 ms (grpc {g['p99']:.2f}, http {h['p99']:.2f}); "
         f"batching at 16 episodes >= 1.5x ({ratio:.2f}x)"
+    )
+    print(
+        f"  the machine's floor for the overhead: a bare grpc.aio echo of the request takes "
+        f"p50 {bare['p50']:.2f} / p99 {bare['p99']:.2f} ms"
     )
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
 

@@ -16,8 +16,9 @@
  *   b = (L' - L + G q) / q^2, ell = min(1e3, b > 0 ? G / max(2 b, 1e-30) : q)
  *   r, and with adaptive: Delta = W - W0 exactly, a = <-g, Delta> / max(|g| |Delta|, 1e-12), n, beta
  *   step = beta * ell * mult (0 for masked rows): W -= step * g
- * Multiply-adds per head: 7 N D HD (three forward-shaped products with w2, one with w1, two
- * outer products, one JVP product) plus N^2 (2 HD + 2 D) for the Gram terms.
+ * Multiply-adds per head: 7 N D HD (the forward's product with w1; the forward's, the
+ * gradient's, the JVP's and the probe's with w2; the outer products g1, g2) plus
+ * 3 N^2 (HD + D) for the Gram terms.
  *
  * Precision: FP32 storage and products; reductions are summed in FP32 vector lanes and then in
  * double. GELU uses erf from Abramowitz & Stegun 7.1.26 (absolute error <= 1.5e-7) and a
