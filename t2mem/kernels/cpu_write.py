@@ -2,8 +2,8 @@
 
 The C source is compiled on first use with the system C compiler (``$CC``, else ``cc``) for
 this machine (``-O3 -march=native``) into a cache folder (``$T2MEM_KERNEL_CACHE``, else
-``~/.cache/t2mem/kernels``), keyed by a hash of the source, the flags and the compiler, and
-loaded with ctypes. Without a compiler, or with ``T2MEM_FUSED_WRITE=0``, ``available()`` is
+``~/.cache/t2mem/kernels``; the temp folder when that is not writable), keyed by a hash of the
+source, the flags and the compiler, and loaded with ctypes. Without a compiler, or with ``T2MEM_FUSED_WRITE=0``, ``available()`` is
 False and callers keep the torch closed form (``t2mem.memory.write``), which computes the same
 rule.
 
@@ -60,10 +60,19 @@ def _compiler() -> str | None:
 def _build(cc: str) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
     key = hashlib.sha256(SOURCE.read_bytes() + " ".join((cc, *FLAGS, version)).encode()).hexdigest()[:16]
-    target = _cache_dir() / f"cpu_write-{key}.so"
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
+    name = f"cpu_write-{key}.so"
+    for folder in (_cache_dir(), Path(tempfile.gettempdir()) / f"t2mem-kernels-{os.getuid()}"):
+        if (folder / name).exists():
+            return folder / name
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            return _compile(cc, folder / name)
+        except OSError:  # an unwritable cache folder: the next one
+            continue
+    raise KernelUnavailable(f"no writable folder to build {SOURCE.name} in (set T2MEM_KERNEL_CACHE)")
+
+
+def _compile(cc: str, target: Path) -> Path:
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         built = Path(tmp) / target.name
         proc = subprocess.run(

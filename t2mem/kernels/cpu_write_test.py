@@ -213,3 +213,9 @@ def test_build_is_cached_per_source(tmp_path):
     stamp = built[0].stat().st_mtime_ns
     assert _probe_availability(env) == "True None"
     assert [p.stat().st_mtime_ns for p in tmp_path.glob("cpu_write-*.so")] == [stamp]
+
+
+def test_unwritable_cache_falls_back_to_the_temp_folder(tmp_path):
+    env = {"T2MEM_KERNEL_CACHE": "/proc/t2mem-no-such-folder/cache", "TMPDIR": str(tmp_path)}
+    assert _probe_availability(env) == "True None"
+    assert len(list(tmp_path.glob("t2mem-kernels-*/cpu_write-*.so"))) == 1
