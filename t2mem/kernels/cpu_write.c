@@ -3,7 +3,11 @@
  * One task is one (layer, episode, head): its weights (w1 [d,h], w2 [h,d], 2 x 64 KiB at the
  * reference size), its W0 and every intermediate stay in the core's L2 while the whole rule
  * runs, and the state is read once from memory and written once. Tasks are independent (every
- * quantity of the rule is per head), so threads take them from a shared counter.
+ * quantity of the rule is per head), so threads take them from a shared counter, in the order
+ * (layer, head, episode) so that consecutive tasks share W0. A thread claims its next task
+ * before it starts the current one and prefetches that task's weights and W0 a cache line per
+ * inner-loop step of the current products, so the memory traffic overlaps the arithmetic
+ * (measured at B = 1: 10.8 -> 8.7 ms per episode on 2 cores).
  *
  * Per head, with N tokens, d = D, h = HD, s = 1 / (H N D):
  *   z = K w1 + b1, a = gelu(z), y = a w2 + b2, err = y - V, L = s |err|^2, dy = 2 s err
@@ -54,14 +58,40 @@ static double vsum(vf x) {
 /* Products: C[i, j] = alpha * sum_k A(i, k) B[k, j] (+ bias[j]) (+ C[i, j] if accumulate).
  * A(i, k) = A[i * rsa + k * csa] (so A may be read transposed); B and C row-major. */
 
+/* Prefetch of the next task's state and W0, issued one cache line per inner-loop step of the
+ * products (a steady trickle the hardware overlaps with the arithmetic). */
+typedef struct {
+    const char *p;
+    long left, len; /* lines left in the current region, lines per region */
+    const char *region[4];
+    int idx;
+} Trickle;
+
+static void trickle_refill(Trickle *tr) {
+    while (tr->left == 0 && tr->idx < 4) {
+        const char *p = tr->region[tr->idx++];
+        if (p) {
+            tr->p = p;
+            tr->left = tr->len;
+        }
+    }
+}
+
 #define DEF_TILE(RB, CW)                                                                            \
     static inline void tile_##RB##_##CW(int K, const float *A, long rsa, long csa, const float *B, \
                                         long ldb, float *C, long ldc, float alpha, int acc,         \
-                                        const float *bias) {                                        \
+                                        const float *bias, Trickle *tr) {                           \
+        const char *pp = tr->p;                                                                     \
+        long pl = tr->left;                                                                         \
         vf c[RB][CW];                                                                               \
         for (int r = 0; r < RB; r++)                                                                \
             for (int v = 0; v < CW; v++) c[r][v] = (vf){0};                                         \
         for (int k = 0; k < K; k++) {                                                               \
+            if (pl > 0) {                                                                           \
+                __builtin_prefetch(pp, 0, 2);                                                       \
+                pp += 64;                                                                           \
+                pl--;                                                                               \
+            }                                                                                       \
             vf b[CW];                                                                               \
             for (int v = 0; v < CW; v++) b[v] = vload(B + k * ldb + v * VL);                        \
             for (int r = 0; r < RB; r++) {                                                          \
@@ -76,6 +106,9 @@ static double vsum(vf x) {
                 if (acc) out += vload(C + r * ldc + v * VL);                                        \
                 vstore(C + r * ldc + v * VL, out);                                                  \
             }                                                                                       \
+        tr->p = pp;                                                                                 \
+        tr->left = pl;                                                                              \
+        if (!pl) trickle_refill(tr);                                                                \
     }
 
 DEF_TILE(4, 4)
@@ -86,48 +119,75 @@ DEF_TILE(16, 1)
 DEF_TILE(1, 1)
 
 static void gemm_panel(int M, int NC, int K, const float *A, long rsa, long csa, const float *B, long ldb,
-                       float *C, long ldc, float alpha, int acc, const float *bias) {
+                       float *C, long ldc, float alpha, int acc, const float *bias, Trickle *tr) {
     int j = 0;
     for (; j + 4 * VL <= NC; j += 4 * VL) {
         int i = 0;
         for (; i + 4 <= M; i += 4)
-            tile_4_4(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0);
+            tile_4_4(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
         for (; i < M; i++)
-            tile_1_4(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0);
+            tile_1_4(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
     }
     for (; j + 2 * VL <= NC; j += 2 * VL) {
         int i = 0;
         for (; i + 8 <= M; i += 8)
-            tile_8_2(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0);
+            tile_8_2(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
         for (; i < M; i++)
-            tile_1_2(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0);
+            tile_1_2(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
     }
     for (; j + VL <= NC; j += VL) {
         int i = 0;
         for (; i + 16 <= M; i += 16)
-            tile_16_1(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0);
+            tile_16_1(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
         for (; i < M; i++)
-            tile_1_1(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0);
+            tile_1_1(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
     }
 }
 
 /* K is split so that the slice of B one column block reads (up to 64 columns) stays within
  * 32 KiB, i.e. in L1 while every row block passes over it. */
 static void gemm(int M, int NC, int K, const float *A, long rsa, long csa, const float *B, long ldb,
-                 float *C, long ldc, float alpha, int acc, const float *bias) {
+                 float *C, long ldc, float alpha, int acc, const float *bias, Trickle *tr) {
     const int width = NC < 4 * VL ? NC : 4 * VL;
     int kc = (int)(32768 / (sizeof(float) * width)) / VL * VL;
     if (kc < VL) kc = VL;
     for (int k0 = 0; k0 < K; k0 += kc) {
         const int kk = K - k0 < kc ? K - k0 : kc;
         gemm_panel(M, NC, kk, A + k0 * csa, rsa, csa, B + (long)k0 * ldb, ldb, C, ldc, alpha, acc || k0 > 0,
-                   k0 == 0 ? bias : 0);
+                   k0 == 0 ? bias : 0, tr);
     }
 }
 
-static void transpose(const float *src, int rows, int cols, float *dst) { /* dst[c, r] = src[r, c] */
-    for (int r = 0; r < rows; r++)
-        for (int c = 0; c < cols; c++) dst[(long)c * rows + r] = src[(long)r * cols + c];
+/* dst[c, r] = src[r, c] for rows and cols multiples of 16, in 16 x 16 blocks held in vectors:
+ * four stages, stage k swapping bit k of the row index with bit k of the column index. */
+static void transpose(const float *src, int rows, int cols, float *dst) {
+    static const vi lo[4] = {
+        {0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30},
+        {0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29},
+        {0, 1, 2, 3, 16, 17, 18, 19, 8, 9, 10, 11, 24, 25, 26, 27},
+        {0, 1, 2, 3, 4, 5, 6, 7, 16, 17, 18, 19, 20, 21, 22, 23},
+    };
+    static const vi hi[4] = {
+        {1, 17, 3, 19, 5, 21, 7, 23, 9, 25, 11, 27, 13, 29, 15, 31},
+        {2, 3, 18, 19, 6, 7, 22, 23, 10, 11, 26, 27, 14, 15, 30, 31},
+        {4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31},
+        {8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31},
+    };
+    for (int bi = 0; bi < rows; bi += VL)
+        for (int bj = 0; bj < cols; bj += VL) {
+            vf r[VL];
+            for (int i = 0; i < VL; i++) r[i] = vload(src + (long)(bi + i) * cols + bj);
+            for (int k = 0; k < 4; k++) {
+                const int bit = 1 << k;
+                for (int i = 0; i < VL; i++) {
+                    if (i & bit) continue;
+                    const vf a = r[i], b = r[i | bit];
+                    r[i] = __builtin_shuffle(a, b, lo[k]);
+                    r[i | bit] = __builtin_shuffle(a, b, hi[k]);
+                }
+            }
+            for (int i = 0; i < VL; i++) vstore(dst + (long)(bj + i) * rows + bi, r[i]);
+        }
 }
 
 /* ------------------------------------------------------------------------------------------ */
@@ -243,6 +303,7 @@ typedef struct {
     float *y, *dy, *dyT, *dyt, *errp, *cross, *zero;                 /* [N,D] */
     float *gk, *ga, *pr;                                             /* [N,N] */
     float *gb1, *gb2;
+    Trickle tr;
 } Scratch;
 
 typedef struct {
@@ -290,9 +351,9 @@ static void write_head(const Job *jb, long task, Scratch *s) {
     const long nh = (long)N * HD, nd = (long)N * D, dh = (long)D * HD;
 
     /* forward and loss */
-    gemm(N, HD, D, k, D, 1, w1, HD, s->z, HD, 1.0f, 0, b1);
+    gemm(N, HD, D, k, D, 1, w1, HD, s->z, HD, 1.0f, 0, b1, &s->tr);
     gelu_and_slope(s->z, s->a, s->gp, nh);
-    gemm(N, D, HD, s->a, HD, 1, w2, D, s->y, D, 1.0f, 0, b2);
+    gemm(N, D, HD, s->a, HD, 1, w2, D, s->y, D, 1.0f, 0, b2, &s->tr);
     vf e2 = {0}, v2 = {0};
     for (long i = 0; i < nd; i += VL) {
         vf vv = vload(v + i), e = vload(s->y + i) - vv;
@@ -305,13 +366,13 @@ static void write_head(const Job *jb, long task, Scratch *s) {
 
     /* gradient: dz = (dy w2^T) * gelu'(z), computed as (w2 dy^T)^T */
     transpose(s->dy, N, D, s->dyT);
-    gemm(HD, N, D, w2, D, 1, s->dyT, N, s->tT, N, 1.0f, 0, 0);
-    for (int n = 0; n < N; n++)
-        for (int j = 0; j < HD; j++) s->dz[(long)n * HD + j] = s->tT[(long)j * N + n] * s->gp[(long)n * HD + j];
+    gemm(HD, N, D, w2, D, 1, s->dyT, N, s->tT, N, 1.0f, 0, 0, &s->tr);
+    transpose(s->tT, HD, N, s->dz);
+    for (long i = 0; i < nh; i += VL) vstore(s->dz + i, vload(s->dz + i) * vload(s->gp + i));
     col_sum(s->dz, N, HD, s->gb1);
     col_sum(s->dy, N, D, s->gb2);
-    gemm(D, HD, N, k, 1, D, s->dz, HD, s->g1, HD, 1.0f, 0, 0);     /* g1 = K^T dz */
-    gemm(HD, D, N, s->a, 1, HD, s->dy, D, s->g2, D, 1.0f, 0, 0);   /* g2 = a^T dy */
+    gemm(D, HD, N, k, 1, D, s->dz, HD, s->g1, HD, 1.0f, 0, 0, &s->tr);     /* g1 = K^T dz */
+    gemm(HD, D, N, s->a, 1, HD, s->dy, D, s->g2, D, 1.0f, 0, 0, &s->tr);   /* g2 = a^T dy */
     GradTerms gt = {0.0, 0.0, 0.0}; /* G, and <g, W - W0>, |W - W0|^2 when adaptive */
     const int ad = jb->adaptive;
     grad_terms(s->g1, w1, ad ? i1 : 0, dh, &gt);
@@ -322,21 +383,21 @@ static void write_head(const Job *jb, long task, Scratch *s) {
 
     /* J_f g */
     transpose(k, N, D, s->kT);
-    gemm(N, N, D, k, D, 1, s->kT, N, s->gk, N, 1.0f, 0, 0);       /* K K^T */
+    gemm(N, N, D, k, D, 1, s->kT, N, s->gk, N, 1.0f, 0, 0, &s->tr);       /* K K^T */
     transpose(s->a, N, HD, s->aT);
-    gemm(N, N, HD, s->a, HD, 1, s->aT, N, s->ga, N, 1.0f, 0, 0);  /* a a^T */
-    gemm(N, HD, N, s->gk, N, 1, s->dz, HD, s->dzt, HD, 1.0f, 0, s->gb1);
+    gemm(N, N, HD, s->a, HD, 1, s->aT, N, s->ga, N, 1.0f, 0, 0, &s->tr);  /* a a^T */
+    gemm(N, HD, N, s->gk, N, 1, s->dz, HD, s->dzt, HD, 1.0f, 0, s->gb1, &s->tr);
     for (long i = 0; i < nh; i += VL) vstore(s->u + i, vload(s->gp + i) * vload(s->dzt + i));
-    gemm(N, D, HD, s->u, HD, 1, w2, D, s->dyt, D, 1.0f, 0, s->gb2);
-    gemm(N, D, N, s->ga, N, 1, s->dy, D, s->dyt, D, 1.0f, 1, 0);
+    gemm(N, D, HD, s->u, HD, 1, w2, D, s->dyt, D, 1.0f, 0, s->gb2, &s->tr);
+    gemm(N, D, N, s->ga, N, 1, s->dy, D, s->dyt, D, 1.0f, 1, 0, &s->tr);
     const float curv = (float)(2.0 * sq_sum(s->dyt, nd) * scale);
 
     /* Gauss-Newton ratio, line probe, step */
     const float q = clampf(Gf / (curv > 1e-30f ? curv : 1e-30f), 1e-12f, 1e3f);
     gelu_shifted(s->z, s->dzt, q, s->ap, nh);
-    gemm(N, N, HD, s->ap, HD, 1, s->aT, N, s->pr, N, 1.0f, 0, 0);  /* a' a^T */
-    gemm(N, D, N, s->pr, N, 1, s->dy, D, s->cross, D, 1.0f, 0, s->gb2);
-    gemm(N, D, HD, s->ap, HD, 1, w2, D, s->errp, D, 1.0f, 0, b2);
+    gemm(N, N, HD, s->ap, HD, 1, s->aT, N, s->pr, N, 1.0f, 0, 0, &s->tr);  /* a' a^T */
+    gemm(N, D, N, s->pr, N, 1, s->dy, D, s->cross, D, 1.0f, 0, s->gb2, &s->tr);
+    gemm(N, D, HD, s->ap, HD, 1, w2, D, s->errp, D, 1.0f, 0, b2, &s->tr);
     vf p2 = {0}, qq = vsplat(q);
     for (long i = 0; i < nd; i += VL) {
         vf e = vload(s->errp + i) - vload(v + i) - qq * vload(s->cross + i);
@@ -435,10 +496,24 @@ static void *worker(void *arg) {
     s.gk = carve(&cur, N * N); s.ga = carve(&cur, N * N); s.pr = carve(&cur, N * N);
     s.gb1 = carve(&cur, HD); s.gb2 = carve(&cur, D);
     memset(s.zero, 0, (size_t)N * D * sizeof(float));
-    for (;;) {
-        const long t = __atomic_fetch_add(&jb->next, 1, __ATOMIC_RELAXED);
-        if (t >= jb->tasks) break;
+    long t = __atomic_fetch_add(&jb->next, 1, __ATOMIC_RELAXED);
+    while (t < jb->tasks) {
+        const long nx = __atomic_fetch_add(&jb->next, 1, __ATOMIC_RELAXED); /* claimed now, */
+        memset(&s.tr, 0, sizeof s.tr);                                        /* fetched meanwhile */
+        if (nx < jb->tasks) {
+            const Where w = locate(jb, nx);
+            const long dh = (long)jb->D * jb->HD;
+            s.tr.len = dh * (long)sizeof(float) / 64;
+            s.tr.region[0] = (const char *)(jb->w1[w.l] + w.eh * dh);
+            s.tr.region[1] = (const char *)(jb->w2[w.l] + w.eh * dh);
+            if (jb->adaptive && (w.b == 0 || jb->B == 1)) {
+                s.tr.region[2] = (const char *)(jb->i1[w.l] + (long)w.h * dh);
+                s.tr.region[3] = (const char *)(jb->i2[w.l] + (long)w.h * dh);
+            }
+            trickle_refill(&s.tr);
+        }
         write_head(jb, t, &s);
+        t = nx;
     }
     return NULL;
 }

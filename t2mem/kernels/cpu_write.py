@@ -3,9 +3,9 @@
 The C source is compiled on first use with the system C compiler (``$CC``, else ``cc``) for
 this machine (``-O3 -march=native``) into a cache folder (``$T2MEM_KERNEL_CACHE``, else
 ``~/.cache/t2mem/kernels``; the temp folder when that is not writable), keyed by a hash of the
-source, the flags and the compiler, and loaded with ctypes. Without a compiler, or with ``T2MEM_FUSED_WRITE=0``, ``available()`` is
-False and callers keep the torch closed form (``t2mem.memory.write``), which computes the same
-rule.
+source, the flags and the compiler, and loaded with ctypes. Without a compiler, or with
+``T2MEM_FUSED_WRITE=0``, ``available()`` is False and callers keep the torch closed form
+(``t2mem.memory.write``), which computes the same rule.
 
 ``write_layers`` runs one write per layer for every (layer, episode, head) in a single call that
 releases the GIL: serving, in place, FP32 on the CPU, no autograd.
