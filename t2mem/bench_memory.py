@@ -111,6 +111,8 @@ def interleaved_medians_ms(
     each function is timed at its warm best, as in a loop of its own. Alternating the blocks
     means a change in the machine's load during the run moves both alike, and the ratio holds.
     """
+    if not 0 <= settle < block:
+        raise ValueError(f"settle: expected 0 <= settle < block ({block}), got {settle}")
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(rounds):
         for name, fn in fns.items():
@@ -197,7 +199,7 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
             if fused:
                 _check_fused(states, init, ks, vs, rhos, mults)
             pair = interleaved_medians_ms(
-                {"copy": lambda: dst.copy_(src), "write": serving_write_all}, 3, repeats
+                {"copy": lambda: dst.copy_(src), "write": serving_write_all}, rounds=4
             )
             row = {
                 "batch": batch,

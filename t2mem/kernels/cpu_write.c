@@ -461,6 +461,14 @@ static float *carve(float **cursor, long n) {
  * every call); calls are serialised by ``call_lock``, which also guards these buffers. */
 #define MAX_THREADS 64
 static pthread_mutex_t call_lock = PTHREAD_MUTEX_INITIALIZER;
+
+/* fork() while another thread is inside a call would leave the child's lock held forever:
+ * take the lock around fork, so the child starts with it free and the scratch consistent. */
+static void fork_prepare(void) { pthread_mutex_lock(&call_lock); }
+static void fork_release(void) { pthread_mutex_unlock(&call_lock); }
+__attribute__((constructor)) static void install_fork_handlers(void) {
+    pthread_atfork(fork_prepare, fork_release, fork_release);
+}
 static float *scratch_mem[MAX_THREADS];
 static long scratch_len[MAX_THREADS];
 
@@ -473,7 +481,8 @@ static void *worker(void *arg) {
     Job *jb = ((WorkerArg *)arg)->jb;
     const int slot = ((WorkerArg *)arg)->slot;
     const long N = jb->N, D = jb->D, HD = jb->HD;
-    const long total = 9 * N * HD + 2 * D * HD + 2 * HD * N + 7 * N * D + 3 * N * N + HD + D + 32 * VL;
+    /* exactly what is carved below: 9 [N,HD], 2 [D,HD], 1 [D,N], 7 [N,D], 3 [N,N], [HD], [D] */
+    const long total = 9 * N * HD + 2 * D * HD + D * N + 7 * N * D + 3 * N * N + HD + D + 32 * VL;
     if (scratch_len[slot] < total) {
         free(scratch_mem[slot]);
         scratch_mem[slot] = NULL;
@@ -520,7 +529,7 @@ static void *worker(void *arg) {
 
 /* Runs every (layer, episode, head) task on up to ``threads`` threads (the caller's among them).
  * Returns 0; -2 for sizes that are not multiples of 16; -1 when no thread could allocate its
- * scratch (about 0.25 MiB at the reference size), in which case some tasks may not have run. */
+ * scratch (about 0.33 MiB at the reference size), in which case some tasks may not have run. */
 int t2mem_write_fp32(int L, int B, int H, int N, int D, int HD, float *const *w1, float *const *b1,
                      float *const *w2, float *const *b2, const float *const *i1, const float *const *ib1,
                      const float *const *i2, const float *const *ib2, const float *const *k,

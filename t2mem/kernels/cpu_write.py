@@ -3,7 +3,7 @@
 The C source is compiled on first use with the system C compiler (``$CC``, else ``cc``) for
 this machine (``-O3 -march=native``) into a cache folder (``$T2MEM_KERNEL_CACHE``, else
 ``~/.cache/t2mem/kernels``; the temp folder when that is not writable), keyed by a hash of the
-source, the flags and the compiler, and loaded with ctypes. Without a compiler, or with
+source, the flags, the compiler and the CPU, and loaded with ctypes. Without a compiler, or with
 ``T2MEM_FUSED_WRITE=0``, ``available()`` is False and callers keep the torch closed form
 (``t2mem.memory.write``), which computes the same rule.
 
@@ -18,6 +18,7 @@ import hashlib
 import logging
 import math
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -57,9 +58,21 @@ def _compiler() -> str | None:
     return shutil.which(cc)
 
 
+def _cpu_signature() -> str:
+    """What ``-march=native`` depends on: the CPU's model and feature flags (Linux), else the
+    platform's processor string."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.machine() + platform.processor()
+    keep = [line for line in text.splitlines() if line.startswith(("model name", "flags"))]
+    return "\n".join(dict.fromkeys(keep))  # one line of each kind (every core repeats them)
+
+
 def _build(cc: str) -> Path:
     version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    key = hashlib.sha256(SOURCE.read_bytes() + " ".join((cc, *FLAGS, version)).encode()).hexdigest()[:16]
+    stamp = " ".join((cc, *FLAGS, version, _cpu_signature()))
+    key = hashlib.sha256(SOURCE.read_bytes() + stamp.encode()).hexdigest()[:16]
     name = f"cpu_write-{key}.so"
     for folder in (_cache_dir(), Path(tempfile.gettempdir()) / f"t2mem-kernels-{os.getuid()}"):
         if (folder / name).exists():
@@ -134,10 +147,11 @@ def supports(states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> bool:
     if torch.is_grad_enabled() or not states or len(keys) != len(states):
         return False
     try:
-        _state_ptrs(states, keys[0].shape[-2])
+        _, (b, heads, d, _h) = _state_ptrs(states, keys[0].shape[-2])
     except ValueError:
         return False
-    return all(k.shape == keys[0].shape for k in keys)
+    want = (b, heads, keys[0].shape[-2], d)
+    return all(k.shape == want for k in keys)
 
 
 def _fits(t: torch.Tensor) -> bool:
@@ -242,12 +256,18 @@ def write_layers(
         raise ValueError("write_layers: autograd is on; the fused write is for serving (no_grad)")
     n = keys[0].shape[-2]
     fields, (b, heads, d, h) = _state_ptrs(states, n)
+    if len(set(fields[0])) != layers:
+        raise ValueError("states: two layers share storage; each layer's state must be its own")
     keep: list = []  # converted inputs: alive until the kernel returns
     kv_shape = (b, heads, n, d)
     kp = _array(_inputs(keys, kv_shape, "keys", keep))
     vp = _array(_inputs(values, kv_shape, "values", keep))
     w0 = _init_ptrs(inits, heads, d, h, keep)
-    mult = torch.as_tensor(multipliers, dtype=torch.float32).detach().reshape(layers).contiguous()
+    mult = torch.as_tensor(multipliers, dtype=torch.float32).detach().to("cpu").contiguous()
+    if mult.shape != (layers,):
+        raise ValueError(
+            f"multipliers: expected {layers} values (one per layer), got shape {tuple(mult.shape)}"
+        )
     mask_arg = None
     if mask is not None:
         if mask.dtype != torch.bool or mask.shape != (b,):
@@ -258,6 +278,8 @@ def write_layers(
         keep.append(m)
         mask_arg = m.data_ptr()
     stats = torch.empty(layers, NSTATS, b, heads, dtype=torch.float32)  # [L,stat,B,H]
+    if b == 0:
+        return [WriteStats(*layer.unbind(0)) for layer in stats.unbind(0)]
     nthreads = torch.get_num_threads() if threads is None else threads
     rc = lib.t2mem_write_fp32(
         layers, b, heads, n, d, h, *(_array(f) for f in fields), *w0, kp, vp,

@@ -21,11 +21,13 @@ from t2mem.kernels import cpu_write
 from t2mem.memory import FastState, WriteStats
 from t2mem.memory_test import reference_write
 
-SIZES = {"small": (2, 16, 32), "tiny": (4, 32, 128)}  # heads, d, h
+# heads, d, h: "reference_head" has the reference head (its K = 256 products are split in two
+# L1-sized panels); "narrow" a hidden width below 2 d.
+SIZES = {"small": (2, 16, 32), "tiny": (4, 32, 128), "reference_head": (2, 64, 256), "narrow": (2, 64, 16)}
 TOKENS = 16
 
 
-def make_layers(layers=3, batch=3, size="small", seed=0, drift=0.05):
+def make_layers(layers=3, batch=3, size="small", seed=0, drift=0.05, tokens=TOKENS):
     """Drifted FP32 states, their W0 (non-zero biases), bindings and per-layer rho."""
     heads, d, h = SIZES[size]
     gen = torch.Generator().manual_seed(seed)
@@ -42,8 +44,8 @@ def make_layers(layers=3, batch=3, size="small", seed=0, drift=0.05):
         states.append(
             memory.expand_state(w0, batch).map(lambda t: t.add_(drift * torch.randn(t.shape, generator=gen)))
         )
-        ks.append(torch.randn(batch, heads, TOKENS, d, generator=gen))
-        vs.append(torch.randn(batch, heads, TOKENS, d, generator=gen))
+        ks.append(torch.randn(batch, heads, tokens, d, generator=gen))
+        vs.append(torch.randn(batch, heads, tokens, d, generator=gen))
         rhos.append(torch.tensor(math.log(math.e - 1.0) + 0.3 * len(rhos)))
     return states, inits, ks, vs, rhos
 
@@ -97,6 +99,44 @@ def test_matches_torch_closed_form(size, adaptive):
             torch.testing.assert_close(a, b, rtol=2e-4, atol=1e-6, msg=f"layer {layer} {name}")
 
 
+@pytest.mark.parametrize(
+    ("size", "batch", "tokens"), [("reference_head", 1, 16), ("narrow", 2, 32), ("small", 1, 48)]
+)
+@torch.no_grad()
+def test_matches_torch_closed_form_at_other_shapes(size, batch, tokens):
+    states, inits, ks, vs, rhos = make_layers(layers=2, batch=batch, size=size, tokens=tokens)
+    want, want_stats = torch_writes(states, inits, ks, vs, rhos)
+    got, got_stats = fused_writes(states, inits, ks, vs, rhos)
+    for layer in range(2):
+        assert_update_close(got[layer], want[layer], states[layer], 1e-4)
+        for name in WriteStats._fields:
+            a, b = getattr(got_stats[layer], name), getattr(want_stats[layer], name)
+            torch.testing.assert_close(a, b, rtol=2e-4, atol=1e-6, msg=f"{size} layer {layer} {name}")
+
+
+@torch.no_grad()
+def test_beta_one_control_with_a_mask():
+    states, inits, ks, vs, rhos = make_layers()
+    mask = torch.tensor([False, True, True])
+    want, want_stats = torch_writes(states, inits, ks, vs, rhos, adaptive=False, mask=mask)
+    got, got_stats = fused_writes(states, inits, ks, vs, rhos, adaptive=False, mask=mask)
+    for layer in range(len(states)):
+        assert all(torch.equal(g[0], b[0]) for g, b in zip(got[layer], states[layer]))
+        assert_update_close(got[layer], want[layer], states[layer], 1e-4)
+        assert torch.all(got_stats[layer].beta == 1.0)
+        torch.testing.assert_close(got_stats[layer].step, want_stats[layer].step, rtol=2e-4, atol=1e-9)
+
+
+@torch.no_grad()
+def test_inputs_of_other_dtypes_and_layouts_are_converted():
+    states, inits, ks, vs, rhos = make_layers()
+    want, want_stats = fused_writes(states, inits, ks, vs, rhos)
+    strided = [k.double().transpose(-1, -2).contiguous().transpose(-1, -2) for k in ks]
+    got, got_stats = fused_writes(states, inits, strided, [v.double() for v in vs], rhos)
+    for a, b in zip(got + [tuple(got_stats[0])], want + [tuple(want_stats[0])]):
+        assert all(torch.equal(x, y) for x, y in zip(a, b))
+
+
 @torch.no_grad()
 def test_matches_float64_reference():
     states, inits, ks, vs, rhos = make_layers(layers=2, batch=2)
@@ -105,7 +145,7 @@ def test_matches_float64_reference():
         f64 = [s.map(torch.Tensor.double) for s in (states[layer], inits[layer])]
         want, ref = reference_write(*f64, ks[layer].double(), vs[layer].double(), rhos[layer].double())
         assert_update_close([t.double() for t in got[layer]], want, f64[0], 1e-4)
-        for name in ("loss", "grad_sq", "curvature", "q", "ell", "eta", "beta"):
+        for name in ("loss", "grad_sq", "curvature", "q", "b", "ell", "eta", "beta"):
             a = getattr(got_stats[layer], name).double()
             torch.testing.assert_close(a, ref[name], rtol=2e-4, atol=1e-7, msg=f"layer {layer} {name}")
 
@@ -158,7 +198,7 @@ def test_threads_do_not_change_results():
     states, inits, ks, vs, rhos = make_layers(layers=4, batch=4)
     one, s1 = fused_writes(states, inits, ks, vs, rhos, threads=1)
     two, s2 = fused_writes(states, inits, ks, vs, rhos, threads=3)
-    for a, b in zip(one + [tuple(s1[0])], two + [tuple(s2[0])]):
+    for a, b in zip(one + [tuple(st) for st in s1], two + [tuple(st) for st in s2]):
         assert all(torch.equal(x, y) for x, y in zip(a, b))
 
 
@@ -184,6 +224,10 @@ def test_bad_input_is_refused_and_changes_nothing():
         cpu_write.write_layers(states, inits, ks, vs, multipliers(rhos), mask=torch.ones(3))
     with pytest.raises(ValueError, match="length"):
         cpu_write.write_layers(states, inits[:1], ks, vs, multipliers(rhos))
+    with pytest.raises(ValueError, match="multipliers"):
+        cpu_write.write_layers(states, inits, ks, vs, torch.ones(3, 1))
+    with pytest.raises(ValueError, match="share storage"):
+        cpu_write.write_layers([states[0]] * 3, inits, ks, vs, multipliers(rhos))
     for a, b in zip(states, before):
         assert all(torch.equal(x, y) for x, y in zip(a, b))
 
