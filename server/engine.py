@@ -458,8 +458,7 @@ class Engine:
                         self._fail(w, exc)
         if pending is not None:
             # Yield the GIL once: the event loop, woken by the settled futures, sends the replies
-            # now instead of waiting for the write's Python set-up (measured: 0.69 -> 0.42 ms
-            # from settling an Act to its reply being picked up on the loop).
+            # now instead of waiting for the write's Python set-up.
             time.sleep(0)
             self._commit_act_writes(act_rows, pending, writes, in_pool)
 

@@ -176,20 +176,13 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
             for st, w0, (k, v), rho in zip(states, init, kv, rhos):
                 memory.write(st, w0, k, v, rho, out=st)
 
-        def fused_write_all(states=states, ks=ks, vs=vs):
-            cpu_write.write_layers(states, init, ks, vs, mults)
+        def fused_write_all(states=states, kv=kv):
+            cpu_write.write_layers(states, init, [k for k, _ in kv], [v for _, v in kv], mults)
 
         serving_write_all = fused_write_all if fused else torch_write_all
 
-        def project_and_write_all(states=states, u=u):
-            bindings = [layer.bindings(u, cos, sin) for layer in layers]
-            if fused:
-                cpu_write.write_layers(
-                    states, init, [k for k, _ in bindings], [v for _, v in bindings], mults
-                )
-            else:
-                for st, w0, (k, v), rho in zip(states, init, bindings, rhos):
-                    memory.write(st, w0, k, v, rho, out=st)
+        def project_and_write_all(states=states, u=u, write=serving_write_all):
+            write(states, [layer.bindings(u, cos, sin) for layer in layers])
 
         def autograd_all(states=states, kv=kv):
             for st, w0, (k, v), rho in zip(states, init, kv, rhos):

@@ -495,14 +495,21 @@ class T2MemPolicy(nn.Module):
         """
         new, stats = [], []
         adaptive = self.cfg.memory.adaptive if adaptive is None else adaptive
-        if in_place and self._fused_write(states, keys):
-            multipliers = torch.stack(
-                [0.5 * F.softplus(mem.rho.detach().float()) for mem in self.interface.memory]
-            )
-            stats = cpu_write.write_layers(
-                states, self.init_states(), keys, values, multipliers, adaptive=adaptive, mask=mask
-            )
-            return list(states), stats
+        if in_place and self._fused_write():
+            rho = torch.stack([mem.rho.detach() for mem in self.interface.memory]).float()
+            try:
+                stats = cpu_write.write_layers(
+                    states,
+                    self.init_states(),
+                    keys,
+                    values,
+                    0.5 * F.softplus(rho),
+                    adaptive=adaptive,
+                    mask=mask,
+                )
+                return list(states), stats
+            except cpu_write.Unsupported:  # states or keys the kernel does not take: torch below
+                pass
         for s, w0, mem, k, v in zip(states, self.init_states(), self.interface.memory, keys, values):
             if s.batch != k.shape[0] and not in_place:
                 s = memory.expand_state(s, k.shape[0]) if s.batch == 1 else s
@@ -512,9 +519,10 @@ class T2MemPolicy(nn.Module):
             stats.append(st)
         return new, stats
 
-    def _fused_write(self, states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> bool:
-        """Whether an in-place write of these states runs in the fused CPU kernel."""
-        return self.use_fused_write and cpu_write.supports(states, keys) and cpu_write.available()
+    def _fused_write(self) -> bool:
+        """Whether in-place writes try the fused CPU kernel (which takes FP32 CPU states, no
+        autograd; others stay in torch)."""
+        return self.use_fused_write and not torch.is_grad_enabled() and cpu_write.available()
 
     def write_kernel(self) -> str:
         """What performs serving (in-place) writes on this policy's device, in words. On the CPU
@@ -526,7 +534,7 @@ class T2MemPolicy(nn.Module):
         if not cpu_write.available():
             return f"torch closed form (fused CPU kernel unavailable: {cpu_write.unavailable_reason()})"
         m = self.cfg.memory
-        if m.num_tokens % cpu_write.LANES or m.head_dim % cpu_write.LANES or m.hidden % cpu_write.LANES:
+        if not cpu_write.sizes_fit(m.num_tokens, m.head_dim, m.hidden):
             return f"torch closed form (N, d, h not multiples of {cpu_write.LANES})"
         return "fused CPU kernel (t2mem/kernels/cpu_write.c)"
 

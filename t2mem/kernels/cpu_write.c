@@ -6,8 +6,7 @@
  * quantity of the rule is per head), so threads take them from a shared counter, in the order
  * (layer, head, episode) so that consecutive tasks share W0. A thread claims its next task
  * before it starts the current one and prefetches that task's weights and W0 a cache line per
- * inner-loop step of the current products, so the memory traffic overlaps the arithmetic
- * (measured at B = 1: 10.8 -> 8.7 ms per episode on 2 cores).
+ * inner-loop step of the current products, so the memory traffic overlaps the arithmetic.
  *
  * Per head, with N tokens, d = D, h = HD, s = 1 / (H N D):
  *   z = K w1 + b1, a = gelu(z), y = a w2 + b2, err = y - V, L = s |err|^2, dy = 2 s err
@@ -118,30 +117,24 @@ DEF_TILE(1, 2)
 DEF_TILE(16, 1)
 DEF_TILE(1, 1)
 
+/* Column blocks of CW vectors, rows in blocks of RB (then one by one), while NC allows. */
+#define COLUMN_BLOCKS(CW, RB)                                                                       \
+    for (; j + CW * VL <= NC; j += CW * VL) {                                                       \
+        int i = 0;                                                                                  \
+        for (; i + RB <= M; i += RB)                                                                \
+            tile_##RB##_##CW(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, \
+                             bias ? bias + j : 0, tr);                                             \
+        for (; i < M; i++)                                                                          \
+            tile_1_##CW(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc,      \
+                        bias ? bias + j : 0, tr);                                                  \
+    }
+
 static void gemm_panel(int M, int NC, int K, const float *A, long rsa, long csa, const float *B, long ldb,
                        float *C, long ldc, float alpha, int acc, const float *bias, Trickle *tr) {
     int j = 0;
-    for (; j + 4 * VL <= NC; j += 4 * VL) {
-        int i = 0;
-        for (; i + 4 <= M; i += 4)
-            tile_4_4(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
-        for (; i < M; i++)
-            tile_1_4(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
-    }
-    for (; j + 2 * VL <= NC; j += 2 * VL) {
-        int i = 0;
-        for (; i + 8 <= M; i += 8)
-            tile_8_2(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
-        for (; i < M; i++)
-            tile_1_2(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
-    }
-    for (; j + VL <= NC; j += VL) {
-        int i = 0;
-        for (; i + 16 <= M; i += 16)
-            tile_16_1(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
-        for (; i < M; i++)
-            tile_1_1(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, bias ? bias + j : 0, tr);
-    }
+    COLUMN_BLOCKS(4, 4)
+    COLUMN_BLOCKS(2, 8)
+    COLUMN_BLOCKS(1, 16)
 }
 
 /* K is split so that the slice of B one column block reads (up to 64 columns) stays within

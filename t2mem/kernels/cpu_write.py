@@ -48,6 +48,16 @@ class KernelUnavailable(RuntimeError):
     """The fused write cannot run here (no compiler, a failed build, or switched off)."""
 
 
+class Unsupported(ValueError):
+    """States or keys the kernel does not take (see ``supports``); raised before anything is
+    written, so a caller may fall back to the torch closed form."""
+
+
+def sizes_fit(n: int, d: int, h: int) -> bool:
+    """Whether N tokens, head width d and hidden width h suit the kernel (multiples of 16)."""
+    return not (n % LANES or d % LANES or h % LANES)
+
+
 def _cache_dir() -> Path:
     root = os.environ.get("T2MEM_KERNEL_CACHE")
     return Path(root) if root else Path.home() / ".cache" / "t2mem" / "kernels"
@@ -147,11 +157,20 @@ def supports(states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> bool:
     if torch.is_grad_enabled() or not states or len(keys) != len(states):
         return False
     try:
-        _, (b, heads, d, _h) = _state_ptrs(states, keys[0].shape[-2])
-    except ValueError:
+        _check_keys(keys, _state_ptrs(states, keys[0].shape[-2])[1])
+    except Unsupported:
         return False
+    return True
+
+
+def _check_keys(keys: Sequence[torch.Tensor], sizes: tuple[int, int, int, int]) -> tuple[int, int, int, int]:
+    """The keys' shape [B,H,N,d] for states of (B, H, d, h); Unsupported if a key differs."""
+    b, heads, d, _ = sizes
     want = (b, heads, keys[0].shape[-2], d)
-    return all(k.shape == want for k in keys)
+    for k in keys:
+        if k.shape != want:
+            raise Unsupported(f"keys: expected shape {want} for these states, got {tuple(k.shape)}")
+    return want
 
 
 def _fits(t: torch.Tensor) -> bool:
@@ -159,17 +178,17 @@ def _fits(t: torch.Tensor) -> bool:
 
 
 def _state_ptrs(states: Sequence[FastState], n: int) -> tuple[list[list[int]], tuple[int, int, int, int]]:
-    """Per field, the data pointers of every layer's states; and (B, H, d, h). ValueError if a
-    state does not fit (see ``supports``)."""
+    """Per field, the data pointers of every layer's states; and (B, H, d, h). Unsupported if
+    a state does not fit (see ``supports``)."""
     b, heads, d, h = states[0].w1.shape
-    if n % LANES or d % LANES or h % LANES:
-        raise ValueError(f"sizes N={n}, d={d}, h={h}: expected multiples of {LANES}")
+    if not sizes_fit(n, d, h):
+        raise Unsupported(f"sizes N={n}, d={d}, h={h}: expected multiples of {LANES}")
     shapes = ((b, heads, d, h), (b, heads, h), (b, heads, h, d), (b, heads, d))
     ptrs: list[list[int]] = [[], [], [], []]
     for s in states:
         for i, (t, shape) in enumerate(zip(s, shapes)):
             if t.shape != shape or not _fits(t) or t.requires_grad:
-                raise ValueError(
+                raise Unsupported(
                     f"states: expected contiguous FP32 CPU tensors without grad, {FastState._fields[i]} "
                     f"of shape {shape}; got {t.dtype} {tuple(t.shape)} on {t.device}"
                 )
@@ -244,7 +263,8 @@ def write_layers(
             their state bit-exactly and get step 0.
         threads: worker threads (default ``torch.get_num_threads()``).
     Returns: per layer ``WriteStats`` (fields [B,H], FP32), as ``t2mem.memory.write`` gives.
-    Raises ValueError (naming the argument) for inputs that do not fit; nothing is written then.
+    Raises ValueError (naming the argument) for inputs that do not fit, ``Unsupported`` (a
+    ValueError) for states or keys the kernel does not take; nothing is written then.
     Cost per episode and layer: about 7 H N d h multiply-adds, one read of W and W0 and one
     write of W; the GIL is released for the whole call.
     """
@@ -255,11 +275,12 @@ def write_layers(
     if torch.is_grad_enabled() and any(t.requires_grad for t in (*keys, *values)):
         raise ValueError("write_layers: autograd is on; the fused write is for serving (no_grad)")
     n = keys[0].shape[-2]
-    fields, (b, heads, d, h) = _state_ptrs(states, n)
+    fields, sizes = _state_ptrs(states, n)
+    kv_shape = _check_keys(keys, sizes)
+    b, heads, d, h = sizes
     if len(set(fields[0])) != layers:
         raise ValueError("states: two layers share storage; each layer's state must be its own")
     keep: list = []  # converted inputs: alive until the kernel returns
-    kv_shape = (b, heads, n, d)
     kp = _array(_inputs(keys, kv_shape, "keys", keep))
     vp = _array(_inputs(values, kv_shape, "values", keep))
     w0 = _init_ptrs(inits, heads, d, h, keep)
