@@ -7,6 +7,9 @@ t2mem_queue_depth                              requests waiting for a batch
 t2mem_batch_size                               requests per batch run by the worker
 t2mem_sessions_*                               the session store (episodes per tier, moves,
                                                restores, refusals; see sessions.metrics)
+t2mem_auth_failures_total{frontend, reason}    refused calls (labels from fixed sets, so a scan
+                                               of random tokens and paths adds no series)
+t2mem_auth_backoff_waiting                     refused calls waiting out their backoff now
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from prometheus_client import (
 )
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
+from server.auth import FAILURE_REASONS, FRONTENDS
 from sessions.metrics import prometheus_collector
 from sessions.store import SessionStore
 
@@ -50,10 +54,31 @@ class ServerMetrics:
         self._batch = Histogram(
             "t2mem_batch_size", "Requests per batch", buckets=BATCH_BUCKETS, registry=self.registry
         )
+        self._auth_failures = Counter(
+            "t2mem_auth_failures",
+            "Calls refused for a missing, malformed or wrong token",
+            ["frontend", "reason"],
+            registry=self.registry,
+        )
+        for frontend in FRONTENDS:  # every series exists from the start, at 0
+            for reason in FAILURE_REASONS:
+                self._auth_failures.labels(frontend, reason)
+        self._auth_waiting = Gauge(
+            "t2mem_auth_backoff_waiting", "Refused calls waiting out their backoff", registry=self.registry
+        )
         self.registry.register(prometheus_collector(store))
 
     def count(self, frontend: str, call: str, code: str) -> None:
         self._requests.labels(frontend, call, code).inc()
+
+    def count_auth_failure(self, frontend: str, reason: str) -> None:
+        """One refused call; a front-end or reason outside the fixed sets counts as "other"."""
+        self._auth_failures.labels(
+            frontend if frontend in FRONTENDS else "other", reason if reason in FAILURE_REASONS else "other"
+        ).inc()
+
+    def set_auth_backoff_waiting(self, calls: int) -> None:
+        self._auth_waiting.set(calls)
 
     def observe_timings(self, call: str, timings_ms: Mapping[str, float]) -> None:
         """Record the non-zero stages of a reply's timings (keys ``<stage>_ms``)."""
