@@ -1,19 +1,24 @@
 """``t2mem-serve``: one model, one engine, gRPC and HTTP front-ends; drains on SIGTERM.
 
     t2mem-serve [--ckpt DIR] [--http-port 8000] [--grpc-port 50051] [--device auto|cpu|cuda]
-                [--max-sessions N] [--max-batch N] [--max-queue-delay-ms X] [--token T]
+                [--max-sessions N] [--max-batch N] [--max-queue-delay-ms X] [--token-file F]
                 [--profile-dir D] ...        (``t2mem-serve --help`` lists every option)
 
 Without ``--ckpt`` it serves the bundled default checkpoint. Port 0 picks a free port; the
 bound ports are printed (``grpc listening on HOST:PORT``, ``http listening on URL``), then
 ``ready``. SIGTERM or SIGINT: both front-ends stop accepting, in-flight requests and pending
 writes finish, then the process exits 0.
+
+A ``--host`` other than loopback needs a token (``--token-file``, ``--token``, ``$T2MEM_TOKEN``)
+or an explicit ``--allow-unauthenticated``; otherwise the process exits 2 before loading anything.
+SIGHUP re-reads the token file (``server.auth``).
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import logging
 import os
 import signal
 import sys
@@ -21,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from server.auth import Authenticator, BackoffConfig, TokenError, TokenSource, is_loopback
 from server.engine import Engine, EngineConfig
 from server.frontend import Limits, TlsFiles
 from server.grpc_service import start_grpc
@@ -33,6 +39,7 @@ from t2mem.runtime import tune_allocator
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-videounmask"
 TOKEN_ENV = "T2MEM_TOKEN"
+TOKEN_FILE_ENV = "T2MEM_TOKEN_FILE"
 _MIB = 1 << 20
 
 
@@ -69,7 +76,29 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--max-queue-delay-ms", type=float, default=0.0)
     p.add_argument("--max-queue", type=int, default=256, help="waiting requests before 'overloaded'")
     p.add_argument("--max-request-mb", type=float, default=16.0, help="request size limit (Restore: a state)")
-    p.add_argument("--token", help=f"bearer token required on every call (default: ${TOKEN_ENV})")
+    p.add_argument(
+        "--token-file",
+        type=Path,
+        help="file of accepted bearer tokens, one per line ('#' comments); SIGHUP re-reads it "
+        f"(default: ${TOKEN_FILE_ENV})",
+    )
+    p.add_argument(
+        "--token",
+        help=f"one accepted bearer token (default: ${TOKEN_ENV}); visible to ps and container "
+        "inspection: prefer --token-file",
+    )
+    p.add_argument(
+        "--allow-unauthenticated",
+        action="store_true",
+        help="serve a non-loopback --host without a token (anyone who can reach the ports may call "
+        "everything, Restore and SetWrites included)",
+    )
+    p.add_argument(
+        "--auth-backoff-max-s",
+        type=float,
+        default=BackoffConfig.max_s,
+        help="longest delay of a refused call from an address with repeated failures (0: none)",
+    )
     p.add_argument("--tls-cert", type=Path, help="PEM certificate for both front-ends (with --tls-key)")
     p.add_argument("--tls-key", type=Path)
     p.add_argument("--profile-dir", type=Path, help="write a torch profiler trace of a window of batches")
@@ -80,9 +109,69 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args = p.parse_args(argv)
     if (args.tls_cert is None) != (args.tls_key is None):
         p.error("--tls-cert and --tls-key go together")
-    if args.token is None:
+    if args.token is not None and args.token_file is not None:
+        p.error("--token and --token-file: expected one of them, got both")
+    if args.token_file is None and args.token is None:
+        env_file = os.environ.get(TOKEN_FILE_ENV)
+        args.token_file = Path(env_file) if env_file else None
+    args.token_origin = "--token" if args.token is not None else f"${TOKEN_ENV}"
+    if args.token is None and args.token_file is None:
         args.token = os.environ.get(TOKEN_ENV) or None
+    if args.auth_backoff_max_s < 0:
+        p.error(f"--auth-backoff-max-s: expected a number >= 0, got {args.auth_backoff_max_s:g}")
+    if args.token is None and args.token_file is None and not args.allow_unauthenticated:
+        if not is_loopback(args.host):
+            p.error(
+                f"--host {args.host} is not a loopback address and no token is set: anyone who can reach "
+                "the ports could call everything, Restore and SetWrites included. Either require a token "
+                f"(--token-file PATH, or --token / ${TOKEN_ENV}) or pass --allow-unauthenticated to serve "
+                "without one"
+            )
     return args
+
+
+def token_source(args: argparse.Namespace) -> TokenSource | None:
+    """Where the accepted tokens come from: ``--token-file``, else ``--token`` / ``$T2MEM_TOKEN``,
+    else None (no token). ``TokenError`` for an unusable token."""
+    if args.token_file is not None:
+        return TokenSource.from_file(args.token_file)
+    if args.token is not None:
+        return TokenSource.from_value(args.token, args.token_origin)
+    return None
+
+
+def _security_lines(args: argparse.Namespace, auth: Authenticator | None) -> list[str]:
+    """What the start-up prints about authentication (fingerprints only, never a token)."""
+    if auth is None:
+        if is_loopback(args.host):
+            return ["auth: no token (loopback only)"]
+        return [
+            f"WARNING: --allow-unauthenticated: serving {args.host} (not loopback) without a token; anyone "
+            "who can reach the ports can call everything, Restore and SetWrites included"
+        ]
+    source = auth.source
+    lines = [f"auth: {auth.tokens.describe()} from {source.origin}"]
+    if source.path is not None:
+        lines[0] += "; SIGHUP re-reads it"
+    else:
+        lines[0] += " (visible to ps and container inspection; --token-file is not)"
+    lines += [
+        f"WARNING: token {fp} is short: use long random tokens (openssl rand -hex 32)"
+        for fp in auth.tokens.short()
+    ]
+    return lines
+
+
+def _log_security_events() -> None:
+    """Refusal (``t2mem.auth``) and audit (``t2mem.audit``) lines to stderr, one per event."""
+    for name in ("t2mem.auth", "t2mem.audit"):
+        logger = logging.getLogger(name)
+        if not logger.handlers:
+            handler = logging.StreamHandler(sys.stderr)
+            handler.setFormatter(logging.Formatter("t2mem-serve: %(name)s: %(message)s"))
+            logger.addHandler(handler)
+            logger.setLevel(logging.INFO)
+            logger.propagate = False
 
 
 def _device(name: str) -> torch.device:
@@ -95,6 +184,17 @@ def _device(name: str) -> torch.device:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    try:
+        source = token_source(args)
+        auth = (
+            Authenticator(source, backoff=BackoffConfig(max_s=args.auth_backoff_max_s))
+            if source is not None
+            else None
+        )
+    except TokenError as err:
+        print(f"t2mem-serve: {err}", file=sys.stderr)
+        return 2
+    _log_security_events()
     allocator = tune_allocator()
     torch.set_num_threads(args.threads or default_threads())
     device = _device(args.device)
@@ -120,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         metrics = ServerMetrics(store)
+        if auth is not None:
+            auth.counter = metrics
         try:
             trace = (
                 TraceWindow(args.profile_dir, skip=args.profile_skip, batches=args.profile_batches)
@@ -160,25 +262,31 @@ def main(argv: list[str] | None = None) -> int:
             + (f"; profiling {args.profile_batches} batches into {args.profile_dir}" if trace else ""),
             flush=True,
         )
-        return asyncio.run(_serve(args, engine, metrics))
+        return asyncio.run(_serve(args, engine, metrics, auth))
     finally:
         store.close()
 
 
-async def _serve(args: argparse.Namespace, engine: Engine, metrics: ServerMetrics) -> int:
+async def _serve(
+    args: argparse.Namespace, engine: Engine, metrics: ServerMetrics, auth: Authenticator | None = None
+) -> int:
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
+    loop.add_signal_handler(signal.SIGHUP, _reload_tokens, auth)
     limits = Limits.for_state(int(args.max_request_mb * _MIB), engine.info.state_bytes)
     tls = TlsFiles(args.tls_cert, args.tls_key) if args.tls_cert else None
-    token_note = "token required" if args.token else "no token"
+    token_note = "token required" if auth is not None else "no token"
+    for line in _security_lines(args, auth):
+        out = sys.stderr if line.startswith("WARNING") else sys.stdout
+        print(f"t2mem-serve: {line}", file=out, flush=True)
     engine.start()
     grpc_fe = await start_grpc(
-        engine, metrics, limits, host=args.host, port=args.grpc_port, token=args.token, tls=tls
+        engine, metrics, limits, host=args.host, port=args.grpc_port, auth=auth, tls=tls
     )
     http_fe = await start_http(
-        build_app(engine, metrics, limits, args.token),
+        build_app(engine, metrics, limits, auth),
         host=args.host,
         port=args.http_port,
         tls=tls,
@@ -197,6 +305,15 @@ async def _serve(args: argparse.Namespace, engine: Engine, metrics: ServerMetric
     await engine.drain()
     print("t2mem-serve: stopped", flush=True)
     return 0
+
+
+def _reload_tokens(auth: Authenticator | None) -> None:
+    """SIGHUP: re-read the token file (calls in flight keep going; later calls see the new set)."""
+    try:
+        line = auth.reload() if auth is not None else "no tokens: nothing to reload"
+    except Exception as err:  # a signal handler must not take the server down
+        line = f"token reload failed ({type(err).__name__}); the previous tokens stay"
+    print(f"t2mem-serve: {line}", flush=True)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,8 @@
-"""What the gRPC and HTTP front-ends share: TLS files, request limits, the token check, Metadata,
-timings."""
+"""What the gRPC and HTTP front-ends share: TLS files, request limits, Metadata, timings (the token
+check is ``server.auth``)."""
 
 from __future__ import annotations
 
-import hmac
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -58,22 +57,6 @@ class Limits:
                 limit=limit,
                 size=size,
             )
-
-
-def token_ok(header: str | None, token: str) -> bool:
-    """Whether an ``authorization`` value is ``Bearer <token>`` (constant-time comparison)."""
-    if header is None:
-        return False
-    scheme, _, value = header.partition(" ")
-    return scheme.lower() == "bearer" and hmac.compare_digest(value.strip().encode(), token.encode())
-
-
-def unauthenticated() -> ServeError:
-    return ServeError(
-        ErrorCode.UNAUTHENTICATED,
-        "authorization: expected 'Bearer <token>' with the server's token, got a missing or wrong token",
-        field="authorization",
-    )
 
 
 def finish_timings(timings: dict[str, float], started: float, decode_ms: float) -> dict[str, float]:

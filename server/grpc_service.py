@@ -4,7 +4,8 @@ reflection, bearer-token auth, TLS and message size limits.
 Errors abort the call with the status of ``server.errors.ErrorCode`` and trailing metadata
 ``t2mem-error-code`` (plus ``t2mem-error-field``, ``t2mem-expected-step``, ``retry-after``
 where they apply). The health service answers without a token (for probes); every other method,
-reflection included, needs ``authorization: Bearer <token>`` when the server has a token.
+reflection included, needs ``authorization: Bearer <token>`` when the server has tokens
+(``server.auth``).
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ from grpc_reflection.v1alpha import reflection
 from client import wire
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
+from server.auth import Authenticator
 from server.engine import Engine, Outcome
 from server.errors import as_serve_error
-from server.frontend import Limits, TlsFiles, finish_timings, metadata, token_ok, unauthenticated
+from server.frontend import Limits, TlsFiles, finish_timings, metadata
 from server.metrics import ServerMetrics
 
 FRONTEND = "grpc"
@@ -163,10 +165,13 @@ class PolicyServicer(pb_grpc.PolicyServiceServicer):
 
 
 class TokenAuth(grpc.aio.ServerInterceptor):
-    """Refuses every method but the health service without ``authorization: Bearer <token>``."""
+    """Refuses every method but the health service without ``authorization: Bearer <token>`` of
+    one of ``auth``'s tokens. An accepted call gets its own handler untouched; a refused one a
+    handler that waits out ``auth``'s backoff (an ``asyncio`` sleep of that call only), then
+    aborts with UNAUTHENTICATED."""
 
-    def __init__(self, token: str, metrics: ServerMetrics) -> None:
-        self._token = token
+    def __init__(self, auth: Authenticator, metrics: ServerMetrics) -> None:
+        self._auth = auth
         self._metrics = metrics
 
     async def intercept_service(
@@ -176,19 +181,21 @@ class TokenAuth(grpc.aio.ServerInterceptor):
     ) -> grpc.RpcMethodHandler:
         handler = await continuation(details)
         if handler is None or details.method.startswith(_HEALTH_PREFIX):
-            return handler
+            return handler  # None: an unknown method (UNIMPLEMENTED), no label to count
         header = next((v for k, v in details.invocation_metadata or () if k == "authorization"), None)
-        if token_ok(header, self._token):
+        reason = self._auth.verify(header if isinstance(header, str) else None)
+        if reason is None:
             return handler
         self._metrics.count(FRONTEND, details.method.rsplit("/", 1)[-1], "unauthenticated")
-        return _refusal(handler)
+        return _refusal(handler, self._auth, reason)
 
 
-def _refusal(handler: grpc.RpcMethodHandler) -> grpc.RpcMethodHandler:
-    """A handler of the same shape as ``handler`` that aborts with UNAUTHENTICATED."""
-    err = unauthenticated()
+def _refusal(handler: grpc.RpcMethodHandler, auth: Authenticator, reason: str) -> grpc.RpcMethodHandler:
+    """A handler of the same shape as ``handler`` that aborts with UNAUTHENTICATED (after ``auth``
+    has counted, logged and delayed the refusal)."""
 
     async def abort(_: Any, context: grpc.aio.ServicerContext) -> None:
+        err = await auth.refuse(FRONTEND, context.peer() or "unknown", reason)
         await context.abort(err.code.grpc_status, err.message, trailing_metadata=err.grpc_metadata())
 
     kw = {
@@ -223,13 +230,13 @@ async def start_grpc(
     *,
     host: str,
     port: int,
-    token: str | None,
+    auth: Authenticator | None,
     tls: TlsFiles | None,
 ) -> GrpcFrontend:
     """Bind and start the gRPC server (``port`` 0: a free port; the bound one is returned)."""
     cap = max(limits.max_request_bytes, limits.max_restore_bytes) + _SLACK_BYTES
     server = grpc.aio.server(
-        interceptors=[TokenAuth(token, metrics)] if token else [],
+        interceptors=[TokenAuth(auth, metrics)] if auth is not None else [],
         options=[
             ("grpc.max_receive_message_length", cap),
             ("grpc.max_send_message_length", cap),

@@ -9,8 +9,8 @@ Bodies are msgpack (``application/msgpack``, arrays as the wire codec's array ob
 (``application/json``, array data and snapshot bytes as base64) with the field names of
 ``protos/t2mem.proto``. A reply uses the type the ``Accept`` header names, else the request's.
 Errors are JSON ``{"error": {"code", "message", "details"}}`` with the HTTP status of
-``server.errors.ErrorCode``. With a token, every path but ``/healthz``, ``/readyz`` and the docs
-needs ``Authorization: Bearer <token>``.
+``server.errors.ErrorCode``. With tokens (``server.auth``), every path but ``/healthz``, ``/readyz``
+and the docs needs ``Authorization: Bearer <token>``.
 """
 
 from __future__ import annotations
@@ -31,9 +31,10 @@ from fastapi.openapi.utils import get_openapi
 from pydantic import BaseModel, ValidationError
 
 from client import wire
+from server.auth import Authenticator
 from server.engine import Engine, Outcome, server_version
 from server.errors import ErrorCode, ServeError, as_serve_error
-from server.frontend import Limits, TlsFiles, finish_timings, metadata, token_ok, unauthenticated
+from server.frontend import Limits, TlsFiles, finish_timings, metadata
 from server.http_schema import (
     BODIES,
     ActBody,
@@ -52,25 +53,53 @@ _MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/v
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect", "/openapi.json"})
 
 
-class TokenMiddleware:
-    """ASGI middleware: 401 for any path outside ``OPEN_PATHS`` without the bearer token."""
+_COUNTED_PATHS = frozenset(
+    f"/v1/{call}"
+    for call in ("metadata", "reset", "observe", "act", "end", "snapshot", "restore", "set_writes")
+) | {"/metrics"}
 
-    def __init__(self, app: Any, token: str, metrics: ServerMetrics) -> None:
+
+class TokenMiddleware:
+    """ASGI middleware: 401 for any path outside ``OPEN_PATHS`` without ``Authorization: Bearer``
+    and one of ``auth``'s tokens (a WebSocket is closed with 1008 before it opens). A refused
+    request waits out ``auth``'s backoff (an ``asyncio`` sleep of that request only) first. Refusals
+    count in ``t2mem_requests_total`` under their call for the API's paths, under "other" for any
+    other path (so a scan of random paths adds no series)."""
+
+    def __init__(self, app: Any, auth: Authenticator, metrics: ServerMetrics) -> None:
         self.app = app
-        self.token = token
+        self.auth = auth
         self.metrics = metrics
 
     async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
-        if scope["type"] == "http" and scope["path"] not in OPEN_PATHS:
+        if scope["type"] in ("http", "websocket") and scope["path"] not in OPEN_PATHS:
             header = next((v for k, v in scope["headers"] if k == b"authorization"), None)
-            if not token_ok(header.decode("latin-1") if header is not None else None, self.token):
-                self.metrics.count(FRONTEND, scope["path"].rsplit("/", 1)[-1], "unauthenticated")
-                await _error_response(unauthenticated())(scope, receive, send)
+            reason = self.auth.verify(header.decode("latin-1") if header is not None else None)
+            if reason is not None:
+                path = scope["path"]
+                call = path.rsplit("/", 1)[-1] if path in _COUNTED_PATHS else "other"
+                self.metrics.count(FRONTEND, call, "unauthenticated")
+                err = await self.auth.refuse(FRONTEND, _peer(scope), reason)
+                if scope["type"] == "websocket":
+                    await send({"type": "websocket.close", "code": 1008, "reason": "unauthenticated"})
+                else:
+                    await _error_response(err)(scope, receive, send)
                 return
         await self.app(scope, receive, send)
 
 
-def build_app(engine: Engine, metrics: ServerMetrics, limits: Limits, token: str | None) -> FastAPI:
+def _peer(scope: dict) -> str:
+    """``host:port`` (``[v6]:port``) of the ASGI connection's client, or "unknown"."""
+    client = scope.get("client")
+    if not client:
+        return "unknown"
+    host, port = client[0], client[1]
+    return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
+
+
+def build_app(
+    engine: Engine, metrics: ServerMetrics, limits: Limits, auth: Authenticator | None
+) -> FastAPI:
     app = FastAPI(
         title="t2mem",
         version=server_version(),
@@ -238,8 +267,8 @@ def build_app(engine: Engine, metrics: ServerMetrics, limits: Limits, token: str
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
-    if token:
-        app.add_middleware(TokenMiddleware, token=token, metrics=metrics)
+    if auth is not None:
+        app.add_middleware(TokenMiddleware, auth=auth, metrics=metrics)
     return app
 
 
