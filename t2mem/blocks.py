@@ -11,6 +11,9 @@ D head dim, W width):
 Multi-query / grouped attention folds the G = H / K query heads of a kv head into the query
 axis (``fold_mask`` / ``mq_attention``) so that one SDPA call serves all heads without
 repeating keys or values. Norms compute in FP32 and return the input dtype.
+
+``LoRALinear`` is a bias-free linear map that can carry a low-rank adapter (the VLM's LoRA);
+without one it is exactly ``nn.Linear`` with the same parameter name (``weight``).
 """
 
 from __future__ import annotations
@@ -174,6 +177,62 @@ class LowRank(nn.Module):
         nn.init.zeros_(self.up.weight)
 
 
+class LoRALinear(nn.Linear):
+    """Bias-free linear map y = W x, plus (alpha / r) B A x once ``add_lora`` gave it a rank r.
+
+    Parameters: ``weight`` [out,in] (the base, same name as ``nn.Linear``), ``lora_a`` [r,in]
+    (N(0, 1/in) at init) and ``lora_b`` [out,r] (zero at init, so an added adapter starts as the
+    identity change). Cost of the adapter: r (in + out) multiply-adds per token.
+    """
+
+    def __init__(self, dim_in: int, dim_out: int, device=None, dtype=None):
+        super().__init__(dim_in, dim_out, bias=False, device=device, dtype=dtype)
+        self.lora_a: nn.Parameter | None = None
+        self.lora_b: nn.Parameter | None = None
+        self.lora_scale = 0.0
+
+    @property
+    def lora_rank(self) -> int:
+        return 0 if self.lora_a is None else self.lora_a.shape[0]
+
+    def add_lora(self, rank: int, alpha: float, generator: torch.Generator | None = None) -> None:
+        """Attach a rank-``rank`` adapter (A random, B zero) on the weight's device and dtype.
+        On the meta device the adapter is shaped but not initialized."""
+        if self.lora_a is not None:
+            raise ValueError(f"lora: this map already has a rank-{self.lora_rank} adapter")
+        if rank < 1:
+            raise ValueError(f"lora rank: expected >= 1, got {rank}")
+        kw = dict(device=self.weight.device, dtype=self.weight.dtype)
+        self.lora_a = nn.Parameter(torch.empty(rank, self.in_features, **kw))
+        self.lora_b = nn.Parameter(torch.zeros(self.out_features, rank, **kw))
+        self.lora_scale = alpha / rank
+        if self.weight.device.type != "meta":
+            self.init_weights(generator or torch.Generator(device=self.weight.device).manual_seed(0))
+
+    def init_weights(self, generator: torch.Generator) -> None:
+        if self.lora_a is None:
+            return
+        with torch.no_grad():
+            self.lora_a.normal_(0.0, 1.0 / math.sqrt(self.in_features), generator=generator)
+            self.lora_b.zero_()
+
+    @torch.no_grad()
+    def merge_lora(self) -> None:
+        """W <- W + (alpha / r) B A in FP32, then drop the adapter (a plain linear map again)."""
+        if self.lora_a is None:
+            return
+        delta = (self.lora_b.float() @ self.lora_a.float()) * self.lora_scale  # [out,in]
+        self.weight.copy_((self.weight.float() + delta).to(self.weight.dtype))
+        self.lora_a = self.lora_b = None
+        self.lora_scale = 0.0
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.linear(x, self.weight)
+        if self.lora_a is None:
+            return y
+        return y + F.linear(F.linear(x, self.lora_a), self.lora_b) * self.lora_scale
+
+
 class QKVAdapter(nn.Module):
     """Rank-r adapters on an expert layer's q, k and v (used for interface tokens only)."""
 
@@ -190,11 +249,11 @@ class Attention(nn.Module):
     def __init__(self, width: int, num_heads: int, num_kv_heads: int, head_dim: int, device=None, dtype=None):
         super().__init__()
         self.num_heads, self.num_kv_heads, self.head_dim = num_heads, num_kv_heads, head_dim
-        kw = dict(bias=False, device=device, dtype=dtype)
-        self.q = nn.Linear(width, num_heads * head_dim, **kw)
-        self.k = nn.Linear(width, num_kv_heads * head_dim, **kw)
-        self.v = nn.Linear(width, num_kv_heads * head_dim, **kw)
-        self.o = nn.Linear(num_heads * head_dim, width, **kw)
+        kw = dict(device=device, dtype=dtype)
+        self.q = LoRALinear(width, num_heads * head_dim, **kw)
+        self.k = LoRALinear(width, num_kv_heads * head_dim, **kw)
+        self.v = LoRALinear(width, num_kv_heads * head_dim, **kw)
+        self.o = LoRALinear(num_heads * head_dim, width, **kw)
 
     def qkv(
         self,
@@ -229,8 +288,8 @@ class GeGLU(nn.Module):
 
     def __init__(self, width: int, hidden: int, device=None, dtype=None):
         super().__init__()
-        self.gate_up = nn.Linear(width, 2 * hidden, bias=False, device=device, dtype=dtype)
-        self.down = nn.Linear(hidden, width, bias=False, device=device, dtype=dtype)
+        self.gate_up = LoRALinear(width, 2 * hidden, device=device, dtype=dtype)  # [gate; up] rows
+        self.down = LoRALinear(hidden, width, device=device, dtype=dtype)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         gate, up = self.gate_up(x).chunk(2, dim=-1)  # [B,S,hidden] each
@@ -269,6 +328,17 @@ class DecoderLayer(nn.Module):
             self.pre_ffw_norm = AdaRMSNorm(width, cond_dim, eps, **kw)
         self.adaptive = cond_dim is not None
         self.mlp = GeGLU(width, mlp_dim, **kw)
+
+    def lora_maps(self) -> dict[str, LoRALinear]:
+        """The layer's linear maps by LoRA target name (``t2mem.config.LORA_TARGETS``)."""
+        a, m = self.attn, self.mlp
+        return {"q": a.q, "k": a.k, "v": a.v, "o": a.o, "gate_up": m.gate_up, "down": m.down}
+
+    def add_lora(self, rank: int, alpha: float, targets, generator: torch.Generator | None = None) -> None:
+        """Attach rank-``rank`` adapters to the maps named in ``targets``."""
+        maps = self.lora_maps()
+        for t in targets:
+            maps[t].add_lora(rank, alpha, generator)
 
     def _norm(self, norm: nn.Module, x: torch.Tensor, cond: torch.Tensor | None):
         return norm(x, cond) if self.adaptive else (norm(x), None)

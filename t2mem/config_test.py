@@ -7,7 +7,8 @@ import dataclasses
 import pytest
 
 from t2mem import params
-from t2mem.config import PolicyConfig, get_config, main, names
+from t2mem.config import PolicyConfig, get_config, names
+from t2mem.plan import main
 
 
 def test_reference_parameter_counts_match_the_paper():

@@ -26,6 +26,7 @@ ADDED = (
     "interface embeddings + gates + step multipliers + proprio projection",
 )
 BASE = ("vision (SigLIP-shaped)", "VLM (Gemma-shaped)", "action expert", "action/time projections")
+LORA = "VLM LoRA adapters"  # training-time only: merged into the VLM for serving (t2mem.lora)
 
 
 def group_of(name: str) -> str:
@@ -41,6 +42,8 @@ def group_of(name: str) -> str:
         return ADDED[2]
     if name.startswith(("interface.embeddings", "state_proj.")):
         return ADDED[3]
+    if name.startswith("vlm.") and name.rsplit(".", 1)[-1] in ("lora_a", "lora_b"):
+        return LORA
     if name.startswith("vision."):
         return BASE[0]
     if name.startswith(("vlm.", "embed.")):
@@ -54,7 +57,7 @@ def group_of(name: str) -> str:
 
 def count(model: torch.nn.Module) -> OrderedDict[str, int]:
     """Parameters per group (base groups, then added groups), from any model (meta is fine)."""
-    out: OrderedDict[str, int] = OrderedDict((g, 0) for g in BASE + ADDED)
+    out: OrderedDict[str, int] = OrderedDict((g, 0) for g in (*BASE, *ADDED, LORA))
     for name, p in model.named_parameters():
         out[group_of(name)] += p.numel()
     return out
@@ -70,6 +73,7 @@ def count_config(cfg: PolicyConfig) -> OrderedDict[str, int]:
 def format_table(cfg: PolicyConfig) -> str:
     groups = count_config(cfg)
     added = sum(groups[g] for g in ADDED)
+    lora = groups.pop(LORA)
     total = sum(groups.values())
     width = max(len(g) for g in groups) + 2
     lines = [f"T2Mem parameters: config {cfg.name!r} (meta device)", ""]
@@ -80,6 +84,9 @@ def format_table(cfg: PolicyConfig) -> str:
     lines.append(f"  {'added total':<{width}}{added:>16,}   ({added / 1e6:.2f}M)")
     lines.append("")
     lines.append(f"  {'total':<{width}}{total:>16,}   ({total / 1e9:.3f}B, FP32 {total * 4 / 2**30:.2f} GiB)")
+    if lora:
+        r = cfg.vlm_lora
+        lines.append(f"  {LORA:<{width}}{lora:>16,}   (rank {r.rank}: {'/'.join(r.targets)})")
     m = cfg.memory
     state = cfg.depth * m.heads * (2 * m.head_dim * m.hidden + m.hidden + m.head_dim)
     lines.append("")

@@ -61,9 +61,9 @@ from t2mem.interface import Interface, interface_update
 from t2mem.kernels import cpu_write
 from t2mem.memory import FastState, WriteStats
 from t2mem.normalize import NormStats
-from t2mem.observation import Observation, prepare
+from t2mem.observation import Observation, prepare, prepare_checked
 from t2mem.timing import StageTimer
-from t2mem.tokenizer import get_tokenizer
+from t2mem.tokenizer import Tokenizer, get_tokenizer
 from t2mem.vit import VisionTransformer
 
 
@@ -166,10 +166,12 @@ class T2MemPolicy(nn.Module):
         dtype: torch.dtype = torch.float32,
         norm_stats: NormStats | None = None,
         seed: int | None = 0,
+        tokenizer: Tokenizer | None = None,
     ):
         super().__init__()
         self.cfg = cfg
-        self.tokenizer = get_tokenizer(cfg.tokenizer)
+        # A config naming a file-backed tokenizer ("gemma") takes the loaded one (t2mem.checkpoint).
+        self.tokenizer = tokenizer if tokenizer is not None else get_tokenizer(cfg.tokenizer)
         if self.tokenizer.vocab_size > cfg.vocab_size:
             raise ValueError(
                 f"vocab_size: expected >= {self.tokenizer.vocab_size} (tokenizer {cfg.tokenizer!r})"
@@ -185,6 +187,9 @@ class T2MemPolicy(nn.Module):
             )
             for _ in range(v.depth)
         )
+        if cfg.vlm_lora.enabled:  # LoRA on the VLM (t2mem.lora); zero delta at init
+            for layer in self.vlm:
+                layer.add_lora(cfg.vlm_lora.rank, cfg.vlm_lora.alpha, cfg.vlm_lora.targets)
         self.expert = nn.ModuleList(
             DecoderLayer(
                 e.width, e.mlp_dim, e.num_heads, e.num_kv_heads, e.head_dim, e.width, cfg.norm_eps, **kw
@@ -287,6 +292,15 @@ class T2MemPolicy(nn.Module):
     def prepare(self, observations: Sequence[Mapping[str, Any]] | Mapping[str, Any]) -> Observation:
         """Observation dicts -> an ``Observation`` on the model's device (see t2mem.observation)."""
         return prepare(observations, self.cfg, self.tokenizer, self.norm_stats, self.device)
+
+    def prepare_checked(
+        self, observations: Sequence[Mapping[str, Any]], token_ids: Sequence[Sequence[int]]
+    ) -> Observation:
+        """``prepare`` for observations already validated and tokenized by the caller (a server's
+        request validation): no second check, no second tokenization."""
+        return prepare_checked(
+            observations, token_ids, self.tokenizer.pad_id, self.cfg, self.norm_stats, self.device
+        )
 
     def _as_obs(self, obs: Observation | Sequence[Mapping[str, Any]] | Mapping[str, Any]) -> Observation:
         return obs if isinstance(obs, Observation) else self.prepare(obs)

@@ -4,16 +4,24 @@
                      Q/K/V projections, the fast-weight initialization W0 and the step-multiplier
                      parameters rho of every layer
     gates   (phi)    the channel-wise fusion gates alpha (their own learning rate)
-    policy  (theta)  the action expert (all its layers and the final norm), the action in/out and
-                     flow-time projections, the proprioceptive projection, and, when the recipe
-                     trains it, the vision encoder, prompt embedding and VLM ("vlm")
-    vlm              vision encoder, prompt embedding and VLM layers: part of theta when trained,
-                     frozen otherwise (there is no VLM LoRA in this model: at the reference size
-                     one would freeze it; the tiny model has nothing pretrained, so it trains it)
+    policy  (theta)  the complete action expert (all its layers and the final norm), the action
+                     in/out and flow-time projections
+    proprio (theta)  the proprioceptive projection (state -> proprio token)
+    lora    (theta)  the VLM's LoRA adapters (``t2mem.lora``), when the model has them
+    vlm              vision encoder, prompt embedding and base VLM weights: frozen in the paper's
+                     recipe; trained only by a recipe with ``train_vlm`` (the tiny model, which
+                     has nothing pretrained)
 
-Stage 1 and Stage 2B train ``policy`` (+ ``vlm``), Stage 2A trains ``memory`` + ``gates``, the
-joint baseline trains all of them. Freezing is ``requires_grad``: a frozen parameter gets no
-gradient, and the fast state still evolves through writes (writes are not parameters).
+``phase_groups`` is the table of the paper (and of the trainer):
+
+    Stage 1   lora + policy (+ proprio when ``recipe.stage1_proprio``; the paper's table leaves
+              it out of Stage 1)                                     (+ vlm with train_vlm)
+    Stage 2A  memory + gates
+    Stage 2B  lora + policy + proprio                                (+ vlm with train_vlm)
+    joint     every group above
+
+Freezing is ``requires_grad``: a frozen parameter gets no gradient, and the fast state still
+evolves through writes (writes are not parameters).
 """
 
 from __future__ import annotations
@@ -22,9 +30,20 @@ from collections.abc import Iterable
 
 from torch import nn
 
-MEMORY, GATES, POLICY, VLM = "memory", "gates", "policy", "vlm"
-GROUPS = (MEMORY, GATES, POLICY, VLM)
+from t2mem.train.recipe import JOINT, MEMORY_PHASE, POLICY_PHASE, STAGE1, Recipe
+
+MEMORY, GATES, POLICY, PROPRIO, LORA, VLM = "memory", "gates", "policy", "proprio", "lora", "vlm"
+GROUPS = (MEMORY, GATES, POLICY, PROPRIO, LORA, VLM)
 _MEMORY_LEAVES = ("q_proj", "k_proj", "v_proj", "w1", "b1", "w2", "b2", "rho")
+_POLICY_PREFIXES = ("expert.", "final_norm.", "action_in.", "action_out.", "time_mlp_")
+LABELS = {
+    LORA: "VLM LoRA",
+    POLICY: "action expert + action in/out + time projections",
+    PROPRIO: "proprioceptive projection",
+    MEMORY: "interface + adapters, memory projections + init, step multipliers",
+    GATES: "fusion gates",
+    VLM: "vision encoder + base VLM",
+}
 
 
 def group_of(name: str) -> str:
@@ -37,11 +56,33 @@ def group_of(name: str) -> str:
             return MEMORY
     elif name.startswith(("interface.embeddings", "interface.adapters.")):
         return MEMORY
+    elif name.startswith("vlm.") and name.rsplit(".", 1)[-1] in ("lora_a", "lora_b"):
+        return LORA
     elif name.startswith(("vision.", "embed.", "vlm.")):
         return VLM
-    elif name.startswith(("expert.", "final_norm.", "action_in.", "action_out.", "time_mlp_", "state_proj.")):
+    elif name.startswith(_POLICY_PREFIXES):
         return POLICY
+    elif name.startswith("state_proj."):
+        return PROPRIO
     raise KeyError(f"parameter {name!r} belongs to no training group")
+
+
+def phase_groups(recipe: Recipe, phase: str) -> list[str]:
+    """The groups ``phase`` (stage1 / memory = 2A / policy = 2B / joint) trains under ``recipe``.
+
+    ``lora`` is listed whenever the phase trains the policy; a model without adapters simply
+    has no parameter in it.
+    """
+    theta = [LORA, POLICY] + ([VLM] if recipe.train_vlm else [])
+    table = {
+        STAGE1: theta + ([PROPRIO] if recipe.stage1_proprio else []),
+        MEMORY_PHASE: [MEMORY, GATES],
+        POLICY_PHASE: theta + [PROPRIO],
+        JOINT: [MEMORY, GATES, *theta, PROPRIO],
+    }
+    if phase not in table:
+        raise KeyError(f"phase {phase!r}: expected one of {sorted(table)}")
+    return table[phase]
 
 
 def named(model: nn.Module, groups: Iterable[str]) -> list[tuple[str, nn.Parameter]]:

@@ -6,6 +6,12 @@
             checkpoint (1,000 updates per group). Joint baseline: 2,000 updates of everything,
             memory 6e-5, gates 5e-4, policy 3e-5. 25-update warm-up. Every execution frame is
             supervised; demo writes at stride 16 from frame 8 (the SDK's default schedule).
+            Trainable groups per stage as the table's "Updated group" row (t2mem.train.groups):
+            Stage 1 VLM LoRA + complete AE + action/time projections, 2A the memory side, 2B
+            VLM LoRA + AE + action/time + proprioceptive projections; vision encoder and base
+            VLM frozen throughout. The paper gives no rank for its VLM LoRA: rank 16, alpha 16
+            on every linear map of each VLM layer (attention q/k/v/o, GeGLU gate+up and down),
+            the rank and alpha of openpi's ``gemma_2b_lora`` that pi0.5 fine-tuning uses.
     tiny    the same structure scaled to the tiny model on a 2-core CPU (67 minutes measured, 2
             gloo processes): nothing is pretrained, so Stage 1 also trains the vision encoder
             and VLM, half of its frames are demo-view frames, and the learning rates are those
@@ -26,6 +32,8 @@ import typing
 from dataclasses import dataclass
 from typing import Any
 
+from t2mem.config import LORA_TARGETS, LoRAConfig
+
 STAGE1, MEMORY_PHASE, POLICY_PHASE, JOINT = "stage1", "memory", "policy", "joint"
 PHASES = (STAGE1, MEMORY_PHASE, POLICY_PHASE, JOINT)
 MODES = ("alternating", "joint")
@@ -35,7 +43,11 @@ MODES = ("alternating", "joint")
 class Recipe:
     name: str = "paper"
     mode: str = "alternating"  # or "joint": the non-alternating baseline
-    train_vlm: bool = False  # vision encoder + prompt embedding + VLM in the policy group
+    train_vlm: bool = False  # vision encoder + prompt embedding + base VLM in the policy group
+    stage1_proprio: bool = True  # Stage 1 also trains the proprio projection (the paper's: no)
+    vlm_lora_rank: int = 0  # LoRA on the VLM, attached before training if the model has none
+    vlm_lora_alpha: float = 16.0
+    vlm_lora_targets: tuple[str, ...] = LORA_TARGETS
     # Stage 1: memory-free, single execution frames
     stage1_updates: int = 20_000
     stage1_lr: float = 2e-5
@@ -74,6 +86,11 @@ class Recipe:
                 raise ValueError(f"{f}: expected >= 1, got {getattr(self, f)}")
         if self.demo_offset is not None and not 0 <= self.demo_offset:
             raise ValueError(f"demo_offset: expected >= 0 or None, got {self.demo_offset}")
+        self.lora()  # validates rank and targets
+
+    def lora(self) -> LoRAConfig:
+        """The VLM LoRA this recipe trains (rank 0: none)."""
+        return LoRAConfig(self.vlm_lora_rank, self.vlm_lora_alpha, tuple(self.vlm_lora_targets))
 
     def schedule(self) -> list[tuple[str, int]]:
         """The phases in order with their update counts (zero-length phases dropped)."""
@@ -115,7 +132,13 @@ class Recipe:
         unknown = sorted(set(d) - names)
         if unknown:
             raise ValueError(f"recipe: unknown field(s) {unknown}")
+        if "vlm_lora_targets" in d:  # a JSON list
+            d = {**d, "vlm_lora_targets": tuple(d["vlm_lora_targets"])}
         return cls(**d)
+
+
+def _paper() -> Recipe:
+    return Recipe(name="paper", stage1_proprio=False, vlm_lora_rank=16, vlm_lora_alpha=16.0)
 
 
 def _tiny() -> Recipe:
@@ -158,7 +181,7 @@ def _test() -> Recipe:
     )
 
 
-_VARIANTS = {"paper": Recipe, "tiny": _tiny, "test": _test}
+_VARIANTS = {"paper": _paper, "tiny": _tiny, "test": _test}
 
 
 def names() -> tuple[str, ...]:
@@ -186,6 +209,8 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         base = next((a for a in typing.get_args(hint) if a is not type(None)), hint)
         if optional and text.lower() == "none":
             out[key] = None
+        elif typing.get_origin(hint) is tuple:
+            out[key] = tuple(t for t in text.split(",") if t)
         elif base is bool:
             if text.lower() not in ("true", "false", "1", "0"):
                 raise ValueError(f"override {item!r}: expected true or false")

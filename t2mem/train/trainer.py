@@ -39,7 +39,7 @@ import torch.nn.functional as F
 from torch.nn.parallel import DistributedDataParallel
 from tqdm import tqdm
 
-from t2mem import checkpoint, flow
+from t2mem import checkpoint, flow, lora
 from t2mem.policy import T2MemPolicy
 from t2mem.train import batches, groups, state
 from t2mem.train.batches import Frame, PromptFn, Schedule, Step, StepInputs
@@ -141,6 +141,8 @@ class Trainer:
                 f"batch sizes ({recipe.stage1_batch}, {recipe.sequence_batch}) must be multiples of the "
                 f"world size {dist_info.world}"
             )
+        if recipe.vlm_lora_rank:  # the recipe's VLM LoRA, before any parameter is named
+            lora.attach(policy, recipe.lora(), seed=recipe.seed)
         self.objective = Objective(policy)
         self.schedule = Schedule(
             demo_stride=recipe.demo_stride,
@@ -330,13 +332,7 @@ class Trainer:
     # -- phases and optimizers ----------------------------------------------------------------
 
     def _groups(self, phase: str) -> list[str]:
-        policy = [groups.POLICY] + ([groups.VLM] if self.recipe.train_vlm else [])
-        return {
-            STAGE1: policy,
-            POLICY_PHASE: policy,
-            MEMORY_PHASE: [groups.MEMORY, groups.GATES],
-            JOINT: [groups.MEMORY, groups.GATES, *policy],
-        }[phase]
+        return groups.phase_groups(self.recipe, phase)
 
     def _enter(self, phase: str) -> torch.nn.Module:
         """Freeze / unfreeze for ``phase`` and (re)wrap the objective for DDP on a change."""
@@ -352,15 +348,16 @@ class Trainer:
         if phase in self.optimizers:
             return self.optimizers[phase]
         r = self.recipe
-        policy = self._groups(STAGE1)
+        memory_side = {groups.MEMORY, groups.GATES}
+        theta = [g for g in self._groups(JOINT) if g not in memory_side]
         spec = {
-            STAGE1: [(policy, r.stage1_lr)],
-            POLICY_PHASE: [(policy, r.policy_lr)],
+            STAGE1: [(self._groups(STAGE1), r.stage1_lr)],
+            POLICY_PHASE: [(self._groups(POLICY_PHASE), r.policy_lr)],
             MEMORY_PHASE: [([groups.MEMORY], r.memory_lr), ([groups.GATES], r.gate_lr)],
             JOINT: [
                 ([groups.MEMORY], r.joint_memory_lr),
                 ([groups.GATES], r.joint_gate_lr),
-                (policy, r.joint_policy_lr),
+                (theta, r.joint_policy_lr),
             ],
         }[phase]
         param_groups = [

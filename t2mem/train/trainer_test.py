@@ -12,7 +12,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from t2mem.config import get_config
+from t2mem.config import LoRAConfig, get_config
 from t2mem.policy import T2MemPolicy
 from t2mem.testing import perturb, torch_threads
 from t2mem.train import batches, data, groups, recipe, state
@@ -60,10 +60,10 @@ def changed(before: dict[str, torch.Tensor], policy: T2MemPolicy) -> set[str]:
 @pytest.mark.parametrize(
     "phase, trained",
     [
-        ("stage1", {groups.POLICY, groups.VLM}),
+        ("stage1", {groups.POLICY, groups.PROPRIO, groups.VLM}),
         ("memory", {groups.MEMORY, groups.GATES}),
-        ("policy", {groups.POLICY, groups.VLM}),
-        ("joint", set(groups.GROUPS)),
+        ("policy", {groups.POLICY, groups.PROPRIO, groups.VLM}),
+        ("joint", set(groups.GROUPS) - {groups.LORA}),
     ],
 )
 def test_each_stage_trains_exactly_its_groups(dataset, tmp_path, phase, trained):
@@ -89,13 +89,67 @@ def test_each_stage_trains_exactly_its_groups(dataset, tmp_path, phase, trained)
     assert moved == live, f"unexpected: {sorted(moved - live)[:5]}; missing: {sorted(live - moved)[:5]}"
 
 
+@pytest.mark.parametrize(
+    "phase, trained",
+    [
+        ("stage1", {groups.LORA, groups.POLICY}),
+        ("memory", {groups.MEMORY, groups.GATES}),
+        ("policy", {groups.LORA, groups.POLICY, groups.PROPRIO}),
+    ],
+)
+def test_paper_groups_with_vlm_lora(dataset, tmp_path, phase, trained):
+    """The paper's table on the tiny model: VLM LoRA trains in Stage 1 and 2B, the base VLM and
+    the vision encoder never; the proprio projection only from 2B on."""
+    r = recipe.get_recipe(
+        "test",
+        train_vlm=False,
+        stage1_proprio=False,
+        vlm_lora_rank=2,
+        stage1_updates=0 if phase != "stage1" else 1,
+        memory_updates=1,
+        policy_updates=1,
+        demo_offset=2,
+    )
+    policy = perturb(
+        T2MemPolicy(get_config("tiny", vlm_lora=r.lora()), norm_stats=dataset.norm_stats, seed=0), 0
+    ).train()
+    with torch.no_grad():  # B = 0 at attach time would leave A without a gradient in one step
+        for n, p in policy.named_parameters():
+            if n.endswith("lora_b"):
+                p.normal_(0.0, 0.05)
+    trainer = Trainer(policy, dataset, r, tmp_path, progress=False)
+    while r.phase_at(trainer.update)[0] != phase:
+        trainer.train_step()
+    before = snapshot(policy)
+    trainer.train_step()
+    moved = changed(before, policy)
+    in_group = {n for n, _ in policy.named_parameters() if groups.group_of(n) in trained}
+    live = {n for n in in_group if not n.startswith(DEAD_PREFIXES)}
+    assert moved == live, f"unexpected: {sorted(moved - live)[:5]}; missing: {sorted(live - moved)[:5]}"
+    assert any(n.endswith("lora_a") for n in moved) == (groups.LORA in trained)
+
+
+def test_trainer_attaches_the_recipes_lora(dataset, tmp_path):
+    r = recipe.get_recipe("test", vlm_lora_rank=3, vlm_lora_targets=("q", "down"))
+    policy = make_policy(dataset)
+    Trainer(policy, dataset, r, tmp_path, progress=False)
+    assert policy.cfg.vlm_lora == LoRAConfig(3, 16.0, ("q", "down"))
+    assert policy.vlm[0].attn.q.lora_rank == 3 and policy.vlm[0].attn.k.lora_rank == 0
+    with pytest.raises(ValueError, match="vlm_lora: the policy has rank 3"):
+        Trainer(policy, dataset, recipe.get_recipe("test", vlm_lora_rank=4), tmp_path, progress=False)
+
+
 def test_groups_cover_every_parameter():
     policy = T2MemPolicy(get_config("tiny"), device="meta")
     seen = {groups.group_of(n) for n, _ in policy.named_parameters()}
-    assert seen == set(groups.GROUPS)
+    assert seen == set(groups.GROUPS) - {groups.LORA}
+    with_lora = T2MemPolicy(get_config("tiny", vlm_lora=LoRAConfig(rank=2)), device="meta")
+    assert {groups.group_of(n) for n, _ in with_lora.named_parameters()} == set(groups.GROUPS)
     assert groups.group_of("interface.memory.0.alpha") == groups.GATES
     assert groups.group_of("interface.memory.2.rho") == groups.MEMORY
-    assert groups.group_of("state_proj.weight") == groups.POLICY
+    assert groups.group_of("state_proj.weight") == groups.PROPRIO
+    assert groups.group_of("vlm.1.mlp.gate_up.lora_b") == groups.LORA
+    assert groups.group_of("vlm.1.mlp.gate_up.weight") == groups.VLM
 
 
 def test_a_few_updates_lower_the_loss(dataset, tmp_path):

@@ -12,15 +12,15 @@ layer) and differ only in sizes:
                16-pixel patches, proprio dim 5, action dim 5 = end-effector xyz, yaw, gripper).
 
 ``get_config(name, **overrides)`` returns a variant, optionally with top-level fields replaced.
-``python -m t2mem.config NAME`` prints the parameter table of a variant (built on the meta
-device, so the reference size allocates nothing).
+``python -m t2mem.config NAME [--stage S] [--recipe R]`` prints the parameter table of a
+variant and the trainable groups of each training stage (``t2mem.plan``; built on the meta
+device, so the reference size allocates nothing). This module imports nothing from the model.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-import sys
 import typing
 from dataclasses import dataclass, field
 from typing import Any
@@ -82,6 +82,43 @@ class MemoryConfig:
         return self.heads * self.head_dim
 
 
+LORA_TARGETS = ("q", "k", "v", "o", "gate_up", "down")  # the VLM layer's linear maps
+
+
+@dataclass(frozen=True)
+class LoRAConfig:
+    """Low-rank adapters on the VLM's linear maps: W x + (alpha / rank) B A x, B zero at init.
+
+    ``rank`` 0 means no adapters. ``targets`` name linear maps of a VLM layer: attention
+    ``q``, ``k``, ``v``, ``o`` and the GeGLU's fused ``gate_up`` and ``down``.
+    """
+
+    rank: int = 0
+    alpha: float = 16.0
+    targets: tuple[str, ...] = LORA_TARGETS
+
+    def __post_init__(self) -> None:
+        if self.rank < 0:
+            raise ValueError(f"vlm_lora.rank: expected >= 0, got {self.rank}")
+        unknown = sorted(set(self.targets) - set(LORA_TARGETS))
+        if unknown or len(set(self.targets)) != len(self.targets):
+            raise ValueError(
+                f"vlm_lora.targets: expected distinct names from {list(LORA_TARGETS)}, got "
+                f"{list(self.targets)}"
+            )
+        if self.rank and not self.targets:
+            raise ValueError("vlm_lora.targets: expected at least one target when rank > 0")
+
+    @property
+    def enabled(self) -> bool:
+        return self.rank > 0
+
+    @property
+    def scale(self) -> float:
+        """alpha / rank (the factor on B A)."""
+        return self.alpha / self.rank if self.rank else 0.0
+
+
 @dataclass(frozen=True)
 class PolicyConfig:
     name: str
@@ -90,7 +127,7 @@ class PolicyConfig:
     expert: TransformerConfig
     memory: MemoryConfig = field(default_factory=MemoryConfig)
     cameras: tuple[str, ...] = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
-    tokenizer: str = "bytes"  # name in t2mem.tokenizer's registry
+    tokenizer: str = "bytes"  # "bytes" (built in) or "gemma" (the checkpoint's tokenizer.model)
     vocab_size: int = 257_152
     max_prompt_tokens: int = 48  # prompts are padded / truncated to this many tokens
     proprio_dim: int = 32  # the robot's state dim (<= state_pad_dim)
@@ -105,6 +142,7 @@ class PolicyConfig:
     time_max_period: float = 4.0
     rope_base: float = 1e4  # RoPE of the joint attention (half-split, Gemma convention)
     norm_eps: float = 1e-6
+    vlm_lora: LoRAConfig = field(default_factory=LoRAConfig)  # rank 0: none (merged or never added)
 
     def __post_init__(self) -> None:
         v, e, m = self.vlm, self.expert, self.memory
@@ -249,20 +287,3 @@ def get_config(name: str, **overrides: Any) -> PolicyConfig:
     except KeyError:
         raise KeyError(f"unknown config {name!r}; expected one of {sorted(_VARIANTS)}") from None
     return dataclasses.replace(cfg, **overrides) if overrides else cfg
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m t2mem.config NAME``: print the parameter table of a variant (meta device)."""
-    import argparse
-
-    from t2mem import params  # lazy: params imports the model, which imports this module
-
-    parser = argparse.ArgumentParser(prog="python -m t2mem.config", description=main.__doc__)
-    parser.add_argument("name", choices=names())
-    args = parser.parse_args(argv)
-    print(params.format_table(get_config(args.name)))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
