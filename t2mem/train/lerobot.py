@@ -1,0 +1,1070 @@
+"""LeRobotDataset v3.0 in and out: t2mem episodes as a LeRobot dataset, and LeRobot datasets as
+training episodes.
+
+The layout (``codebase_version`` "v3.0"; paths relative to the dataset root)::
+
+    meta/info.json                                 fps, robot_type, features, totals, file sizes,
+                                                   the data/video path templates, splits
+    meta/stats.json                                per feature: min max mean std count q01 q10
+                                                   q50 q90 q99 over all frames (images: per
+                                                   channel, [3,1,1], in [0,1])
+    meta/tasks.parquet                             task_index, task (the pandas index column)
+    meta/episodes/chunk-000/file-000.parquet       one row per episode (see EPISODE_COLUMNS)
+    data/chunk-CCC/file-FFF.parquet                one row per frame, one row group per episode
+    videos/<camera key>/chunk-CCC/file-FFF.mp4     the frames of consecutive episodes, back to back
+
+Files roll over at episode boundaries once they would pass ``data_files_size_in_mb`` /
+``video_files_size_in_mb``; file ``f`` of chunk ``c`` is followed by ``f + 1``, or by file 0 of
+chunk ``c + 1`` after ``chunks_size`` files. A frame's picture is the video frame at
+``videos/<key>/from_timestamp + timestamp`` of its episode (to within ``TOLERANCE_S``); every
+episode's rows carry ``frame_index`` 0..L-1, ``timestamp = frame_index / fps`` and the global
+``index`` from ``dataset_from_index`` to ``dataset_to_index``.
+
+A t2mem episode becomes one LeRobot episode: its demonstration prefix (the video to remember),
+then its execution steps. Frame features:
+
+    observation.images.<camera>   video  [S,S,3]    the observation
+    observation.state             float32 [P]
+    action                        float32 [A]       the expert's action (zeros on prefix frames,
+                                                    which have none)
+    demonstration                 bool [1]          true on the prefix frames
+    timestamp frame_index episode_index index task_index   (LeRobot's standard columns)
+
+The episode row keeps what a frame row cannot: ``t2mem/tail_actions`` (the expert's plan past a
+successful end, chunk targets without observations, ``t2mem.train.data``), the seed, outcome and
+task facts. ``meta/t2mem.json`` names the task and difficulty. LeRobot's readers ignore both.
+
+Reading (``load``) takes any v3.0 dataset through a ``FeatureMap`` (which keys are the cameras,
+the state, the action, the prefix flag, the prompt); the defaults fit t2mem's own datasets and the
+usual LeRobot names. It returns the ``t2mem.train.data.Dataset`` the trainer takes, with norm
+stats computed from the execution frames as for the native format. Problems raise
+``LeRobotError`` naming the file and the key.
+
+Costs: writing encodes each frame once (libx264 at 64 x 64: about 1 ms a frame on one core);
+reading decodes each video file once, sequentially, and holds one decoded file per camera.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from t2mem.train import data
+
+CODEBASE_VERSION = "v3.0"
+CHUNK_FILE = "chunk-{chunk_index:03d}/file-{file_index:03d}"
+DATA_PATH = "data/" + CHUNK_FILE + ".parquet"
+VIDEO_PATH = "videos/{video_key}/" + CHUNK_FILE + ".mp4"
+EPISODES_PATH = "meta/episodes/" + CHUNK_FILE + ".parquet"
+INFO_PATH = "meta/info.json"
+STATS_PATH = "meta/stats.json"
+TASKS_PATH = "meta/tasks.parquet"
+T2MEM_PATH = "meta/t2mem.json"
+CHUNKS_SIZE = 1000  # files per chunk folder
+DATA_FILE_MB = 100
+VIDEO_FILE_MB = 200
+TOLERANCE_S = 1e-4  # a frame's timestamp vs. its video frame's (LeRobot's default)
+DEFAULT_FPS = 20  # the MuJoCo tasks' control rate
+QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
+STAT_KEYS = ("min", "max", "mean", "std", "count", *(f"q{round(q * 100):02d}" for q in QUANTILES))
+
+CAMERA_PREFIX = "observation.images."
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+DEMO_KEY = "demonstration"
+STANDARD_FEATURES: dict[str, dict[str, Any]] = {
+    "timestamp": {"dtype": "float32", "shape": [1], "names": None},
+    "frame_index": {"dtype": "int64", "shape": [1], "names": None},
+    "episode_index": {"dtype": "int64", "shape": [1], "names": None},
+    "index": {"dtype": "int64", "shape": [1], "names": None},
+    "task_index": {"dtype": "int64", "shape": [1], "names": None},
+}
+# t2mem's columns of an episode row (absent from other datasets: defaults apply)
+SEED_COLUMN, SUCCESS_COLUMN, REASON_COLUMN = "t2mem/seed", "t2mem/success", "t2mem/reason"
+META_COLUMN, TAIL_COLUMN = "t2mem/meta", "t2mem/tail_actions"
+
+
+class LeRobotError(data.DataError):
+    """A LeRobot dataset that cannot be read or written as it is; names the file and the key."""
+
+
+def _require_pyarrow() -> Any:
+    import pyarrow as pa  # optional dependencies: imported only by LeRobot datasets' users
+
+    return pa
+
+
+# ---------------------------------------------------------------------------------------------
+# Paths and episode columns
+
+
+def data_file(chunk_index: int, file_index: int, template: str = DATA_PATH) -> str:
+    return template.format(chunk_index=chunk_index, file_index=file_index)
+
+
+def video_file(key: str, chunk_index: int, file_index: int, template: str = VIDEO_PATH) -> str:
+    return template.format(video_key=key, chunk_index=chunk_index, file_index=file_index)
+
+
+def next_file(chunk_index: int, file_index: int, chunks_size: int) -> tuple[int, int]:
+    """The (chunk, file) after ``(chunk_index, file_index)``: file + 1, or chunk + 1 past the last."""
+    if file_index + 1 >= chunks_size:
+        return chunk_index + 1, 0
+    return chunk_index, file_index + 1
+
+
+def video_columns(key: str) -> tuple[str, str, str, str]:
+    """The episode-row columns locating camera ``key``'s frames."""
+    p = f"videos/{key}/"
+    return p + "chunk_index", p + "file_index", p + "from_timestamp", p + "to_timestamp"
+
+
+EPISODE_COLUMNS = (
+    "episode_index",
+    "tasks",
+    "length",
+    "data/chunk_index",
+    "data/file_index",
+    "dataset_from_index",
+    "dataset_to_index",
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics (LeRobot's keys; exact over all frames)
+
+
+def vector_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """Stats over axis 0 of x [N,D] (or [N]: then shaped [1]), float64; ``count`` = [N]."""
+    x = np.asarray(x, np.float64)
+    if x.ndim == 1:
+        x = x[:, None]
+    out = {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
+    for q, v in zip(QUANTILES, np.quantile(x, QUANTILES, axis=0)):
+        out[f"q{round(q * 100):02d}"] = v
+    return out
+
+
+def channel_histogram(frames: np.ndarray) -> np.ndarray:
+    """Per-channel counts of each uint8 value of frames [N,H,W,3]: int64 [3,256]."""
+    flat = frames.reshape(-1, frames.shape[-1])  # [N*H*W,3]
+    return np.stack([np.bincount(flat[:, c], minlength=256) for c in range(flat.shape[1])])
+
+
+def image_stats(hist: np.ndarray, frames: int) -> dict[str, np.ndarray]:
+    """Per-channel stats of pixel values / 255 from histograms hist [C,256], each [C,1,1] (LeRobot's
+    image-stat shape); ``count`` = [frames]. Quantiles are the lower value at each fraction of pixels."""
+    values = np.arange(256, dtype=np.float64) / 255.0
+    n = hist.sum(1, keepdims=True).astype(np.float64)  # [C,1]
+    mean = (hist * values).sum(1) / n[:, 0]
+    var = (hist * values**2).sum(1) / n[:, 0] - mean**2
+    present = hist > 0
+    lo = values[np.argmax(present, axis=1)]
+    hi = values[255 - np.argmax(present[:, ::-1], axis=1)]
+    cdf = np.cumsum(hist, 1) / n  # [C,256]
+    out = {"min": lo, "max": hi, "mean": mean, "std": np.sqrt(np.maximum(var, 0.0))}
+    for q in QUANTILES:
+        out[f"q{round(q * 100):02d}"] = values[np.argmax(cdf >= q, axis=1)]
+    out = {k: v.reshape(-1, 1, 1) for k, v in out.items()}
+    out["count"] = np.array([frames])
+    return out
+
+
+def _stats_json(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
+    return {k: {s: np.asarray(v).tolist() for s, v in d.items()} for k, d in stats.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """How the cameras are encoded (PyAV). yuv444p keeps full colour resolution, which a 64 x 64
+    image needs; crf 0 is near-lossless (RGB <-> YUV rounding only). ``g``: frames per keyframe
+    (2, as LeRobot records, keeps random access cheap)."""
+
+    codec: str = "libx264"
+    pix_fmt: str = "yuv444p"
+    crf: int = 18
+    g: int = 2
+
+    def options(self) -> dict[str, str]:
+        return {"crf": str(self.crf), "g": str(self.g)}
+
+
+class _VideoStream:
+    """One open MP4 file of one camera: frames appended back to back at ``fps``."""
+
+    def __init__(self, path: Path, settings: VideoSettings, fps: int, height: int, width: int):
+        import av
+
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path, self.fps = path, fps
+        self.container = av.open(str(path), "w")
+        self.stream = self.container.add_stream(settings.codec, rate=fps, options=settings.options())
+        self.stream.pix_fmt, self.stream.height, self.stream.width = settings.pix_fmt, height, width
+        self.frames = 0
+        self.bytes = 0
+
+    def add(self, frames: np.ndarray) -> None:
+        """Append frames uint8 [N,H,W,3] (RGB)."""
+        import av
+
+        for f in frames:
+            vf = av.VideoFrame.from_ndarray(np.ascontiguousarray(f), format="rgb24")
+            vf.pts, vf.time_base = self.frames, Fraction(1, self.fps)
+            self._mux(self.stream.encode(vf))
+            self.frames += 1
+
+    def _mux(self, packets: Iterable[Any]) -> None:
+        for p in packets:
+            self.bytes += p.size
+            self.container.mux(p)
+
+    def close(self) -> None:
+        self._mux(self.stream.encode())
+        self.container.close()
+
+
+@dataclass
+class _Files:
+    """Where the next episode of one kind of file (data, or one camera's video) goes."""
+
+    chunk: int = 0
+    file: int = 0
+    frames: int = 0  # in the current file
+    bytes: float = 0.0
+
+    def roll_if_full(self, frames: int, limit_mb: float, chunks_size: int) -> bool:
+        """Move to the next file when this episode (``frames``, at the file's bytes per frame so far)
+        would take the current, non-empty file past ``limit_mb``; returns whether it moved."""
+        if self.frames and self.bytes + self.bytes / self.frames * frames >= limit_mb * 2**20:
+            self.chunk, self.file = next_file(self.chunk, self.file, chunks_size)
+            self.frames, self.bytes = 0, 0.0
+            return True
+        return False
+
+
+class Writer:
+    """Writes t2mem episodes (``data.Episode``) as a LeRobotDataset v3.0 under ``root`` (created).
+
+    ``add`` appends one episode (encoding its frames); ``close`` writes the metadata. File-size
+    limits are in MiB (LeRobot's "MB"); the defaults are LeRobot's.
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        *,
+        cameras: Sequence[str],
+        image_size: int,
+        proprio_dim: int,
+        action_dim: int,
+        fps: int = DEFAULT_FPS,
+        robot_type: str | None = None,
+        video: VideoSettings = VideoSettings(),
+        state_names: Sequence[str] | None = None,
+        action_names: Sequence[str] | None = None,
+        source: Mapping[str, Any] | None = None,
+        chunks_size: int = CHUNKS_SIZE,
+        data_files_size_in_mb: float = DATA_FILE_MB,
+        video_files_size_in_mb: float = VIDEO_FILE_MB,
+    ):
+        pa = _require_pyarrow()
+        if fps <= 0 or chunks_size <= 0 or data_files_size_in_mb <= 0 or video_files_size_in_mb <= 0:
+            raise ValueError("fps, chunks_size and the file sizes: expected > 0")
+        for what, names, dim in (
+            ("state_names", state_names, proprio_dim),
+            ("action_names", action_names, action_dim),
+        ):
+            if names is not None and len(names) != dim:
+                raise ValueError(f"{what}: expected {dim} names, got {len(names)}")
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.cameras, self.size, self.fps, self.video = tuple(cameras), int(image_size), int(fps), video
+        self.p, self.a = int(proprio_dim), int(action_dim)
+        self.robot_type, self.source = robot_type, dict(source or {})
+        self.chunks_size = chunks_size
+        self.limits_mb = (data_files_size_in_mb, video_files_size_in_mb)
+        self.features: dict[str, dict[str, Any]] = {}
+        for cam in self.cameras:
+            self.features[CAMERA_PREFIX + cam] = {
+                "dtype": "video",
+                "shape": [self.size, self.size, 3],
+                "names": ["height", "width", "channels"],
+            }
+        self.features[STATE_KEY] = {
+            "dtype": "float32",
+            "shape": [self.p],
+            "names": list(state_names) if state_names else None,
+        }
+        self.features[ACTION_KEY] = {
+            "dtype": "float32",
+            "shape": [self.a],
+            "names": list(action_names) if action_names else None,
+        }
+        self.features[DEMO_KEY] = {"dtype": "bool", "shape": [1], "names": None}
+        self.features.update({k: dict(v) for k, v in STANDARD_FEATURES.items()})
+        self.schema = pa.schema(
+            [
+                (STATE_KEY, pa.list_(pa.float32(), self.p)),
+                (ACTION_KEY, pa.list_(pa.float32(), self.a)),
+                (DEMO_KEY, pa.bool_()),
+                ("timestamp", pa.float32()),
+                ("frame_index", pa.int64()),
+                ("episode_index", pa.int64()),
+                ("index", pa.int64()),
+                ("task_index", pa.int64()),
+            ]
+        )
+        self.tasks: dict[str, int] = {}
+        self.rows: list[dict[str, Any]] = []  # episode rows
+        self.frames = 0
+        self.data_at, self.data_writer, self.data_path = _Files(), None, None
+        self.video_at = {c: _Files() for c in self.cameras}
+        self.videos: dict[str, _VideoStream] = {}
+        self.numeric: dict[str, list[np.ndarray]] = {k: [] for k in self.schema.names}
+        self.hist = {c: np.zeros((3, 256), np.int64) for c in self.cameras}
+
+    # -- one episode --------------------------------------------------------------------------
+
+    def add(self, ep: data.Episode) -> None:
+        """Append one episode: its prefix frames, then its execution steps (shapes as ``data``)."""
+        pa = _require_pyarrow()
+        td, t = ep.demo_frames, ep.steps
+        n = td + t
+        for name, arr, shape in (
+            ("demo_state", ep.demo_state, (td, self.p)),
+            ("state", ep.state, (t, self.p)),
+            ("actions", ep.actions, (t, self.a)),
+        ):
+            if arr.shape != shape:
+                raise LeRobotError(
+                    f"episode {ep.info.seed}: {name}: expected shape {list(shape)}, got {list(arr.shape)}"
+                )
+        if ep.tail_actions is not None and ep.tail_actions.shape[1:] != (self.a,):
+            raise LeRobotError(f"episode {ep.info.seed}: tail_actions: expected [K,{self.a}]")
+        index = len(self.rows)
+        task = self.tasks.setdefault(ep.info.prompt, len(self.tasks))
+        frame_index = np.arange(n, dtype=np.int64)
+        columns = {
+            STATE_KEY: np.concatenate([ep.demo_state, ep.state]).astype(np.float32),  # [N,P]
+            ACTION_KEY: np.concatenate([np.zeros((td, self.a), np.float32), ep.actions]),  # [N,A]
+            DEMO_KEY: np.arange(n) < td,
+            "timestamp": (frame_index / self.fps).astype(np.float32),
+            "frame_index": frame_index,
+            "episode_index": np.full(n, index, np.int64),
+            "index": self.frames + frame_index,
+            "task_index": np.full(n, task, np.int64),
+        }
+        arrays = []
+        for name in self.schema.names:
+            col = columns[name]
+            if col.ndim == 2:
+                arrays.append(pa.FixedSizeListArray.from_arrays(pa.array(col.reshape(-1)), col.shape[1]))
+            else:
+                arrays.append(pa.array(col))
+        table = pa.Table.from_arrays(arrays, schema=self.schema)
+        row: dict[str, Any] = {
+            "episode_index": index,
+            "tasks": [ep.info.prompt],
+            "length": n,
+            **self._write_rows(table, n),
+            "dataset_from_index": self.frames,
+            "dataset_to_index": self.frames + n,
+        }
+        stats: dict[str, dict[str, np.ndarray]] = {}
+        for cam in self.cameras:
+            frames = np.concatenate([ep.demo_images[cam], ep.images[cam]])  # [N,S,S,3]
+            if frames.shape != (n, self.size, self.size, 3) or frames.dtype != np.uint8:
+                raise LeRobotError(
+                    f"episode {ep.info.seed}: camera {cam!r}: expected uint8 {[n, self.size, self.size, 3]}, "
+                    f"got {frames.dtype} {list(frames.shape)}"
+                )
+            row.update(self._write_video(cam, frames))
+            hist = channel_histogram(frames)
+            self.hist[cam] += hist
+            stats[CAMERA_PREFIX + cam] = image_stats(hist, n)
+        for name in self.schema.names:
+            self.numeric[name].append(columns[name])
+            stats[name] = vector_stats(columns[name])
+        row["meta/episodes/chunk_index"], row["meta/episodes/file_index"] = 0, 0
+        for key, s in stats.items():
+            for stat, value in s.items():
+                row[f"stats/{key}/{stat}"] = np.asarray(value).tolist()
+        tail = ep.tail_actions if ep.tail_actions is not None else np.zeros((0, self.a), np.float32)
+        row.update(
+            {
+                SEED_COLUMN: int(ep.info.seed),
+                SUCCESS_COLUMN: bool(ep.info.success),
+                REASON_COLUMN: str(ep.info.reason),
+                META_COLUMN: json.dumps(ep.info.meta, sort_keys=True),
+                TAIL_COLUMN: tail.astype(np.float32).tolist(),
+            }
+        )
+        self.rows.append(row)
+        self.frames += n
+
+    def _write_rows(self, table: Any, n: int) -> dict[str, int]:
+        import pyarrow.parquet as pq
+
+        at = self.data_at
+        if at.roll_if_full(n, self.limits_mb[0], self.chunks_size) and self.data_writer is not None:
+            self.data_writer.close()
+            self.data_writer = None
+        if self.data_writer is None:
+            path = self.root / data_file(at.chunk, at.file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.data_writer = pq.ParquetWriter(str(path), self.schema, compression="snappy")
+        self.data_writer.write_table(table)  # one row group per episode
+        at.frames += n
+        at.bytes += table.nbytes
+        return {"data/chunk_index": at.chunk, "data/file_index": at.file}
+
+    def _write_video(self, cam: str, frames: np.ndarray) -> dict[str, Any]:
+        key = CAMERA_PREFIX + cam
+        at = self.video_at[cam]
+        if at.roll_if_full(len(frames), self.limits_mb[1], self.chunks_size) and cam in self.videos:
+            self.videos.pop(cam).close()
+        if cam not in self.videos:
+            path = self.root / video_file(key, at.chunk, at.file)
+            self.videos[cam] = _VideoStream(path, self.video, self.fps, self.size, self.size)
+        stream = self.videos[cam]
+        start = stream.frames
+        stream.add(frames)
+        at.frames, at.bytes = stream.frames, float(stream.bytes)
+        chunk_col, file_col, from_col, to_col = video_columns(key)
+        return {
+            chunk_col: at.chunk,
+            file_col: at.file,
+            from_col: start / self.fps,
+            to_col: (start + len(frames)) / self.fps,
+        }
+
+    # -- the metadata -------------------------------------------------------------------------
+
+    def close(self) -> dict[str, Any]:
+        """Flush the files, write ``meta/``; returns the info.json document."""
+        pa = _require_pyarrow()
+        import pyarrow.parquet as pq
+
+        if not self.rows:
+            raise LeRobotError(f"{self.root}: no episodes to write")
+        if self.data_writer is not None:
+            self.data_writer.close()
+        for stream in self.videos.values():
+            stream.close()
+        for cam in self.cameras:
+            key = CAMERA_PREFIX + cam
+            self.features[key]["info"] = probe_video(self.root / video_file(key, 0, 0), self.video)
+        episodes = pa.Table.from_pylist(self.rows)
+        episodes = episodes.cast(_episode_schema(episodes.schema))
+        path = self.root / EPISODES_PATH.format(chunk_index=0, file_index=0)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(episodes, str(path))
+        write_tasks(self.root / TASKS_PATH, self.tasks)
+        stats = {CAMERA_PREFIX + c: image_stats(self.hist[c], self.frames) for c in self.cameras}
+        stats.update({k: vector_stats(np.concatenate(v)) for k, v in self.numeric.items()})
+        _write_json(self.root / STATS_PATH, _stats_json(stats))
+        info = {
+            "codebase_version": CODEBASE_VERSION,
+            "robot_type": self.robot_type,
+            "total_episodes": len(self.rows),
+            "total_frames": self.frames,
+            "total_tasks": len(self.tasks),
+            "chunks_size": self.chunks_size,
+            "data_files_size_in_mb": self.limits_mb[0],
+            "video_files_size_in_mb": self.limits_mb[1],
+            "fps": self.fps,
+            "splits": {"train": f"0:{len(self.rows)}"},
+            "data_path": DATA_PATH,
+            "video_path": VIDEO_PATH,
+            "features": self.features,
+        }
+        _write_json(self.root / INFO_PATH, info)
+        _write_json(self.root / T2MEM_PATH, {"format": "t2mem-lerobot", "version": 1, **self.source})
+        return info
+
+
+def _episode_schema(schema: Any) -> Any:
+    """Index columns int64, timestamps float64, stats float64 lists, tails float32 [K][A]."""
+    pa = _require_pyarrow()
+    fields = []
+    for f in schema:
+        t = f.type
+        if f.name == TAIL_COLUMN:
+            t = pa.list_(pa.list_(pa.float32()))
+        elif pa.types.is_integer(t):
+            t = pa.int64()
+        fields.append(pa.field(f.name, t))
+    return pa.schema(fields)
+
+
+def write_tasks(path: Path, tasks: Mapping[str, int]) -> None:
+    """meta/tasks.parquet as pandas writes a frame indexed by "task" with a "task_index" column,
+    pandas metadata included (so ``pandas.read_parquet`` restores the index, as LeRobot reads it)."""
+    pa = _require_pyarrow()
+    import pyarrow.parquet as pq
+
+    names = sorted(tasks, key=tasks.get)
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [
+            {"name": None, "field_name": None, "pandas_type": "unicode", "numpy_type": "object",
+             "metadata": {"encoding": "UTF-8"}}
+        ],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": None},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object",
+             "metadata": None},
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }  # fmt: skip
+    schema = pa.schema([("task_index", pa.int64()), ("task", pa.string())]).with_metadata(
+        {b"pandas": json.dumps(pandas_meta).encode()}
+    )
+    table = pa.table({"task_index": [tasks[t] for t in names], "task": names}, schema=schema)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pq.write_table(table, str(path))
+
+
+def probe_video(path: Path, settings: VideoSettings | None = None) -> dict[str, Any]:
+    """The ``info`` block of a video feature, read from the file's first video stream: height,
+    width, codec, pix_fmt, fps, channels, has_audio, and the encoder settings used."""
+    import av
+
+    with av.open(str(path)) as container:
+        s = container.streams.video[0]
+        info: dict[str, Any] = {
+            "video.height": s.height,
+            "video.width": s.width,
+            "video.codec": s.codec.canonical_name,
+            "video.pix_fmt": s.pix_fmt,
+            "is_depth_map": False,
+            "video.fps": int(s.base_rate),
+            "video.channels": 3 if s.pix_fmt.startswith(("yuv", "rgb", "bgr", "gbr")) else 1,
+            "has_audio": bool(container.streams.audio),
+        }
+    if settings is not None:
+        info.update({"video.g": settings.g, "video.crf": settings.crf, "video.video_backend": "pyav"})
+    return info
+
+
+def _write_json(path: Path, doc: Any) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(doc, indent=4) + "\n")
+    os.replace(tmp, path)
+
+
+def write_dataset(
+    episodes: Iterable[data.Episode],
+    manifest: data.Manifest,
+    out: Path,
+    *,
+    fps: int = DEFAULT_FPS,
+    video: VideoSettings = VideoSettings(),
+    robot_type: str | None = "t2mem-mujoco",
+    state_names: Sequence[str] | None = None,
+    action_names: Sequence[str] | None = None,
+    **limits: Any,
+) -> dict[str, Any]:
+    """Write ``episodes`` (of ``manifest``'s kind) as a LeRobot dataset at ``out``.
+
+    Written under ``out.partial`` and moved into place: ``out`` is replaced if it is a LeRobot
+    dataset (has meta/info.json), refused if it is anything else. Returns info.json.
+    """
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not (out / INFO_PATH).is_file():
+        raise LeRobotError(f"{out}: exists and is not a LeRobot dataset (no {INFO_PATH}); not replacing it")
+    tmp = out.with_name(out.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    writer = Writer(
+        tmp,
+        cameras=manifest.cameras,
+        image_size=manifest.image_size,
+        proprio_dim=manifest.proprio_dim,
+        action_dim=manifest.action_dim,
+        fps=fps,
+        robot_type=robot_type,
+        video=video,
+        state_names=state_names,
+        action_names=action_names,
+        source={"task": manifest.task, "difficulty": manifest.difficulty, "image_size": manifest.image_size},
+        **limits,
+    )
+    try:
+        for ep in episodes:
+            writer.add(ep)
+        info = writer.close()
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return info
+
+
+def convert(native: Path, out: Path, **kwargs: Any) -> dict[str, Any]:
+    """A native dataset (``t2mem-collect``) as a LeRobot one: its usable episodes, one at a time.
+    Bad files raise ``DataError`` (listing them) before anything is written."""
+    manifest, good, problems = data.verify(native)
+    if problems:
+        raise data.DataError(f"{native}: {len(problems)} bad episode(s):\n  " + "\n  ".join(problems))
+    usable = [e for e in good if e.success]
+    if not usable:
+        raise data.DataError(f"{native}: no usable episodes")
+    episodes = (data.read_episode(native, e, manifest) for e in usable)
+    return write_dataset(episodes, manifest, out, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+
+
+@dataclass(frozen=True)
+class FeatureMap:
+    """Which LeRobot features are what t2mem trains on.
+
+    ``cameras``: (t2mem camera name, video feature key) pairs, in the checkpoint's camera order;
+    empty: every video feature, named by its key without ``observation.images.``.
+    ``demonstration``: a bool feature marking the prefix frames; None: no prefix (every frame an
+    execution step); "auto": ``demonstration`` if the dataset has it. ``prompt``: "task" (the
+    frame's task) or a string feature's key.
+    """
+
+    cameras: tuple[tuple[str, str], ...] = ()
+    state: str = STATE_KEY
+    action: str = ACTION_KEY
+    demonstration: str | None = "auto"
+    prompt: str = "task"
+
+    @classmethod
+    def from_json(cls, text: str) -> FeatureMap:
+        """From a JSON object (or a path to a file holding one)::
+
+        {"cameras": {"front": "observation.images.image", "wrist": "observation.images.wrist_image"},
+         "state": "observation.state", "action": "action", "demonstration": null, "prompt": "task"}
+        """
+        if not text.lstrip().startswith("{") and Path(text).is_file():
+            text = Path(text).read_text()
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as err:
+            raise LeRobotError(f"feature map: not valid JSON ({err})") from None
+        if not isinstance(doc, dict):
+            raise LeRobotError("feature map: expected a JSON object")
+        unknown = sorted(set(doc) - {"cameras", "state", "action", "demonstration", "prompt"})
+        if unknown:
+            raise LeRobotError(
+                f"feature map: unknown key(s) {unknown}; "
+                "expected cameras, state, action, demonstration, prompt"
+            )
+        cams = doc.get("cameras", {})
+        if not isinstance(cams, dict) or not all(isinstance(v, str) for v in cams.values()):
+            raise LeRobotError('feature map: cameras: expected {"camera name": "video feature key", ...}')
+        for key in ("state", "action", "prompt"):
+            if key in doc and not isinstance(doc[key], str):
+                raise LeRobotError(f"feature map: {key}: expected a feature key (string)")
+        if "demonstration" in doc and not (
+            doc["demonstration"] is None or isinstance(doc["demonstration"], str)
+        ):
+            raise LeRobotError("feature map: demonstration: expected a feature key or null")
+        return cls(
+            cameras=tuple(cams.items()),
+            state=doc.get("state", STATE_KEY),
+            action=doc.get("action", ACTION_KEY),
+            demonstration=doc.get("demonstration", "auto"),
+            prompt=doc.get("prompt", "task"),
+        )
+
+    def resolve(self, features: Mapping[str, Mapping[str, Any]], where: str) -> FeatureMap:
+        """This map with defaults filled in from ``features``, every key checked: a missing key,
+        a camera that is not a video, or a state/action that is not a float vector raises."""
+        cams = self.cameras or tuple(
+            (k[len(CAMERA_PREFIX) :] if k.startswith(CAMERA_PREFIX) else k, k)
+            for k, f in features.items()
+            if f.get("dtype") in ("video", "image")  # LeRobot's camera keys
+        )
+        if not cams:
+            raise LeRobotError(f"{where}: features: no video feature (a camera) to train on")
+        for name, key in cams:
+            f = _feature(features, key, where, f"camera {name!r}")
+            if f.get("dtype") != "video":
+                raise LeRobotError(
+                    f"{where}: features[{key!r}] (camera {name!r}): "
+                    f"expected dtype 'video' (MP4 frames), got {f.get('dtype')!r}"
+                )
+            shape = f.get("shape")
+            if not (isinstance(shape, list) and len(shape) == 3 and shape[2] == 3):
+                raise LeRobotError(
+                    f"{where}: features[{key!r}].shape: expected [height, width, 3], got {shape}"
+                )
+        for role, key in (("state", self.state), ("action", self.action)):
+            f = _feature(features, key, where, role)
+            shape = f.get("shape")
+            if f.get("dtype") not in ("float32", "float64") or not (
+                isinstance(shape, list) and len(shape) == 1
+            ):
+                raise LeRobotError(
+                    f"{where}: features[{key!r}] ({role}): expected a float32/float64 vector [D], "
+                    f"got {f.get('dtype')!r} {shape}"
+                )
+        demo = self.demonstration
+        if demo == "auto":
+            demo = DEMO_KEY if DEMO_KEY in features else None
+        if demo is not None:
+            f = _feature(features, demo, where, "demonstration")
+            if f.get("dtype") != "bool" or f.get("shape") != [1]:
+                raise LeRobotError(
+                    f"{where}: features[{demo!r}] (demonstration): expected bool [1], "
+                    f"got {f.get('dtype')!r} {f.get('shape')}"
+                )
+        if self.prompt != "task":
+            f = _feature(features, self.prompt, where, "prompt")
+            if f.get("dtype") != "string":
+                raise LeRobotError(f"{where}: features[{self.prompt!r}] (prompt): expected dtype 'string'")
+        return FeatureMap(tuple(cams), self.state, self.action, demo, self.prompt)
+
+
+def _feature(features: Mapping[str, Any], key: str, where: str, role: str) -> Mapping[str, Any]:
+    if key not in features:
+        raise LeRobotError(f"{where}: features: {key!r} ({role}) missing; the dataset has {sorted(features)}")
+    return features[key]
+
+
+def is_lerobot(root: str | Path) -> bool:
+    """Whether ``root`` looks like a LeRobot dataset (has meta/info.json)."""
+    return (Path(root) / INFO_PATH).is_file()
+
+
+def read_info(root: Path) -> dict[str, Any]:
+    """meta/info.json, checked: version v3.0, positive fps, features, path templates."""
+    path = root / INFO_PATH
+    if not path.is_file():
+        raise LeRobotError(f"{path}: missing (not a LeRobot dataset)")
+    try:
+        info = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise LeRobotError(f"{path}: not valid JSON ({err})") from None
+    if info.get("codebase_version") != CODEBASE_VERSION:
+        raise LeRobotError(
+            f"{path}: codebase_version: expected {CODEBASE_VERSION!r}, got {info.get('codebase_version')!r}"
+        )
+    for key, kind in (("fps", (int, float)), ("features", dict), ("data_path", str)):
+        if not isinstance(info.get(key), kind):
+            raise LeRobotError(f"{path}: {key}: missing or of the wrong type")
+    if not info["fps"] > 0:
+        raise LeRobotError(f"{path}: fps: expected > 0, got {info['fps']}")
+    return info
+
+
+def read_tasks(root: Path) -> dict[int, str]:
+    """task_index -> task from meta/tasks.parquet (the task column, or the pandas index column)."""
+    import pyarrow.parquet as pq
+
+    path = root / TASKS_PATH
+    if not path.is_file():
+        raise LeRobotError(f"{path}: missing")
+    table = pq.read_table(str(path))
+    index_cols = (table.schema.pandas_metadata or {}).get("index_columns", [])
+    task_col = (
+        "task" if "task" in table.column_names else next((c for c in index_cols if isinstance(c, str)), None)
+    )
+    if task_col is None or "task_index" not in table.column_names:
+        raise LeRobotError(f"{path}: columns: expected 'task' and 'task_index', got {table.column_names}")
+    return dict(zip(table.column("task_index").to_pylist(), table.column(task_col).to_pylist()))
+
+
+def read_episode_rows(root: Path, features: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """Every row of meta/episodes/*/*.parquet, by episode_index, with the columns a reader needs."""
+    import pyarrow.parquet as pq
+
+    paths = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    if not paths:
+        raise LeRobotError(f"{root / 'meta/episodes'}: no episode metadata (chunk-*/file-*.parquet)")
+    rows: list[dict[str, Any]] = []
+    videos = [k for k, f in features.items() if f.get("dtype") == "video"]
+    needed = list(EPISODE_COLUMNS) + [c for k in videos for c in video_columns(k)]
+    for path in paths:
+        table = pq.read_table(str(path))
+        missing = [c for c in needed if c not in table.column_names]
+        if missing:
+            raise LeRobotError(f"{path}: column(s) {missing} missing")
+        keep = [c for c in table.column_names if not c.startswith("stats/")]
+        rows.extend(table.select(keep).to_pylist())
+    rows.sort(key=lambda r: r["episode_index"])
+    return rows
+
+
+class _Frames:
+    """Decoded frames of one video file at a time (per camera): times [F] s, frames uint8 [F,H,W,3]."""
+
+    def __init__(self) -> None:
+        self.path: Path | None = None
+        self.times = np.zeros(0)
+        self.frames = np.zeros((0, 0, 0, 3), np.uint8)
+
+    def at(self, path: Path, times: np.ndarray, key: str, tolerance: float) -> np.ndarray:
+        """Frames uint8 [N,H,W,3] of ``path`` nearest ``times`` [N]; each within ``tolerance`` s."""
+        if path != self.path:
+            self._decode(path, key)
+        if not len(self.times):
+            raise LeRobotError(f"{path}: {key}: no video frames")
+        i = (
+            np.clip(np.searchsorted(self.times, times), 1, len(self.times) - 1)
+            if len(self.times) > 1
+            else None
+        )
+        if i is None:
+            nearest = np.zeros(len(times), np.int64)
+        else:
+            nearest = np.where(np.abs(self.times[i - 1] - times) <= np.abs(self.times[i] - times), i - 1, i)
+        off = np.abs(self.times[nearest] - times)
+        if (off > tolerance).any():
+            bad = int(np.argmax(off > tolerance))
+            raise LeRobotError(
+                f"{path}: {key}: no frame within {tolerance} s of {times[bad]:.6f} s "
+                f"(nearest {self.times[nearest[bad]]:.6f} s; the video has {len(self.times)} frames)"
+            )
+        return self.frames[nearest]
+
+    def _decode(self, path: Path, key: str) -> None:
+        import av
+
+        if not path.is_file():
+            raise LeRobotError(f"{path}: missing (video of {key!r})")
+        times, frames = [], []
+        try:
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                for f in container.decode(stream):
+                    if f.pts is None:
+                        continue
+                    times.append(float(f.pts * stream.time_base))
+                    frames.append(f.to_ndarray(format="rgb24"))  # [H,W,3]
+        except (av.error.FFmpegError, IndexError) as err:
+            raise LeRobotError(f"{path}: unreadable video of {key!r} ({err})") from None
+        order = np.argsort(times, kind="stable")
+        self.path = path
+        self.times = np.asarray(times, np.float64)[order]
+        self.frames = np.stack(frames)[order] if frames else np.zeros((0, 0, 0, 3), np.uint8)
+
+
+@dataclass
+class _Tables:
+    """Data files, read once each (only the columns a reader needs)."""
+
+    root: Path
+    template: str
+    columns: list[str]
+    cache: dict[str, Any] = field(default_factory=dict)
+
+    def get(self, chunk: int, file: int) -> Any:
+        import pyarrow.parquet as pq
+
+        rel = data_file(chunk, file, self.template)
+        if rel not in self.cache:
+            path = self.root / rel
+            if not path.is_file():
+                raise LeRobotError(f"{path}: missing (data file)")
+            names = pq.read_schema(str(path)).names
+            missing = [c for c in self.columns if c not in names]
+            if missing:
+                raise LeRobotError(f"{path}: column(s) {missing} missing")
+            self.cache = {rel: pq.read_table(str(path), columns=self.columns)}  # one file at a time
+        return self.cache[rel]
+
+
+def _vectors(column: Any, dim: int, where: str) -> np.ndarray:
+    """A list / fixed-size-list column of N rows as float32 [N,dim] (a wrong length raises)."""
+    flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+    if flat.size != len(column) * dim:
+        raise LeRobotError(f"{where}: expected {dim} values a row, got {flat.size} over {len(column)} rows")
+    return flat.astype(np.float32).reshape(len(column), dim)
+
+
+def load(
+    root: str | Path,
+    feature_map: FeatureMap = FeatureMap(),
+    *,
+    skip_bad: bool = False,
+    tolerance_s: float = TOLERANCE_S,
+) -> data.Dataset:
+    """A LeRobot v3.0 dataset as training episodes (``data.Dataset``), every frame in memory.
+
+    Episodes whose t2mem outcome says the expert failed are never used. A bad episode (rows or
+    frames missing, indices or timestamps off) raises ``LeRobotError`` listing all problems;
+    ``skip_bad`` leaves it out instead (listed in ``Dataset.skipped``).
+    """
+    root = Path(root)
+    info = read_info(root)
+    features = info["features"]
+    fmap = feature_map.resolve(features, str(root / INFO_PATH))
+    fps = float(info["fps"])
+    tasks = read_tasks(root)
+    rows = read_episode_rows(root, features)
+    source = json.loads((root / T2MEM_PATH).read_text()) if (root / T2MEM_PATH).is_file() else {}
+    p = int(features[fmap.state]["shape"][0])
+    a = int(features[fmap.action]["shape"][0])
+    columns = ["episode_index", "index", "frame_index", "timestamp", "task_index", fmap.state, fmap.action]
+    columns += [c for c in (fmap.demonstration, None if fmap.prompt == "task" else fmap.prompt) if c]
+    tables = _Tables(root, info["data_path"], list(dict.fromkeys(columns)))
+    videos = {key: _Frames() for _, key in fmap.cameras}
+    shapes = {key: tuple(features[key]["shape"]) for _, key in fmap.cameras}
+    episodes: list[data.Episode] = []
+    problems: list[str] = []
+    for row in rows:
+        if not bool(row.get(SUCCESS_COLUMN, True)):
+            problems.append(
+                f"{root} episode {row['episode_index']}: "
+                f"the expert did not succeed ({row.get(REASON_COLUMN)})"
+            )
+            continue
+        try:
+            episodes.append(
+                _read_episode(root, info, row, fmap, tasks, tables, videos, shapes, p, a, fps, tolerance_s)
+            )
+        except LeRobotError as err:
+            problems.append(str(err))
+    if problems and not skip_bad:
+        raise LeRobotError(f"{root}: {len(problems)} bad episode(s):\n  " + "\n  ".join(problems))
+    if not episodes:
+        raise LeRobotError(f"{root}: no usable episodes")
+    sizes = {s[0] for s in shapes.values()} | {s[1] for s in shapes.values()}
+    manifest = data.Manifest(
+        task=str(source.get("task", root.name)),
+        difficulty=str(source.get("difficulty", "")),
+        image_size=int(source.get("image_size", max(sizes))),
+        cameras=tuple(name for name, _ in fmap.cameras),
+        proprio_dim=p,
+        action_dim=a,
+        episodes=[e.info for e in episodes],
+    )
+    stats = data.compute_norm_stats([e.state for e in episodes], [e.actions for e in episodes])
+    return data.Dataset(root, manifest, episodes, stats, problems)
+
+
+def _read_episode(
+    root: Path,
+    info: Mapping[str, Any],
+    row: Mapping[str, Any],
+    fmap: FeatureMap,
+    tasks: Mapping[int, str],
+    tables: _Tables,
+    videos: Mapping[str, _Frames],
+    shapes: Mapping[str, tuple[int, ...]],
+    p: int,
+    a: int,
+    fps: float,
+    tolerance_s: float,
+) -> data.Episode:
+    """One episode's rows and frames, checked against LeRobot's invariants."""
+    import pyarrow.compute as pc
+
+    e = int(row["episode_index"])
+    start, stop, length = int(row["dataset_from_index"]), int(row["dataset_to_index"]), int(row["length"])
+    rel = data_file(row["data/chunk_index"], row["data/file_index"], info["data_path"])
+    where = f"{root / rel} episode {e}"
+    table = tables.get(row["data/chunk_index"], row["data/file_index"])
+    mask = pc.and_(pc.greater_equal(table["index"], start), pc.less(table["index"], stop))
+    rows = table.filter(mask).sort_by("index")
+    n = rows.num_rows
+    if stop - start != length or n != length:
+        raise LeRobotError(
+            f"{where}: length {length}, dataset_from_index..to_index {start}..{stop}, "
+            f"but {n} rows in the file"
+        )
+    if n == 0:
+        raise LeRobotError(f"{where}: no frames")
+    col = {
+        name: rows[name].to_numpy()
+        for name in ("episode_index", "index", "frame_index", "timestamp", "task_index")
+    }
+    if (col["episode_index"] != e).any():
+        raise LeRobotError(f"{where}: episode_index: rows of another episode in its index range")
+    if (col["frame_index"] != np.arange(n)).any():
+        raise LeRobotError(f"{where}: frame_index: expected 0..{n - 1} in order")
+    off = np.abs(col["timestamp"].astype(np.float64) - col["frame_index"] / fps)
+    if (off > tolerance_s).any():
+        raise LeRobotError(
+            f"{where}: timestamp: expected frame_index / fps (fps {fps:g}), off by up to {off.max():.6f} s"
+        )
+    state = _vectors(rows[fmap.state], p, f"{where}: {fmap.state}")  # [N,P]
+    action = _vectors(rows[fmap.action], a, f"{where}: {fmap.action}")  # [N,A]
+    if fmap.demonstration is not None:
+        demo = rows[fmap.demonstration].to_numpy(zero_copy_only=False).astype(bool)
+    else:
+        demo = np.zeros(n, bool)
+    td = int(demo.sum())
+    if demo[:td].sum() != td:
+        raise LeRobotError(f"{where}: {fmap.demonstration}: the prefix frames must come first")
+    if td == n:
+        raise LeRobotError(f"{where}: {fmap.demonstration}: no execution frame after the prefix")
+    if fmap.prompt == "task":
+        t = int(col["task_index"][td])
+        if t not in tasks:
+            raise LeRobotError(f"{where}: task_index {t}: not in {TASKS_PATH}")
+        prompt = tasks[t]
+    else:
+        prompt = str(rows[fmap.prompt][td].as_py())
+    images: dict[str, np.ndarray] = {}
+    for name, key in fmap.cameras:
+        chunk_col, file_col, from_col, _ = video_columns(key)
+        path = root / video_file(key, row[chunk_col], row[file_col], info.get("video_path") or VIDEO_PATH)
+        frames = videos[key].at(path, row[from_col] + col["timestamp"].astype(np.float64), key, tolerance_s)
+        if frames.shape[1:] != shapes[key]:
+            raise LeRobotError(
+                f"{path}: {key}: frames are {list(frames.shape[1:])}, info.json says {list(shapes[key])}"
+            )
+        images[name] = frames  # [N,H,W,3]
+    tail_rows = row.get(TAIL_COLUMN) or []
+    tail = np.asarray(tail_rows, np.float32).reshape(len(tail_rows), a) if tail_rows else None
+    meta = json.loads(row[META_COLUMN]) if row.get(META_COLUMN) else {}
+    ep_info = data.EpisodeInfo(
+        seed=int(row.get(SEED_COLUMN, e)),
+        file=rel,
+        bytes=0,
+        sha256="",
+        prompt=prompt,
+        demo_frames=td,
+        steps=n - td,
+        success=bool(row.get(SUCCESS_COLUMN, True)),
+        reason=str(row.get(REASON_COLUMN) or ""),
+        meta=meta,
+        tail_steps=0 if tail is None else len(tail),
+    )
+    return data.Episode(
+        demo_images={c: v[:td] for c, v in images.items()},
+        demo_state=state[:td],
+        images={c: v[td:] for c, v in images.items()},
+        state=state[td:],
+        actions=action[td:],
+        info=ep_info,
+        tail_actions=tail,
+    )
+
+
+__all__ = [
+    "CODEBASE_VERSION",
+    "FeatureMap",
+    "LeRobotError",
+    "VideoSettings",
+    "Writer",
+    "convert",
+    "is_lerobot",
+    "load",
+    "write_dataset",
+]
