@@ -11,10 +11,16 @@ Execution (control steps ``t = 0, 1, ...`` after the demonstration prefix):
 Demonstration prefix: frames ``offset, offset + stride, ...`` are observed (read-then-write) in
 order, ``offset = stride // 2`` by default (the paper's stride-4 prefix writes {2, 6, ..., 62}).
 A ``WriteSchedule`` narrows both to what an intervention permits.
+
+Latency-hiding replans (``T2MemClient(replan_lead=K)``): the chunk of boundary ``b`` is requested
+``K`` ticks early with the observation of step ``b - K`` (no write rides on it) and executed by
+time, ``chunk[t - (b - K)]`` from ``t = b`` on; the scheduled write of step ``b`` is then an
+``Observe`` of that step's observation, so the written observations stay the ones above.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 
@@ -101,3 +107,56 @@ class WriteSchedule:
         if self.demo is None:
             return demo_frames(n_frames, stride, offset)
         return [i for i in self.demo if i < n_frames]
+
+
+# ---------------------------------------------------------------------------------------------
+# Latency-hiding replans
+
+AUTO_LEAD_MARGIN_TICKS = 1  # ticks of slack added to the measured Act latency by ``auto_lead``
+
+
+def max_replan_lead(horizons: Horizons) -> int:
+    """The largest replan lead ``K`` the horizons allow: ``min(execution - 1, prediction - execution)``.
+
+    A chunk requested ``K`` ticks before its boundary ``b`` is anchored at ``b - K`` and executes
+    its actions ``K .. K + execution - 1`` (so ``K <= prediction - execution``); ``K < execution``
+    keeps the request after the previous boundary. 0 when the horizons leave no room (then
+    every replan is synchronous).
+    """
+    return max(0, min(horizons.execution - 1, horizons.prediction - horizons.execution))
+
+
+def check_replan_lead(lead: int | str | None, horizons: Horizons) -> int | str | None:
+    """``lead`` if valid for ``horizons``: None (synchronous replans), ``"auto"`` or ``1..max``."""
+    if lead is None or lead == "auto":
+        return lead
+    limit = max_replan_lead(horizons)
+    if isinstance(lead, bool) or not isinstance(lead, int) or not 1 <= lead <= limit:
+        raise ValueError(
+            f"replan_lead: expected None, 'auto' or ticks in 1..{limit} "
+            f"(min(execution_horizon - 1, prediction_horizon - execution_horizon)), got {lead!r}"
+        )
+    return lead
+
+
+def auto_lead(act_latency_s: float, tick_period_s: float, horizons: Horizons) -> int:
+    """Ticks to request a chunk ahead of its boundary so it arrives in time: the measured Act
+    latency in control ticks, rounded up, plus ``AUTO_LEAD_MARGIN_TICKS``, within ``1..max``.
+
+    ``act_latency_s``: the latency to hide (request sent to chunk received); ``tick_period_s``:
+    the control period (1 / control rate). Both > 0; O(1).
+    """
+    if act_latency_s < 0 or tick_period_s <= 0:
+        raise ValueError(
+            f"act_latency_s, tick_period_s: expected >= 0 and > 0, got {act_latency_s}, {tick_period_s}"
+        )
+    ticks = math.ceil(act_latency_s / tick_period_s) + AUTO_LEAD_MARGIN_TICKS
+    return max(1, min(max_replan_lead(horizons), ticks))
+
+
+def chunk_index(t: int, anchor: int) -> int:
+    """The action of a chunk anchored at control step ``anchor`` (its observation's step) that
+    step ``t`` executes: ``t - anchor`` (splicing by time)."""
+    if t < anchor:
+        raise ValueError(f"t: expected a step >= the chunk's anchor {anchor}, got {t}")
+    return t - anchor

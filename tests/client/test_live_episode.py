@@ -97,6 +97,7 @@ def test_disabled_writes_keep_the_initial_state(env: Any, make_client: MakeClien
     client.observe_demo(info["demo"])
     for _ in range(20):
         client.act(obs)
+    client.wait()  # the Observe of step 16 went to the background lane
     # The cadence is unchanged (4 prefix frames, Act at 0, Observe at 16); nothing is written.
     assert [m for m, _ in steps(records)] == ["Observe"] * 4 + ["Act", "Observe"]
     assert not any(r.wrote for r in records)

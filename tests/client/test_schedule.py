@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import pytest
 
-from client.schedule import Horizons, WriteSchedule, demo_frames, plan_step
+from client.schedule import (
+    Horizons,
+    WriteSchedule,
+    auto_lead,
+    check_replan_lead,
+    chunk_index,
+    demo_frames,
+    max_replan_lead,
+    plan_step,
+)
 
 
 def calls(n_steps: int, horizons: Horizons, execution_writes: bool = True) -> list[tuple[int, str]]:
@@ -103,3 +112,33 @@ def test_write_schedule_refuses_unordered_frames() -> None:
         WriteSchedule(demo=(4, 2))
     with pytest.raises(ValueError, match="demo: expected increasing"):
         WriteSchedule(demo=(-1, 2))
+
+
+def test_replan_lead_limits_and_validation() -> None:
+    assert max_replan_lead(Horizons()) == 31  # min(32 - 1, 64 - 32)
+    assert max_replan_lead(Horizons(prediction=40, execution=32)) == 8
+    assert max_replan_lead(Horizons(prediction=32, execution=32)) == 0
+    assert check_replan_lead(None, Horizons()) is None and check_replan_lead("auto", Horizons()) == "auto"
+    assert check_replan_lead(31, Horizons()) == 31
+    for bad in (0, 32, -1, True, 2.5, "fast"):
+        with pytest.raises(ValueError, match=r"replan_lead: expected None, 'auto' or ticks in 1\.\.31"):
+            check_replan_lead(bad, Horizons())
+    with pytest.raises(ValueError, match=r"ticks in 1\.\.0"):
+        check_replan_lead(1, Horizons(prediction=32, execution=32))
+
+
+def test_auto_lead_is_the_latency_in_ticks_plus_one_within_the_limit() -> None:
+    h = Horizons()
+    assert auto_lead(0.070, 0.020, h) == 5  # ceil(3.5) + 1
+    assert auto_lead(0.060, 0.020, h) == 4  # exactly 3 ticks + 1
+    assert auto_lead(0.0, 0.020, h) == 1
+    assert auto_lead(5.0, 0.020, h) == 31  # capped: never before the previous boundary
+    assert auto_lead(0.3, 0.020, Horizons(prediction=40, execution=32)) == 8
+    with pytest.raises(ValueError, match="tick_period_s"):
+        auto_lead(0.07, 0.0, h)
+
+
+def test_chunk_index_splices_by_time() -> None:
+    assert chunk_index(32, 27) == 5 and chunk_index(27, 27) == 0
+    with pytest.raises(ValueError, match="anchor 27"):
+        chunk_index(26, 27)
