@@ -7,6 +7,7 @@ from sessions.budget import StoreConfig
 from sessions.errors import (
     Expired,
     InvalidArgument,
+    InvalidSnapshot,
     NotFound,
     ResourceExhausted,
     SessionError,
@@ -24,6 +25,7 @@ from sessions.store import SessionStore
 __all__ = [
     "Expired",
     "InvalidArgument",
+    "InvalidSnapshot",
     "NotFound",
     "ResourceExhausted",
     "SessionError",

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from sessions.errors import InvalidArgument
 from sessions.host import plan_chunks
+from sessions.snapshot import MIN_KEY_BYTES
 from sessions.spec import StateSpec
 
 
@@ -18,7 +19,12 @@ class StoreConfig:
     Host tier: ``host_bytes`` of host memory (pinned when the device is CUDA), including one
     transfer-reserve buffer; 0 disables it. Disk tier: ``disk_bytes`` of spill files under
     ``spill_dir``; 0 disables it; needs the host tier. ``idle_ttl_s``: None keeps idle episodes
-    forever; otherwise an episode idle longer than that expires.
+    forever; otherwise an episode with no request in flight or queued for longer than that
+    expires. An expired ID answers ``Expired`` (not ``NotFound``) for ``expired_retention_ttls``
+    TTLs, at most ``max_expired_ids`` IDs (the oldest are forgotten first).
+
+    ``snapshot_key``: secret bytes (at least 16) for the snapshots' HMAC-SHA256 integrity tag;
+    None: a plain sha256 digest. Never shown in the config's repr.
     """
 
     max_sessions: int | None = None
@@ -28,6 +34,9 @@ class StoreConfig:
     spill_dir: str | os.PathLike[str] | None = None
     idle_ttl_s: float | None = None
     preallocate_host: bool = False
+    expired_retention_ttls: float = 10.0
+    max_expired_ids: int = 65_536
+    snapshot_key: bytes | None = field(default=None, repr=False)
 
 
 @dataclass(frozen=True)
@@ -67,6 +76,20 @@ def capacities(spec: StateSpec, config: StoreConfig) -> Capacities:
             raise InvalidArgument("spill_dir", "a directory when disk_bytes > 0", None)
     if config.idle_ttl_s is not None and not config.idle_ttl_s > 0:
         raise InvalidArgument("idle_ttl_s", "None or a positive number of seconds", config.idle_ttl_s)
+    if not config.expired_retention_ttls > 1:
+        raise InvalidArgument(
+            "expired_retention_ttls",
+            "a number of TTLs > 1 (expiry outlives one TTL)",
+            config.expired_retention_ttls,
+        )
+    if isinstance(config.max_expired_ids, bool) or not (
+        isinstance(config.max_expired_ids, int) and config.max_expired_ids >= 1
+    ):
+        raise InvalidArgument("max_expired_ids", "an integer >= 1", config.max_expired_ids)
+    key = config.snapshot_key
+    if key is not None and (not isinstance(key, bytes) or len(key) < MIN_KEY_BYTES):
+        got = f"{len(key)} bytes" if isinstance(key, bytes) else type(key).__name__
+        raise InvalidArgument("snapshot_key", f"None or at least {MIN_KEY_BYTES} bytes", got)
     return Capacities(device_slots, chunks, host_capacity, disk_capacity)
 
 
@@ -84,3 +107,19 @@ def _device_slots(spec: StateSpec, config: StoreConfig) -> int:
             "max_sessions / device_bytes", f"room for at least one state ({spec.nbytes} B)", slots
         )
     return slots
+
+
+def read_snapshot_key(path: str | os.PathLike[str]) -> bytes:
+    """The snapshot key in the file at ``path`` (surrounding whitespace stripped; >= 16 bytes)."""
+    try:
+        with open(path, "rb") as f:
+            key = f.read(1 << 16).strip()
+    except OSError as exc:
+        raise InvalidArgument(
+            "snapshot_key_file", "a readable file", exc.strerror or type(exc).__name__
+        ) from None
+    if len(key) < MIN_KEY_BYTES:
+        raise InvalidArgument(
+            "snapshot_key_file", f"a key of at least {MIN_KEY_BYTES} bytes", f"{len(key)} bytes"
+        )
+    return key

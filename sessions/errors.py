@@ -109,10 +109,32 @@ class SnapshotMismatch(SessionError):
         self.differences = list(differences)
 
 
+class InvalidSnapshot(SnapshotMismatch):
+    """Snapshot bytes that are damaged or hostile: malformed structure, a failed integrity check,
+    non-finite values, bookkeeping out of range, or a cached reply this model could not have sent.
+
+    A ``SnapshotMismatch`` (same code, so the server answers ``invalid_argument`` on ``data``);
+    ``part`` names what is wrong (``format``, ``header``, ``integrity``, ``layers.3.w1``,
+    ``next_step``, ``reply``, ...).
+    """
+
+    def __init__(self, part: str, expected: str, got: str) -> None:
+        SessionError.__init__(
+            self,
+            f"snapshot refused: {part}: expected {expected}, got {got}",
+            differences=[(part, expected, got)],
+            part=part,
+        )
+        self.differences = [(part, expected, got)]
+        self.part = part
+
+
 class StorageError(SessionError):
-    """A spill file could not be written or read back; the episode stays where it was."""
+    """The disk tier failed (a spill file could not be written or read back); the episode stays
+    where it was. The message names the operation and the OS's reason, never a server path."""
 
     code = "storage_error"
 
-    def __init__(self, path: str, reason: str) -> None:
-        super().__init__(f"spill file {path}: {reason}", path=path)
+    def __init__(self, operation: str, reason: str) -> None:
+        super().__init__(f"disk tier: {operation} failed ({reason})", tier="disk", operation=operation)
+        self.operation = operation

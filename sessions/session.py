@@ -6,6 +6,10 @@ Step protocol (every request carries a step number):
 * ``step == next_step - 1``        -> ``StepKind.REPEAT``: answer ``cached_reply``; nothing runs.
 * anything else                    -> ``WrongStep`` carrying the expected step.
 
+``next_step`` never exceeds ``MAX_NEXT_STEP`` (2**63 - 1): every step number fits the protocol's
+uint64 step fields and a signed 64-bit integer. The step that would pass it is refused with
+``InvalidArgument`` (the episode's step counter is exhausted; reset it).
+
 ``classify`` changes nothing. ``commit`` validates everything before it changes anything, so a
 request that fails before or inside ``commit`` leaves the session as it was. The state views are
 attached by the store only inside ``store.use(...)``.
@@ -19,6 +23,8 @@ from collections.abc import Sequence
 from sessions.errors import InvalidArgument, WrongStep
 from sessions.spec import StateSpec
 from t2mem.memory import FastState
+
+MAX_NEXT_STEP = 2**63 - 1
 
 
 class StepKind(enum.Enum):
@@ -87,6 +93,7 @@ class Session:
         """NEW for the expected step, REPEAT for the last completed one (with a cached reply)."""
         _check_step(step)
         if step == self._next_step:
+            _check_room(step)
             return StepKind.NEW
         if step == self._next_step - 1 and self._has_reply:
             return StepKind.REPEAT
@@ -100,6 +107,7 @@ class Session:
         _check_step(step)
         if step != self._next_step:
             raise WrongStep(self.episode_id, self._next_step, step)
+        _check_room(step)
         if state is not None:
             self._spec.check_states(state, batch=1)
             for dst, src in zip(self.state, state):
@@ -139,7 +147,12 @@ class Session:
         self._writes_enabled = writes_enabled
 
     def restore(self, next_step: int, reply: bytes | None, writes_enabled: bool) -> None:
-        """Protocol data from a snapshot."""
+        """Protocol data from a snapshot (``next_step`` in [0, MAX_NEXT_STEP]; a reply needs a step)."""
+        _check_step(next_step)
+        if next_step > MAX_NEXT_STEP:
+            raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
+        if reply is not None and (not isinstance(reply, bytes) or next_step == 0):
+            raise InvalidArgument("reply", "None, or bytes after a completed step", type(reply).__name__)
         self._next_step = next_step
         self._reply, self._has_reply = reply, reply is not None
         self._writes_enabled = writes_enabled
@@ -148,3 +161,11 @@ class Session:
 def _check_step(step: object) -> None:
     if not isinstance(step, int) or isinstance(step, bool) or step < 0:
         raise InvalidArgument("step", "an integer >= 0", step)
+
+
+def _check_room(step: int) -> None:
+    """Completing ``step`` must leave ``next_step <= MAX_NEXT_STEP``."""
+    if step >= MAX_NEXT_STEP:
+        raise InvalidArgument(
+            "step", f"at most {MAX_NEXT_STEP - 1} (the episode's step counter is exhausted; reset it)", step
+        )

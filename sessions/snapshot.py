@@ -1,36 +1,101 @@
-"""Snapshots: one episode's fast state and protocol data as safetensors bytes.
+"""Snapshots: one episode's fast state and protocol data as safetensors bytes, checked at one point.
 
-Tensors: ``layers.{l}.{w1,b1,w2,b2}`` with the per-episode shapes (no batch dim), plus ``reply``
-(uint8) when the cached reply is ``bytes``. Metadata (all strings): ``format``
-(``t2mem.sessions.snapshot``), ``format_version``, ``fingerprint``, ``layers``, ``heads``,
-``head_dim``, ``hidden``, ``dtype``, ``next_step``, ``writes_enabled``.
+Layout (a valid safetensors file, written by this module, byte for byte deterministic):
 
-``decode_snapshot`` checks the header against the store's spec before it loads any tensor and
-raises ``SnapshotMismatch`` listing every field that differs.
+* 8 bytes: little-endian length ``n`` of the JSON header; ``n`` bytes of header, padded with
+  spaces to a multiple of 8 (so every tensor starts 8-aligned); then the tensor data.
+* Tensors, in this order, packed without gaps: ``layers.{l}.{w1,b1,w2,b2}`` for l = 0..L-1 (the
+  per-episode shapes, no batch dim, in the store's dtype, little-endian), then ``reply`` (U8
+  ``[n]``, the cached reply) when there is one.
+* Header JSON with sorted keys and no spaces; ``__metadata__`` (every value a string):
+  ``format`` (``t2mem.sessions.snapshot``), ``format_version`` (``2``), ``fingerprint``,
+  ``layers``, ``heads``, ``head_dim``, ``hidden``, ``dtype``, ``next_step`` (decimal,
+  0..``MAX_NEXT_STEP`` = 2**63 - 1, the bound of ``sessions.session``: it fits the protocol's uint64
+  step fields with room for the next step, and a signed 64-bit integer), ``writes_enabled``
+  (``true``/``false``), ``integrity``.
+* ``integrity``: ``hmac-sha256:<hex>`` with the store's snapshot key, else ``sha256:<hex>``,
+  over ``INTEGRITY_DOMAIN``, the canonical header without ``integrity``, a newline and the tensor
+  data. The digest only detects damage (anyone can recompute it); the keyed tag also proves the
+  snapshot came from a server holding the key.
+
+``decode_snapshot`` is the only way in. Before it touches a tensor it parses the header strictly
+(length in range, UTF-8 JSON object, no duplicate keys, every entry's dtype / shape /
+data_offsets well typed, offsets inside the buffer, sizes matching shapes, no overlap, no gap, no
+trailing bytes); then it compares the model fields (``SnapshotMismatch`` listing every difference)
+and the tensor table, checks the integrity tag, then every value (finite, with the tensor's name)
+and the bookkeeping (next step range, reply only after a completed step, the reply re-validated
+by the caller's ``check_reply``). Every refusal is a ``SnapshotMismatch`` (damage and hostile
+content: its subclass ``InvalidSnapshot``) naming what is wrong; nothing else escapes.
+
+Hosts are assumed little-endian (x86-64, AArch64), as safetensors is.
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
-from collections.abc import Sequence
+import math
+import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
-from safetensors.torch import load, save
 
-from sessions.errors import SnapshotMismatch
+from sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
+from sessions.session import MAX_NEXT_STEP
 from sessions.spec import FIELDS, StateSpec
 from t2mem.memory import FastState
 
 FORMAT = "t2mem.sessions.snapshot"
-FORMAT_VERSION = "1"
+FORMAT_VERSION = "2"
+INTEGRITY_DOMAIN = b"t2mem.sessions.snapshot/2\n"
+MAX_HEADER_BYTES = 1 << 20  # a reference-size header is ~7 KB
+MAX_DIMS = 8
+MIN_KEY_BYTES = 16
+
 _HEADER_LEN_BYTES = 8
+_ALIGN = 8
 _SAFETENSORS_DTYPES = {
     torch.float32: "F32",
     torch.float64: "F64",
     torch.float16: "F16",
     torch.bfloat16: "BF16",
 }
+_ITEMSIZE = {
+    "F64": 8,
+    "F32": 4,
+    "F16": 2,
+    "BF16": 2,
+    "I64": 8,
+    "I32": 4,
+    "I16": 2,
+    "I8": 1,
+    "U8": 1,
+    "BOOL": 1,
+}
+_ENTRY_KEYS = frozenset({"dtype", "shape", "data_offsets"})
+_META_KEYS = frozenset(
+    {
+        "format",
+        "format_version",
+        "fingerprint",
+        "layers",
+        "heads",
+        "head_dim",
+        "hidden",
+        "dtype",
+        "next_step",
+        "writes_enabled",
+        "integrity",
+    }
+)
+_DECIMAL = re.compile(r"0|[1-9][0-9]{0,18}")
+_TAG = re.compile(r"(sha256|hmac-sha256):([0-9a-f]{64})")
+
+ReplyCheck = Callable[[bytes], None]
+"""Validates a cached reply; raises ``ValueError("expected ..., got ...")`` when it is not one."""
 
 
 @dataclass(frozen=True)
@@ -43,55 +108,231 @@ class Snapshot:
     writes_enabled: bool
 
 
+@dataclass(frozen=True)
+class _Entry:
+    dtype: str
+    shape: tuple[int, ...]
+    start: int  # offsets into the data section
+    stop: int
+
+
+# =============================================================================================
+# Encoding
+
+
 def encode_snapshot(
     spec: StateSpec,
     states: Sequence[FastState],
     next_step: int,
     reply: bytes | None,
     writes_enabled: bool,
+    *,
+    key: bytes | None = None,
 ) -> bytes:
-    """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device)."""
+    """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device).
+
+    Deterministic: the same state, step, reply, flag and key give the same bytes. Cost: one copy of
+    the state into the output (from the device when it lives there) and one hash pass over it.
+    """
     spec.check_states(states, batch=1)
-    tensors = {
-        _key(layer, name): tensor[0].to("cpu", copy=True)
-        for layer, state in enumerate(states)
-        for name, tensor in zip(FIELDS, state)
-    }
-    if reply is not None:
-        tensors["reply"] = (
-            torch.frombuffer(bytearray(reply), dtype=torch.uint8)
-            if reply
-            else torch.empty(0, dtype=torch.uint8)
-        )
-    return save(tensors, metadata=_metadata(spec, next_step, writes_enabled))
+    if isinstance(next_step, bool) or not isinstance(next_step, int) or not 0 <= next_step <= MAX_NEXT_STEP:
+        raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
+    if reply is not None and not isinstance(reply, bytes):
+        raise InvalidArgument("reply", "bytes or None", type(reply).__name__)
+    table = _layout(spec, None if reply is None else len(reply))
+    entries = dict(table)
+    data = bytearray(table[-1][1].stop)
+    for layer, state in enumerate(states):
+        for name, tensor in zip(FIELDS, state):
+            entry = entries[_key(layer, name)]
+            target = torch.frombuffer(
+                data, dtype=torch.uint8, count=entry.stop - entry.start, offset=entry.start
+            )
+            target.view(spec.dtype).view(entry.shape).copy_(tensor[0])  # one copy, device -> bytes
+    if reply:
+        entry = entries["reply"]
+        data[entry.start : entry.stop] = reply
+    meta = _model_metadata(spec)
+    meta["next_step"] = str(next_step)
+    meta["writes_enabled"] = "true" if writes_enabled else "false"
+    header = {"__metadata__": meta, **{name: _entry_json(e) for name, e in table}}
+    meta["integrity"] = _integrity(header, memoryview(data), key)
+    text = _canonical(header)
+    text += b" " * (-len(text) % _ALIGN)
+    return len(text).to_bytes(_HEADER_LEN_BYTES, "little") + text + bytes(data)
 
 
-def decode_snapshot(spec: StateSpec, data: bytes) -> Snapshot:
-    """Validate ``data`` against ``spec`` (fingerprint, sizes, dtype, tensors), then load it."""
-    header = _read_header(data)
-    meta = header.pop("__metadata__", None) or {}
-    differences = _metadata_differences(spec, meta) or _tensor_differences(spec, header)
-    next_step = _parse_int(meta.get("next_step"))
-    if next_step is None or next_step < 0:
-        differences.append(("next_step", "an integer >= 0", meta.get("next_step")))
-    if meta.get("writes_enabled") not in ("true", "false"):
-        differences.append(("writes_enabled", "'true' or 'false'", meta.get("writes_enabled")))
+def _layout(spec: StateSpec, reply_len: int | None) -> list[tuple[str, _Entry]]:
+    """The canonical tensor table: layers in order, fields w1, b1, w2, b2, then ``reply``."""
+    dtype = _SAFETENSORS_DTYPES.get(spec.dtype)
+    if dtype is None:
+        raise InvalidArgument("dtype", f"one of {sorted(str(d) for d in _SAFETENSORS_DTYPES)}", spec.dtype)
+    table, offset = [], 0
+    for layer in range(spec.layers):
+        for name, shape in zip(FIELDS, spec.field_shapes()):
+            size = math.prod(shape) * _ITEMSIZE[dtype]
+            table.append((_key(layer, name), _Entry(dtype, tuple(shape), offset, offset + size)))
+            offset += size
+    if reply_len is not None:
+        table.append(("reply", _Entry("U8", (reply_len,), offset, offset + reply_len)))
+    return table
+
+
+def _entry_json(entry: _Entry) -> dict[str, Any]:
+    return {"dtype": entry.dtype, "shape": list(entry.shape), "data_offsets": [entry.start, entry.stop]}
+
+
+def _canonical(header: dict[str, Any]) -> bytes:
+    return json.dumps(header, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode("ascii")
+
+
+def _integrity(header: dict[str, Any], data: memoryview, key: bytes | None) -> str:
+    """``hmac-sha256:<hex>`` (keyed) or ``sha256:<hex>``: header without ``integrity``, then the data."""
+    meta = {k: v for k, v in header["__metadata__"].items() if k != "integrity"}
+    text = _canonical({**header, "__metadata__": meta})
+    mac = hmac.new(key, digestmod=hashlib.sha256) if key is not None else hashlib.sha256()
+    for part in (INTEGRITY_DOMAIN, text, b"\n", data):
+        mac.update(part)
+    return f"{'hmac-sha256' if key is not None else 'sha256'}:{mac.hexdigest()}"
+
+
+# =============================================================================================
+# Decoding
+
+
+def decode_snapshot(
+    spec: StateSpec,
+    data: bytes | bytearray | memoryview,
+    *,
+    key: bytes | None = None,
+    check_reply: ReplyCheck | None = None,
+) -> Snapshot:
+    """Validate ``data`` completely, then load it; raises ``SnapshotMismatch`` / ``InvalidSnapshot``.
+
+    ``key``: the store's snapshot key (None: the snapshot must carry a plain sha256 digest).
+    ``check_reply``: re-validates the cached reply as one this model could have sent.
+    Cost: one hash pass and one copy of the state (into the returned CPU tensors), one finiteness
+    pass over it; nothing is loaded before the header and the integrity tag have been checked.
+    """
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise InvalidSnapshot("format", "safetensors bytes", type(data).__name__)
+    view = memoryview(data).cast("B")
+    header, body = _parse_header(view)
+    meta = header.pop("__metadata__")
+    _check_format(meta)
+    differences = _model_differences(spec, meta) or _table_differences(spec, header)
     if differences:
         raise SnapshotMismatch(differences)
-    tensors = load(bytes(data))
-    states = [
-        FastState(*(tensors[_key(layer, name)].unsqueeze(0) for name in FIELDS))
-        for layer in range(spec.layers)
-    ]
-    reply = tensors["reply"].numpy().tobytes() if "reply" in tensors else None
+    _check_metadata_keys(meta)
+    _check_layout(spec, header)
+    _check_integrity(
+        {"__metadata__": meta, **{k: _entry_json(e) for k, e in header.items()}}, body, meta, key
+    )
+    next_step = _parse_next_step(meta["next_step"])
+    if meta["writes_enabled"] not in ("true", "false"):
+        raise InvalidSnapshot("writes_enabled", "'true' or 'false'", repr(meta["writes_enabled"]))
+    states = _load_states(spec, header, body)
+    reply = None
+    if "reply" in header:
+        entry = header["reply"]
+        reply = bytes(body[entry.start : entry.stop])
+        if next_step == 0:
+            raise InvalidSnapshot("reply", "no cached reply at next_step 0 (no step completed)", "a reply")
+        if check_reply is not None:
+            try:
+                check_reply(reply)
+            except ValueError as exc:
+                raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
     return Snapshot(states, next_step, reply, meta["writes_enabled"] == "true")
 
 
-def _key(layer: int, name: str) -> str:
-    return f"layers.{layer}.{name}"
+def _parse_header(view: memoryview) -> tuple[dict[str, Any], memoryview]:
+    """The strictly checked header (``__metadata__``: str -> str; tensors: ``_Entry``) and the data."""
+    if len(view) < _HEADER_LEN_BYTES:
+        raise InvalidSnapshot(
+            "format", "safetensors bytes (an 8-byte header length first)", f"{len(view)} bytes"
+        )
+    length = int.from_bytes(view[:_HEADER_LEN_BYTES], "little")
+    room = len(view) - _HEADER_LEN_BYTES
+    if not 2 <= length <= min(room, MAX_HEADER_BYTES):
+        raise InvalidSnapshot(
+            "format",
+            f"safetensors bytes (a header length of 2 to {min(room, MAX_HEADER_BYTES)} bytes)",
+            f"a header length of {length} (truncated or foreign bytes)",
+        )
+    raw = bytes(view[_HEADER_LEN_BYTES : _HEADER_LEN_BYTES + length])
+    try:
+        header = json.loads(
+            raw.decode("utf-8"), object_pairs_hook=_no_duplicates, parse_constant=_no_constant
+        )
+    except _Duplicate as dup:
+        raise InvalidSnapshot("header", "JSON without duplicate keys", f"{str(dup)[:80]!r} twice") from None
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise InvalidSnapshot("format", "safetensors bytes (a UTF-8 JSON header)", _short(exc)) from None
+    if not isinstance(header, dict):
+        raise InvalidSnapshot("format", "safetensors bytes (a JSON object as header)", type(header).__name__)
+    meta = header.get("__metadata__", {})
+    if not isinstance(meta, dict) or not all(isinstance(v, str) for v in meta.values()):
+        raise InvalidSnapshot("__metadata__", "an object of strings", _short(meta))
+    body = view[_HEADER_LEN_BYTES + length :]
+    entries: dict[str, _Entry] = {}
+    for name, value in header.items():
+        if name != "__metadata__":
+            entries[name] = _parse_entry(name, value, len(body))
+    _check_no_overlap(entries, len(body))
+    return {"__metadata__": meta, **entries}, body
 
 
-def _metadata(spec: StateSpec, next_step: int, writes_enabled: bool) -> dict[str, str]:
+def _parse_entry(name: str, value: object, body_len: int) -> _Entry:
+    """One tensor entry: known dtype, shape of <= 8 sizes >= 0, offsets inside the data, size = shape."""
+    if not isinstance(value, dict) or set(value) != _ENTRY_KEYS:
+        raise InvalidSnapshot(name, "an object with exactly dtype, shape, data_offsets", _short(value))
+    dtype, shape, offsets = value["dtype"], value["shape"], value["data_offsets"]
+    if not isinstance(dtype, str) or dtype not in _ITEMSIZE:
+        raise InvalidSnapshot(f"{name}.dtype", f"one of {sorted(_ITEMSIZE)}", _short(dtype))
+    if not isinstance(shape, list) or len(shape) > MAX_DIMS or not all(_is_count(s) for s in shape):
+        raise InvalidSnapshot(f"{name}.shape", f"a list of at most {MAX_DIMS} integers >= 0", _short(shape))
+    if not isinstance(offsets, list) or len(offsets) != 2 or not all(_is_count(o) for o in offsets):
+        raise InvalidSnapshot(f"{name}.data_offsets", "[start, stop], integers >= 0", _short(offsets))
+    start, stop = offsets
+    if not start <= stop <= body_len:
+        raise InvalidSnapshot(
+            f"{name}.data_offsets",
+            f"0 <= start <= stop <= {body_len} (the data section)",
+            f"[{start}, {stop}]",
+        )
+    nbytes = math.prod(shape) * _ITEMSIZE[dtype]
+    if stop - start != nbytes:
+        raise InvalidSnapshot(
+            f"{name}.data_offsets", f"{nbytes} bytes for {dtype} {shape}", f"{stop - start} bytes"
+        )
+    return _Entry(dtype, tuple(shape), start, stop)
+
+
+def _check_no_overlap(entries: dict[str, _Entry], body_len: int) -> None:
+    """The tensors tile the data section exactly: no overlap, no gap, no trailing bytes."""
+    at = 0
+    for name, entry in sorted(entries.items(), key=lambda kv: (kv[1].start, kv[1].stop, kv[0])):
+        if entry.start != at:
+            what = (
+                "overlaps the previous tensor"
+                if entry.start < at
+                else f"leaves a gap of {entry.start - at} bytes"
+            )
+            raise InvalidSnapshot(f"{name}.data_offsets", f"start {at} (tensors packed without gaps)", what)
+        at = entry.stop
+    if at != body_len:
+        raise InvalidSnapshot("format", f"{at} bytes of tensor data", f"{body_len} bytes (trailing data)")
+
+
+def _check_format(meta: dict[str, str]) -> None:
+    if meta.get("format") != FORMAT:
+        raise SnapshotMismatch([("format", FORMAT, meta.get("format"))])
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise SnapshotMismatch([("format_version", FORMAT_VERSION, meta.get("format_version"))])
+
+
+def _model_metadata(spec: StateSpec) -> dict[str, str]:
     return {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
@@ -101,69 +342,156 @@ def _metadata(spec: StateSpec, next_step: int, writes_enabled: bool) -> dict[str
         "head_dim": str(spec.head_dim),
         "hidden": str(spec.hidden),
         "dtype": _dtype_name(spec.dtype),
-        "next_step": str(next_step),
-        "writes_enabled": "true" if writes_enabled else "false",
     }
 
 
-def _read_header(data: bytes) -> dict:
-    """The safetensors JSON header (8-byte little-endian length, then JSON)."""
-    view = memoryview(data)
-    if len(view) < _HEADER_LEN_BYTES:
-        raise SnapshotMismatch([("format", "safetensors bytes", f"{len(view)} bytes")])
-    length = int.from_bytes(view[:_HEADER_LEN_BYTES], "little")
-    if length > len(view) - _HEADER_LEN_BYTES:
-        raise SnapshotMismatch([("format", "safetensors bytes", "a truncated or foreign blob")])
-    try:
-        header = json.loads(bytes(view[_HEADER_LEN_BYTES : _HEADER_LEN_BYTES + length]))
-    except (UnicodeDecodeError, json.JSONDecodeError):
-        raise SnapshotMismatch([("format", "safetensors bytes", "an unreadable header")]) from None
-    if not isinstance(header, dict):
-        raise SnapshotMismatch([("format", "safetensors bytes", "an unreadable header")])
-    return header
+def _model_differences(spec: StateSpec, meta: dict[str, str]) -> list[tuple[str, object, object]]:
+    expected = _model_metadata(spec)
+    return [(name, want, meta.get(name)) for name, want in expected.items() if meta.get(name) != want]
 
 
-def _metadata_differences(spec: StateSpec, meta: dict[str, str]) -> list[tuple[str, object, object]]:
-    if meta.get("format") != FORMAT:
-        return [("format", FORMAT, meta.get("format"))]
-    if meta.get("format_version") != FORMAT_VERSION:
-        return [("format_version", FORMAT_VERSION, meta.get("format_version"))]
-    expected = _metadata(spec, 0, True)
-    names = ("fingerprint", "layers", "heads", "head_dim", "hidden", "dtype")
-    return [(name, expected[name], meta.get(name)) for name in names if meta.get(name) != expected[name]]
-
-
-def _tensor_differences(spec: StateSpec, header: dict) -> list[tuple[str, object, object]]:
-    expected = {
-        _key(layer, name): list(shape)
-        for layer in range(spec.layers)
-        for name, shape in zip(FIELDS, spec.field_shapes())
-    }
-    dtype = _SAFETENSORS_DTYPES.get(spec.dtype)
+def _table_differences(spec: StateSpec, header: dict[str, _Entry]) -> list[tuple[str, object, object]]:
+    """Tensor names, dtypes and shapes against the spec (every difference listed)."""
     differences: list[tuple[str, object, object]] = []
-    for key, shape in expected.items():
-        entry = header.get(key)
-        if not isinstance(entry, dict):
-            differences.append((key, f"{dtype} {shape}", None))
-        elif entry.get("shape") != shape or entry.get("dtype") != dtype:
-            differences.append((key, f"{dtype} {shape}", f"{entry.get('dtype')} {entry.get('shape')}"))
+    for name, want in _layout(spec, None):
+        got = header.get(name)
+        expected = f"{want.dtype} {list(want.shape)}"
+        if got is None:
+            differences.append((name, expected, None))
+        elif (got.dtype, got.shape) != (want.dtype, want.shape):
+            differences.append((name, expected, f"{got.dtype} {list(got.shape)}"))
     reply = header.get("reply")
-    if reply is not None and (
-        not isinstance(reply, dict) or reply.get("dtype") != "U8" or len(reply.get("shape", ())) != 1
-    ):
-        differences.append(("reply", "U8 [n]", reply))
-    unknown = sorted(set(header) - set(expected) - {"reply"})
+    if reply is not None and (reply.dtype != "U8" or len(reply.shape) != 1):
+        differences.append(("reply", "U8 [n]", f"{reply.dtype} {list(reply.shape)}"))
+    unknown = sorted(set(header) - {name for name, _ in _layout(spec, 0)})
     if unknown:
-        differences.append(("tensors", "only layers.*.{w1,b1,w2,b2} and reply", unknown))
+        differences.append(("tensors", "only layers.*.{w1,b1,w2,b2} and reply", unknown[:8]))
     return differences
+
+
+def _check_metadata_keys(meta: dict[str, str]) -> None:
+    missing, extra = sorted(_META_KEYS - set(meta)), sorted(set(meta) - _META_KEYS)
+    if missing or extra:
+        got = "; ".join(p for p in (missing and f"missing {missing}", extra and f"unknown {extra[:8]}") if p)
+        raise InvalidSnapshot("__metadata__", f"exactly the keys {sorted(_META_KEYS)}", got)
+
+
+def _check_layout(spec: StateSpec, header: dict[str, _Entry]) -> None:
+    """The data section in the canonical order (so every float tensor is aligned)."""
+    reply = header.get("reply")
+    for name, want in _layout(spec, None if reply is None else reply.stop - reply.start):
+        got = header[name]
+        if (got.start, got.stop) != (want.start, want.stop):
+            raise InvalidSnapshot(
+                f"{name}.data_offsets",
+                f"[{want.start}, {want.stop}] (the canonical order)",
+                f"[{got.start}, {got.stop}]",
+            )
+
+
+def _check_integrity(
+    header: dict[str, Any], body: memoryview, meta: dict[str, str], key: bytes | None
+) -> None:
+    match = _TAG.fullmatch(meta["integrity"])
+    keyed = key is not None
+    want = "an HMAC-SHA256 tag made with this server's snapshot key" if keyed else "a sha256 digest"
+    if match is None:
+        raise InvalidSnapshot("integrity", f"{want} ('<alg>:<64 hex digits>')", _short(meta["integrity"]))
+    if (match.group(1) == "hmac-sha256") != keyed:
+        got = (
+            "an unkeyed sha256 digest (a snapshot of a server without a snapshot key)"
+            if keyed
+            else "an HMAC-SHA256 tag (a snapshot of a server with a snapshot key; this one has none)"
+        )
+        raise InvalidSnapshot("integrity", want, got)
+    if not hmac.compare_digest(_integrity(header, body, key), meta["integrity"]):
+        got = "one that does not match the contents (the bytes were altered or damaged"
+        got += ", or signed with another key)" if keyed else ")"
+        raise InvalidSnapshot("integrity", want, got)
+
+
+def _parse_next_step(text: str) -> int:
+    if not _DECIMAL.fullmatch(text) or int(text) > MAX_NEXT_STEP:
+        raise InvalidSnapshot("next_step", f"a decimal integer in [0, {MAX_NEXT_STEP}]", _short(text))
+    return int(text)
+
+
+def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -> list[FastState]:
+    """CPU tensors ``[1,...]`` of every layer (one copy of the data), each checked finite."""
+    span = header[_key(spec.layers - 1, FIELDS[-1])].stop
+    flat = (
+        torch.frombuffer(bytearray(body[:span]), dtype=spec.dtype)
+        if span
+        else torch.empty(0, dtype=spec.dtype)
+    )
+    states = []
+    itemsize = spec.itemsize
+    for layer in range(spec.layers):
+        fields = []
+        for name in FIELDS:
+            key = _key(layer, name)
+            entry = header[key]
+            tensor = flat[entry.start // itemsize : entry.stop // itemsize].view(entry.shape)
+            _check_finite(key, tensor)
+            fields.append(tensor.unsqueeze(0))
+        states.append(FastState(*fields))
+    return states
+
+
+def _check_finite(name: str, tensor: torch.Tensor) -> None:
+    finite = torch.isfinite(tensor)
+    if bool(finite.all()):
+        return
+    flat = tensor.reshape(-1)
+    nan = int(torch.isnan(flat).sum())
+    inf = flat.numel() - int(finite.sum()) - nan
+    first = int((~finite.reshape(-1)).nonzero()[0, 0])
+    raise InvalidSnapshot(
+        name, "finite values", f"{nan} NaN and {inf} infinite (the first at flat index {first})"
+    )
+
+
+# =============================================================================================
+# Small helpers
+
+
+class _Duplicate(ValueError):
+    pass
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise _Duplicate(k)
+        out[k] = v
+    return out
+
+
+def _no_constant(name: str) -> None:
+    raise ValueError(f"{name} is not JSON")
+
+
+def _is_count(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and 0 <= value < 2**62
+
+
+def _split_problem(text: str) -> tuple[str, str]:
+    """``"expected X, got Y"`` -> (X, Y); other text -> ("a reply of this model", text)."""
+    if text.startswith("expected ") and ", got " in text:
+        expected, got = text[len("expected ") :].split(", got ", 1)
+        return expected, got
+    return "a reply of this model", text
+
+
+def _short(value: object, limit: int = 80) -> str:
+    text = repr(value) if not isinstance(value, BaseException) else str(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _key(layer: int, name: str) -> str:
+    return f"layers.{layer}.{name}"
 
 
 def _dtype_name(dtype: torch.dtype) -> str:
     return str(dtype).removeprefix("torch.")
-
-
-def _parse_int(text: object) -> int | None:
-    try:
-        return int(text)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return None

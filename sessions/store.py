@@ -46,13 +46,13 @@ from typing import Any
 import torch
 
 from sessions.budget import StoreConfig, capacities
-from sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted
+from sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted, StorageError
 from sessions.host import HostBuffer, HostPool
 from sessions.metrics import StoreMetrics
 from sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
 from sessions.pool import SlotPool, Staging
 from sessions.session import Session
-from sessions.snapshot import decode_snapshot, encode_snapshot
+from sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
 from sessions.spec import StateSpec
 from sessions.spill import SpillDir
 from t2mem.memory import FastState
@@ -121,6 +121,9 @@ class SessionStore:
         self._entries: dict[str, _Entry] = {}
         self._lru: dict[Tier, OrderedDict[_Entry, None]] = {tier: OrderedDict() for tier in Tier}
         self._expired: OrderedDict[str, float] = OrderedDict()  # episode ID -> expiry time
+        self._in_flight: dict[str, int] = {}  # episode ID -> requests admitted and not yet settled
+        self._deferred_files: list[Path] = []  # spill files of episodes expired on admission
+        self._reply_check: ReplyCheck | None = None
         self._metrics = StoreMetrics()
         self._closed = False
 
@@ -187,21 +190,74 @@ class SessionStore:
         """Safetensors bytes of the episode's state, next step, cached reply (if bytes) and flags."""
         with self.use(episode_id) as session:
             reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
-            return encode_snapshot(self.spec, session.state, session.next_step, reply, session.writes_enabled)
+            return encode_snapshot(
+                self.spec,
+                session.state,
+                session.next_step,
+                reply,
+                session.writes_enabled,
+                key=self.config.snapshot_key,
+            )
 
     def import_snapshot(self, episode_id: str, data: bytes, *, keep_step: bool = False) -> None:
-        """Load a snapshot into ``episode_id`` (created if unknown); on a mismatch nothing changes.
+        """Load a snapshot into ``episode_id`` (created if unknown); a refused one changes nothing.
 
         ``keep_step=False`` also takes the snapshot's next step, reply and flags (migration);
-        ``keep_step=True`` replaces only the state (donor-memory intervention).
+        ``keep_step=True`` replaces only the state (donor-memory intervention). The whole snapshot
+        is validated first (``sessions.snapshot.decode_snapshot``: structure, integrity tag with
+        ``config.snapshot_key``, finite values, bookkeeping, the reply through the check given to
+        ``set_reply_check``): a refusal raises ``SnapshotMismatch`` before the episode is held, so
+        its state, step, reply, flags, tier and idle time stay as they were.
         """
-        snapshot = decode_snapshot(self.spec, data)
+        snapshot = decode_snapshot(
+            self.spec, data, key=self.config.snapshot_key, check_reply=self._reply_check
+        )
         self._overwrite(
             episode_id,
             lambda slot: self._pool.load(slot, snapshot.states),
             keep_step,
             lambda s: s.restore(snapshot.next_step, snapshot.reply, snapshot.writes_enabled),
         )
+
+    def set_reply_check(self, check: ReplyCheck | None) -> None:
+        """Validate the cached reply of every imported snapshot with ``check`` (raises ``ValueError``).
+
+        The store treats replies as opaque bytes; the server hands in a check that they are replies
+        its model could have sent (call, flags, action shape and values).
+        """
+        self._reply_check = check
+
+    def request_started(self, episode_id: str) -> None:
+        """A request of ``episode_id`` was admitted (queued): it does not count as idle until
+        ``request_finished``. Non-blocking (bookkeeping under the store lock; no I/O), so an event
+        loop may call it. An episode already idle past the TTL expires now, before its request
+        runs, exactly as if the request had found it on arrival.
+        """
+        with self._lock:
+            count = self._in_flight.get(episode_id, 0)
+            if count == 0:
+                entry = self._entries.get(episode_id)
+                now = self._clock()
+                if entry is not None and not entry.held and self._is_stale(entry, now):
+                    doomed = self._expire_locked(entry)
+                    if doomed is not None:
+                        self._deferred_files.append(doomed)  # unlinked by the next sweep
+            self._in_flight[episode_id] = count + 1
+
+    def request_finished(self, episode_id: str) -> None:
+        """The request admitted by ``request_started`` was answered (or abandoned): when it was the
+        episode's last one in flight, its idle time starts now. Non-blocking."""
+        with self._lock:
+            count = self._in_flight.get(episode_id, 0) - 1
+            if count > 0:
+                self._in_flight[episode_id] = count
+                return
+            self._in_flight.pop(episode_id, None)
+            entry = self._entries.get(episode_id)
+            if entry is not None and entry.status is _Status.ACTIVE:
+                entry.session.last_used_at = self._clock()
+                if entry.tier is not None:
+                    self._lru[entry.tier].move_to_end(entry)
 
     def expire_idle(self) -> int:
         """Expire every episode idle longer than the TTL now (frees storage); returns how many."""
@@ -378,7 +434,13 @@ class SessionStore:
         entry = self._hold_active(episode_id, create=True)
         created = entry.tier is None
         try:
-            self._bring_to_device(entry)
+            try:
+                self._bring_to_device(entry)
+            except StorageError as exc:
+                if not exc.operation == "spill read":
+                    raise
+                # Its spill file cannot be read back, and the state is being replaced anyway.
+                self._bring_to_device(entry, keep_state=False)
             write_state(entry.slot)
             if created or not keep_step:
                 set_protocol(entry.session)
@@ -396,15 +458,16 @@ class SessionStore:
     # =========================================================================================
     # Moves between tiers
 
-    def _bring_to_device(self, entry: _Entry) -> None:
-        """Give the held entry a device slot holding its state (any content for a new entry)."""
+    def _bring_to_device(self, entry: _Entry, *, keep_state: bool = True) -> None:
+        """Give the held entry a device slot holding its state (any content for a new entry, or
+        without ``keep_state``: the caller overwrites it and its spill file is not read)."""
         source = entry.tier
         if source is Tier.DEVICE:
             return
         started = time.perf_counter()
         if source is Tier.DISK or not self._place_in_free_slot(entry):
             with self._transfer:
-                self._promote(entry)
+                self._promote(entry, keep_state)
         if source is not None:
             with self._lock:
                 self._metrics.record_restore(source.value, time.perf_counter() - started)
@@ -426,7 +489,7 @@ class SessionStore:
         self._release_file(old_file)
         return True
 
-    def _promote(self, entry: _Entry) -> None:
+    def _promote(self, entry: _Entry, keep_state: bool = True) -> None:
         """Make room (planned from counts, victims held up front), then move the entry in.
 
         Called with the transfer lock held.
@@ -445,7 +508,7 @@ class SessionStore:
                 self._release_file(path)
         staged = None
         try:
-            if source is Tier.DISK:
+            if source is Tier.DISK and keep_state:
                 staged = self._read_from_disk(entry)
             if demoted is not None:
                 self._move_host_to_disk(demoted)
@@ -592,31 +655,43 @@ class SessionStore:
             self._disk.release(path)
 
     def _is_stale(self, entry: _Entry, now: float) -> bool:
+        """Idle past the TTL: no request in flight or queued, none since ``last_used_at``."""
         ttl = self.config.idle_ttl_s
-        return ttl is not None and now - entry.session.last_used_at > ttl
+        return (
+            ttl is not None
+            and entry.session.episode_id not in self._in_flight
+            and now - entry.session.last_used_at > ttl
+        )
 
     def _expire_locked(self, entry: _Entry) -> Path | None:
         doomed = self._remove_locked(entry, _Status.EXPIRED)
-        self._expired[entry.session.episode_id] = self._clock()
+        episode_id = entry.session.episode_id
+        self._expired.pop(episode_id, None)
+        self._expired[episode_id] = self._clock()
+        while len(self._expired) > self.config.max_expired_ids:
+            self._expired.popitem(last=False)  # the oldest marker goes first
         self._metrics.expirations += 1
         return doomed
 
     def _sweep_locked(self, now: float) -> list[Path]:
-        """Expire idle entries past the TTL (oldest first per tier); forget markers older than one TTL."""
+        """Expire idle entries past the TTL (oldest first per tier); forget markers older than
+        ``expired_retention_ttls`` TTLs. Returns the spill files to release (outside the lock)."""
+        doomed: list[Path | None] = [*self._deferred_files]
+        self._deferred_files.clear()
         ttl = self.config.idle_ttl_s
         if ttl is None:
-            return []
-        doomed = []
+            return [path for path in doomed if path is not None]
         for lru in self._lru.values():
             stale = []
             for entry in lru:
-                if entry.held:
+                if entry.held or entry.session.episode_id in self._in_flight:
                     continue
                 if not self._is_stale(entry, now):
                     break
                 stale.append(entry)
             doomed.extend(self._expire_locked(entry) for entry in stale)
-        while self._expired and now - next(iter(self._expired.values())) > ttl:
+        retention = ttl * self.config.expired_retention_ttls
+        while self._expired and now - next(iter(self._expired.values())) > retention:
             self._expired.popitem(last=False)
         return [path for path in doomed if path is not None]
 

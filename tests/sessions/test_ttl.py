@@ -64,12 +64,17 @@ def test_sweep_expires_idle_episodes_on_every_tier(make_store, fill, clock, tmp_
         _use(store, "e0")
 
 
-def test_expiry_markers_are_forgotten_after_another_ttl(make_store, fill, clock):
-    store = make_store(device=1, ttl=5.0, clock=clock)
+def test_expiry_is_recognisable_for_the_retention_then_forgotten(make_store, fill, clock):
+    store = make_store(device=1, ttl=5.0, clock=clock)  # retention: 10 TTLs (the default)
     fill(store, "a", 1.0)
     clock.advance(6.0)
     assert store.expire_idle() == 1
-    clock.advance(6.0)
+    for _ in range(9):  # 45 s after the expiry: far longer than one TTL, still "expired"
+        clock.advance(5.0)
+        store.expire_idle()
+        with pytest.raises(Expired):
+            _use(store, "a")
+    clock.advance(5.5)
     store.expire_idle()
     with pytest.raises(NotFound):
         _use(store, "a")
