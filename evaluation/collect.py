@@ -1,7 +1,16 @@
-"""``t2mem-collect``: scripted-expert episodes of a memory task in the ``t2mem.train.data`` format.
+"""``t2mem-collect``: scripted-expert episodes of a memory task in the ``t2mem.train.data`` format,
+or as a LeRobotDataset v3.0 (``t2mem.train.lerobot``).
 
     t2mem-collect --task VideoUnmask --difficulty easy --episodes 120 --out data/vu-easy
                   [--image-size 64] [--seed-start 0] [--tail-steps 32]
+                  [--format native|lerobot] [--native DIR] [--crf 18]
+    t2mem-collect --convert NATIVE_DIR --format lerobot --out DIR [--crf 18]
+
+``--format lerobot`` collects into the native format first (``--native``, default ``OUT-native``:
+the resumable record) and then writes its usable episodes to ``--out`` as a LeRobot dataset: the
+demonstration prefix and the execution steps as frames (the prefix flagged ``demonstration``),
+the cameras as H.264 MP4 (``--crf``: 0 near-lossless, 18 the default), the expert's tail per
+episode. ``--convert`` does the second step for an existing native dataset.
 
 Episode i uses seed ``seed-start + i``. Images are rendered at ``--image-size`` directly (the
 tiny model's 64 x 64 by default). The manifest is rewritten after every episode, so an
@@ -26,7 +35,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from t2mem.train import data
+from t2mem.train import data, lerobot
+
+STATE_NAMES = ("x", "y", "z", "yaw", "finger_opening")  # MemoryTaskEnv.gripper_state()
 
 
 def run_expert(env: Any, expert: Any, seed: int, difficulty: str, tail_steps: int = 0) -> dict[str, Any]:
@@ -134,27 +145,81 @@ def collect(
     return manifest
 
 
+def to_lerobot(native: Path, out: Path, crf: int = lerobot.VideoSettings.crf) -> dict[str, Any]:
+    """Write the usable episodes of the native dataset ``native`` as a LeRobot dataset at ``out``,
+    at the tasks' control rate, with the tasks' state and action names; returns info.json."""
+    from client.tasks import ACTION_FIELDS
+    from client.tasks.scene import CONTROL_HZ
+
+    manifest = data.read_manifest(native)
+    info = lerobot.convert(
+        native,
+        out,
+        fps=CONTROL_HZ,
+        video=lerobot.VideoSettings(crf=crf),
+        state_names=STATE_NAMES if manifest.proprio_dim == len(STATE_NAMES) else None,
+        action_names=ACTION_FIELDS if manifest.action_dim == len(ACTION_FIELDS) else None,
+    )
+    print(
+        f"t2mem-collect: LeRobotDataset {info['codebase_version']} in {out}: {info['total_episodes']} "
+        f"episodes, {info['total_frames']} frames at {info['fps']} fps"
+    )
+    return info
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="t2mem-collect", description=__doc__.split("\n\n")[0])
     from client.tasks import TASKS
 
     p.add_argument("--task", default="VideoUnmask", choices=sorted(TASKS))
     p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
-    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--episodes", type=int, help="episodes to collect (required unless --convert)")
     p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--format", choices=("native", "lerobot"), default="native")
+    p.add_argument("--native", type=Path, help="--format lerobot: the native record (default: OUT-native)")
+    p.add_argument("--convert", type=Path, metavar="NATIVE_DIR", help="convert this native dataset instead")
+    p.add_argument(
+        "--crf", type=int, default=lerobot.VideoSettings.crf, help="LeRobot videos: H.264 quality (0: best)"
+    )
     p.add_argument("--image-size", type=int, default=64, help="render size (the model's; tiny: 64)")
     p.add_argument("--seed-start", type=int, default=0)
     p.add_argument(
         "--tail-steps", type=int, default=32, help="plan actions recorded past a success (chunk targets)"
     )
     args = p.parse_args(argv)
-    if args.episodes < 1:
+    if not 0 <= args.crf <= 51:
+        p.error("--crf: expected 0..51")
+    if args.convert is not None:
+        if args.format != "lerobot":
+            p.error("--convert: expected --format lerobot")
+        if not (args.convert / data.MANIFEST).is_file():
+            p.error(f"--convert: expected a native dataset ({args.convert / data.MANIFEST} missing)")
+        try:
+            to_lerobot(args.convert, args.out, args.crf)
+        except data.DataError as err:
+            print(f"t2mem-collect: {err}", file=sys.stderr)
+            return 2
+        return 0
+    if args.episodes is None or args.episodes < 1:
         p.error("--episodes: expected >= 1")
     if args.tail_steps < 0:
         p.error("--tail-steps: expected >= 0")
+    if args.native is not None and args.format != "lerobot":
+        p.error("--native: applies to --format lerobot only")
+    native = args.out
+    if args.format == "lerobot":
+        native = args.native or args.out.with_name(args.out.name + "-native")
+        if native.resolve() == args.out.resolve():
+            p.error("--native: expected another directory than --out")
     collect(
-        args.task, args.difficulty, args.episodes, args.out, args.image_size, args.seed_start, args.tail_steps
+        args.task, args.difficulty, args.episodes, native, args.image_size, args.seed_start, args.tail_steps
     )
+    if args.format == "lerobot":
+        try:
+            to_lerobot(native, args.out, args.crf)
+        except data.DataError as err:
+            print(f"t2mem-collect: {err}", file=sys.stderr)
+            return 2
     return 0
 
 

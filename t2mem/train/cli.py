@@ -1,4 +1,4 @@
-"""``t2mem-train``: train a T2Mem policy on collected episodes (``t2mem-collect``).
+"""``t2mem-train``: train a T2Mem policy on collected episodes (``t2mem-collect``, native or LeRobot).
 
     t2mem-train --config tiny --data DIR --out CKPT [--recipe tiny] [--set FIELD=VALUE ...]
                 [--resume] [--init CKPT] [--threads N] [--device auto|cpu|cuda]
@@ -11,6 +11,9 @@ top-level config fields (``--model-set horizon=16``). ``--resume`` continues the
 ``CKPT/training`` bit-exactly (same recipe and data); ``--init`` starts a fresh run from another
 checkpoint's weights (same config); with both, ``--init`` applies only while there is nothing to
 resume. ``CKPT`` is a loadable checkpoint after every save.
+
+``--data`` takes the native format or a LeRobotDataset v3.0 directory (``t2mem.train.lerobot``);
+``--lerobot-map`` says which of a LeRobot dataset's features are what (JSON, inline or a file).
 """
 
 from __future__ import annotations
@@ -33,7 +36,19 @@ from t2mem.train.trainer import Trainer, init_distributed
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="t2mem-train", description="Train T2Mem (Stage 1, alternating 2A/2B).")
     p.add_argument("--config", required=True, choices=names())
-    p.add_argument("--data", type=Path, required=True, help="a dataset directory written by t2mem-collect")
+    p.add_argument(
+        "--data",
+        type=Path,
+        required=True,
+        help="a dataset directory: t2mem-collect's native format or a LeRobotDataset v3.0 (meta/info.json)",
+    )
+    p.add_argument(
+        "--lerobot-map",
+        metavar="JSON|FILE",
+        help="LeRobot datasets: which features are the cameras, state, action, prefix flag and prompt "
+        '(e.g. \'{"cameras": {"front": "observation.images.image"}, "demonstration": null}\'); '
+        "default: observation.images.*, observation.state, action, demonstration if present, the task",
+    )
     p.add_argument("--out", type=Path, required=True, help="checkpoint directory (created)")
     p.add_argument(
         "--recipe", choices=recipe.names(), help="default: the config's name if a recipe, else paper"
@@ -77,7 +92,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.recipe or (args.config if args.config in recipe.names() else "paper"),
             **recipe.parse_overrides(args.overrides),
         )
-        dataset = data.load(args.data, skip_bad=args.skip_bad)
+        feature_map = None
+        if args.lerobot_map is not None:
+            from t2mem.train.lerobot import FeatureMap
+
+            feature_map = FeatureMap.from_json(args.lerobot_map)
+        dataset = data.load_any(args.data, skip_bad=args.skip_bad, feature_map=feature_map)
     except (ValueError, KeyError) as err:
         print(f"t2mem-train: {err}", file=sys.stderr)
         return 2

@@ -28,6 +28,9 @@ A manifest entry (``EpisodeInfo``) names the file, its size and SHA-256, the see
 lengths, the expert's outcome and task metadata (e.g. colours, target cup). ``verify`` checks
 every file against its entry (missing, truncated, wrong hash, wrong shapes); ``load`` refuses a
 dataset with problems unless told to skip them, and then lists what it skipped.
+
+``load_any`` also takes a LeRobotDataset v3.0 directory (one with ``meta/info.json``; see
+``t2mem.train.lerobot``), read into the same ``Dataset``.
 """
 
 from __future__ import annotations
@@ -345,6 +348,20 @@ def load(root: str | Path, *, skip_bad: bool = False) -> Dataset:
         raise DataError(f"{norm_path}: missing (run t2mem-collect again to finish the dataset)")
     stats = NormStats.from_dict(json.loads(norm_path.read_text()), manifest.proprio_dim, manifest.action_dim)
     return Dataset(root, manifest, episodes, stats, problems)
+
+
+def load_any(root: str | Path, *, skip_bad: bool = False, feature_map: Any = None) -> Dataset:
+    """``load`` for a native dataset, ``t2mem.train.lerobot.load`` for a LeRobotDataset v3.0
+    (detected by ``meta/info.json``) through ``feature_map`` (a ``lerobot.FeatureMap``; None: the
+    defaults). A feature map given for a native dataset is an error."""
+    root = Path(root)
+    if (root / "meta" / "info.json").is_file():
+        from t2mem.train import lerobot  # pyarrow and PyAV: imported only for LeRobot datasets
+
+        return lerobot.load(root, feature_map or lerobot.FeatureMap(), skip_bad=skip_bad)
+    if feature_map is not None:
+        raise DataError(f"{root}: a feature map applies to LeRobot datasets only (this one has {MANIFEST})")
+    return load(root, skip_bad=skip_bad)
 
 
 def compute_norm_stats(states: Sequence[np.ndarray], actions: Sequence[np.ndarray]) -> NormStats:

@@ -85,3 +85,18 @@ def test_tail_actions_round_trip_and_extend_chunks(tmp_path: Path):
     bad = data.EpisodeInfo(**{**info.to_dict(), "tail_steps": 4})
     with pytest.raises(data.DataError, match="tail_actions"):
         data.read_episode(tmp_path, bad, manifest)
+
+
+def test_load_any_detects_the_format(synthetic_data: Path, tmp_path: Path):
+    from t2mem.train import lerobot
+
+    native = data.load_any(synthetic_data)
+    assert [e.info.seed for e in native.episodes] == list(range(6)) and native.root == synthetic_data
+    lerobot.convert(synthetic_data, tmp_path / "lr", video=lerobot.VideoSettings(crf=0))
+    converted = data.load_any(tmp_path / "lr")
+    assert converted.root == tmp_path / "lr" and converted.episodes[0].info.file.startswith("data/chunk-000/")
+    np.testing.assert_array_equal(converted.episodes[3].actions, native.episodes[3].actions)
+    with pytest.raises(data.DataError, match="feature map applies to LeRobot datasets only"):
+        data.load_any(synthetic_data, feature_map=lerobot.FeatureMap())
+    with pytest.raises(data.DataError, match="manifest.json: missing"):
+        data.load_any(tmp_path)  # neither format
