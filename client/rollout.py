@@ -5,11 +5,18 @@
 
     t2mem-rollout --task VideoUnmask --difficulty easy --episodes 3 [--server ADDR]
                   [--transport grpc|http] [--video out.gif] [--disable-writes] [--seed S]
+                  [--control-hz 50] [--replan-lead K|auto]
 
 Without ``--server`` a local ``t2mem-serve`` (``--ckpt``, default: its bundled checkpoint) runs
 for the duration of the rollout. Images are rendered at the server's camera size unless
 ``--image-size`` says otherwise. Prints one progress line per episode, the success rate and
 per-call latency percentiles; ``--video`` writes the first episode as a GIF.
+
+``--control-hz HZ`` runs the env on a real-time clock (``client.control``): after the first
+action, tick ``k`` (``act`` and ``env.step``) is due at ``k / HZ`` seconds and late when it ends
+after ``(k + 1) / HZ``; each episode's line and the summary then give the late ticks and by how
+much, and ``act``'s latency between and at chunk boundaries. Without it the env steps back to
+back. ``--replan-lead`` requests chunks ahead of their boundaries (``T2MemClient(replan_lead=)``).
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from client.control import ControlClock, TickLog, format_ticks
 from client.errors import T2MemError
 from client.local_server import LocalServer, LocalServerError
 from client.schedule import WriteSchedule
@@ -44,6 +52,8 @@ class EpisodeResult:
     wall_s: float
     calls: tuple[CallRecord, ...]  # every server call of the episode, Reset and End included
     frames: tuple[Any, ...] = field(default=(), repr=False)  # prefix + executed observations (record=True)
+    ticks: TickLog | None = None  # with a control rate: every tick after the first action
+    startup_ms: float | None = None  # with a control rate: reset to the first action applied
 
     def latencies_ms(self, method: str) -> list[float]:
         """Client-side wall time of each call of ``method`` ("Act", "Observe", ...)."""
@@ -60,12 +70,14 @@ def run_episode(
     schedule: WriteSchedule | None = None,
     noise_seed: int | None = None,
     record: bool = False,
+    control_hz: float | None = None,
 ) -> EpisodeResult:
     """One episode of ``env`` (a ``client.tasks`` env): reset, prefix, act loop, end.
 
     The env's ``info["demo"]`` prefix goes through ``client.observe_demo``; then
     ``client.act(obs)`` drives ``env.step`` until it terminates or truncates. ``record`` keeps the
-    observations (for ``client.video.write_gif``).
+    observations (for ``client.video.write_gif``). ``control_hz``: every step after the first
+    runs on a ``client.control.ControlClock`` of that rate and goes into ``result.ticks``.
     """
     calls: list[CallRecord] = []
     chained = client.on_call
@@ -86,8 +98,25 @@ def run_episode(
         sent = client.observe_demo(demo)
         frames = [*demo, obs] if record else []
         steps = 0
+        clock = ControlClock(control_hz) if control_hz else None
+        ticks = TickLog(control_hz) if control_hz else None
+        execution = client.horizons.execution
+        startup_ms = None
         while True:
-            obs, _, terminated, truncated, info = env.step(client.act(obs))
+            if clock is not None and steps > 0:
+                clock.wait()
+            boundary = client.t % execution == 0
+            act_started = time.perf_counter()
+            action = client.act(obs)
+            act_ms = (time.perf_counter() - act_started) * 1e3
+            obs, _, terminated, truncated, info = env.step(action)
+            if clock is not None:
+                if steps == 0:
+                    startup_ms = (time.perf_counter() - started) * 1e3
+                    clock.start()
+                else:
+                    assert ticks is not None
+                    ticks.add(act_ms, clock.finish(), boundary)
             steps += 1
             if record:
                 frames.append(obs)
@@ -107,20 +136,25 @@ def run_episode(
         wall_s=time.perf_counter() - started,
         calls=tuple(calls),
         frames=tuple(frames),
+        ticks=ticks,
+        startup_ms=startup_ms,
     )
 
 
 def latency_table(results: Sequence[EpisodeResult], methods: Sequence[str] = ("Act", "Observe")) -> list[str]:
-    """Percentile lines of each method's client latency and server time (ms) over ``results``."""
+    """Percentile lines of each method's client latency and server time (ms) over ``results``;
+    calls of the background lane (the control loop did not wait for them) on lines of their own."""
     lines = []
     for method in methods:
-        calls = [c for r in results for c in r.calls if c.method == method]
-        if not calls:
-            continue
-        wall = np.percentile([c.latency_ms for c in calls], PERCENTILES)
-        server = np.percentile([c.timings.get("total_ms", 0.0) for c in calls], PERCENTILES)
-        cells = "  ".join(f"p{p} {w:7.1f} ({s:6.1f})" for p, w, s in zip(PERCENTILES, wall, server))
-        lines.append(f"  {method:<8} n={len(calls):<5} {cells}")
+        for background in (False, True):
+            calls = [c for r in results for c in r.calls if c.method == method and c.background == background]
+            if not calls:
+                continue
+            wall = np.percentile([c.latency_ms for c in calls], PERCENTILES)
+            server = np.percentile([c.timings.get("total_ms", 0.0) for c in calls], PERCENTILES)
+            cells = "  ".join(f"p{p} {w:7.1f} ({s:6.1f})" for p, w, s in zip(PERCENTILES, wall, server))
+            label = f"{method}{' (bg)' if background else ''}"
+            lines.append(f"  {label:<13} n={len(calls):<5} {cells}")
     return lines
 
 
@@ -131,6 +165,7 @@ def progress_line(done: int, total: int, result: EpisodeResult, successes: int, 
         f"[{'#' * filled}{'-' * (width - filled)}] {done}/{total}  seed {result.seed}: {outcome}"
         f"{f' ({result.reason})' if result.reason else ''}, {result.steps} steps, {result.wall_s:.1f} s"
         f"  | successes {successes}/{done}"
+        + (f"\n    {format_ticks(result.ticks.summary())}" if result.ticks is not None else "")
     )
 
 
@@ -151,10 +186,30 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--disable-writes", action="store_true", help="skip every memory write (intervention)")
     p.add_argument("--noise-seed", type=int, help="fixed initial noise (seed + control step) per chunk")
     p.add_argument("--timeout-s", type=float, default=30.0, help="deadline of one call")
+    p.add_argument("--control-hz", type=float, help="run the env on a real-time clock at this rate")
+    p.add_argument(
+        "--replan-lead", help="request each chunk K control steps before its boundary (K or 'auto')"
+    )
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error("--episodes: expected >= 1")
+    if args.control_hz is not None and not args.control_hz > 0:
+        p.error(f"--control-hz: expected > 0 (Hz), got {args.control_hz}")
+    args.replan_lead = parse_lead(p, args.replan_lead)
     return args
+
+
+def parse_lead(p: argparse.ArgumentParser, text: str | None) -> int | str | None:
+    """``--replan-lead``: None, ``"auto"`` or a tick count >= 1 (checked against the horizons later)."""
+    if text is None or text == "auto":
+        return text
+    try:
+        lead = int(text)
+    except ValueError:
+        lead = 0
+    if lead < 1:
+        p.error(f"--replan-lead: expected 'auto' or control steps >= 1, got {text!r}")
+    return lead
 
 
 def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
@@ -163,13 +218,23 @@ def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
     from client.video import write_gif
 
     results: list[EpisodeResult] = []
-    with T2MemClient(address, args.transport, token=args.token, timeout_s=args.timeout_s) as client:
+    client = T2MemClient(
+        address,
+        args.transport,
+        token=args.token,
+        timeout_s=args.timeout_s,
+        replan_lead=args.replan_lead,
+        control_hz=args.control_hz,
+    )
+    with client:
         meta = client.metadata
         size = args.image_size or meta.cameras[0].height
         print(
             f"t2mem-rollout: {args.task} {args.difficulty}, {args.episodes} episodes from seed {args.seed}; "
             f"model {meta.model_name!r} via {args.transport} at {address}; "
-            f"images {size}x{size}{'; writes disabled' if args.disable_writes else ''}",
+            f"images {size}x{size}{'; writes disabled' if args.disable_writes else ''}"
+            + (f"; real-time at {args.control_hz:g} Hz" if args.control_hz else "")
+            + (f"; replan lead {args.replan_lead}" if args.replan_lead is not None else ""),
             flush=True,
         )
         env = make(args.task, image_size=size)
@@ -184,6 +249,7 @@ def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
                     disable_writes=args.disable_writes,
                     noise_seed=args.noise_seed,
                     record=record,
+                    control_hz=args.control_hz,
                 )
                 results.append(result)
                 if record:
@@ -197,6 +263,14 @@ def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
     print(f"success rate: {successes}/{len(results)} = {100 * successes / len(results):.1f}%")
     print("latency ms, client wall (server total), " + ", ".join(f"p{p}" for p in PERCENTILES) + ":")
     print("\n".join(latency_table(results)))
+    if args.control_hz:
+        overall = TickLog.merge(r.ticks for r in results if r.ticks is not None).summary()
+        startup = np.percentile([r.startup_ms for r in results if r.startup_ms is not None], PERCENTILES)
+        print(f"control at {args.control_hz:g} Hz, all episodes: {format_ticks(overall)}")
+        print(
+            "start-up (reset to the first action) ms "
+            + "  ".join(f"p{p} {v:.1f}" for p, v in zip(PERCENTILES, startup))
+        )
     if args.video is not None:
         first = results[0]
         frames = f"{first.prefix_frames} prefix frames, {first.steps} steps"

@@ -63,3 +63,31 @@ def test_local_server_that_cannot_start_shows_its_output(tmp_path: Path) -> None
     with pytest.raises(LocalServerError, match="exited with status 2") as info:
         LocalServer.start(tmp_path / "missing-checkpoint")
     assert "missing-checkpoint" in str(info.value)
+
+
+def test_rollout_cli_on_a_real_time_clock_with_a_replan_lead(
+    live_server: LocalServer, server_token: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["--server", live_server.address("grpc"), "--token", server_token, "--episodes", "1"]
+    assert main([*argv, "--seed", "2", "--control-hz", "50", "--replan-lead", "auto"]) == 0
+    out = capsys.readouterr().out
+    assert "real-time at 50 Hz; replan lead auto" in out
+    assert "1/1  seed 2:" in out and "\n    late ticks " in out  # the episode's own tick line
+    assert "control at 50 Hz, all episodes: late ticks " in out and "act ms between boundaries p50" in out
+    assert "start-up (reset to the first action) ms p50" in out and "  Act (bg) " in out
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--replan-lead", "0"], "--replan-lead: expected 'auto' or control steps >= 1, got '0'"),
+        (["--replan-lead", "soon"], "--replan-lead: expected 'auto' or control steps >= 1, got 'soon'"),
+        (["--control-hz", "0"], "--control-hz: expected > 0 (Hz), got 0.0"),
+    ],
+)
+def test_rollout_cli_refuses_bad_control_flags(
+    flags: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--server", "127.0.0.1:1", *flags])
+    assert exc.value.code == 2 and message in capsys.readouterr().err

@@ -1,0 +1,144 @@
+"""A real-time control clock and its tick log: which ticks were late, and by how much.
+
+    clock = ControlClock(50.0)          # 50 Hz: a 20 ms period
+    log = TickLog(50.0)
+    clock.start()                       # after the first action (start-up is not a tick)
+    while not done:
+        clock.wait()                    # sleep until tick k is due: origin + k * period
+        started = clock.now()
+        action = policy.act(obs)
+        act_ms = (clock.now() - started) * 1e3
+        obs, done = robot.step(action)
+        log.add(act_ms, clock.finish(), boundary)   # late by how much (ms), 0 when on time
+
+Tick ``k`` is due at ``origin + k * period`` and must finish (action computed and applied) by
+``origin + (k + 1) * period``; it is late when it finishes after that, by the difference. The
+clock never shifts: after a stall the following ticks start at once, and each one that still
+ends past its own deadline is late too (the missed ticks of a robot whose command did not
+arrive). ``start`` is called once the first action exists: a robot does not move before it.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+PERCENTILES = (50, 99)
+
+
+class ControlClock:
+    """Ticks of ``1 / hz`` seconds from ``start()`` (``now`` and ``sleep`` injectable for tests)."""
+
+    def __init__(
+        self,
+        hz: float,
+        now: Callable[[], float] = time.perf_counter,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not hz > 0:
+            raise ValueError(f"control_hz: expected > 0 (Hz), got {hz}")
+        self.hz = hz
+        self.period = 1.0 / hz
+        self.now = now
+        self._sleep = sleep
+        self.origin: float | None = None
+        self.tick = 0  # the tick to run next
+
+    def start(self) -> None:
+        """Tick 0 is due now."""
+        self.origin = self.now()
+        self.tick = 0
+
+    def wait(self) -> None:
+        """Sleep until the next tick is due (at once when behind)."""
+        remaining = self._due(self.tick) - self.now()
+        if remaining > 0:
+            self._sleep(remaining)
+
+    def finish(self) -> float:
+        """End the current tick; returns how late it finished, in ms (0.0 when on time)."""
+        late_s = self.now() - self._due(self.tick + 1)
+        self.tick += 1
+        return max(0.0, late_s * 1e3)
+
+    def _due(self, tick: int) -> float:
+        if self.origin is None:
+            raise RuntimeError("ControlClock: call start() first")
+        return self.origin + tick * self.period
+
+
+@dataclass
+class TickLog:
+    """Per tick: ``act`` wall ms, lateness ms (0: on time), whether it was a chunk boundary."""
+
+    hz: float
+    act_ms: list[float] = field(default_factory=list)
+    late_ms: list[float] = field(default_factory=list)
+    boundary: list[bool] = field(default_factory=list)
+
+    def add(self, act_ms: float, late_ms: float, boundary: bool) -> None:
+        self.act_ms.append(act_ms)
+        self.late_ms.append(late_ms)
+        self.boundary.append(boundary)
+
+    @property
+    def ticks(self) -> int:
+        return len(self.late_ms)
+
+    @property
+    def late(self) -> int:
+        return sum(ms > 0 for ms in self.late_ms)
+
+    @classmethod
+    def merge(cls, logs: Iterable[TickLog]) -> TickLog:
+        """One log of every tick of ``logs`` (all at the same rate)."""
+        logs = list(logs)
+        rates = {log.hz for log in logs}
+        if len(rates) > 1:
+            raise ValueError(f"logs: expected one control rate, got {sorted(rates)}")
+        out = cls(rates.pop() if rates else 0.0)
+        for log in logs:
+            out.act_ms += log.act_ms
+            out.late_ms += log.late_ms
+            out.boundary += log.boundary
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """Late ticks (count, fraction, lateness p50 / p99 / max over the late ones) and ``act``
+        ms p50 / p99 / max at non-boundary and boundary ticks (None where there are none)."""
+        late = [ms for ms in self.late_ms if ms > 0]
+        inner = [ms for ms, b in zip(self.act_ms, self.boundary) if not b]
+        edges = [ms for ms, b in zip(self.act_ms, self.boundary) if b]
+        return {
+            "control_hz": self.hz,
+            "ticks": self.ticks,
+            "late": len(late),
+            "late_fraction": len(late) / self.ticks if self.ticks else 0.0,
+            "lateness_ms": _spread(late),
+            "act_ms": _spread(inner),
+            "act_boundary_ms": _spread(edges),
+        }
+
+
+def _spread(values: Sequence[float]) -> dict[str, float] | None:
+    if not values:
+        return None
+    p = np.percentile(values, PERCENTILES)
+    return {**{f"p{q}": float(v) for q, v in zip(PERCENTILES, p)}, "max": float(max(values))}
+
+
+def format_ticks(summary: dict[str, Any]) -> str:
+    """One line: late ticks and by how much, and act latency off and at boundaries."""
+
+    def spread(s: dict[str, float] | None) -> str:
+        return "-" if s is None else f"p50 {s['p50']:.2f} / p99 {s['p99']:.2f} / max {s['max']:.2f}"
+
+    return (
+        f"late ticks {summary['late']}/{summary['ticks']} = {100 * summary['late_fraction']:.2f}% "
+        f"(late by ms {spread(summary['lateness_ms'])}); act ms between boundaries "
+        f"{spread(summary['act_ms'])}, at boundaries {spread(summary['act_boundary_ms'])}"
+    )
