@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 
 from t2mem import checkpoint
-from t2mem.config import get_config, names
+from t2mem.config import PolicyConfig, get_config, names
 from t2mem.policy import T2MemPolicy
 from t2mem.train import batches, data, recipe, state
 from t2mem.train.trainer import Trainer, init_distributed
@@ -82,6 +82,24 @@ def _model_overrides(items: list[str]) -> dict:
     return out
 
 
+def data_misfit(cfg: PolicyConfig, manifest: data.Manifest) -> str:
+    """Why the dataset's state, action or cameras do not fit the config ("" when they do)."""
+    problems = []
+    if manifest.proprio_dim != cfg.proprio_dim:
+        problems.append(f"state dim {manifest.proprio_dim} (the config's proprio_dim is {cfg.proprio_dim})")
+    if manifest.action_dim != cfg.action_dim:
+        problems.append(f"action dim {manifest.action_dim} (the config's action_dim is {cfg.action_dim})")
+    unknown = [c for c in manifest.cameras if c not in cfg.cameras]
+    if unknown:
+        problems.append(f"camera(s) {unknown} not among the config's {list(cfg.cameras)}")
+    if not problems:
+        return ""
+    return (
+        "does not fit config " + cfg.name + ": " + "; ".join(problems)
+        + " (--model-set proprio_dim=N / action_dim=N, or --lerobot-map to name the cameras)"
+    )  # fmt: skip
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if args.threads:
@@ -104,6 +122,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     for problem in dataset.skipped:
         print(f"t2mem-train: skipped {problem}", file=sys.stderr)
     cfg = get_config(args.config, **_model_overrides(args.model_overrides))
+    misfit = data_misfit(cfg, dataset.manifest)
+    if misfit:
+        print(f"t2mem-train: --data {args.data}: {misfit}", file=sys.stderr)
+        return 2
     policy = T2MemPolicy(cfg, device=device, norm_stats=dataset.norm_stats, seed=r.seed)
     if args.init and not (args.resume and state.latest(args.out) is not None):
         source = checkpoint.load(args.init, device=device)

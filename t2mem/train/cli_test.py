@@ -55,7 +55,7 @@ def test_trains_on_a_lerobot_dataset(synthetic_data: Path, tmp_path: Path):
     assert (out / "model.safetensors").is_file()
 
 
-def test_bad_feature_maps_are_usage_errors(synthetic_data: Path, tmp_path: Path, capsys):
+def test_bad_maps_and_misfits_are_usage_errors(synthetic_data: Path, tmp_path: Path, capsys):
     """Refused before a model is built (in process: nothing here trains)."""
     from t2mem.train import cli, lerobot
 
@@ -68,4 +68,9 @@ def test_bad_feature_maps_are_usage_errors(synthetic_data: Path, tmp_path: Path,
     assert "feature map applies to LeRobot datasets only" in capsys.readouterr().err
     assert cli.main([*args, "--data", str(tmp_path / "lr"), "--lerobot-map", '{"state": 1}']) == 2
     assert "state: expected a feature key" in capsys.readouterr().err
+    renamed = '{"cameras": {"left": "observation.images.front"}}'
+    assert cli.main([*args, "--data", str(tmp_path / "lr"), "--lerobot-map", renamed]) == 2
+    assert "camera(s) ['left'] not among the config's ['front', 'wrist']" in capsys.readouterr().err
+    assert cli.main([*args, "--data", str(synthetic_data), "--model-set", "proprio_dim=4"]) == 2
+    assert "state dim 5 (the config's proprio_dim is 4)" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()

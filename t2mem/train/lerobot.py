@@ -40,8 +40,8 @@ usual LeRobot names. It returns the ``t2mem.train.data.Dataset`` the trainer tak
 stats computed from the execution frames as for the native format. Problems raise
 ``LeRobotError`` naming the file and the key.
 
-Costs: writing encodes each frame once (libx264 at 64 x 64: about 1 ms a frame on one core);
-reading decodes each video file once, sequentially, and holds one decoded file per camera.
+Costs: writing encodes each frame once per camera; reading decodes each video file once,
+sequentially, and holds one decoded file per camera.
 """
 
 from __future__ import annotations
@@ -188,13 +188,14 @@ def _stats_json(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict
 
 @dataclass(frozen=True)
 class VideoSettings:
-    """How the cameras are encoded (PyAV). yuv444p keeps full colour resolution, which a 64 x 64
-    image needs; crf 0 is near-lossless (RGB <-> YUV rounding only). ``g``: frames per keyframe
-    (2, as LeRobot records, keeps random access cheap)."""
+    """How the cameras are encoded (PyAV, H.264). yuv444p keeps full colour resolution, which a
+    64 x 64 image needs; crf 0 (the default) is lossless in YUV, so a decoded pixel is within 2 of
+    255 of the original (the RGB <-> YUV rounding); higher crf trades edges for size (0..51).
+    ``g``: frames per keyframe (2, as LeRobot records, keeps random access cheap)."""
 
     codec: str = "libx264"
     pix_fmt: str = "yuv444p"
-    crf: int = 18
+    crf: int = 0
     g: int = 2
 
     def options(self) -> dict[str, str]:
