@@ -28,23 +28,53 @@
  * degree-7 exp; both share exp(-z^2 / 2).
  *
  * Requires N, D and HD to be multiples of 16 and every array contiguous; the Python side checks.
- * Vectors are GCC vector extensions: the compiler lowers them to the machine's SIMD width.
+ *
+ * Machine fit, chosen at compile time (-march=native) and load time:
+ *   - vector width VL: 16 FP32 lanes where AVX-512F is available (__AVX512F__), else 8 (AVX2 and
+ *     others); -DT2MEM_VL=8|16 forces one (tests build both). GCC vector extensions of exactly
+ *     the machine's register width, so no type is split into register pairs.
+ *   - register tiles of the products: as many accumulators as the register file holds beside the
+ *     B row and the broadcast A value: 16 of 32 zmm registers with 16 lanes (4x4, 8x2, 16x1
+ *     vectors), 12 of 16 ymm registers with 8 lanes (6x2 vectors, rows left over in 5x2).
+ *   - cache blocking: the K panel of a product is sized so that its slice of B fits half the L1
+ *     data cache, read with sysconf(_SC_LEVEL1_DCACHE_SIZE) at load (32 KiB when unknown;
+ *     -DT2MEM_L1_BYTES forces one). The L2 size (sysconf(_SC_LEVEL2_CACHE_SIZE)) is reported
+ *     beside the head's working set (t2mem_kernel_info): scratch buffers with disjoint lives
+ *     share storage, so at the reference size a task (scratch, state and W0) is about 536 KiB.
+ *     Starting the next task's prefetch later, when that and the prefetch overflow a 512 KiB L2,
+ *     measured no different on a Zen 3 (AVX2, 512 KiB L2), so the prefetch starts at once.
  */
 #include <math.h>
 #include <pthread.h>
 #include <stdint.h>
+#include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
-#define VL 16
-typedef float vf __attribute__((vector_size(64), aligned(4)));
-typedef int32_t vi __attribute__((vector_size(64), aligned(4)));
+#ifndef T2MEM_VL
+#if defined(__AVX512F__)
+#define T2MEM_VL 16
+#else
+#define T2MEM_VL 8
+#endif
+#endif
+#if T2MEM_VL != 8 && T2MEM_VL != 16
+#error "T2MEM_VL must be 8 or 16"
+#endif
+#define VL T2MEM_VL
+typedef float vf __attribute__((vector_size(4 * VL), aligned(4)));
+typedef int32_t vi __attribute__((vector_size(4 * VL), aligned(4)));
 
 enum { S_LOSS, S_GRAD_SQ, S_CURV, S_Q, S_B, S_ELL, S_ETA, S_ALIGN, S_RESID, S_NOVELTY, S_BETA, S_STEP, NSTAT };
 
 static inline vf vload(const float *p) { return *(const vf *)p; }
 static inline void vstore(float *p, vf x) { *(vf *)p = x; }
+#if VL == 16
 static inline vf vsplat(float x) { return (vf){x, x, x, x, x, x, x, x, x, x, x, x, x, x, x, x}; }
+#else
+static inline vf vsplat(float x) { return (vf){x, x, x, x, x, x, x, x}; }
+#endif
 static inline vf vselect(vi mask, vf yes, vf no) { return (vf)((mask & (vi)yes) | (~mask & (vi)no)); }
 
 static double vsum(vf x) {
@@ -77,7 +107,7 @@ static void trickle_refill(Trickle *tr) {
 }
 
 #define DEF_TILE(RB, CW)                                                                            \
-    static inline void tile_##RB##_##CW(int K, const float *A, long rsa, long csa, const float *B, \
+    __attribute__((noinline)) static void tile_##RB##_##CW(int K, const float *A, long rsa, long csa, const float *B, \
                                         long ldb, float *C, long ldc, float alpha, int acc,         \
                                         const float *bias, Trickle *tr) {                           \
         const char *pp = tr->p;                                                                     \
@@ -110,20 +140,36 @@ static void trickle_refill(Trickle *tr) {
         if (!pl) trickle_refill(tr);                                                                \
     }
 
+/* Register tiles: RB rows x CW vectors of accumulators, plus CW vectors of B and one broadcast
+ * of A in registers; sized to the register file (see the header). */
+#if VL == 16
 DEF_TILE(4, 4)
-DEF_TILE(1, 4)
 DEF_TILE(8, 2)
-DEF_TILE(1, 2)
 DEF_TILE(16, 1)
+#define WIDE_CW 4
+#else
+DEF_TILE(6, 2)
+DEF_TILE(5, 2)
+DEF_TILE(6, 1)
+DEF_TILE(5, 1)
+#define WIDE_CW 2
+#endif
+DEF_TILE(1, 4)
+DEF_TILE(1, 2)
 DEF_TILE(1, 1)
 
-/* Column blocks of CW vectors, rows in blocks of RB (then one by one), while NC allows. */
-#define COLUMN_BLOCKS(CW, RB)                                                                       \
+/* Column blocks of CW vectors; rows in blocks of RB, then RB2 (the split RB a + RB2 b = M with
+ * the fewest RB2 blocks, RB2 = RB - 1, where M allows), then one by one. */
+#define COLUMN_BLOCKS(CW, RB, RB2)                                                                  \
     for (; j + CW * VL <= NC; j += CW * VL) {                                                       \
-        int i = 0;                                                                                  \
-        for (; i + RB <= M; i += RB)                                                                \
+        int b2 = (RB - M % RB) % RB, i = 0;                                                         \
+        if (b2 * RB2 > M) b2 = 0;                                                                   \
+        for (; i + RB <= M - b2 * RB2; i += RB)                                                     \
             tile_##RB##_##CW(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc, \
                              bias ? bias + j : 0, tr);                                             \
+        for (; i + RB2 <= M; i += RB2)                                                              \
+            tile_##RB2##_##CW(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha,     \
+                              acc, bias ? bias + j : 0, tr);                                       \
         for (; i < M; i++)                                                                          \
             tile_1_##CW(K, A + i * rsa, rsa, csa, B + j, ldb, C + i * ldc + j, ldc, alpha, acc,      \
                         bias ? bias + j : 0, tr);                                                  \
@@ -132,18 +178,35 @@ DEF_TILE(1, 1)
 static void gemm_panel(int M, int NC, int K, const float *A, long rsa, long csa, const float *B, long ldb,
                        float *C, long ldc, float alpha, int acc, const float *bias, Trickle *tr) {
     int j = 0;
-    COLUMN_BLOCKS(4, 4)
-    COLUMN_BLOCKS(2, 8)
-    COLUMN_BLOCKS(1, 16)
+#if VL == 16
+    COLUMN_BLOCKS(4, 4, 4)
+    COLUMN_BLOCKS(2, 8, 8)
+    COLUMN_BLOCKS(1, 16, 16)
+#else
+    COLUMN_BLOCKS(2, 6, 5)
+    COLUMN_BLOCKS(1, 6, 5)
+#endif
 }
 
-/* K is split so that the slice of B one column block reads (up to 64 columns) stays within
- * 32 KiB, i.e. in L1 while every row block passes over it. */
+#ifndef T2MEM_L1_BYTES
+#define T2MEM_L1_BYTES 0 /* 0: read at load */
+#endif
+static long l1_bytes = 32768, l2_bytes = 524288;
+
+__attribute__((constructor)) static void read_cache_sizes(void) {
+    long l1 = T2MEM_L1_BYTES > 0 ? T2MEM_L1_BYTES : sysconf(_SC_LEVEL1_DCACHE_SIZE);
+    long l2 = sysconf(_SC_LEVEL2_CACHE_SIZE);
+    if (l1 > 0) l1_bytes = l1;
+    if (l2 > 0) l2_bytes = l2;
+}
+
+/* K is split so that the slice of B one column block reads (up to WIDE_CW vectors wide) fills
+ * at most half the L1, staying there while every row block passes over it. */
 static void gemm(int M, int NC, int K, const float *A, long rsa, long csa, const float *B, long ldb,
                  float *C, long ldc, float alpha, int acc, const float *bias, Trickle *tr) {
-    const int width = NC < 4 * VL ? NC : 4 * VL;
-    int kc = (int)(32768 / (sizeof(float) * width)) / VL * VL;
-    if (kc < VL) kc = VL;
+    const int width = NC < WIDE_CW * VL ? NC : WIDE_CW * VL;
+    int kc = (int)(l1_bytes / 2 / ((long)sizeof(float) * width)) / 16 * 16;
+    if (kc < 16) kc = 16;
     for (int k0 = 0; k0 < K; k0 += kc) {
         const int kk = K - k0 < kc ? K - k0 : kc;
         gemm_panel(M, NC, kk, A + k0 * csa, rsa, csa, B + (long)k0 * ldb, ldb, C, ldc, alpha, acc || k0 > 0,
@@ -151,9 +214,12 @@ static void gemm(int M, int NC, int K, const float *A, long rsa, long csa, const
     }
 }
 
-/* dst[c, r] = src[r, c] for rows and cols multiples of 16, in 16 x 16 blocks held in vectors:
- * four stages, stage k swapping bit k of the row index with bit k of the column index. */
+/* dst[c, r] = src[r, c] for rows and cols multiples of VL, in VL x VL blocks held in vectors:
+ * log2(VL) stages, stage k swapping bit k of the row index with bit k of the column index
+ * (lo[k][j] = j & 2^k ? VL + j - 2^k : j, hi[k][j] = j & 2^k ? VL + j : j + 2^k). */
 static void transpose(const float *src, int rows, int cols, float *dst) {
+#if VL == 16
+    enum { STAGES = 4 };
     static const vi lo[4] = {
         {0, 16, 2, 18, 4, 20, 6, 22, 8, 24, 10, 26, 12, 28, 14, 30},
         {0, 1, 16, 17, 4, 5, 20, 21, 8, 9, 24, 25, 12, 13, 28, 29},
@@ -166,11 +232,24 @@ static void transpose(const float *src, int rows, int cols, float *dst) {
         {4, 5, 6, 7, 20, 21, 22, 23, 12, 13, 14, 15, 28, 29, 30, 31},
         {8, 9, 10, 11, 12, 13, 14, 15, 24, 25, 26, 27, 28, 29, 30, 31},
     };
+#else
+    enum { STAGES = 3 };
+    static const vi lo[3] = {
+        {0, 8, 2, 10, 4, 12, 6, 14},
+        {0, 1, 8, 9, 4, 5, 12, 13},
+        {0, 1, 2, 3, 8, 9, 10, 11},
+    };
+    static const vi hi[3] = {
+        {1, 9, 3, 11, 5, 13, 7, 15},
+        {2, 3, 10, 11, 6, 7, 14, 15},
+        {4, 5, 6, 7, 12, 13, 14, 15},
+    };
+#endif
     for (int bi = 0; bi < rows; bi += VL)
         for (int bj = 0; bj < cols; bj += VL) {
             vf r[VL];
             for (int i = 0; i < VL; i++) r[i] = vload(src + (long)(bi + i) * cols + bj);
-            for (int k = 0; k < 4; k++) {
+            for (int k = 0; k < STAGES; k++) {
                 const int bit = 1 << k;
                 for (int i = 0; i < VL; i++) {
                     if (i & bit) continue;
@@ -470,12 +549,16 @@ typedef struct {
     int slot;
 } WorkerArg;
 
+/* Exactly what ``worker`` carves: 7 [N,HD], 2 [D,HD], 1 [D,N], 7 [N,D], 3 [N,N], [HD], [D]. */
+static long scratch_floats(long N, long D, long HD) {
+    return 7 * N * HD + 2 * D * HD + D * N + 7 * N * D + 3 * N * N + HD + D + 32 * VL;
+}
+
 static void *worker(void *arg) {
     Job *jb = ((WorkerArg *)arg)->jb;
     const int slot = ((WorkerArg *)arg)->slot;
     const long N = jb->N, D = jb->D, HD = jb->HD;
-    /* exactly what is carved below: 9 [N,HD], 2 [D,HD], 1 [D,N], 7 [N,D], 3 [N,N], [HD], [D] */
-    const long total = 9 * N * HD + 2 * D * HD + D * N + 7 * N * D + 3 * N * N + HD + D + 32 * VL;
+    const long total = scratch_floats(N, D, HD);
     if (scratch_len[slot] < total) {
         free(scratch_mem[slot]);
         scratch_mem[slot] = NULL;
@@ -489,8 +572,8 @@ static void *worker(void *arg) {
     float *cur = scratch_mem[slot];
     Scratch s;
     s.z = carve(&cur, N * HD); s.a = carve(&cur, N * HD); s.gp = carve(&cur, N * HD);
-    s.dz = carve(&cur, N * HD); s.dzt = carve(&cur, N * HD); s.u = carve(&cur, N * HD);
-    s.ap = carve(&cur, N * HD); s.tT = carve(&cur, N * HD); s.aT = carve(&cur, N * HD);
+    s.dz = carve(&cur, N * HD); s.dzt = carve(&cur, N * HD); s.aT = carve(&cur, N * HD);
+    s.ap = carve(&cur, N * HD); s.u = s.ap; s.tT = s.ap; /* tT, then u, then ap: disjoint lives */
     s.g1 = carve(&cur, D * HD); s.g2 = carve(&cur, D * HD); s.kT = carve(&cur, D * N);
     s.y = carve(&cur, N * D); s.dy = carve(&cur, N * D); s.dyT = carve(&cur, N * D);
     s.dyt = carve(&cur, N * D); s.errp = carve(&cur, N * D); s.cross = carve(&cur, N * D);
@@ -550,3 +633,22 @@ int t2mem_write_fp32(int L, int B, int H, int N, int D, int HD, float *const *w1
     return jb.next < jb.tasks ? -1 : 0;
 }
 
+
+/* The build's machine fit, in words: lanes, tiles, cache sizes it blocks for. */
+int t2mem_kernel_info(char *buf, int len) {
+#if VL == 16
+    const char *tiles = "4x4, 8x2, 16x1";
+#else
+    const char *tiles = "6x2, 5x2";
+#endif
+    return snprintf(buf, (size_t)len, "%d lanes, tiles %s vectors, L1 %ld KiB, L2 %ld KiB", VL, tiles,
+                    l1_bytes / 1024, l2_bytes / 1024);
+}
+
+int t2mem_lanes(void) { return VL; }
+
+/* Bytes one task keeps hot: its scratch, its state and (adaptive) its W0. */
+long t2mem_task_bytes(int N, int D, int HD, int adaptive) {
+    const long dh = (long)D * HD, state = 2 * dh + HD + D;
+    return (scratch_floats(N, D, HD) + state + (adaptive ? state : 0)) * (long)sizeof(float);
+}

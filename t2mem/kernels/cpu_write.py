@@ -1,11 +1,13 @@
 """The fused CPU write (``cpu_write.c``): build, load and call.
 
-The C source is compiled on first use with the system C compiler (``$CC``, else ``cc``) for
-this machine (``-O3 -march=native``) into a cache folder (``$T2MEM_KERNEL_CACHE``, else
-``~/.cache/t2mem/kernels``; the temp folder when that is not writable), keyed by a hash of the
-source, the flags, the compiler and the CPU, and loaded with ctypes. Without a compiler, or with
-``T2MEM_FUSED_WRITE=0``, ``available()`` is False and callers keep the torch closed form
-(``t2mem.memory.write``), which computes the same rule.
+The C source is compiled on first use for this machine (``t2mem.kernels.build``: ``$CC``,
+``-O3 -march=native``, cached by source, flags, compiler and CPU) and loaded with ctypes. The
+build fits the machine: 8-lane vectors and 6x2 register tiles on AVX2, 16 lanes on AVX-512, its
+K panels sized from the L1 it reads at load (``Kernel.info`` says which). ``build(lanes=,
+l1_bytes=)`` makes a forced variant (tests hold each to the reference). Without a compiler
+``available()`` is False and callers keep the torch closed form (``t2mem.memory.write``), which
+computes the same rule; which of the two serves is chosen by measurement in
+``t2mem.kernels.dispatch``.
 
 ``write_layers`` runs one write per layer for every (layer, episode, head) in a single call that
 releases the GIL: serving, in place, FP32 on the CPU, no autograd.
@@ -14,38 +16,30 @@ releases the GIL: serving, in place, FP32 on the CPU, no autograd.
 from __future__ import annotations
 
 import ctypes
-import hashlib
 import logging
 import math
-import os
-import platform
-import shutil
-import subprocess
-import tempfile
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
+from t2mem.kernels.build import KernelUnavailable, shared_library
 from t2mem.memory import FastState, WriteStats
 
 log = logging.getLogger(__name__)
 
+__all__ = ["Kernel", "KernelUnavailable", "Unsupported", "available", "build", "native", "write_layers"]
+
 SOURCE = Path(__file__).with_name("cpu_write.c")
-FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-shared", "-fPIC", "-pthread")
-LANES = 16  # N, d and h must be multiples of this
+LANES = 16  # N, d and h must be multiples of this (whichever vector width the build has)
 NSTATS = len(WriteStats._fields)
-ENV_SWITCH = "T2MEM_FUSED_WRITE"
 
 _lock = threading.Lock()
-_lib: ctypes.CDLL | None = None
-_error: str | None = None
+_kernels: dict[tuple[int | None, int | None], Kernel] = {}
+_errors: dict[tuple[int | None, int | None], str] = {}
 _P = ctypes.POINTER(ctypes.c_void_p)
-
-
-class KernelUnavailable(RuntimeError):
-    """The fused write cannot run here (no compiler, a failed build, or switched off)."""
 
 
 class Unsupported(ValueError):
@@ -58,73 +52,49 @@ def sizes_fit(n: int, d: int, h: int) -> bool:
     return not (n % LANES or d % LANES or h % LANES)
 
 
-def _cache_dir() -> Path:
-    root = os.environ.get("T2MEM_KERNEL_CACHE")
-    return Path(root) if root else Path.home() / ".cache" / "t2mem" / "kernels"
+@dataclass(frozen=True)
+class Kernel:
+    """One loaded build of ``cpu_write.c``: its vector width and what it was fitted to."""
+
+    lib: ctypes.CDLL
+    path: Path
+    lanes: int  # FP32 lanes per vector (8: AVX2 and others, 16: AVX-512)
+    info: str  # e.g. "8 lanes, tiles 6x2, 5x2 vectors, L1 32 KiB, L2 512 KiB"
+
+    def task_bytes(self, n: int, d: int, h: int, adaptive: bool = True) -> int:
+        """Bytes one (layer, episode, head) task keeps hot: scratch, state and (adaptive) W0."""
+        return int(self.lib.t2mem_task_bytes(n, d, h, int(adaptive)))
+
+    def write_layers(self, *args, **kw) -> list[WriteStats]:
+        """``write_layers`` (the module function) with this build."""
+        return write_layers(*args, kernel=self, **kw)
 
 
-def _compiler() -> str | None:
-    cc = os.environ.get("CC") or "cc"
-    return shutil.which(cc)
-
-
-def _cpu_signature() -> str:
-    """What ``-march=native`` depends on: the CPU's model and feature flags (Linux), else the
-    platform's processor string."""
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.machine() + platform.processor()
-    keep = [line for line in text.splitlines() if line.startswith(("model name", "flags"))]
-    return "\n".join(dict.fromkeys(keep))  # one line of each kind (every core repeats them)
-
-
-def _build(cc: str) -> Path:
-    version = subprocess.run([cc, "--version"], capture_output=True, text=True, check=False).stdout
-    stamp = " ".join((cc, *FLAGS, version, _cpu_signature()))
-    key = hashlib.sha256(SOURCE.read_bytes() + stamp.encode()).hexdigest()[:16]
-    name = f"cpu_write-{key}.so"
-    for folder in (_cache_dir(), Path(tempfile.gettempdir()) / f"t2mem-kernels-{os.getuid()}"):
-        if (folder / name).exists():
-            return folder / name
-        try:
-            folder.mkdir(parents=True, exist_ok=True)
-            return _compile(cc, folder / name)
-        except OSError:  # an unwritable cache folder: the next one
-            continue
-    raise KernelUnavailable(f"no writable folder to build {SOURCE.name} in (set T2MEM_KERNEL_CACHE)")
-
-
-def _compile(cc: str, target: Path) -> Path:
-    with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
-        built = Path(tmp) / target.name
-        proc = subprocess.run(
-            [cc, *FLAGS, str(SOURCE), "-o", str(built), "-lm"], capture_output=True, text=True
-        )
-        if proc.returncode != 0:
-            raise KernelUnavailable(f"{cc} failed to build {SOURCE.name}:\n{proc.stderr.strip()}")
-        os.replace(built, target)  # atomic: concurrent builders agree on one file
-    return target
-
-
-def _load() -> ctypes.CDLL:
-    global _lib, _error
+def build(lanes: int | None = None, l1_bytes: int | None = None) -> Kernel:
+    """The kernel built for this machine (``lanes=None``: the width its ``-march=native``
+    targets; ``l1_bytes=None``: the L1 read at load), or a forced variant. Built once per
+    variant and process. Raises ``KernelUnavailable`` (no compiler, failed build) and
+    ValueError for lanes other than 8, 16."""
+    if lanes not in (None, 8, 16):
+        raise ValueError(f"lanes: expected 8, 16 or None (the machine's), got {lanes!r}")
+    if l1_bytes is not None and l1_bytes < 1024:
+        raise ValueError(f"l1_bytes: expected at least 1024 or None (the machine's), got {l1_bytes!r}")
+    key = (lanes, l1_bytes)
     with _lock:
-        if _lib is not None:
-            return _lib
-        if _error is not None:
-            raise KernelUnavailable(_error)
+        if key in _kernels:
+            return _kernels[key]
+        if key in _errors:
+            raise KernelUnavailable(_errors[key])
+        defines = [f"T2MEM_VL={lanes}"] * (lanes is not None) + [f"T2MEM_L1_BYTES={l1_bytes}"] * (
+            l1_bytes is not None
+        )
         try:
-            if os.environ.get(ENV_SWITCH, "1") == "0":
-                raise KernelUnavailable(f"switched off by {ENV_SWITCH}=0")
-            cc = _compiler()
-            if cc is None:
-                raise KernelUnavailable("no C compiler (set $CC, or install gcc)")
-            lib = ctypes.CDLL(str(_build(cc)))
+            path = shared_library(SOURCE, defines)
+            lib = ctypes.CDLL(str(path))
         except (KernelUnavailable, OSError) as exc:
-            _error = str(exc)
-            log.info("fused CPU write unavailable: %s", _error)
-            raise KernelUnavailable(_error) from exc
+            _errors[key] = str(exc)
+            log.info("fused CPU write unavailable: %s", exc)
+            raise KernelUnavailable(str(exc)) from exc
         fn = lib.t2mem_write_fp32
         fn.argtypes = (
             [ctypes.c_int] * 6
@@ -133,14 +103,24 @@ def _load() -> ctypes.CDLL:
             + [ctypes.c_int, ctypes.c_void_p, ctypes.c_int]
         )
         fn.restype = ctypes.c_int
-        _lib = lib
-        return lib
+        lib.t2mem_task_bytes.argtypes = [ctypes.c_int] * 4
+        lib.t2mem_task_bytes.restype = ctypes.c_long
+        buf = ctypes.create_string_buffer(256)
+        lib.t2mem_kernel_info(buf, len(buf))
+        kernel = Kernel(lib, path, int(lib.t2mem_lanes()), buf.value.decode())
+        _kernels[key] = kernel
+        return kernel
+
+
+def native() -> Kernel:
+    """The build for this machine (see ``build``)."""
+    return build()
 
 
 def available() -> bool:
     """Whether the fused write is built and loadable here (builds it on the first call)."""
     try:
-        _load()
+        native()
     except KernelUnavailable:
         return False
     return True
@@ -148,7 +128,7 @@ def available() -> bool:
 
 def unavailable_reason() -> str | None:
     """Why ``available()`` is False (None when it is True)."""
-    return None if available() else _error
+    return None if available() else _errors.get((None, None))
 
 
 def supports(states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> bool:
@@ -251,6 +231,7 @@ def write_layers(
     adaptive: bool = True,
     mask: torch.Tensor | None = None,
     threads: int | None = None,
+    kernel: Kernel | None = None,
 ) -> list[WriteStats]:
     """One write per layer, committed into ``states`` in place (the fused kernel).
 
@@ -262,13 +243,14 @@ def write_layers(
         adaptive: False is the beta = 1 control. mask: optional [B] bool; False rows keep
             their state bit-exactly and get step 0.
         threads: worker threads (default ``torch.get_num_threads()``).
+        kernel: the build to run (default ``native()``).
     Returns: per layer ``WriteStats`` (fields [B,H], FP32), as ``t2mem.memory.write`` gives.
     Raises ValueError (naming the argument) for inputs that do not fit, ``Unsupported`` (a
     ValueError) for states or keys the kernel does not take; nothing is written then.
     Cost per episode and layer: about 7 H N d h multiply-adds, one read of W and W0 and one
     write of W; the GIL is released for the whole call.
     """
-    lib = _load()
+    lib = (kernel or native()).lib
     layers = len(states)
     if not (layers == len(inits) == len(keys) == len(values) == len(multipliers)) or not layers:
         raise ValueError("write_layers: states, inits, keys, values and multipliers differ in length")

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 
 from t2mem import memory
 from t2mem.kernels import cpu_write
+from t2mem.kernels.machine import cpu_info
 from t2mem.memory import FastState, WriteStats
 from t2mem.memory_test import reference_write
 
@@ -70,6 +71,17 @@ def fused_writes(states, inits, ks, vs, rhos, **kw):
     return out, stats
 
 
+# Forced builds: both vector widths (the compiler lowers 16 lanes to register pairs where the
+# CPU has no AVX-512: slow, but the same arithmetic), and K panels blocked for a 4 KiB L1 (every
+# product of the reference head split in 8 or more panels, accumulated).
+VARIANTS = {
+    "8 lanes": {"lanes": 8},
+    "16 lanes": {"lanes": 16},
+    "8 lanes, 4 KiB L1": {"lanes": 8, "l1_bytes": 4096},
+    "16 lanes, 4 KiB L1": {"lanes": 16, "l1_bytes": 4096},
+}
+
+
 def assert_update_close(got, want, before, rtol):
     """The change each write made agrees, relative to the largest change of the field."""
     for name, g, w, b in zip(FastState._fields, got, want, before):
@@ -82,6 +94,48 @@ def test_builds_here():
     assert shutil.which(os.environ.get("CC") or "cc"), "no C compiler: the fused write cannot be built"
     assert cpu_write.available(), cpu_write.unavailable_reason()
     assert cpu_write.unavailable_reason() is None
+
+
+def test_native_build_has_the_machine_vector_width():
+    """16 lanes where the CPU has AVX-512F, 8 elsewhere; the info names the caches it read."""
+    kernel = cpu_write.native()
+    want = 16 if cpu_info().isa == "avx512f" else 8
+    assert kernel.lanes == want and kernel.info.startswith(f"{want} lanes")
+    l1 = cpu_info().l1d_bytes
+    if l1:
+        assert f"L1 {l1 // 1024} KiB" in kernel.info
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize(("size", "batch", "tokens"), [("reference_head", 2, 16), ("narrow", 1, 32)])
+@torch.no_grad()
+def test_every_variant_matches_the_references(variant, size, batch, tokens):
+    """Each forced build (vector width, L1 blocking) against the float64 per-head reference and
+    the torch closed form, stats included."""
+    kernel = cpu_write.build(**VARIANTS[variant])
+    assert kernel.lanes == VARIANTS[variant]["lanes"]
+    states, inits, ks, vs, rhos = make_layers(layers=2, batch=batch, size=size, tokens=tokens)
+    got = clone(states)
+    got_stats = kernel.write_layers(got, inits, ks, vs, multipliers(rhos))
+    want, want_stats = torch_writes(states, inits, ks, vs, rhos)
+    for layer in range(2):
+        f64 = [s.map(torch.Tensor.double) for s in (states[layer], inits[layer])]
+        ref_state, ref = reference_write(*f64, ks[layer].double(), vs[layer].double(), rhos[layer].double())
+        assert_update_close([t.double() for t in got[layer]], ref_state, f64[0], 1e-4)
+        assert_update_close(got[layer], want[layer], states[layer], 1e-4)
+        for name in ("loss", "grad_sq", "curvature", "q", "b", "ell", "eta", "beta"):
+            a = getattr(got_stats[layer], name).double()
+            torch.testing.assert_close(a, ref[name], rtol=2e-4, atol=1e-7, msg=f"{variant} {layer} {name}")
+        for name in WriteStats._fields:
+            a, b = getattr(got_stats[layer], name), getattr(want_stats[layer], name)
+            torch.testing.assert_close(a, b, rtol=2e-4, atol=1e-6, msg=f"{variant} {layer} {name}")
+
+
+def test_bad_variants_are_refused():
+    with pytest.raises(ValueError, match="lanes: expected 8, 16"):
+        cpu_write.build(lanes=4)
+    with pytest.raises(ValueError, match="l1_bytes: expected at least 1024"):
+        cpu_write.build(l1_bytes=64)
 
 
 @pytest.mark.parametrize("size", ["small", "tiny"])
@@ -241,8 +295,7 @@ def _probe_availability(env: dict[str, str]) -> str:
     return out.stdout.strip()
 
 
-def test_switch_off_and_missing_compiler_fall_back(tmp_path):
-    assert _probe_availability({"T2MEM_FUSED_WRITE": "0"}).startswith("False switched off")
+def test_missing_or_broken_compiler_falls_back(tmp_path):
     missing = _probe_availability({"CC": "no-such-compiler", "T2MEM_KERNEL_CACHE": str(tmp_path)})
     assert missing.startswith("False no C compiler")
     broken = _probe_availability({"CC": "false", "T2MEM_KERNEL_CACHE": str(tmp_path)})
