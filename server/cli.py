@@ -35,6 +35,7 @@ from server.metrics import ServerMetrics
 from server.profiling import TraceWindow
 from sessions import SessionError, SessionStore, StoreConfig
 from t2mem.checkpoint import CheckpointError, load
+from t2mem.kernels.dispatch import ENV_MODE, parse_mode
 from t2mem.runtime import tune_allocator
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-videounmask"
@@ -106,7 +107,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--profile-batches", type=int, default=20, help="batches in the profiled window")
     p.add_argument("--sync-timings", action="store_true", help="synchronize the device for timings")
     p.add_argument("--grace-s", type=float, default=30.0, help="drain time allowed on SIGTERM")
+    p.add_argument(
+        "--fused-write",
+        help="serving write: auto (measured at start-up: the faster of the fused CPU kernel and the "
+        "torch closed form per batch size), on (fused kernel), off (torch); default $T2MEM_FUSED_WRITE "
+        "(0|1|auto), else auto",
+    )
     args = p.parse_args(argv)
+    try:
+        if args.fused_write is not None:
+            args.fused_write = parse_mode(args.fused_write, "--fused-write")
+        else:
+            args.fused_write = parse_mode(os.environ.get(ENV_MODE), f"${ENV_MODE}")
+    except ValueError as err:
+        p.error(str(err))
     if (args.tls_cert is None) != (args.tls_key is None):
         p.error("--tls-cert and --tls-key go together")
     if args.token is not None and args.token_file is not None:
@@ -246,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{allocator})",
             flush=True,
         )
+        policy.plan_writes(args.fused_write, max_batch=args.max_batch)  # measured here, before ready
         print(f"t2mem-serve: memory writes: {policy.write_kernel()}", flush=True)
         ttl = f"{info.idle_ttl_s:g} s" if info.idle_ttl_s else "never"
         mib = info.state_bytes / _MIB

@@ -58,7 +58,8 @@ from t2mem.blocks import AdaRMSNorm, DecoderLayer, fold_mask, mq_attention, rope
 from t2mem.config import PolicyConfig
 from t2mem.initialization import initialize_module
 from t2mem.interface import Interface, interface_update
-from t2mem.kernels import cpu_write
+from t2mem.kernels import dispatch
+from t2mem.kernels.dispatch import WritePlan
 from t2mem.memory import FastState, WriteStats
 from t2mem.normalize import NormStats
 from t2mem.observation import Observation, prepare
@@ -205,9 +206,9 @@ class T2MemPolicy(nn.Module):
         self.action_out = nn.Linear(e.width, cfg.action_pad_dim, **kw)
         self.time_mlp_in = nn.Linear(e.width, e.width, **kw)
         self.time_mlp_out = nn.Linear(e.width, e.width, **kw)
-        # In-place (serving) writes of FP32 CPU states run in the fused kernel when it builds
-        # here; False keeps them in the torch closed form (``write_kernel`` says which runs).
-        self.use_fused_write = True
+        # Which path commits in-place (serving) writes, per batch size: the torch closed form
+        # until ``plan_writes`` measures (t2mem.kernels.dispatch); ``write_kernel`` says which.
+        self.write_plan: WritePlan = dispatch.unplanned()
         if seed is not None and torch.device(device or "cpu").type != "meta":
             self.initialize(seed)
 
@@ -498,50 +499,40 @@ class T2MemPolicy(nn.Module):
         not differentiable). Otherwise returns new states (inputs untouched); differentiable
         when called with grad enabled (training). Returns the states and per-layer stats.
         """
-        new, stats = [], []
         adaptive = self.cfg.memory.adaptive if adaptive is None else adaptive
-        if in_place and self._fused_write():
-            rho = torch.stack([mem.rho.detach() for mem in self.interface.memory]).float()
-            try:
-                stats = cpu_write.write_layers(
-                    states,
-                    self.init_states(),
-                    keys,
-                    values,
-                    0.5 * F.softplus(rho),
-                    adaptive=adaptive,
-                    mask=mask,
-                )
-                return list(states), stats
-            except cpu_write.Unsupported:  # states or keys the kernel does not take: torch below
-                pass
-        for s, w0, mem, k, v in zip(states, self.init_states(), self.interface.memory, keys, values):
-            if s.batch != k.shape[0] and not in_place:
+        mems = self.interface.memory
+        if in_place:  # the serving write, by the path ``write_plan`` serves at this batch size
+            rhos = [mem.rho for mem in mems]
+            stats = dispatch.write_in_place(
+                self.write_plan, states, self.init_states(), keys, values, rhos, adaptive=adaptive, mask=mask
+            )
+            return list(states), stats
+        new, stats = [], []
+        for s, w0, mem, k, v in zip(states, self.init_states(), mems, keys, values):
+            if s.batch != k.shape[0]:
                 s = memory.expand_state(s, k.shape[0]) if s.batch == 1 else s
-            out = s if in_place else None
-            ns, st = memory.write(s, w0, k, v, mem.rho, adaptive=adaptive, mask=mask, out=out)
+            ns, st = memory.write(s, w0, k, v, mem.rho, adaptive=adaptive, mask=mask)
             new.append(ns)
             stats.append(st)
         return new, stats
 
-    def _fused_write(self) -> bool:
-        """Whether in-place writes try the fused CPU kernel (which takes FP32 CPU states, no
-        autograd; others stay in torch)."""
-        return self.use_fused_write and not torch.is_grad_enabled() and cpu_write.available()
+    def plan_writes(self, mode: str | None = None, max_batch: int = 16, **kw: Any) -> WritePlan:
+        """Choose the serving write by measurement on this machine (``dispatch.plan_writes``):
+        both paths timed on this config's shapes at B = 1, 4, 16, ... up to ``max_batch``;
+        ``mode`` auto/on/off pins it (None: ``T2MEM_FUSED_WRITE``). Keeps and returns the plan
+        (``write_plan``). A server calls it before taking requests (it builds the kernel)."""
+        rho = torch.stack([mem.rho.detach() for mem in self.interface.memory]).float()
+        init = [w0.map(torch.Tensor.detach) for w0 in self.init_states()]
+        with torch.no_grad():
+            plan = dispatch.plan_writes(
+                init, rho, self.cfg.memory.num_tokens, mode=mode, max_batch=max_batch, **kw
+            )
+        self.write_plan = plan
+        return plan
 
     def write_kernel(self) -> str:
-        """What performs serving (in-place) writes on this policy's device, in words. On the CPU
-        this builds the fused kernel if needed, so a server calls it before taking requests."""
-        if not self.use_fused_write:
-            return "torch closed form (fused kernel switched off for this policy)"
-        if self.device.type != "cpu":
-            return f"torch closed form ({self.device.type})"
-        if not cpu_write.available():
-            return f"torch closed form (fused CPU kernel unavailable: {cpu_write.unavailable_reason()})"
-        m = self.cfg.memory
-        if not cpu_write.sizes_fit(m.num_tokens, m.head_dim, m.hidden):
-            return f"torch closed form (N, d, h not multiples of {cpu_write.LANES})"
-        return "fused CPU kernel (t2mem/kernels/cpu_write.c)"
+        """What performs serving (in-place) writes, in words: the plan's one-line summary."""
+        return self.write_plan.summary()
 
     @staticmethod
     def _write_mask(write: WriteArg, batch: int, device: torch.device) -> tuple[bool, torch.Tensor | None]:
@@ -770,11 +761,3 @@ class T2MemPolicy(nn.Module):
             upcast(self.action_out(h)), out["pk"], out["pv"], out["ik"], out["iv"], out["mk"], out["mv"], e
         )
 
-    @torch.no_grad()
-    def sample_uncached(
-        self, obs: Observation, states: Sequence[FastState], noise: torch.Tensor
-    ) -> torch.Tensor:
-        """Euler sampling that reruns ``joint_forward`` (prefix, interface, reads) at every step."""
-        return flow.euler_sample(
-            lambda x, tau: self.joint_forward(obs, states, x, tau).velocity, noise, self.cfg.num_steps
-        )

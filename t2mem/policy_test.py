@@ -18,7 +18,7 @@ from t2mem import flow
 from t2mem.kernels import cpu_write
 from t2mem.memory import FastState
 from t2mem.policy import T2MemPolicy
-from t2mem.testing import random_observation, tiny_policy, torch_threads
+from t2mem.testing import random_observation, sample_uncached, tiny_policy, torch_threads
 
 ATOL = 2e-5
 
@@ -170,7 +170,7 @@ def test_interface_once_equals_reading_at_every_step(policy):
     states = written_states(policy, 2, 20)
     noise = make_noise(policy, 2, 21)
     cached = policy.act(obs, states, noise=noise).normalized
-    uncached = policy.sample_uncached(obs, states, noise)
+    uncached = sample_uncached(policy, obs, states, noise)
     torch.testing.assert_close(cached, uncached, atol=ATOL, rtol=1e-5)
     assert not torch.allclose(cached, noise, atol=1e-2)
 
@@ -271,31 +271,54 @@ def test_in_place_writes_equal_functional_writes(policy):
     assert all(torch.allclose(x, y, atol=1e-6) for sa, sb in zip(observed, want_obs) for x, y in zip(sa, sb))
 
 
-def test_in_place_writes_run_in_the_fused_kernel(policy):
-    """On the CPU the serving write is the fused kernel: bit-equal to calling it directly, and
-    within FP32 rounding of the torch closed form, which ``use_fused_write = False`` selects."""
-    assert policy.write_kernel().startswith("fused CPU kernel")
+def test_in_place_writes_follow_the_write_plan(policy):
+    """Serving writes run by the plan's path: pinned on, the fused kernel (bit-equal to calling
+    it directly); pinned off, the torch closed form (within FP32 rounding of the fused one);
+    before any plan, the torch closed form."""
+    old = policy.write_plan
+    assert policy.write_kernel().startswith("B>=1 torch closed form")  # not planned yet
     obs = make_obs(policy, 2, 80)
     states = written_states(policy, 2, 80)
     pending = policy.act(obs, states, noise=make_noise(policy, 2, 81), write=True).pending
-    fused = [s.map(torch.clone) for s in states]
-    policy.commit_write(pending, states=fused, in_place=True)
-    direct = [s.map(torch.clone) for s in states]
-    rho = torch.stack([0.5 * torch.nn.functional.softplus(m.rho.detach()) for m in policy.interface.memory])
-    with torch.no_grad():
-        cpu_write.write_layers(direct, policy.init_states(), pending.keys, pending.values, rho)
-    assert states_equal(fused, direct)
-    plain = [s.map(torch.clone) for s in states]
-    policy.use_fused_write = False
     try:
-        assert policy.write_kernel().startswith("torch closed form")
+        assert policy.plan_writes("on").path_for(2) == "fused"
+        assert policy.write_kernel().startswith("B>=1 fused CPU kernel")
+        fused = [s.map(torch.clone) for s in states]
+        policy.commit_write(pending, states=fused, in_place=True)
+        direct = [s.map(torch.clone) for s in states]
+        mems = policy.interface.memory
+        rho = torch.stack([0.5 * torch.nn.functional.softplus(m.rho.detach()) for m in mems])
+        with torch.no_grad():
+            cpu_write.write_layers(direct, policy.init_states(), pending.keys, pending.values, rho)
+        assert states_equal(fused, direct)
+        plain = [s.map(torch.clone) for s in states]
+        assert policy.plan_writes("off").path_for(2) == "torch"
+        assert policy.write_kernel().startswith("B>=1 torch closed form")
         policy.commit_write(pending, states=plain, in_place=True)
     finally:
-        policy.use_fused_write = True
+        policy.write_plan = old
+    unplanned = [s.map(torch.clone) for s in states]
+    policy.commit_write(pending, states=unplanned, in_place=True)
+    assert states_equal(unplanned, plain)
     assert not states_equal(fused, plain)
     for sa, sb in zip(fused, plain):
         for x, y in zip(sa, sb):
             torch.testing.assert_close(x, y, atol=1e-6, rtol=1e-5)
+
+
+def test_plan_writes_measures_both_paths_on_the_config_shapes(policy):
+    """Under auto the plan times both paths at each batch size up to max_batch and serves the
+    faster one at each (the choice itself is tested with injected timings in dispatch_test)."""
+    old = policy.write_plan
+    try:
+        plan = policy.plan_writes("auto", max_batch=2, repeats=1)
+    finally:
+        policy.write_plan = old
+    assert [b for b, _, _ in plan.measured] == [1, 2]
+    for b, fused_ms, torch_ms in plan.measured:
+        assert fused_ms > 0 and torch_ms > 0
+        assert plan.path_for(b) == ("fused" if fused_ms < torch_ms else "torch")
+    assert "ms per write" in plan.summary()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -9,14 +9,17 @@ non-degenerate value so that each path carries signal.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import torch
 
+from t2mem import flow
 from t2mem.config import PolicyConfig
+from t2mem.memory import FastState
+from t2mem.observation import Observation
 from t2mem.policy import T2MemPolicy
 
 
@@ -70,3 +73,14 @@ def tiny_policy(seed: int = 0, **overrides: Any) -> T2MemPolicy:
     from t2mem.config import get_config
 
     return perturb(T2MemPolicy(get_config("tiny", **overrides), seed=seed), seed).eval()
+
+
+@torch.no_grad()
+def sample_uncached(
+    policy: T2MemPolicy, obs: Observation, states: Sequence[FastState], noise: torch.Tensor
+) -> torch.Tensor:
+    """Reference Euler sampling that reruns ``policy.joint_forward`` (prefix, interface, reads)
+    at every step, for holding the cached path (``act``) to. noise [B,H,A] -> actions [B,H,A]."""
+    return flow.euler_sample(
+        lambda x, tau: policy.joint_forward(obs, states, x, tau).velocity, noise, policy.cfg.num_steps
+    )

@@ -148,7 +148,10 @@ def test_sigterm_finishes_in_flight_requests(serve, make_obs, tmp_path):
     assert server.proc.wait(30) == 0
     channel.close()
     assert "t2mem-serve: stopped" in server.output
-    assert "t2mem-serve: memory writes: fused CPU kernel" in server.output  # built before "ready"
+    writes = server.output.index("t2mem-serve: memory writes: ")  # measured before "ready"
+    assert writes < server.output.index("t2mem-serve: ready")
+    line = server.output[writes:].splitlines()[0]
+    assert "[auto: measured here" in line and "ms per write: B=1 fused " in line, line
     trace = json.loads((profile / f"t2mem-trace-{server.proc.pid}.json").read_text())
     names = {e.get("name") for e in trace["traceEvents"]}
     assert {"t2mem.act", "t2mem.write"} <= names
