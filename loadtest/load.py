@@ -2,7 +2,7 @@
 
     python loadtest/load.py [--server 127.0.0.1:50051] [--transport grpc|http]
                             [--concurrency 1,2,4,8,16] [--duration-s 20] [--steps 2000]
-                            [--out out/load]
+                            [--control-hz 50] [--replan-lead K|auto] [--out out/load]
 
 At each concurrency level N, N threads each drive their own ``client.T2MemClient`` through
 whole episodes of the real protocol: ``reset``, the demonstration prefix (``observe_demo``, at
@@ -12,7 +12,16 @@ each chunk boundary, an ``Observe`` at the midpoint, the chunk's actions in betw
 cameras' sizes and a random state of the proprio dim from the server's Metadata. A level ends
 when its measured control steps reach ``--steps`` or after ``--duration-s`` (the first
 ``--warmup-s`` are not measured), whichever comes first; episodes in flight are ended.
-``--quick``: levels of 1 and 2 episodes, 1.5 s each, 40-step episodes (for tests).
+``--min-episodes N``: a level runs past ``--duration-s`` (up to ``--max-wait-s`` more) until N
+whole episodes, Reset to End, fell inside its measured window, so every call type is measured.
+``--quick``: levels of 1 and 2 episodes, 1.5 s each (and at least one whole episode), 40-step
+episodes (for tests).
+
+``--control-hz HZ`` runs every robot on a real-time clock (``client.control``: after the first
+action, tick k is due at k / HZ and late when its ``act`` returns after (k + 1) / HZ) instead of
+back to back; ``--replan-lead`` requests chunks ahead of their boundaries
+(``T2MemClient(replan_lead=)``). Each level then also reports its late ticks and by how much,
+and ``act``'s wall time between chunk boundaries and at them (reported without a clock too).
 
 Reported per level: throughput (server calls/s and control steps/s over the measured window),
 client latency p50/p90/p95/p99 per call type (retries included), the server's per-stage split
@@ -46,11 +55,12 @@ from urllib.parse import urlsplit
 import numpy as np
 from tqdm import tqdm
 
+from client.control import ControlClock, TickLog
 from client.errors import T2MemError
 from client.local_server import LocalServer, LocalServerError
-from client.messages import TIMING_FIELDS, Metadata
 from client.sdk import CallRecord, T2MemClient
 from loadtest.stats import format_load, load_average, percentiles
+from protos.messages import TIMING_FIELDS, Metadata
 
 PERCENTILES = (50, 90, 95, 99)
 METHODS = ("Reset", "Observe", "Act", "End")
@@ -96,6 +106,10 @@ class Completed:
 class WorkerLog:
     calls: list[Completed] = field(default_factory=list)
     steps: list[float] = field(default_factory=list)  # completion times of control steps
+    ticks: list[tuple[float, float, float, bool]] = field(
+        default_factory=list
+    )  # (done, act ms, late ms, boundary)
+    whole: list[tuple[float, float]] = field(default_factory=list)  # (Reset sent, End done): whole episodes
     errors: Counter[str] = field(default_factory=Counter)
     episodes: int = 0  # episodes ended (a worker's last one may be cut short by the level's end)
 
@@ -138,6 +152,7 @@ class EpisodeShape:
     demo_frames: int  # frames of the demonstration prefix (observed at the write stride)
     steps: int  # control steps per episode
     step_period_s: float  # pause after each control step (0: back to back)
+    control_hz: float | None = None  # a real-time clock instead (late ticks measured)
 
 
 def run_worker(
@@ -151,19 +166,32 @@ def run_worker(
     """Episodes until ``stop`` or the budget runs out; failed episodes are counted and abandoned."""
     client.on_call = lambda record: log.calls.append(Completed(time.perf_counter(), record))
     demo = [observations[i % len(observations)] for i in range(shape.demo_frames)]
+    clock = ControlClock(shape.control_hz) if shape.control_hz else None
     while not stop.is_set():
         try:
+            reset_started = time.perf_counter()  # before the Reset's completion: the window test below
             client.reset(prompt=PROMPT)
             client.observe_demo(demo)
+            execution = client.horizons.execution
             for t in range(shape.steps):
                 if stop.is_set() or not budget.take():
                     break
+                if clock is not None and t > 0:
+                    clock.wait()
+                started = time.perf_counter()
                 client.act(observations[t % len(observations)])
-                log.steps.append(time.perf_counter())
+                done = time.perf_counter()
+                log.steps.append(done)
+                if clock is not None and t == 0:
+                    clock.start()  # the first action exists: the robot's clock starts
+                elif t > 0:
+                    late_ms = clock.finish() if clock is not None else 0.0
+                    log.ticks.append((done, (done - started) * 1e3, late_ms, t % execution == 0))
                 if shape.step_period_s:
                     time.sleep(shape.step_period_s)
             client.end()
             log.episodes += 1
+            log.whole.append((reset_started, time.perf_counter()))
         except Exception as err:  # counted by type, like every failure of the level
             log.errors[type(err).__name__] += 1
             with contextlib.suppress(Exception):
@@ -177,11 +205,23 @@ def run_worker(
 # One level
 
 
-def level_stats(logs: Sequence[WorkerLog], start: float, end: float, concurrency: int) -> dict[str, Any]:
+def whole_episodes(logs: Sequence[WorkerLog], start: float, end: float) -> int:
+    """Episodes that ran Reset to End inside ``[start, end]``."""
+    return sum(1 for log in logs for reset, ended in log.whole if start <= reset and ended <= end)
+
+
+def level_stats(
+    logs: Sequence[WorkerLog], start: float, end: float, concurrency: int, control_hz: float | None = None
+) -> dict[str, Any]:
     """Throughput, latency percentiles and stage medians of the calls completed in [start, end]."""
     window = max(end - start, 1e-9)
     calls = [c.record for log in logs for c in log.calls if start <= c.done <= end]
     steps = sum(1 for log in logs for t in log.steps if start <= t <= end)
+    ticks = TickLog(control_hz or 0.0)  # lateness is 0 throughout without a clock
+    for log in logs:
+        for done, act_ms, late_ms, boundary in log.ticks:
+            if start <= done <= end:
+                ticks.add(act_ms, late_ms, boundary)
     errors: Counter[str] = Counter()
     for log in logs:
         errors.update(log.errors)
@@ -207,6 +247,8 @@ def level_stats(logs: Sequence[WorkerLog], start: float, end: float, concurrency
         "control_steps": steps,
         "control_steps_per_s": steps / window,
         "episodes": sum(log.episodes for log in logs),
+        "whole_episodes": whole_episodes(logs, start, end),
+        "ticks": ticks.summary(),
         "errors": dict(errors),
         "methods": methods,
     }
@@ -224,6 +266,7 @@ def run_level(
     start = time.perf_counter()
     measure_from = start + args.warmup_s
     deadline = measure_from + args.duration_s
+    last_chance = deadline + args.max_wait_s
     budget = StepBudget(args.steps, measure_from)
     stop = threading.Event()
     logs = [WorkerLog() for _ in range(concurrency)]
@@ -241,8 +284,12 @@ def run_level(
     ) as bar:
         for th in threads:
             th.start()
-        while not stop.is_set() and time.perf_counter() < deadline:
-            stop.wait(0.2)
+        while not stop.is_set():
+            now = time.perf_counter()
+            short = whole_episodes(logs, measure_from, now) < args.min_episodes
+            if now >= last_chance or (now >= deadline and not short):
+                break
+            stop.wait(0.05 if now >= deadline else 0.2)
             bar.update(budget.taken - bar.n)
         stop.set()
         end = time.perf_counter()
@@ -252,7 +299,7 @@ def run_level(
     for client in clients:
         with contextlib.suppress(T2MemError):
             client.close()
-    return level_stats(logs, measure_from, end, concurrency)
+    return level_stats(logs, measure_from, end, concurrency, shape.control_hz)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,6 +317,9 @@ CSV_COLUMNS = (
     "level_calls_per_s",
     "level_control_steps_per_s",
     "level_errors",
+    "level_ticks",
+    "level_late_ticks",
+    "level_act_p99_ms",
 )
 
 
@@ -288,6 +338,9 @@ def csv_rows(levels: Sequence[dict[str, Any]]) -> Iterator[dict[str, Any]]:
                 "level_calls_per_s": round(lv["calls_per_s"], 3),
                 "level_control_steps_per_s": round(lv["control_steps_per_s"], 3),
                 "level_errors": sum(lv["errors"].values()),
+                "level_ticks": lv["ticks"]["ticks"],
+                "level_late_ticks": lv["ticks"]["late"],
+                "level_act_p99_ms": round(lv["ticks"]["act_ms"]["p99"], 3) if lv["ticks"]["act_ms"] else "",
             }
 
 
@@ -324,6 +377,27 @@ def table(levels: Sequence[dict[str, Any]]) -> list[str]:
             f"| {lv['concurrency']} | "
             + " | ".join(f"{s[k]:.2f}" for k in stages)
             + f" | {s['total_ms']:.2f} | {m['p50_ms']:.2f} |"
+        )
+    hz = levels[0]["ticks"]["control_hz"] if levels else 0.0
+    clock = f"on a {hz:g} Hz clock" if hz else "back to back (no clock: lateness not measured)"
+    lines += [
+        "",
+        f"Control ticks after each episode's first action, {clock}; act wall ms p50 / p99 / max:",
+        "",
+        "| concurrency | ticks | late | late % | late by ms p50 / p99 / max "
+        "| act between boundaries | act at boundaries |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for lv in levels:
+        t = lv["ticks"]
+        cells = [
+            " / ".join(f"{t[k][q]:.2f}" for q in ("p50", "p99", "max")) if t[k] else "–"
+            for k in ("lateness_ms", "act_ms", "act_boundary_ms")
+        ]
+        lines.append(
+            f"| {lv['concurrency']} | {t['ticks']} | {t['late']} | {100 * t['late_fraction']:.2f} | "
+            + " | ".join(cells)
+            + " |"
         )
     return lines
 
@@ -378,6 +452,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--episode-steps", type=int, default=96, help="control steps per episode")
     p.add_argument("--demo-frames", type=int, default=64, help="demonstration prefix frames per episode")
     p.add_argument("--step-period-ms", type=float, default=0.0, help="pause after each control step")
+    p.add_argument("--control-hz", type=float, help="each robot on a real-time clock at this rate")
+    p.add_argument("--replan-lead", help="request chunks K control steps before the boundary (K or auto)")
+    p.add_argument("--min-episodes", type=int, default=0, help="whole episodes a level's window must hold")
+    p.add_argument("--max-wait-s", type=float, default=120.0, help="most a level runs on for --min-episodes")
     p.add_argument("--distinct-obs", type=int, default=4, help="synthetic observations per episode thread")
     p.add_argument("--timeout-s", type=float, default=30.0, help="deadline of one call")
     p.add_argument("--retries", type=int, default=0, help="client retries (0: every failure counts)")
@@ -393,6 +471,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if args.quick:
         args.concurrency, args.duration_s, args.warmup_s, args.steps = "1,2", 1.5, 0.3, 400
         args.episode_steps, args.demo_frames = 40, 32
+        args.min_episodes = max(args.min_episodes, 1)
     try:
         args.levels = [int(x) for x in args.concurrency.split(",") if x.strip()]
     except ValueError:
@@ -404,6 +483,17 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
             p.error(f"--{name.replace('_', '-')}: expected >= 1")
     if args.duration_s <= 0 or args.warmup_s < 0 or args.demo_frames < 0 or args.retries < 0:
         p.error("--duration-s > 0, --warmup-s >= 0, --demo-frames >= 0, --retries >= 0 expected")
+    if args.min_episodes < 0 or args.max_wait_s < 0:
+        p.error("--min-episodes >= 0, --max-wait-s >= 0 expected")
+    if args.control_hz is not None and not args.control_hz > 0:
+        p.error(f"--control-hz: expected > 0 (Hz), got {args.control_hz}")
+    if args.replan_lead is not None and args.replan_lead != "auto":
+        try:
+            args.replan_lead = int(args.replan_lead)
+        except ValueError:
+            args.replan_lead = 0
+        if args.replan_lead < 1:
+            p.error("--replan-lead: expected 'auto' or control steps >= 1")
     if args.server is not None:
         try:
             host = address_host(args.server)
@@ -421,12 +511,18 @@ def sweep(args: argparse.Namespace, address: str) -> dict[str, Any]:
 
     def make_client() -> T2MemClient:
         return T2MemClient(
-            address, args.transport, token=args.token, timeout_s=args.timeout_s, retries=args.retries
+            address,
+            args.transport,
+            token=args.token,
+            timeout_s=args.timeout_s,
+            retries=args.retries,
+            replan_lead=args.replan_lead,
+            control_hz=args.control_hz,
         )
 
     with make_client() as probe:
         meta = probe.metadata
-    shape = EpisodeShape(args.demo_frames, args.episode_steps, args.step_period_ms / 1e3)
+    shape = EpisodeShape(args.demo_frames, args.episode_steps, args.step_period_ms / 1e3, args.control_hz)
     load_before = load_average()
     levels = [run_level(make_client, meta, n, shape, args, not args.no_progress) for n in args.levels]
     return {
@@ -450,6 +546,9 @@ def sweep(args: argparse.Namespace, address: str) -> dict[str, Any]:
                 "demo_frames",
                 "step_period_ms",
                 "retries",
+                "control_hz",
+                "replan_lead",
+                "min_episodes",
             )
         },
         "load_average": {"before": load_before, "after": load_average()},

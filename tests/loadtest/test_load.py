@@ -12,16 +12,20 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from client.messages import TIMING_FIELDS
 from loadtest import load
+from protos.messages import TIMING_FIELDS
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
-@pytest.mark.parametrize("transport", ["grpc", "http"])
-def test_quick_sweep_against_a_local_server(tmp_path, capsys, transport):
+@pytest.mark.parametrize(
+    ("transport", "control"),
+    [("grpc", ["--control-hz", "50", "--replan-lead", "auto"]), ("http", [])],
+)
+def test_quick_sweep_against_a_local_server(tmp_path, capsys, transport, control):
     out = tmp_path / "load"
     argv = [
+        *control,
         "--quick",
         "--transport",
         transport,
@@ -36,6 +40,7 @@ def test_quick_sweep_against_a_local_server(tmp_path, capsys, transport):
     assert load.main(argv) == 0
     printed = capsys.readouterr().out
     assert "| concurrency | calls/s |" in printed and "Server split of an Act" in printed
+    assert ("on a 50 Hz clock" if control else "back to back (no clock") in printed
 
     with open(out / "load.csv", newline="") as f:
         rows = list(csv.DictReader(f))
@@ -55,6 +60,15 @@ def test_quick_sweep_against_a_local_server(tmp_path, capsys, transport):
     assert [lv["concurrency"] for lv in data["levels"]] == [1, 2]
     for lv in data["levels"]:
         assert lv["errors"] == {}
+        # --quick runs each level until its window holds a whole episode, so every call type is in it.
+        assert lv["whole_episodes"] >= 1 and {"Reset", "Observe", "Act", "End"} <= set(lv["methods"])
+        ticks = lv["ticks"]
+        assert (
+            ticks["ticks"] > 0 and ticks["act_ms"]["p50"] <= ticks["act_ms"]["p99"] <= ticks["act_ms"]["max"]
+        )
+        assert ticks["control_hz"] == (50.0 if control else 0.0) and 0 <= ticks["late"] <= ticks["ticks"]
+        if not control:
+            assert ticks["late"] == 0  # no clock, no deadlines
         assert lv["calls_per_s"] > 0 and lv["control_steps_per_s"] > 0 and lv["episodes"] >= 1
         act = lv["methods"]["Act"]
         assert set(act["server_ms"]) == set(TIMING_FIELDS)
