@@ -20,26 +20,16 @@ import logging
 from collections import OrderedDict
 from collections.abc import Callable
 from datetime import datetime, timezone
-from typing import Protocol
+from typing import TYPE_CHECKING
 
 from server.auth import ANONYMOUS, Authenticator, peer_address
+
+if TYPE_CHECKING:  # the call table imports the engine; the audit needs only the context's type
+    from server.calls import CallContext
 
 log = logging.getLogger("t2mem.audit")
 
 AUDITED_CALLS = ("reset", "restore", "set_writes", "end")
-
-
-class CallContextLike(Protocol):
-    """What the audit reads of a call's context (``server.calls.CallContext``)."""
-
-    @property
-    def frontend(self) -> str: ...
-
-    @property
-    def peer(self) -> str: ...
-
-    @property
-    def authorization(self) -> str | None: ...
 
 
 def utc_now() -> str:
@@ -68,11 +58,18 @@ class AuditLog:
         self.clock = clock
         self._reset_by: OrderedDict[str, tuple[str, str]] = OrderedDict()  # episode -> (address, identity)
 
-    def identity(self, ctx: CallContextLike) -> str:
+    def identity(self, ctx: CallContext) -> str:
         """``token:<fingerprint>`` of the call's token, or ``none`` on a server without tokens."""
         return ANONYMOUS if self.auth is None else self.auth.identity(ctx.authorization)
 
-    def __call__(self, call: str, episode_id: str, ctx: CallContextLike) -> None:
+    def __call__(self, call: str, episode_id: str, ctx: CallContext) -> None:
+        """Record one successful call; never raises (the call has already succeeded)."""
+        try:
+            self._record(call, episode_id, ctx)
+        except Exception:
+            self.logger.exception("audit: recording %s failed", call)
+
+    def _record(self, call: str, episode_id: str, ctx: CallContext) -> None:
         identity = self.identity(ctx)
         client = (peer_address(ctx.peer), identity)
         if call == "reset":

@@ -6,12 +6,12 @@ from __future__ import annotations
 import json
 import logging
 import re
-from dataclasses import dataclass
 
 import pytest
 
 from server.audit import AuditLog
 from server.auth import Authenticator, TokenSource, fingerprint
+from server.calls import CallContext
 
 TOKEN_A = "token-a-0123456789abcdef"
 TOKEN_B = "token-b-fedcba9876543210"
@@ -22,13 +22,7 @@ LINE = re.compile(
 )
 
 
-@dataclass(frozen=True)
-class Ctx:
-    """The fields of server.calls.CallContext the audit reads."""
-
-    frontend: str
-    peer: str
-    authorization: str | None
+Ctx = CallContext
 
 
 def robot(port: int = 5000, token: str = TOKEN_A) -> Ctx:
@@ -125,3 +119,9 @@ def test_other_calls_leave_no_line(audit, caplog):
         audit("act", "ep", robot())
         audit("snapshot", "ep", robot())
     assert lines(caplog) == []
+
+
+def test_a_failing_record_does_not_escape(audit, caplog):
+    with caplog.at_level(logging.INFO, logger="t2mem.audit"):
+        audit("restore", "ep", Ctx("grpc", None, None))  # type: ignore[arg-type]  # no peer: a bug upstream
+    assert "audit: recording restore failed" in caplog.text

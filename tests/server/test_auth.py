@@ -5,6 +5,7 @@ from __future__ import annotations
 import shutil
 import ssl
 import subprocess
+from pathlib import Path
 
 import grpc
 import httpx
@@ -49,6 +50,13 @@ def test_token_flag_and_environment(monkeypatch):
     assert parse_args([]).token == "b"
     assert parse_args(["--token", "a"]).token == "a"
     assert parse_args([]).host == "127.0.0.1"
+    monkeypatch.setenv("T2MEM_TOKEN_FILE", "/run/secrets/t2mem_tokens")
+    args = parse_args([])
+    assert args.token_file == Path("/run/secrets/t2mem_tokens") and args.token is None  # a file wins
+    assert parse_args(["--token", "a"]).token_file is None  # so does an explicit --token
+    with pytest.raises(SystemExit) as exit_:
+        parse_args(["--token", "a", "--token-file", "t"])
+    assert exit_.value.code == 2
 
 
 @pytest.mark.parametrize("frontend", ["grpc", "http"])
