@@ -330,7 +330,7 @@ class Writer:
         self.tasks: dict[str, int] = {}
         self.rows: list[dict[str, Any]] = []  # episode rows
         self.frames = 0
-        self.data_at, self.data_writer, self.data_path = _Files(), None, None
+        self.data_at, self.data_writer = _Files(), None
         self.video_at = {c: _Files() for c in self.cameras}
         self.videos: dict[str, _VideoStream] = {}
         self.numeric: dict[str, list[np.ndarray]] = {k: [] for k in self.schema.names}
@@ -354,6 +354,18 @@ class Writer:
                 )
         if ep.tail_actions is not None and ep.tail_actions.shape[1:] != (self.a,):
             raise LeRobotError(f"episode {ep.info.seed}: tail_actions: expected [K,{self.a}]")
+        videos = {}
+        for cam in self.cameras:
+            if cam not in ep.images or cam not in ep.demo_images:
+                raise LeRobotError(f"episode {ep.info.seed}: camera {cam!r} missing")
+            for what, arr, count in (("demo_images", ep.demo_images[cam], td), ("images", ep.images[cam], t)):
+                if arr.shape != (count, self.size, self.size, 3) or arr.dtype != np.uint8:
+                    raise LeRobotError(
+                        f"episode {ep.info.seed}: {what}: camera {cam!r}: expected uint8 "
+                        f"{[count, self.size, self.size, 3]}, got {arr.dtype} {list(arr.shape)}"
+                    )
+            videos[cam] = np.concatenate([ep.demo_images[cam], ep.images[cam]])  # [N,S,S,3]
+        # checked: from here on the episode is written whole
         index = len(self.rows)
         task = self.tasks.setdefault(ep.info.prompt, len(self.tasks))
         frame_index = np.arange(n, dtype=np.int64)
@@ -384,13 +396,7 @@ class Writer:
             "dataset_to_index": self.frames + n,
         }
         stats: dict[str, dict[str, np.ndarray]] = {}
-        for cam in self.cameras:
-            frames = np.concatenate([ep.demo_images[cam], ep.images[cam]])  # [N,S,S,3]
-            if frames.shape != (n, self.size, self.size, 3) or frames.dtype != np.uint8:
-                raise LeRobotError(
-                    f"episode {ep.info.seed}: camera {cam!r}: expected uint8 {[n, self.size, self.size, 3]}, "
-                    f"got {frames.dtype} {list(frames.shape)}"
-                )
+        for cam, frames in videos.items():
             row.update(self._write_video(cam, frames))
             hist = channel_histogram(frames)
             self.hist[cam] += hist
@@ -897,6 +903,20 @@ def _vectors(column: Any, dim: int, where: str) -> np.ndarray:
     return flat.astype(np.float32).reshape(len(column), dim)
 
 
+def _read_source(root: Path) -> dict[str, Any]:
+    """meta/t2mem.json (task, difficulty, image size of a dataset t2mem wrote), or {} if absent."""
+    path = root / T2MEM_PATH
+    if not path.is_file():
+        return {}
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise LeRobotError(f"{path}: not valid JSON ({err})") from None
+    if not isinstance(doc, dict):
+        raise LeRobotError(f"{path}: expected a JSON object")
+    return doc
+
+
 def load(
     root: str | Path,
     feature_map: FeatureMap = FeatureMap(),
@@ -917,7 +937,7 @@ def load(
     fps = float(info["fps"])
     tasks = read_tasks(root)
     rows = read_episode_rows(root, features)
-    source = json.loads((root / T2MEM_PATH).read_text()) if (root / T2MEM_PATH).is_file() else {}
+    source = _read_source(root)
     p = int(features[fmap.state]["shape"][0])
     a = int(features[fmap.action]["shape"][0])
     columns = ["episode_index", "index", "frame_index", "timestamp", "task_index", fmap.state, fmap.action]

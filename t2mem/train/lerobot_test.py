@@ -10,6 +10,7 @@ the RGB <-> YUV 4:4:4 rounding), which is the image tolerance every comparison b
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -463,3 +464,21 @@ def test_writer_refuses_to_replace_other_directories(stamped: Path, tmp_path: Pa
     with pytest.raises(lerobot.LeRobotError, match="not a LeRobot dataset"):
         lerobot.convert(stamped, out)
     assert (out / "notes.txt").read_text() == "keep" and not (tmp_path / "precious.partial").exists()
+
+
+def test_writer_refuses_a_bad_episode_whole(native: data.Dataset, tmp_path: Path):
+    ep = native.episodes[0]
+    w = lerobot.Writer(tmp_path / "w", cameras=CAMERAS, image_size=SIZE, proprio_dim=5, action_dim=5)
+    small = dataclasses.replace(ep, images={**ep.images, "wrist": ep.images["wrist"][:, :32]})
+    with pytest.raises(
+        lerobot.LeRobotError, match=r"images: camera 'wrist': expected uint8 \[10, 64, 64, 3\]"
+    ):
+        w.add(small)
+    with pytest.raises(lerobot.LeRobotError, match=r"actions: expected shape \[10, 5\], got \[10, 4\]"):
+        w.add(dataclasses.replace(ep, actions=ep.actions[:, :4]))
+    assert not [p for p in (tmp_path / "w").rglob("*") if p.is_file()]  # nothing written
+    w.add(ep)
+    assert w.close()["total_episodes"] == 1
+    with pytest.raises(ValueError, match="state_names: expected 5 names, got 2"):
+        lerobot.Writer(tmp_path / "v", cameras=CAMERAS, image_size=SIZE, proprio_dim=5, action_dim=5,
+                       state_names=["x", "y"])  # fmt: skip
