@@ -1,10 +1,16 @@
 """Checkpoints: a directory of ``config.json``, ``model.safetensors`` and ``norm_stats.json``.
 
-    config.json        {"format": "t2mem-checkpoint", "version": 1, "weights_dtype": "float32"
+    config.json        {"format": "t2mem-checkpoint", "version": 2, "weights_dtype": "float32"
                         | "bfloat16", "config": PolicyConfig.to_dict()}
     model.safetensors  every parameter by name; weights in ``weights_dtype``, except the fast-state
                        initialization W0 and the step multipliers rho, which are always FP32
     norm_stats.json    see t2mem.normalize
+    tokenizer.model    only for a file-backed tokenizer (config ``tokenizer: "gemma"``): the
+                       SentencePiece model the prompts are encoded with
+
+Versions: 1 (no LoRA, built-in tokenizers only) still loads; its config has no ``vlm_lora``
+(rank 0). Version 2 adds ``config.vlm_lora`` (LoRA adapters on the VLM, stored as
+``vlm.L.attn.q.lora_a`` / ``lora_b`` ... beside the base weights) and ``tokenizer.model``.
 
 No pickle anywhere: JSON and safetensors only. ``load`` validates everything before any weight
 is used and raises ``CheckpointError`` naming the file, the field and what was expected: a
@@ -30,12 +36,14 @@ from safetensors.torch import save_file
 from t2mem.config import PolicyConfig, get_config, names
 from t2mem.normalize import NormStats, NormStatsError
 from t2mem.policy import T2MemPolicy
+from t2mem.tokenizer import FILE_TOKENIZERS, TOKENIZER_FILE, TokenizerError, load_tokenizer
 
 CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 NORM_FILE = "norm_stats.json"
 FORMAT = "t2mem-checkpoint"
-VERSION = 1
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
 WEIGHT_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 _SAFETENSORS_DTYPES = {
     "F32": torch.float32,
@@ -93,6 +101,14 @@ def save(
     _write_atomic(out / CONFIG_FILE, lambda p: p.write_text(json.dumps(doc, indent=2) + "\n"))
     stats = (norm_stats or policy.norm_stats).to_dict()
     _write_atomic(out / NORM_FILE, lambda p: p.write_text(json.dumps(stats, indent=2) + "\n"))
+    if policy.cfg.tokenizer in FILE_TOKENIZERS:
+        proto = getattr(policy.tokenizer, "model_proto", None)
+        if proto is None:
+            raise ValueError(
+                f"tokenizer: config names {policy.cfg.tokenizer!r} but the policy's has no model file"
+            )
+        _write_atomic(out / TOKENIZER_FILE, lambda p: p.write_bytes(proto))
+        os.chmod(out / TOKENIZER_FILE, 0o644)
     return out
 
 
@@ -113,8 +129,8 @@ def read_config(directory: str | Path) -> tuple[PolicyConfig, str]:
         raise CheckpointError(path, "document", "an object", type(doc).__name__)
     if doc.get("format") != FORMAT:
         raise CheckpointError(path, "format", repr(FORMAT), repr(doc.get("format")))
-    if doc.get("version") != VERSION:
-        raise CheckpointError(path, "version", str(VERSION), repr(doc.get("version")))
+    if doc.get("version") not in READABLE_VERSIONS:
+        raise CheckpointError(path, "version", f"one of {list(READABLE_VERSIONS)}", repr(doc.get("version")))
     wd = doc.get("weights_dtype")
     if wd not in WEIGHT_DTYPES:
         raise CheckpointError(path, "weights_dtype", f"one of {list(WEIGHT_DTYPES)}", repr(wd))
@@ -124,6 +140,8 @@ def read_config(directory: str | Path) -> tuple[PolicyConfig, str]:
         cfg = PolicyConfig.from_dict(doc["config"])
     except (ValueError, TypeError) as err:
         raise CheckpointError(path, "config", "a valid PolicyConfig", str(err)) from None
+    if doc["version"] == 1 and (cfg.vlm_lora.enabled or cfg.tokenizer in FILE_TOKENIZERS):
+        raise CheckpointError(path, "version", "2 (the config uses LoRA or a tokenizer file)", "1")
     return cfg, wd
 
 
@@ -154,7 +172,20 @@ def load(
     path = root / WEIGHTS_FILE
     if not path.is_file():
         raise CheckpointError(path, "file", "an existing file", "missing")
-    model = T2MemPolicy(cfg, device="meta", norm_stats=norm)
+    try:
+        tokenizer = load_tokenizer(cfg.tokenizer, root)
+    except TokenizerError as err:
+        raise CheckpointError(
+            root / TOKENIZER_FILE, "tokenizer", f"the {cfg.tokenizer!r} model", str(err)
+        ) from None
+    if tokenizer.vocab_size > cfg.vocab_size:
+        raise CheckpointError(
+            root / CONFIG_FILE,
+            "config.vocab_size",
+            f">= {tokenizer.vocab_size} (the tokenizer's)",
+            str(cfg.vocab_size),
+        )
+    model = T2MemPolicy(cfg, device="meta", norm_stats=norm, tokenizer=tokenizer)
     keep = model.fp32_names()
     expected = {n: tuple(p.shape) for n, p in model.named_parameters()}
     state: dict[str, torch.Tensor] = {}

@@ -3,6 +3,13 @@
 The built-in ``bytes`` tokenizer maps the UTF-8 bytes of the cleaned prompt to ids 3..258
 (0 = pad, 1 = bos, 2 = eos; vocabulary 259). A prompt is encoded as
 ``[bos] + bytes(prompt.strip() + "\\n")``, truncated to the token budget and right-padded.
+
+``gemma`` is the PaliGemma / Gemma SentencePiece model of a checkpoint imported from pi0.5,
+stored beside the weights as ``tokenizer.model`` (``load_tokenizer(name, directory)`` reads it).
+Prompts are encoded as openpi does for pi0-style inputs (the state is not in the text: T2Mem
+feeds it through its proprio projection): ``sp.encode(cleaned, add_bos=True) + sp.encode("\\n")``
+with ``cleaned = prompt.strip()`` and "_" and newlines replaced by spaces.
+
 A real tokenizer plugs in by registering a factory under a new name::
 
     register("my-spm", lambda: MySentencePieceTokenizer(path))
@@ -13,6 +20,7 @@ Any object with ``vocab_size``, ``pad_id`` and ``encode(text) -> list[int]`` wil
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Protocol
 
 import torch
@@ -43,7 +51,60 @@ class ByteTokenizer:
         return data.decode("utf-8", errors="replace")
 
 
+class TokenizerError(ValueError):
+    """A tokenizer that cannot be built: an unreadable model file, or a file-backed tokenizer
+    asked for without its file."""
+
+
+def clean_prompt(text: str) -> str:
+    """openpi's prompt cleaning: strip, "_" -> " ", newlines -> " "."""
+    return text.strip().replace("_", " ").replace("\n", " ")
+
+
+class SentencePieceTokenizer:
+    """A SentencePiece model (Gemma's for pi0.5 checkpoints) with openpi's pi0 prompt format.
+
+    ``model_proto`` is the serialized model (the bytes of ``tokenizer.model``). Encoding is
+    ``[bos] + pieces(cleaned) + pieces("\n")``; the pad id is the model's, or 0 if it has none.
+    Needs the ``sentencepiece`` package (the ``server`` extra).
+    """
+
+    def __init__(self, model_proto: bytes):
+        try:
+            import sentencepiece
+        except ImportError as err:  # pragma: no cover - the server extra installs it
+            raise TokenizerError("tokenizer 'gemma' needs the sentencepiece package") from err
+        self.model_proto = bytes(model_proto)
+        self._sp = sentencepiece.SentencePieceProcessor()
+        try:
+            self._sp.LoadFromSerializedProto(self.model_proto)
+        except (RuntimeError, OSError) as err:
+            raise TokenizerError(
+                f"tokenizer.model: expected a SentencePiece model, got an error ({err})"
+            ) from None
+        self.vocab_size = self._sp.get_piece_size()
+        self.bos_id = self._sp.bos_id()
+        self.pad_id = max(self._sp.pad_id(), 0)
+        if self.bos_id < 0:
+            raise TokenizerError("tokenizer.model: expected a model with a bos piece, got none")
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> SentencePieceTokenizer:
+        p = Path(path)
+        if not p.is_file():
+            raise TokenizerError(f"{p}: expected a SentencePiece model file, got none")
+        return cls(p.read_bytes())
+
+    def encode(self, text: str) -> list[int]:
+        return self._sp.encode(clean_prompt(text), add_bos=True) + self._sp.encode("\n")
+
+    def decode(self, ids: Sequence[int]) -> str:
+        return self._sp.decode([int(i) for i in ids])
+
+
+TOKENIZER_FILE = "tokenizer.model"
 _REGISTRY: dict[str, Callable[[], Tokenizer]] = {"bytes": ByteTokenizer}
+FILE_TOKENIZERS = ("gemma",)  # built from a checkpoint's tokenizer.model
 
 
 def register(name: str, factory: Callable[[], Tokenizer]) -> None:
@@ -51,10 +112,29 @@ def register(name: str, factory: Callable[[], Tokenizer]) -> None:
 
 
 def get_tokenizer(name: str) -> Tokenizer:
+    """A registered tokenizer by name. File-backed names raise ``TokenizerError``: use
+    ``load_tokenizer`` with the checkpoint directory."""
+    if name in FILE_TOKENIZERS:
+        raise TokenizerError(
+            f"tokenizer {name!r} is read from a checkpoint's {TOKENIZER_FILE}: load the checkpoint "
+            "(t2mem.checkpoint.load) or pass tokenizer= to the policy"
+        )
     try:
         return _REGISTRY[name]()
     except KeyError:
-        raise KeyError(f"unknown tokenizer {name!r}; expected one of {sorted(_REGISTRY)}") from None
+        raise KeyError(
+            f"unknown tokenizer {name!r}; expected one of {sorted([*_REGISTRY, *FILE_TOKENIZERS])}"
+        ) from None
+
+
+def load_tokenizer(name: str, directory: str | Path | None) -> Tokenizer:
+    """The tokenizer ``name`` (``PolicyConfig.tokenizer``), reading ``directory/tokenizer.model``
+    for a file-backed one."""
+    if name in FILE_TOKENIZERS:
+        if directory is None:
+            return get_tokenizer(name)  # raises, naming what is missing
+        return SentencePieceTokenizer.from_file(Path(directory) / TOKENIZER_FILE)
+    return get_tokenizer(name)
 
 
 def encode_batch(tok: Tokenizer, prompts: Sequence[str], length: int) -> tuple[torch.Tensor, torch.Tensor]:
