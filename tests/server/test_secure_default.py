@@ -10,6 +10,7 @@ through 127.0.0.1 only.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import random
 import re
@@ -296,6 +297,31 @@ def test_audit_lines_name_fingerprints_never_tokens(token_server, connect):
     )
     assert not any("aud-2" in line for line in local.lines[seen:])
     assert first not in local.output and second not in local.output
+
+
+def test_a_websocket_upgrade_without_a_token_is_refused(token_server):
+    headers = {
+        "connection": "Upgrade",
+        "upgrade": "websocket",
+        "sec-websocket-key": "dGhlIHNhbXBsZSBub25jZQ==",
+        "sec-websocket-version": "13",
+    }
+    r = httpx.get(token_server.server.http_url + "/v1/act", headers=headers, timeout=30)
+    assert r.status_code in (401, 403)  # 403: uvicorn's answer to a WebSocket closed before it opens
+
+
+def test_the_image_entry_point_follows_the_bind_rule(monkeypatch, capsys):
+    """The Dockerfile's ENTRYPOINT, run without a token, is refused; with a token file it is not."""
+    dockerfile = Path(__file__).resolve().parents[2] / "Dockerfile"
+    (entry,) = [line for line in dockerfile.read_text().splitlines() if line.startswith("ENTRYPOINT")]
+    argv = json.loads(entry.removeprefix("ENTRYPOINT"))
+    assert argv[0] == "t2mem-serve"
+    for name in NO_TOKEN_ENV:
+        monkeypatch.delenv(name, raising=False)
+    with pytest.raises(SystemExit) as exit_:
+        cli.parse_args(argv[1:])
+    assert exit_.value.code == 2 and "--allow-unauthenticated" in capsys.readouterr().err
+    assert cli.parse_args([*argv[1:], "--token-file", "/run/secrets/t2mem/tokens"]).host == "0.0.0.0"
 
 
 # ---------------------------------------------------------------------------------------------
