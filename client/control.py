@@ -8,14 +8,18 @@
         started = clock.now()
         action = policy.act(obs)
         act_ms = (clock.now() - started) * 1e3
+        late_ms = clock.lateness_ms()   # how late the action is (ms), 0 when on time
         obs, done = robot.step(action)
-        log.add(act_ms, clock.finish(), boundary)   # late by how much (ms), 0 when on time
+        clock.finish()
+        log.add(act_ms, late_ms, boundary)
 
-Tick ``k`` is due at ``origin + k * period`` and must finish (action computed and applied) by
-``origin + (k + 1) * period``; it is late when it finishes after that, by the difference. The
-clock never shifts: after a stall the following ticks start at once, and each one that still
-ends past its own deadline is late too (the missed ticks of a robot whose command did not
-arrive). ``start`` is called once the first action exists: a robot does not move before it.
+Tick ``k`` is due at ``origin + k * period`` and its action must be ready by
+``origin + (k + 1) * period``; the tick is late when the action comes after that, by the
+difference. The clock never shifts: after a stall the following ticks start at once, and each
+one whose action still comes past its own deadline is late too (the missed ticks of a robot whose
+command did not arrive). The rest of a tick (applying the action, a simulator's step) delays
+the next tick only if it overruns the period. ``start`` is called once the first action exists:
+a robot does not move before it.
 """
 
 from __future__ import annotations
@@ -59,11 +63,16 @@ class ControlClock:
         if remaining > 0:
             self._sleep(remaining)
 
+    def lateness_ms(self, at: float | None = None) -> float:
+        """How far past the current tick's deadline ``at`` (default: now) is, in ms (0.0 if not)."""
+        at = self.now() if at is None else at
+        return max(0.0, (at - self._due(self.tick + 1)) * 1e3)
+
     def finish(self) -> float:
         """End the current tick; returns how late it finished, in ms (0.0 when on time)."""
-        late_s = self.now() - self._due(self.tick + 1)
+        late = self.lateness_ms()
         self.tick += 1
-        return max(0.0, late_s * 1e3)
+        return late
 
     def _due(self, tick: int) -> float:
         if self.origin is None:
@@ -73,17 +82,21 @@ class ControlClock:
 
 @dataclass
 class TickLog:
-    """Per tick: ``act`` wall ms, lateness ms (0: on time), whether it was a chunk boundary."""
+    """Per tick: ``act`` wall ms, lateness ms (0: on time), whether it was a chunk boundary, and
+    optionally the wall ms of the rest of the tick (``step_ms``: e.g. the simulator's step)."""
 
     hz: float
     act_ms: list[float] = field(default_factory=list)
     late_ms: list[float] = field(default_factory=list)
     boundary: list[bool] = field(default_factory=list)
+    step_ms: list[float] = field(default_factory=list)
 
-    def add(self, act_ms: float, late_ms: float, boundary: bool) -> None:
+    def add(self, act_ms: float, late_ms: float, boundary: bool, step_ms: float | None = None) -> None:
         self.act_ms.append(act_ms)
         self.late_ms.append(late_ms)
         self.boundary.append(boundary)
+        if step_ms is not None:
+            self.step_ms.append(step_ms)
 
     @property
     def ticks(self) -> int:
@@ -105,11 +118,13 @@ class TickLog:
             out.act_ms += log.act_ms
             out.late_ms += log.late_ms
             out.boundary += log.boundary
+            out.step_ms += log.step_ms
         return out
 
     def summary(self) -> dict[str, Any]:
         """Late ticks (count, fraction, lateness p50 / p99 / max over the late ones) and ``act``
-        ms p50 / p99 / max at non-boundary and boundary ticks (None where there are none)."""
+        ms p50 / p99 / max at non-boundary and boundary ticks, and of ``step_ms`` (None where
+        there are none)."""
         late = [ms for ms in self.late_ms if ms > 0]
         inner = [ms for ms, b in zip(self.act_ms, self.boundary) if not b]
         edges = [ms for ms, b in zip(self.act_ms, self.boundary) if b]
@@ -121,6 +136,7 @@ class TickLog:
             "lateness_ms": _spread(late),
             "act_ms": _spread(inner),
             "act_boundary_ms": _spread(edges),
+            "step_ms": _spread(self.step_ms),
         }
 
 
@@ -141,4 +157,5 @@ def format_ticks(summary: dict[str, Any]) -> str:
         f"late ticks {summary['late']}/{summary['ticks']} = {100 * summary['late_fraction']:.2f}% "
         f"(late by ms {spread(summary['lateness_ms'])}); act ms between boundaries "
         f"{spread(summary['act_ms'])}, at boundaries {spread(summary['act_boundary_ms'])}"
+        + (f"; env step ms {spread(summary['step_ms'])}" if summary.get("step_ms") else "")
     )

@@ -13,10 +13,11 @@ for the duration of the rollout. Images are rendered at the server's camera size
 per-call latency percentiles; ``--video`` writes the first episode as a GIF.
 
 ``--control-hz HZ`` runs the env on a real-time clock (``client.control``): after the first
-action, tick ``k`` (``act`` and ``env.step``) is due at ``k / HZ`` seconds and late when it ends
-after ``(k + 1) / HZ``; each episode's line and the summary then give the late ticks and by how
-much, and ``act``'s latency between and at chunk boundaries. Without it the env steps back to
-back. ``--replan-lead`` requests chunks ahead of their boundaries (``T2MemClient(replan_lead=)``).
+action, tick ``k`` (``act``, then ``env.step``) is due at ``k / HZ`` seconds and late when its
+action comes after ``(k + 1) / HZ``; each episode's line and the summary then give the late ticks
+and by how much, ``act``'s latency between and at chunk boundaries, and the env step's time.
+Without it the env steps back to back. ``--replan-lead`` requests chunks ahead of their
+boundaries (``T2MemClient(replan_lead=)``).
 """
 
 from __future__ import annotations
@@ -108,7 +109,8 @@ def run_episode(
             boundary = client.t % execution == 0
             act_started = time.perf_counter()
             action = client.act(obs)
-            act_ms = (time.perf_counter() - act_started) * 1e3
+            act_done = time.perf_counter()
+            late_ms = clock.lateness_ms(act_done) if clock is not None and steps > 0 else 0.0
             obs, _, terminated, truncated, info = env.step(action)
             if clock is not None:
                 if steps == 0:
@@ -116,7 +118,9 @@ def run_episode(
                     clock.start()
                 else:
                     assert ticks is not None
-                    ticks.add(act_ms, clock.finish(), boundary)
+                    step_ms = (time.perf_counter() - act_done) * 1e3
+                    ticks.add((act_done - act_started) * 1e3, late_ms, boundary, step_ms)
+                    clock.finish()
             steps += 1
             if record:
                 frames.append(obs)

@@ -20,8 +20,10 @@ episodes (for tests).
 ``--control-hz HZ`` runs every robot on a real-time clock (``client.control``: after the first
 action, tick k is due at k / HZ and late when its ``act`` returns after (k + 1) / HZ) instead of
 back to back; ``--replan-lead`` requests chunks ahead of their boundaries
-(``T2MemClient(replan_lead=)``). Each level then also reports its late ticks and by how much,
-and ``act``'s wall time between chunk boundaries and at them (reported without a clock too).
+(``T2MemClient(replan_lead=)``); ``--wait-writes`` waits for each background write inside its
+tick, as the SDK did before writes left the control loop. Each level then also reports its late
+ticks and by how much, and ``act``'s wall time between chunk boundaries and at them (reported
+without a clock too).
 
 Reported per level: throughput (server calls/s and control steps/s over the measured window),
 client latency p50/p90/p95/p99 per call type (retries included), the server's per-stage split
@@ -153,6 +155,7 @@ class EpisodeShape:
     steps: int  # control steps per episode
     step_period_s: float  # pause after each control step (0: back to back)
     control_hz: float | None = None  # a real-time clock instead (late ticks measured)
+    wait_writes: bool = False  # wait for each background write inside its tick (the blocking SDK)
 
 
 def run_worker(
@@ -180,6 +183,8 @@ def run_worker(
                     clock.wait()
                 started = time.perf_counter()
                 client.act(observations[t % len(observations)])
+                if shape.wait_writes:
+                    client.wait()
                 done = time.perf_counter()
                 log.steps.append(done)
                 if clock is not None and t == 0:
@@ -454,6 +459,9 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--step-period-ms", type=float, default=0.0, help="pause after each control step")
     p.add_argument("--control-hz", type=float, help="each robot on a real-time clock at this rate")
     p.add_argument("--replan-lead", help="request chunks K control steps before the boundary (K or auto)")
+    p.add_argument(
+        "--wait-writes", action="store_true", help="wait for each write inside its tick (blocking writes)"
+    )
     p.add_argument("--min-episodes", type=int, default=0, help="whole episodes a level's window must hold")
     p.add_argument("--max-wait-s", type=float, default=120.0, help="most a level runs on for --min-episodes")
     p.add_argument("--distinct-obs", type=int, default=4, help="synthetic observations per episode thread")
@@ -522,7 +530,9 @@ def sweep(args: argparse.Namespace, address: str) -> dict[str, Any]:
 
     with make_client() as probe:
         meta = probe.metadata
-    shape = EpisodeShape(args.demo_frames, args.episode_steps, args.step_period_ms / 1e3, args.control_hz)
+    shape = EpisodeShape(
+        args.demo_frames, args.episode_steps, args.step_period_ms / 1e3, args.control_hz, args.wait_writes
+    )
     load_before = load_average()
     levels = [run_level(make_client, meta, n, shape, args, not args.no_progress) for n in args.levels]
     return {
@@ -548,6 +558,7 @@ def sweep(args: argparse.Namespace, address: str) -> dict[str, Any]:
                 "retries",
                 "control_hz",
                 "replan_lead",
+                "wait_writes",
                 "min_episodes",
             )
         },

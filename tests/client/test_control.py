@@ -41,6 +41,7 @@ def test_ticks_are_late_when_they_end_past_their_period_and_the_clock_never_shif
     # 108, before 120: on time. Tick 6 waits for 120 and ends at 150: 10 ms late.
     assert late == pytest.approx([0, 0, 45, 26, 7, 0, 10], abs=1e-6)
     assert fake.t == pytest.approx(100.150)
+    assert clock.lateness_ms(at=100.165) == pytest.approx(5.0) and clock.lateness_ms(at=100.155) == 0.0
     with pytest.raises(ValueError, match="control_hz"):
         ControlClock(0.0)
     with pytest.raises(RuntimeError, match="start"):
@@ -82,7 +83,8 @@ def test_run_episode_on_a_real_time_clock(
     ticks = result.ticks
     assert ticks is not None and result.startup_ms is not None and result.startup_ms > 0
     assert ticks.ticks == result.steps - 1  # every step after the first action
-    assert len(ticks.act_ms) == len(ticks.boundary) == ticks.ticks and 0 <= ticks.late <= ticks.ticks
+    assert len(ticks.act_ms) == len(ticks.boundary) == len(ticks.step_ms) == ticks.ticks
+    assert 0 <= ticks.late <= ticks.ticks and ticks.summary()["step_ms"] is not None
     boundaries = [t for t in range(1, result.steps) if t % 32 == 0]
     assert [t for t, b in zip(range(1, result.steps), ticks.boundary) if b] == boundaries
     acts = [c for c in result.calls if c.method == "Act"]
