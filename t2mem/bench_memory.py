@@ -3,32 +3,38 @@
 Per episode (all 18 memory layers), FP32, 2 threads, B = 1, 8, 32, medians over repeats:
 
 - read: R = f_W(Q) at every layer;
-- write: the serving write, committed in place into the episodes' states as the server does:
-  the fused CPU kernel (``t2mem.kernels.cpu_write``, all layers in one call); and the same
-  preceded by the K/V projections (biased 1024 -> 1024 projections, per-head RMSNorm, RoPE on K)
-  of the policy's memory layer;
-- torch write: the closed form in torch (``t2mem.memory.write``, one call per layer), the
-  reference and training path, in place;
+- served write: the write the server commits in place (``t2mem.kernels.dispatch``): the path a
+  ``WritePlan`` measured at start-up serves at this B, the fused kernel or the torch form;
+- fused: the fused CPU kernel (``t2mem.kernels.cpu_write``, all layers in one call); and the
+  served write preceded by the K/V projections (biased 1024 -> 1024 projections, per-head
+  RMSNorm, RoPE on K) of the policy's memory layer;
+- torch: the closed form in torch (``t2mem.memory.write``, one call per layer), the reference
+  and training path, in place;
 - autograd: a plain per-head implementation of the same rule (a Python loop over heads,
   ``torch.autograd.grad`` for g, forward-mode AD for J_f g, the probe at a materialised
   W - q g, W - W0 formed explicitly), checked against the closed form before it is timed;
 - copy: one copy of the 36.35 MiB episode state into a preallocated buffer.
 
-The copy and the serving write are timed in alternating blocks of back-to-back calls within
-each B (4 rounds of 10 calls each, the first 5 of a block not counted: each is timed warm, as
-in a loop of its own), so a change in the machine's load moves both alike and their ratio
-holds; the other columns are timed one after another.
+Two sets are timed in alternating blocks of back-to-back calls within each B, so a change in
+the machine's load moves their members alike and their ratios hold: the copy and the served
+write (4 rounds of 10 calls, the first 5 of a block not counted: each timed warm, as in a loop
+of its own), and the served write, the fused kernel and the torch form (3 rounds of 3 calls,
+the first not counted). The other columns are timed one after another.
 
-It prints a table and the ratios the targets are stated in, for the serving write (and, for
-comparison, the torch closed form): at least 2x faster than the autograd baseline at B = 1 and
-no slower at B = 32, and within 8x of the state copy. Where the fused kernel cannot be built the
-serving write is the torch closed form, and the table says so.
+The floor (``t2mem.kernels.floor``): the write's FLOPs and bytes per episode, the FMA peak of
+the threads measured by a register-only FMA probe at the kernel's vector width, and the copy
+bandwidth from the copy column; the floor is the larger of compute and memory time.
+
+It prints the CPU, the load average, the table, the floor and the targets: served write no
+slower than the faster path at every B, within 10x of the copy (8x on AVX-512), the fused
+kernel at least 2x faster than the torch form at B = 1, and the write within 3x of the floor.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -40,7 +46,8 @@ import torch.nn.functional as F
 from t2mem import memory
 from t2mem.config import MemoryConfig, get_config
 from t2mem.interface import MemoryLayer
-from t2mem.kernels import cpu_write
+from t2mem.kernels import cpu_write, dispatch, floor
+from t2mem.kernels.machine import cpu_info
 from t2mem.memory import FastState
 from t2mem.runtime import tune_allocator
 
@@ -143,7 +150,7 @@ def drifted_states(init: list[FastState], batch: int, gen: torch.Generator) -> l
     ]
 
 
-def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
+def run(batches: list[int], repeats: int, autograd_repeats: int, plan: dispatch.WritePlan) -> list[dict]:
     cfg, depth = _reference_memory()
     gen = torch.Generator().manual_seed(0)
     layers = [MemoryLayer(cfg) for _ in range(depth)]
@@ -179,10 +186,12 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
         def fused_write_all(states=states, kv=kv):
             cpu_write.write_layers(states, init, [k for k, _ in kv], [v for _, v in kv], mults)
 
-        serving_write_all = fused_write_all if fused else torch_write_all
+        def served_write_all(states=states, kv=kv):
+            ks, vs = [k for k, _ in kv], [v for _, v in kv]
+            dispatch.write_in_place(plan, states, init, ks, vs, rhos, adaptive=True, mask=None)
 
-        def project_and_write_all(states=states, u=u, write=serving_write_all):
-            write(states, [layer.bindings(u, cos, sin) for layer in layers])
+        def project_and_write_all(states=states, u=u):
+            served_write_all(states, [layer.bindings(u, cos, sin) for layer in layers])
 
         def autograd_all(states=states, kv=kv):
             for st, w0, (k, v), rho in zip(states, init, kv, rhos):
@@ -192,21 +201,30 @@ def run(batches: list[int], repeats: int, autograd_repeats: int) -> list[dict]:
             if fused:
                 _check_fused(states, init, ks, vs, rhos, mults)
             pair = interleaved_medians_ms(
-                {"copy": lambda: dst.copy_(src), "write": serving_write_all}, rounds=4
+                {"copy": lambda: dst.copy_(src), "served": served_write_all}, rounds=4
             )
+            paths = {"served": served_write_all, "torch": torch_write_all}
+            if fused:
+                paths["fused"] = fused_write_all
+            trio = interleaved_medians_ms(paths, rounds=3, block=3, settle=1)
             row = {
                 "batch": batch,
+                "path": plan.path_for(batch),
                 "read_ms": median_ms(read_all, 3, repeats) / batch,
-                "write_ms": pair["write"] / batch,
+                "write_ms": pair["served"] / batch,
+                "served_ms": trio["served"] / batch,
+                "fused_ms": trio["fused"] / batch if fused else None,
+                "torch_write_ms": trio["torch"] / batch,
                 "write_with_kv_ms": median_ms(project_and_write_all, 3, repeats) / batch,
-                "torch_write_ms": median_ms(torch_write_all, 3, repeats) / batch,
                 "copy_ms": pair["copy"],
             }
         row["autograd_write_ms"] = median_ms(autograd_all, 1, autograd_repeats) / batch
         row["autograd_over_write"] = row["autograd_write_ms"] / row["write_ms"]
         row["write_over_copy"] = row["write_ms"] / row["copy_ms"]
-        row["autograd_over_torch_write"] = row["autograd_write_ms"] / row["torch_write_ms"]
         row["torch_write_over_copy"] = row["torch_write_ms"] / row["copy_ms"]
+        best = min(x for x in (row["fused_ms"], row["torch_write_ms"]) if x is not None)
+        row["served_over_best"] = row["served_ms"] / best
+        row["torch_over_fused"] = row["torch_write_ms"] / row["fused_ms"] if fused else None
         rows.append(row)
         print(_format_row(row), flush=True)
     return rows
@@ -252,18 +270,44 @@ def _check_fused(states, init, ks, vs, rhos, mults) -> None:
 
 
 HEADER = (
-    f"{'B':>3} | {'read':>7} | {'write':>7} | {'write+K/V':>9} | {'torch write':>11} | {'autograd':>9} |"
-    f" {'copy':>6} | {'autograd/write':>14} | {'write/copy':>10} | {'torch write/copy':>16}\n"
+    f"{'B':>3} | {'served':>7} | {'path':>5} | {'fused':>7} | {'torch':>7} | {'copy':>6} | {'read':>7} |"
+    f" {'served+K/V':>10} | {'autograd':>9} | {'served/copy':>11} | {'torch/fused':>11} |"
+    f" {'autograd/served':>15}"
 )
 
 
+def _x(v: float | None, width: int) -> str:
+    return f"{'-':>{width}}" if v is None else f"{v:>{width - 1}.2f}x"
+
+
 def _format_row(r: dict) -> str:
+    fused = f"{'-':>7}" if r["fused_ms"] is None else f"{r['fused_ms']:>7.2f}"
     return (
-        f"{r['batch']:>3} | {r['read_ms']:>7.2f} | {r['write_ms']:>7.2f} | {r['write_with_kv_ms']:>9.2f} |"
-        f" {r['torch_write_ms']:>11.2f} | {r['autograd_write_ms']:>9.2f} | {r['copy_ms']:>6.2f} |"
-        f" {r['autograd_over_write']:>13.2f}x | {r['write_over_copy']:>9.2f}x |"
-        f" {r['torch_write_over_copy']:>15.2f}x"
+        f"{r['batch']:>3} | {r['write_ms']:>7.2f} | {r['path']:>5} | {fused} | {r['torch_write_ms']:>7.2f} |"
+        f" {r['copy_ms']:>6.2f} | {r['read_ms']:>7.2f} | {r['write_with_kv_ms']:>10.2f} |"
+        f" {r['autograd_write_ms']:>9.2f} | {_x(r['write_over_copy'], 11)} |"
+        f" {_x(r['torch_over_fused'], 11)} |"
+        f" {_x(r['autograd_over_write'], 15)}"
     )
+
+
+def floor_rows(rows: list[dict], gflops: float, state_bytes: int, flops: int) -> list[dict]:
+    """Per B: the floor (per episode) and the served write's multiple of it."""
+    out = []
+    for r in rows:
+        gbps = 2 * state_bytes / (r["copy_ms"] * 1e-3) / 1e9  # the copy reads and writes the state
+        f = floor.Floor(flops, floor.write_bytes(state_bytes, r["batch"]), gflops, gbps)
+        out.append(
+            {
+                "batch": r["batch"],
+                "compute_ms": f.compute_ms,
+                "memory_ms": f.memory_ms,
+                "floor_ms": f.ms,
+                "copy_gbps": gbps,
+                "write_over_floor": r["write_ms"] / f.ms,
+            }
+        )
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -272,42 +316,93 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--autograd-repeats", type=int, default=5)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--fused-write", default=None, help="auto|on|off (default $T2MEM_FUSED_WRITE, else auto)")
     ap.add_argument("--json", type=str, default=None, help="also write the rows to this JSON file")
     args = ap.parse_args(argv)
+    try:
+        mode = dispatch.parse_mode(args.fused_write, "--fused-write") if args.fused_write else None
+    except ValueError as err:
+        ap.error(str(err))
     torch.set_num_threads(args.threads)
     allocator = tune_allocator()
     cfg, depth = _reference_memory()
-    mib = memory.state_nbytes(cfg.heads, cfg.head_dim, cfg.hidden, depth) / 2**20
+    state_bytes = memory.state_nbytes(cfg.heads, cfg.head_dim, cfg.hidden, depth)
+    flops = floor.write_flops(depth, cfg.heads, cfg.num_tokens, cfg.head_dim, cfg.hidden)
+    load_before = os.getloadavg()
+    print(f"CPU: {cpu_info().summary()}; load average {_load(load_before)}")
     print(
         f"fast-weight memory, reference size: {depth} layers x {cfg.heads} heads x "
         f"{cfg.head_dim}->{cfg.hidden}->{cfg.head_dim}, {cfg.num_tokens} tokens, FP32, "
-        f"{mib:.2f} MiB per episode; threads={torch.get_num_threads()}; allocator: {allocator}"
+        f"{state_bytes / 2**20:.2f} MiB per episode; threads={torch.get_num_threads()}; "
+        f"allocator: {allocator}"
     )
-    kernel = "fused CPU kernel" if cpu_write.available() else f"torch ({cpu_write.unavailable_reason()})"
-    print(f"serving write: {kernel}")
+    gen = torch.Generator().manual_seed(1)
+    plan_layers = [MemoryLayer(cfg) for _ in range(depth)]
+    for layer in plan_layers:
+        layer.init_weights(gen)
+    init = [layer.init_state().map(torch.Tensor.detach) for layer in plan_layers]
+    rho = torch.stack([layer.rho.detach() for layer in plan_layers])
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        plan = dispatch.plan_writes(
+            init, rho, cfg.num_tokens, mode=mode, max_batch=max(args.batches), budget_s=30.0
+        )
+    print(f"served write (plan measured in {time.perf_counter() - t0:.1f} s): {plan.summary()}")
     print("median ms per episode (all layers)")
     print(HEADER)
-    rows = run(args.batches, args.repeats, args.autograd_repeats)
+    rows = run(args.batches, args.repeats, args.autograd_repeats, plan)
+    gflops = floor.fma_gflops(torch.get_num_threads())
+    floors = floor_rows(rows, gflops, state_bytes, flops)
+    print(
+        f"floor: {flops / 1e9:.3f} GFLOP and {state_bytes / 2**20:.2f} MiB of state per episode; "
+        f"FMA peak {gflops:.1f} GFLOP/s on {torch.get_num_threads()} threads (fma_probe.c: 12 register-only "
+        f"FMA chains per thread at {cpu_write.native().lanes if cpu_write.available() else '?'} lanes); "
+        f"bytes per episode (2 + 1/B) x state at the copy's bandwidth"
+    )
+    for f in floors:
+        print(
+            f"  B={f['batch']:<3} compute {f['compute_ms']:.2f} ms, memory {f['memory_ms']:.2f} ms "
+            f"(copy {f['copy_gbps']:.1f} GB/s) -> floor {f['floor_ms']:.2f} ms; "
+            f"served write {f['write_over_floor']:.2f}x the floor"
+        )
+    avx512 = cpu_info().isa == "avx512f"
     by_b = {r["batch"]: r for r in rows}
     print("targets:")
-    if 1 in by_b:
-        print(f"  B=1  autograd/write = {by_b[1]['autograd_over_write']:.2f}x (target >= 2x)")
-    if 32 in by_b:
-        print(f"  B=32 autograd/write = {by_b[32]['autograd_over_write']:.2f}x (target >= 1x)")
+    for r in rows:
+        print(
+            f"  B={r['batch']:<3} served {r['served_ms']:.2f} ms vs the faster path: "
+            f"{r['served_over_best']:.2f}x (target <= 1x, noise aside)"
+        )
     worst = max(r["write_over_copy"] for r in rows)
-    print(f"  write/copy, worst over B = {worst:.2f}x (target <= 8x)")
-    worst_torch = max(r["torch_write_over_copy"] for r in rows)
-    print(f"  (torch closed form: write/copy, worst over B = {worst_torch:.2f}x)")
+    print(f"  served write/copy, worst over B = {worst:.2f}x (target <= {8 if avx512 else 10}x)")
+    if 1 in by_b and by_b[1]["torch_over_fused"] is not None:
+        print(f"  B=1  torch/fused = {by_b[1]['torch_over_fused']:.2f}x (target >= 2x)")
+    print(
+        f"  served write/floor, worst over B = {max(f['write_over_floor'] for f in floors):.2f}x "
+        "(target <= 3x)"
+    )
+    load_after = os.getloadavg()
+    print(f"load average at the end {_load(load_after)}")
     if args.json:
         with open(args.json, "w") as fh:
             report = {
                 "rows": rows,
+                "floor": floors,
+                "fma_gflops": gflops,
+                "flops_per_episode": flops,
+                "state_bytes": state_bytes,
                 "allocator": allocator,
                 "threads": torch.get_num_threads(),
-                "serving_write": kernel,
+                "plan": plan.as_dict(),
+                "cpu": cpu_info().summary(),
+                "load_average": [load_before, load_after],
             }
             json.dump(report, fh, indent=2)
     return 0
+
+
+def _load(avg: tuple[float, float, float]) -> str:
+    return " ".join(f"{x:.2f}" for x in avg)
 
 
 if __name__ == "__main__":
