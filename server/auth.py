@@ -261,12 +261,6 @@ def bearer_value(header: str | None) -> str | None:
     return value if scheme.lower() == "bearer" and value else None
 
 
-def token_ok(header: str | None, tokens: TokenSet) -> bool:
-    """Whether an ``authorization`` value is ``Bearer <one of tokens>`` (constant-time comparison)."""
-    value = bearer_value(header)
-    return value is not None and tokens.accepts(value)
-
-
 def unauthenticated() -> T2MemError:
     return protocol_error(
         ErrorCode.UNAUTHENTICATED,
