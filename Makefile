@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -31,6 +31,11 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	OMP_NUM_THREADS=1 $(BIN)/pytest -q
 
+# The fast tier: no server processes, episodes or training runs (conftest.py marks those slow).
+test-fast: $(STAMP)
+	$(BIN)/ruff check .
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -m "not slow"
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -39,16 +44,16 @@ bench-memory: $(STAMP)
 	$(PYTHON) -m t2mem.bench_memory
 
 bench-policy: $(STAMP)
-	$(PYTHON) -m t2mem.bench_policy
+	$(PYTHON) -m loadtest.bench_policy
 
 bench-tasks: $(STAMP)
-	$(PYTHON) -m client.tasks.bench
+	$(PYTHON) -m loadtest.bench_tasks
 
 bench-sessions: $(STAMP)
-	$(PYTHON) -m sessions.bench
+	$(PYTHON) -m loadtest.bench_sessions
 
 bench-server: $(STAMP)
-	$(PYTHON) -m server.bench
+	$(PYTHON) -m loadtest.bench_server
 
 # The paper's latency comparison in process (small scale on a CPU), then a concurrency sweep
 # against a local tiny t2mem-serve; both write their tables and figures under out/.

@@ -29,11 +29,11 @@ from client.errors import (
     UnsupportedMediaType,
     WrongStep,
 )
-from client.messages import Metadata
 from client.retry import RetryPolicy
 from client.rollout import EpisodeResult, run_episode
 from client.schedule import Horizons, WriteSchedule
 from client.sdk import CallRecord, T2MemClient
+from protos.messages import Metadata
 
 __all__ = [
     "CallRecord",

@@ -3,19 +3,19 @@
     with LocalServer.start(ckpt) as server:        # ckpt None: the server's bundled checkpoint
         client = T2MemClient(server.address("grpc"))
 
-The server is started with ``--grpc-port 0 --http-port 0``; the bound ports are read from its
-``grpc listening on HOST:PORT`` / ``http listening on URL`` lines, and ``start`` returns after
-its ``ready`` line. Its output is kept (the last lines) for error messages. ``stop`` sends
+The server is started with ``--grpc-port 0 --http-port 0 --ready-file F``; ``start`` returns once
+the server has written ``F`` (JSON: its pid and bound addresses, written when it is ready). Its
+output is kept (the last lines) for error messages. ``stop`` sends
 SIGTERM (the server drains) and waits; a server that does not exit is killed.
 """
 
 from __future__ import annotations
 
+import json
 import os
-import queue
-import re
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
@@ -24,9 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 
-_GRPC_LINE = re.compile(r"grpc listening on (\S+)")
-_HTTP_LINE = re.compile(r"http listening on (\S+)")
-_READY_LINE = "t2mem-serve: ready"
+_POLL_S = 0.05
 
 
 class LocalServerError(RuntimeError):
@@ -45,43 +43,36 @@ class LocalServer:
         cls, ckpt: str | Path | None = None, args: Sequence[str] = (), timeout_s: float = 120.0
     ) -> LocalServer:
         """Start ``t2mem-serve`` (``python -m server.cli``) with ``args`` and wait until it is ready."""
-        command = [sys.executable, "-u", "-m", "server.cli", "--grpc-port", "0", "--http-port", "0"]
-        if ckpt is not None:
-            command += ["--ckpt", str(ckpt)]
-        command += list(args)
-        process = subprocess.Popen(
-            command,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            stdin=subprocess.DEVNULL,
-            text=True,
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
-        )
-        output: deque[str] = deque(maxlen=200)
-        lines: queue.Queue[str | None] = queue.Queue()
-        started = threading.Event()
-        threading.Thread(target=_pump, args=(process, output, lines, started), daemon=True).start()
-        grpc_address = http_address = None
-        deadline = time.monotonic() + timeout_s
-        while True:
-            try:
-                line = lines.get(timeout=max(0.0, deadline - time.monotonic()))
-            except queue.Empty:
-                _terminate(process)
-                raise LocalServerError(_report(f"not ready within {timeout_s:g} s", output)) from None
-            if line is None:
-                process.wait()
-                raise LocalServerError(_report(f"exited with status {process.returncode}", output))
-            if m := _GRPC_LINE.search(line):
-                grpc_address = m.group(1)
-            elif m := _HTTP_LINE.search(line):
-                http_address = m.group(1)
-            elif line.strip() == _READY_LINE:
-                started.set()
-                break
-        if grpc_address is None or http_address is None:
-            _terminate(process)
-            raise LocalServerError(_report("ready without printing both listening addresses", output))
+        with tempfile.TemporaryDirectory(prefix="t2mem-serve-") as tmp:
+            ready_file = Path(tmp) / "ready.json"
+            command = [sys.executable, "-u", "-m", "server.cli", "--grpc-port", "0", "--http-port", "0"]
+            command += ["--ready-file", str(ready_file)]
+            if ckpt is not None:
+                command += ["--ckpt", str(ckpt)]
+            command += list(args)
+            process = subprocess.Popen(
+                command,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                text=True,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+            output: deque[str] = deque(maxlen=200)
+            threading.Thread(target=_pump, args=(process, output), daemon=True).start()
+            deadline = time.monotonic() + timeout_s
+            while not ready_file.exists():
+                if process.poll() is not None:
+                    time.sleep(_POLL_S)  # the last lines
+                    raise LocalServerError(_report(f"exited with status {process.returncode}", output))
+                if time.monotonic() > deadline:
+                    _terminate(process)
+                    raise LocalServerError(_report(f"not ready within {timeout_s:g} s", output))
+                time.sleep(_POLL_S)
+            info = json.loads(ready_file.read_text())
+        grpc_address = _host_port(info["grpc"]["host"], info["grpc"]["port"])
+        scheme = "https" if info["http"]["tls"] else "http"
+        http_address = f"{scheme}://{_host_port(info['http']['host'], info['http']['port'])}"
         return cls(process, grpc_address, http_address, output)
 
     def address(self, transport: str) -> str:
@@ -105,19 +96,15 @@ class LocalServer:
         self.stop()
 
 
-def _pump(
-    process: subprocess.Popen[str],
-    output: deque[str],
-    lines: queue.Queue[str | None],
-    started: threading.Event,
-) -> None:
-    """Read the server's output until it closes: keep the tail; until ``started``, hand lines to ``start``."""
+def _pump(process: subprocess.Popen[str], output: deque[str]) -> None:
+    """Read the server's output until it closes, keeping the tail."""
     assert process.stdout is not None
     for line in process.stdout:
         output.append(line.rstrip("\n"))
-        if not started.is_set():
-            lines.put(line)
-    lines.put(None)
+
+
+def _host_port(host: str, port: int) -> str:
+    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
 
 
 def _terminate(process: subprocess.Popen[str], timeout_s: float = 30.0) -> int:

@@ -1,41 +1,40 @@
 """Two ways to the server, one interface: ``call(method, request, timeout_s) -> reply``.
 
-``method`` is a ``PolicyService`` call name (``"Act"``, ``"Observe"``, ...); ``request`` holds the
-proto's field names with the observation as a dict of numpy arrays; the reply is the matching
-``client.messages`` dataclass. A failed call raises the ``client.errors`` class of its code.
+``method`` is a call of the protocol's table (``protos.calls.CALLS``: ``"Act"``, ``"Observe"``,
+...); ``request`` holds the proto's field names with the observation as a dict of numpy arrays;
+the reply is the call's ``protos.messages`` dataclass. A failed call raises the ``client.errors``
+class of its code. Every call of an episode also carries the episode ID outside the body
+(``EPISODE_HEADER``, as gRPC metadata or an HTTP header), so a load balancer can route by it.
 
 - ``GrpcTransport``: one channel (HTTP/2, keepalive pings while a call is in flight, quick
-  reconnects after a dropped connection), errors from the ``t2mem-error-*`` trailing metadata.
+  reconnects after a dropped connection), TLS when asked; errors from the ``t2mem-error-*``
+  trailing metadata.
 - ``HttpTransport``: one ``httpx.Client`` (a keep-alive connection pool), msgpack bodies
-  (``client.wire``), ``POST /v1/<call>``, errors from the ``{"error": {...}}`` body.
+  (``protos.wire``), ``POST /v1/<call>``; errors from the ``{"error": {...}}`` body.
+
+TLS: ``tls=True`` verifies the server against the system's roots, ``root_certs=PATH`` against a
+PEM bundle of one's own (a private CA); either one turns TLS on. ``https://`` addresses use TLS.
 """
 
 from __future__ import annotations
 
+import ssl
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any, Protocol
 
 import grpc
 import httpx
 
-from client import wire
-from client.errors import DeadlineExceeded, T2MemError, Unavailable, error_for
-from client.messages import reply_from_mapping, reply_from_proto
-from protos import t2mem_pb2 as pb
+from client.errors import DeadlineExceeded, T2MemError, Unavailable
+from protos import errors, wire
 from protos import t2mem_pb2_grpc as pb_grpc
+from protos.calls import CALLS, request_fields
+from protos.messages import reply_from_mapping, reply_from_proto
 
 MSGPACK = "application/msgpack"
-# The HTTP path of each call (the gRPC method name in snake case).
-HTTP_PATHS: dict[str, str] = {
-    "Metadata": "metadata",
-    "Reset": "reset",
-    "Observe": "observe",
-    "Act": "act",
-    "End": "end",
-    "Snapshot": "snapshot",
-    "Restore": "restore",
-    "SetWrites": "set_writes",
-}
+EPISODE_HEADER = "x-t2mem-episode-id"  # the episode of a call, for routing (balancers hash it)
+HTTP_PATHS: dict[str, str] = {name: call.path for name, call in CALLS.items()}
 
 
 class Transport(Protocol):
@@ -44,15 +43,20 @@ class Transport(Protocol):
     def close(self) -> None: ...
 
 
+def _read_pem(root_certs: str | Path | None) -> bytes | None:
+    """The PEM bundle to trust (None: the system's), or a ValueError naming the unreadable file."""
+    if root_certs is None:
+        return None
+    path = Path(root_certs)
+    try:
+        return path.read_bytes()
+    except OSError as err:
+        raise ValueError(f"root_certs: expected a readable PEM file, got {path} ({err.strerror})") from None
+
+
 # ---------------------------------------------------------------------------------------------
 # gRPC
 
-# Status codes a call can fail with before the server's handler named an error code.
-_GRPC_FALLBACK: dict[grpc.StatusCode, str] = {
-    grpc.StatusCode.UNAVAILABLE: "unavailable",
-    grpc.StatusCode.DEADLINE_EXCEEDED: "deadline_exceeded",
-    grpc.StatusCode.RESOURCE_EXHAUSTED: "payload_too_large",  # a message over a transport limit
-}
 GRPC_OPTIONS: tuple[tuple[str, int], ...] = (
     ("grpc.keepalive_time_ms", 30_000),  # ping a connection that carries a call every 30 s
     ("grpc.keepalive_timeout_ms", 10_000),  # and drop it when the ping is unanswered for 10 s
@@ -63,38 +67,39 @@ GRPC_OPTIONS: tuple[tuple[str, int], ...] = (
     ("grpc.max_receive_message_length", -1),  # snapshots are a whole state; the server limits sizes
     ("grpc.max_send_message_length", -1),
 )
-
-
-def grpc_error(err: grpc.RpcError) -> T2MemError:
-    """The typed error of a failed gRPC call (the server's trailing metadata names its code)."""
-    trailing = dict(err.trailing_metadata() or ()) if isinstance(err, grpc.Call) else {}
-    status = err.code() if isinstance(err, grpc.Call) else grpc.StatusCode.UNKNOWN
-    message = (err.details() if isinstance(err, grpc.Call) else None) or str(err)
-    code = trailing.get("t2mem-error-code") or _GRPC_FALLBACK.get(status, "internal")
-    details: dict[str, Any] = {"grpc_status": status.name}
-    if "t2mem-error-field" in trailing:
-        details["field"] = trailing["t2mem-error-field"]
-    if "t2mem-expected-step" in trailing:
-        details["expected"] = int(trailing["t2mem-expected-step"])
-    retry_after = trailing.get("retry-after")
-    return error_for(str(code), message, details, float(retry_after) if retry_after else None)
+grpc_error = errors.grpc_error
 
 
 class GrpcTransport:
-    def __init__(self, address: str, token: str | None = None) -> None:
+    def __init__(
+        self,
+        address: str,
+        token: str | None = None,
+        *,
+        tls: bool = False,
+        root_certs: str | Path | None = None,
+    ) -> None:
         self.address = address
-        self._channel = grpc.insecure_channel(address, options=list(GRPC_OPTIONS))
+        if tls or root_certs is not None:
+            creds = grpc.ssl_channel_credentials(root_certificates=_read_pem(root_certs))
+            self._channel = grpc.secure_channel(address, creds, options=list(GRPC_OPTIONS))
+        else:
+            self._channel = grpc.insecure_channel(address, options=list(GRPC_OPTIONS))
         self._stub = pb_grpc.PolicyServiceStub(self._channel)
-        self._metadata = (("authorization", f"Bearer {token}"),) if token else ()
+        self._auth = (("authorization", f"Bearer {token}"),) if token else ()
 
     def call(self, method: str, request: Mapping[str, Any], timeout_s: float) -> Any:
-        fields = dict(request)
+        spec = CALLS[method]
+        fields = request_fields(spec, request)
         observation = fields.pop("observation", None)
-        message = getattr(pb, f"{method}Request")(**{k: v for k, v in fields.items() if v is not None})
+        message = spec.grpc_request(**fields)
         if observation is not None:
             wire.observation_to_proto(observation, message.observation)
+        metadata = self._auth
+        if "episode_id" in fields:
+            metadata = (*metadata, (EPISODE_HEADER, str(fields["episode_id"])))
         try:
-            reply = getattr(self._stub, method)(message, timeout=timeout_s, metadata=self._metadata)
+            reply = getattr(self._stub, method)(message, timeout=timeout_s, metadata=metadata)
         except grpc.RpcError as err:
             raise grpc_error(err) from None
         return reply_from_proto(method, reply)
@@ -109,41 +114,45 @@ class GrpcTransport:
 
 def http_error(response: httpx.Response) -> T2MemError:
     """The typed error of a non-2xx reply (``{"error": {"code", "message", "details"}}``)."""
-    try:
-        body = wire.unpackb(response.content) if MSGPACK in response.headers.get("content-type", "") else None
-        if body is None:
-            body = wire.loads_json(response.content)
-        error = body["error"]
-        code, message, details = str(error["code"]), str(error["message"]), dict(error.get("details") or {})
-    except (wire.WireError, KeyError, TypeError):
-        code = "unavailable" if response.status_code in (502, 503, 504) else "internal"
-        message = f"HTTP {response.status_code}: {response.text[:200]}"
-        details = {}
-    details["http_status"] = response.status_code
-    retry_after = response.headers.get("retry-after")
-    return error_for(code, message, details, float(retry_after) if retry_after else None)
+    return errors.http_error(response.status_code, response.headers, response.content)
 
 
 class HttpTransport:
-    def __init__(self, address: str, token: str | None = None) -> None:
-        base = address if "://" in address else f"http://{address}"
+    def __init__(
+        self,
+        address: str,
+        token: str | None = None,
+        *,
+        tls: bool = False,
+        root_certs: str | Path | None = None,
+    ) -> None:
+        secure = tls or root_certs is not None
+        base = address if "://" in address else f"{'https' if secure else 'http'}://{address}"
         headers = {"content-type": MSGPACK, "accept": MSGPACK}
         if token:
             headers["authorization"] = f"Bearer {token}"
         self.address = base
+        verify: Any = True
+        if root_certs is not None:
+            verify = ssl.create_default_context(cadata=_read_pem(root_certs).decode("ascii"))
         self._client = httpx.Client(
             base_url=base,
             headers=headers,
+            verify=verify,
             limits=httpx.Limits(max_connections=4, max_keepalive_connections=4),
         )
 
     def call(self, method: str, request: Mapping[str, Any], timeout_s: float) -> Any:
-        path = f"/v1/{HTTP_PATHS[method]}"
+        spec = CALLS[method]
+        path = f"/v1/{spec.path}"
+        fields = request_fields(spec, request)
+        headers = {EPISODE_HEADER: str(fields["episode_id"])} if "episode_id" in fields else None
         try:
-            if method == "Metadata":
+            if spec.http_method == "GET":
                 response = self._client.get(path, timeout=timeout_s)
             else:
-                response = self._client.post(path, content=wire.packb(dict(request)), timeout=timeout_s)
+                body = wire.packb(fields)
+                response = self._client.post(path, content=body, headers=headers, timeout=timeout_s)
         except httpx.TimeoutException as err:
             raise DeadlineExceeded(f"{method}: no reply within {timeout_s:g} s ({err})") from None
         except httpx.TransportError as err:
@@ -156,10 +165,17 @@ class HttpTransport:
         self._client.close()
 
 
-def make_transport(kind: str, address: str, token: str | None = None) -> Transport:
+def make_transport(
+    kind: str,
+    address: str,
+    token: str | None = None,
+    *,
+    tls: bool = False,
+    root_certs: str | Path | None = None,
+) -> Transport:
     """``GrpcTransport`` for ``"grpc"``, ``HttpTransport`` for ``"http"``."""
     if kind == "grpc":
-        return GrpcTransport(address, token)
+        return GrpcTransport(address, token, tls=tls, root_certs=root_certs)
     if kind == "http":
-        return HttpTransport(address, token)
+        return HttpTransport(address, token, tls=tls, root_certs=root_certs)
     raise ValueError(f"transport: expected 'grpc' or 'http', got {kind!r}")

@@ -50,9 +50,9 @@ from dataclasses import dataclass
 
 from torch import nn
 
-from loadtest.framesamp import FrameSampModul
-from loadtest.memer import QwenVL
-from loadtest.scaling import MemERConfig, ModulConfig, QwenVisionConfig, scaled_baselines
+from t2mem.baselines.framesamp import FrameSampModul
+from t2mem.baselines.memer import QwenVL
+from t2mem.baselines.scaling import MemERConfig, ModulConfig, QwenVisionConfig, scaled_baselines
 from t2mem.config import PolicyConfig
 from t2mem.policy import T2MemPolicy
 
@@ -198,7 +198,7 @@ def t2mem_analytic(cfg: PolicyConfig, policy: T2MemPolicy, wb: int) -> Analytic:
 
 
 def backbone_analytic(cfg: PolicyConfig, policy: T2MemPolicy, wb: int) -> Analytic:
-    """The memory-free pi0.5 (``loadtest.backbone``): prefix and denoise without interface keys."""
+    """The memory-free pi0.5 (``t2mem.baselines.backbone``): prefix and denoise without interface keys."""
     return Analytic("pi0.5", (_prefix(cfg, policy, wb), _denoise(cfg, policy, wb, 0)))
 
 
@@ -227,7 +227,7 @@ def framesamp_analytic(
 
 
 def qwen_vision_macs(vcfg: QwenVisionConfig, out_width: int) -> int:
-    """One image through ``loadtest.memer.QwenVision``."""
+    """One image through ``t2mem.baselines.memer.QwenVision``."""
     n, w = vcfg.patches_per_image, vcfg.width
     merged = vcfg.merge**2 * w
     patch = n * vcfg.temporal_patch * 3 * vcfg.patch_size**2 * w

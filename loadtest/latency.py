@@ -4,16 +4,16 @@
                                [--quick] [--out out/profile] [--threads 1]
 
 Three workloads at the same scale, precision and backbone sizes (``loadtest.workloads``; shapes
-and their scaling in ``loadtest.scaling``), random weights:
+and their scaling in ``t2mem.baselines.scaling``), random weights:
 
     T2Mem            ``T2MemPolicy.act`` with its scheduled write, then ``commit_write`` (in place,
                      as the server commits it)
     FrameSamp+Modul  the pi0.5 backbone + 512 memory tokens read by a memory cross-attention
                      that modulates the pre-FFN norm of every action-expert layer at every
-                     Euler step (``loadtest.framesamp``)
+                     Euler step (``t2mem.baselines.framesamp``)
     MemER            a Qwen3-VL-4B-shaped high-level model over 8 recent images + 8 keyframes,
-                     64 greedy tokens with a KV cache (``loadtest.memer``), then the pi0.5
-                     low-level policy (``loadtest.backbone``)
+                     64 greedy tokens with a KV cache (``t2mem.baselines.memer``), then the pi0.5
+                     low-level policy (``t2mem.baselines.backbone``)
 
 Protocol (Appendix E): T2Mem and FrameSamp+Modul 3 warm-up calls and 30 measurements, MemER's
 high-level model 3 and 20, its low-level policy 4 and 30; the memory-free backbone that
@@ -60,9 +60,8 @@ from tqdm import tqdm
 from loadtest.flops import A5000_BYTES_S, A5000_FLOPS, Analytic, analytic_workloads
 from loadtest.stats import format_load, load_average, pairwise_sums, summary
 from loadtest.workloads import build_workloads, model_bytes
-from t2mem.bench_policy import available_bytes
 from t2mem.config import get_config, names
-from t2mem.runtime import tune_allocator
+from t2mem.runtime import available_bytes, tune_allocator
 from t2mem.timing import synchronize
 
 WORKLOADS = ("t2mem", "framesamp_modul", "memer")

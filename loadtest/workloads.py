@@ -16,16 +16,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from loadtest.backbone import backbone_act
-from loadtest.framesamp import FrameBank, FrameSampModul, framesamp_act
-from loadtest.memer import QwenVL
-from loadtest.scaling import MemERConfig, ModulConfig, scaled_baselines
-from t2mem.bench_policy import build
+from t2mem.baselines.backbone import backbone_act
+from t2mem.baselines.framesamp import FrameBank, FrameSampModul, framesamp_act
+from t2mem.baselines.memer import QwenVL
+from t2mem.baselines.scaling import MemERConfig, ModulConfig, scaled_baselines
 from t2mem.config import PolicyConfig, get_config
 from t2mem.initialization import initialize_module
 from t2mem.memory import FastState
 from t2mem.observation import Observation
 from t2mem.policy import T2MemPolicy
+from t2mem.runtime import build_policy
 from t2mem.testing import random_observation
 
 PROMPT = "put the red cube in the drawer"
@@ -92,7 +92,7 @@ def build_workloads(scale: str, device: torch.device, dtype: torch.dtype, seed: 
     """Every model and input of the comparison at ``scale`` ("reference", "small", "tiny")."""
     cfg = get_config(scale)
     mcfg, ecfg = scaled_baselines(cfg)
-    policy = build(scale, device, dtype, seed)
+    policy = build_policy(scale, device, dtype, seed)
     policy.requires_grad_(False)
     modul = _materialize(FrameSampModul(mcfg, cfg.norm_eps, device="meta"), device, dtype, seed + 1)
     memer = _materialize(QwenVL(ecfg, cfg.norm_eps, device="meta"), device, dtype, seed + 2)

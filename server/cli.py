@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import logging
 import os
 import signal
@@ -26,7 +27,9 @@ from pathlib import Path
 
 import torch
 
+from server.audit import AuditLog
 from server.auth import Authenticator, BackoffConfig, TokenError, TokenSource, is_loopback
+from server.calls import CallTable
 from server.engine import Engine, EngineConfig
 from server.frontend import Limits, TlsFiles
 from server.grpc_service import start_grpc
@@ -34,6 +37,7 @@ from server.http_app import build_app, start_http
 from server.metrics import ServerMetrics
 from server.profiling import TraceWindow
 from sessions import SessionError, SessionStore, StoreConfig
+from sessions.budget import read_snapshot_key
 from t2mem.checkpoint import CheckpointError, load
 from t2mem.kernels.dispatch import ENV_MODE, parse_mode
 from t2mem.runtime import tune_allocator
@@ -73,6 +77,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--disk-mb", type=float, default=0.0, help="spill-file tier (0: off; needs --spill-dir)")
     p.add_argument("--spill-dir", type=Path)
     p.add_argument("--idle-ttl-s", type=float, help="expire episodes idle this long (default: never)")
+    p.add_argument(
+        "--snapshot-key-file",
+        type=Path,
+        help="secret key (>= 16 bytes) for the snapshots' HMAC-SHA256 tag: Restore then accepts only "
+        "snapshots made with it (default: no key, an unkeyed sha256 digest)",
+    )
     p.add_argument("--max-batch", type=int, default=16)
     p.add_argument("--max-queue-delay-ms", type=float, default=0.0)
     p.add_argument("--max-queue", type=int, default=256, help="waiting requests before 'overloaded'")
@@ -112,6 +122,16 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="serving write: auto (measured at start-up: the faster of the fused CPU kernel and the "
         "torch closed form per batch size), on (fused kernel), off (torch); default $T2MEM_FUSED_WRITE "
         "(0|1|auto), else auto",
+    )
+    p.add_argument(
+        "--max-inflight-mb",
+        type=float,
+        help="request bytes handled at once over every front-end (default: 1/16 of the memory)",
+    )
+    p.add_argument(
+        "--ready-file",
+        type=Path,
+        help="when ready, write the bound addresses here as JSON (pid, grpc/http host, port, tls)",
     )
     args = p.parse_args(argv)
     try:
@@ -227,6 +247,7 @@ def main(argv: list[str] | None = None) -> int:
                 disk_bytes=int(args.disk_mb * _MIB),
                 spill_dir=args.spill_dir,
                 idle_ttl_s=args.idle_ttl_s,
+                snapshot_key=read_snapshot_key(args.snapshot_key_file) if args.snapshot_key_file else None,
             ),
         )
     except SessionError as err:
@@ -296,12 +317,12 @@ async def _serve(
     for line in _security_lines(args, auth):
         out = sys.stderr if line.startswith("WARNING") else sys.stdout
         print(f"t2mem-serve: {line}", file=out, flush=True)
+    inflight = int(args.max_inflight_mb * _MIB) if args.max_inflight_mb else None
+    table = CallTable(engine, limits, metrics, max_inflight_bytes=inflight, audit=AuditLog(auth))
     engine.start()
-    grpc_fe = await start_grpc(
-        engine, metrics, limits, host=args.host, port=args.grpc_port, auth=auth, tls=tls
-    )
+    grpc_fe = await start_grpc(table, metrics, host=args.host, port=args.grpc_port, auth=auth, tls=tls)
     http_fe = await start_http(
-        build_app(engine, metrics, limits, auth),
+        build_app(table, metrics, auth),
         host=args.host,
         port=args.http_port,
         tls=tls,
@@ -313,13 +334,35 @@ async def _serve(
     print(
         f"t2mem-serve: http listening on {'https' if tls else 'http'}://{host}:{http_fe.port} ({token_note})"
     )
+    print(
+        f"t2mem-serve: at most {table.budget.limit / _MIB:.0f} MiB of requests in flight "
+        f"(larger floods: overloaded)",
+        flush=True,
+    )
+    if args.ready_file is not None:
+        write_ready_file(
+            args.ready_file,
+            {
+                "pid": os.getpid(),
+                "grpc": {"host": args.host, "port": grpc_fe.port, "tls": tls is not None},
+                "http": {"host": args.host, "port": http_fe.port, "tls": tls is not None},
+            },
+        )
     print("t2mem-serve: ready", flush=True)
     await stop.wait()
     print("t2mem-serve: draining: no new calls; finishing in-flight requests and writes", flush=True)
+    table.stop_accepting()  # new calls: unavailable; health NOT_SERVING for a grace, then closed
     await asyncio.gather(grpc_fe.stop(args.grace_s), http_fe.stop())
     await engine.drain()
     print("t2mem-serve: stopped", flush=True)
     return 0
+
+
+def write_ready_file(path: Path, info: dict) -> None:
+    """``info`` as JSON at ``path``, atomically (a reader sees the whole file or none)."""
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(info, sort_keys=True) + "\n")
+    os.replace(tmp, path)
 
 
 def _reload_tokens(auth: Authenticator | None) -> None:

@@ -1,7 +1,9 @@
 """The serving engine: one model, one scheduler, one worker thread; both front-ends submit here.
 
-Threads. Front-ends run on the asyncio event loop; they validate a request, then ``submit`` it
-(non-blocking: a full queue raises "overloaded" at once) and await its future. One worker
+Threads. Front-ends run on the asyncio event loop; they hand a request's fields to ``parse`` (the
+one validation of a request: the protocol's field rules and the model's observation rules, the
+prompt tokenized once), then call the engine entry of its call, which ``submit``s it
+(non-blocking: a full queue raises "overloaded" at once) and awaits its future. One worker
 thread owns the model and every session-store call: it takes batches from the ``BatchQueue``
 and settles each request's future through ``loop.call_soon_threadsafe``. The loop never waits
 for the model.
@@ -14,14 +16,15 @@ an episode executes in arrival order. A batch runs:
 
 1. hold every episode (``store.use``), classify its step: a repeat is answered from the cached
    reply, a wrong step fails, the rest run;
-2. prepare observations; gather the states (zero-copy when the slots are consecutive);
+2. prepare observations; gather the states (``store.batcher``: zero-copy when the slots are
+   consecutive);
 3. Act rows: actions with W held fixed; the replies are sent now;
 4. Observe rows: read-then-write, steps committed, replies sent;
 5. the Act rows' scheduled writes: committed, steps committed; only then are the episodes
    released.
 
-Writes are committed in place (no state-sized allocation): straight into the slots when they are
-consecutive, else into the staging buffers, which are then scattered back.
+Writes are committed in place (no state-sized allocation) into the batch's states, which the
+store's ``StateBatch.commit`` stores back (nothing to do when they are the slots themselves).
 
 So an Act's write is off its reply's path, and the episode's next request (it waits in the queue
 while the worker is busy) always sees it. A failed request changes nothing in its session: the
@@ -42,7 +45,7 @@ import logging
 import os
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from functools import cache
@@ -53,12 +56,24 @@ import numpy as np
 import torch
 from torch.profiler import record_function
 
-from client import wire
+from protos import wire
+from protos.calls import (
+    ActRequest,
+    CallSpec,
+    EndRequest,
+    ObserveRequest,
+    ResetRequest,
+    RestoreRequest,
+    SetWritesRequest,
+    SnapshotRequest,
+    parse_request,
+)
+from protos.errors import ErrorCode, T2MemError, invalid, protocol_error
 from server.batching import BatchQueue, QueueClosed, QueueFull
-from server.errors import ErrorCode, ServeError, as_serve_error, invalid
+from server.errors import as_protocol_error, internal_error, log_internal
 from server.metrics import ServerMetrics
 from server.profiling import TraceWindow
-from sessions import Session, SessionStore, StateSpec, StepKind, contiguous_range
+from sessions import Session, SessionStore, StateBatch, StateSpec, StepKind
 from t2mem.memory import FastState
 from t2mem.observation import Observation
 from t2mem.policy import PendingWrite, T2MemPolicy
@@ -66,8 +81,6 @@ from t2mem.timing import StageTimer
 
 log = logging.getLogger("t2mem.server")
 
-PROTOCOL_VERSION = 1
-MAX_EPISODE_ID_LENGTH = 256
 IDLE_SWEEP_S = 1.0  # how often an idle worker expires episodes past the TTL
 
 
@@ -158,28 +171,19 @@ class Outcome:
 
 
 @dataclass(frozen=True)
-class _Reset:
-    writes_enabled: bool
-    keep_step: bool
+class CheckedObservation:
+    """An observation that passed the request validation, with its prompt's token ids."""
 
+    images: dict[str, np.ndarray]  # camera -> uint8 [H,W,3]
+    state: np.ndarray  # float32 [proprio_dim], finite
+    prompt: str
+    token_ids: list[int]
 
-@dataclass(frozen=True)
-class _Step:
-    step: int
-    observation: dict[str, Any]
-    write: bool = False
-    noise_seed: int | None = None
+    def __getitem__(self, key: str) -> Any:  # the observation-dict view the policy reads
+        return getattr(self, key)
 
-
-@dataclass(frozen=True)
-class _Restore:
-    data: bytes
-    keep_step: bool
-
-
-@dataclass(frozen=True)
-class _Writes:
-    enabled: bool
+    def get(self, key: str, default: Any = None) -> Any:
+        return getattr(self, key, default)
 
 
 @dataclass(eq=False)
@@ -217,7 +221,8 @@ class Engine:
         self._sync = config.sync_timings or trace is not None
         self._spec = wire.ObservationSpec(tuple(cfg.cameras), cfg.proprio_dim)
         self._queue: BatchQueue[_Work] = BatchQueue(config.max_queue, key=lambda w: w.episode_id)
-        self._staging = store.new_staging(config.max_batch)
+        self._batcher = store.batcher(config.max_batch)
+        store.set_reply_check(self.check_cached_reply)  # a restored snapshot's reply must be ours
         self._generator = torch.Generator(device="cpu").manual_seed(int.from_bytes(os.urandom(8), "little"))
         self._thread = threading.Thread(target=self._worker, name="t2mem-engine", daemon=True)
         caps = store.stats()["capacity"]
@@ -246,6 +251,32 @@ class Engine:
         """The session store's spec for this model's fast state (W0's shapes, device, fingerprint)."""
         return StateSpec.from_init(policy.init_states(), fingerprint=config_fingerprint(policy))
 
+    def check_cached_reply(self, data: bytes) -> None:
+        """Raise ``ValueError("expected ..., got ...")`` unless ``data`` is a reply ``_act`` /
+        ``_observe`` caches: msgpack ``{"call": "observe", "wrote": bool}`` or ``{"call": "act",
+        "wrote": bool, "actions": float32 [prediction_horizon, action_dim], finite}``."""
+        cfg = self.policy.cfg
+        try:
+            reply = wire.unpackb(data)
+        except Exception as exc:  # any undecodable bytes
+            what = type(exc).__name__
+            raise ValueError(f"expected a msgpack reply, got undecodable bytes ({what})") from None
+        keys = {"observe": {"call", "wrote"}, "act": {"call", "wrote", "actions"}}
+        call = reply.get("call") if isinstance(reply, dict) else None
+        if not isinstance(call, str) or call not in keys or set(reply) != keys[call]:
+            got = sorted(map(str, reply)) if isinstance(reply, dict) else type(reply).__name__
+            raise ValueError(f"expected the keys of an act or observe reply, got {got}")
+        if not isinstance(reply["wrote"], bool):
+            raise ValueError(f"expected a bool 'wrote', got {type(reply['wrote']).__name__}")
+        if call == "act":
+            actions, shape = reply["actions"], (cfg.horizon, cfg.action_dim)
+            if not isinstance(actions, np.ndarray) or actions.dtype != np.float32 or actions.shape != shape:
+                array = isinstance(actions, np.ndarray)
+                got = f"{actions.dtype} {list(actions.shape)}" if array else type(actions).__name__
+                raise ValueError(f"expected actions float32 {list(shape)}, got {got}")
+            if not np.isfinite(actions).all():
+                raise ValueError("expected finite actions, got NaN or infinity")
+
     # -----------------------------------------------------------------------------------------
     # Lifecycle
 
@@ -263,62 +294,55 @@ class Engine:
             await asyncio.to_thread(self._thread.join)
 
     # -----------------------------------------------------------------------------------------
-    # Validation (front-ends call these before submitting)
+    # Validation: the one check of a request, before it is submitted
 
-    def check_observation(self, observation: object, field: str = "observation") -> dict[str, Any]:
-        """Validate one observation (cameras, shapes, dtypes, finite state, prompt length)."""
+    def parse(self, call: CallSpec, fields: Mapping[str, Any]) -> Any:
+        """The typed request of ``call`` (``protos.calls``) from its fields, or ``invalid_argument``."""
+        return parse_request(call, fields, self.check_observation)
+
+    def check_observation(self, observation: object, field: str = "observation") -> CheckedObservation:
+        """Validate one observation (cameras, shapes, dtypes, finite state) and tokenize its prompt
+        (at most ``max_prompt_tokens`` tokens); the policy uses these tokens as they are."""
         obs = wire.check_observation(observation, self._spec, field)
-        n = len(self.policy.tokenizer.encode(obs["prompt"]))
+        token_ids = self.policy.tokenizer.encode(obs["prompt"])
         limit = self.policy.cfg.max_prompt_tokens
-        if n > limit:
-            raise invalid(f"{field}.prompt", f"at most {limit} tokens", f"{n} tokens")
-        return obs
+        if len(token_ids) > limit:
+            raise invalid(f"{field}.prompt", f"at most {limit} tokens", f"{len(token_ids)} tokens")
+        return CheckedObservation(obs["images"], obs["state"], obs["prompt"], token_ids)
 
     # -----------------------------------------------------------------------------------------
-    # Calls
+    # Calls (requests from ``parse``)
 
-    async def reset(
-        self, episode_id: str, *, writes_enabled: bool = True, keep_step: bool = False
-    ) -> Outcome:
-        return await self._submit(Call.RESET, episode_id, _Reset(writes_enabled, keep_step))
+    async def reset(self, req: ResetRequest) -> Outcome:
+        return await self._submit(Call.RESET, req.episode_id, req)
 
-    async def observe(self, episode_id: str, step: int, observation: dict[str, Any]) -> Outcome:
-        return await self._submit(Call.OBSERVE, episode_id, _Step(step, observation))
+    async def observe(self, req: ObserveRequest) -> Outcome:
+        return await self._submit(Call.OBSERVE, req.episode_id, req)
 
-    async def act(
-        self,
-        episode_id: str,
-        step: int,
-        observation: dict[str, Any],
-        *,
-        write: bool = False,
-        noise_seed: int | None = None,
-    ) -> Outcome:
-        return await self._submit(Call.ACT, episode_id, _Step(step, observation, write, noise_seed))
+    async def act(self, req: ActRequest) -> Outcome:
+        return await self._submit(Call.ACT, req.episode_id, req)
 
-    async def end(self, episode_id: str) -> Outcome:
-        return await self._submit(Call.END, episode_id, None)
+    async def end(self, req: EndRequest) -> Outcome:
+        return await self._submit(Call.END, req.episode_id, req)
 
-    async def snapshot(self, episode_id: str) -> Outcome:
-        return await self._submit(Call.SNAPSHOT, episode_id, None)
+    async def snapshot(self, req: SnapshotRequest) -> Outcome:
+        return await self._submit(Call.SNAPSHOT, req.episode_id, req)
 
-    async def restore(self, episode_id: str, data: bytes, *, keep_step: bool = False) -> Outcome:
-        return await self._submit(Call.RESTORE, episode_id, _Restore(data, keep_step))
+    async def restore(self, req: RestoreRequest) -> Outcome:
+        return await self._submit(Call.RESTORE, req.episode_id, req)
 
-    async def set_writes(self, episode_id: str, enabled: bool) -> Outcome:
-        return await self._submit(Call.SET_WRITES, episode_id, _Writes(enabled))
+    async def set_writes(self, req: SetWritesRequest) -> Outcome:
+        return await self._submit(Call.SET_WRITES, req.episode_id, req)
 
     async def _submit(self, call: Call, episode_id: str, args: Any) -> Outcome:
-        if not isinstance(episode_id, str) or not 1 <= len(episode_id) <= MAX_EPISODE_ID_LENGTH:
-            raise invalid(
-                "episode_id", f"a string of 1 to {MAX_EPISODE_ID_LENGTH} characters", repr(episode_id)
-            )
         loop = asyncio.get_running_loop()
         work = _Work(call, episode_id, args, loop, loop.create_future(), time.perf_counter())
+        self.store.request_started(episode_id)  # in flight (not idle) from admission until settled
         try:
             depth = self._queue.put(work)
         except QueueFull as full:
-            raise ServeError(
+            self.store.request_finished(episode_id)
+            raise protocol_error(
                 ErrorCode.OVERLOADED,
                 f"queue: expected fewer than {full.limit} waiting requests, got {full.depth}; retry later",
                 retry_after_s=1,
@@ -327,11 +351,15 @@ class Engine:
                 limit=full.limit,
             ) from None
         except QueueClosed:
-            raise ServeError(
+            self.store.request_finished(episode_id)
+            raise protocol_error(
                 ErrorCode.UNAVAILABLE, "server: shutting down, accepting no new requests"
             ) from None
         self.metrics.set_queue_depth(depth)
-        return await work.future
+        try:
+            return await work.future
+        finally:
+            self.store.request_finished(episode_id)
 
     # -----------------------------------------------------------------------------------------
     # Worker thread
@@ -373,8 +401,8 @@ class Engine:
             with ExitStack() as held:
                 self._step_batch(steps, held)
         except BaseException as exc:  # a bug: log it once, fail what is unsettled, keep the worker alive
-            log.error("batch of %d requests failed", len(steps), exc_info=exc)
-            err = ServeError(ErrorCode.INTERNAL, f"internal error ({type(exc).__name__}); see the server log")
+            log_internal(exc, f"batch of {len(steps)} requests failed")
+            err = internal_error(exc)
             for w in steps:
                 if not w.settled:
                     self._fail(w, err)
@@ -389,7 +417,7 @@ class Engine:
             with record_function("t2mem.control"):
                 out = Outcome(timings=w.timings)
                 if w.call is Call.RESET:
-                    store.reset(ep, writes_enabled=w.args.writes_enabled, keep_step=w.args.keep_step)
+                    store.reset(ep, writes_enabled=not w.args.disable_writes, keep_step=w.args.keep_step)
                     self._read_status(ep, out)
                 elif w.call is Call.END:
                     store.end(ep)
@@ -433,25 +461,20 @@ class Engine:
         prepared = self._prepare(rows)
         acts = [(w, o) for w, o in prepared if w.call is Call.ACT]
         observes = [(w, o) for w, o in prepared if w.call is Call.OBSERVE]
-        ordered = acts + observes  # acts first: their states are the first rows of the gather
+        ordered = acts + observes  # acts first: their states are the first rows of the batch
         if not ordered:
             return
         obs = Observation.cat([o for _, o in ordered])
-        slots = [w.session.slot for w, _ in ordered]
-        span = contiguous_range(slots)
-        states = self.store.pool.range_view(*span) if span else self._staging.gather(slots)
-        in_pool = span is not None  # writes land in the slots themselves: nothing to scatter
+        batch = self._batcher.gather([w.session for w, _ in ordered])
         na = len(acts)
         act_rows = [w for w, _ in acts]
         pending, writes = None, []
         if act_rows:
-            pending, writes = self._act(act_rows, obs.rows(slice(0, na)), _rows(states, 0, na))
+            pending, writes = self._act(act_rows, obs.rows(slice(0, na)), batch.rows(0, na))
         if observes:
             observe_rows = [w for w, _ in observes]
             try:
-                self._observe(
-                    observe_rows, obs.rows(slice(na, None)), _rows(states, na, len(ordered)), in_pool
-                )
+                self._observe(observe_rows, obs.rows(slice(na, None)), batch, na)
             except Exception as exc:  # the Act rows' writes still land
                 for w in observe_rows:
                     if not w.settled:
@@ -460,7 +483,7 @@ class Engine:
             # Yield the GIL once: the event loop, woken by the settled futures, sends the replies
             # now instead of waiting for the write's Python set-up.
             time.sleep(0)
-            self._commit_act_writes(act_rows, pending, writes, in_pool)
+            self._commit_act_writes(act_rows, pending, writes, batch)
 
     def _prepare(self, rows: list[_Work]) -> list[tuple[_Work, Observation]]:
         """Model inputs per row; a row that fails is settled with its error and left out."""
@@ -468,8 +491,9 @@ class Engine:
         kept = []
         with record_function("t2mem.prepare"), timer.stage("prepare"):
             for w in rows:
+                obs = w.args.observation
                 try:
-                    kept.append((w, self.policy.prepare(w.args.observation)))
+                    kept.append((w, self.policy.prepare_checked([obs], [obs.token_ids])))
                 except Exception as exc:
                     self._fail(w, exc)
         for w, _ in kept:
@@ -504,14 +528,18 @@ class Engine:
                 w.session.commit(w.args.step, w.reply)
         return res.pending, writes
 
-    def _observe(self, rows: list[_Work], obs: Observation, states: list[FastState], in_pool: bool) -> None:
+    def _observe(self, rows: list[_Work], obs: Observation, batch: StateBatch, start: int) -> None:
+        """Read-then-write of rows ``start:`` of ``batch``; steps committed, replies sent."""
         writes = [w.session.writes_enabled for w in rows]
         with record_function("t2mem.observe"):
             res = self.policy.observe(
-                obs, states, mask=torch.tensor(writes, dtype=torch.bool), in_place=True, sync=self._sync
+                obs,
+                batch.rows(start, start + len(rows)),
+                mask=torch.tensor(writes, dtype=torch.bool),
+                in_place=True,
+                sync=self._sync,
             )
-            if not in_pool:
-                self._store_rows(rows, res.states, writes)
+            batch.commit([start + i for i, wrote in enumerate(writes) if wrote])
         for i, w in enumerate(rows):
             w.timings.update({f"{k}_ms": v for k, v in res.timings.items()})
             w.reply = wire.packb({"call": "observe", "wrote": writes[i]})
@@ -519,31 +547,20 @@ class Engine:
             self._settle(w, Outcome(wrote=writes[i], timings=w.timings))
 
     def _commit_act_writes(
-        self, rows: list[_Work], pending: PendingWrite, writes: list[bool], in_pool: bool
+        self, rows: list[_Work], pending: PendingWrite, writes: list[bool], batch: StateBatch
     ) -> None:
         with record_function("t2mem.write"):
             res = self.policy.commit_write(pending, in_place=True, sync=self._sync)
-            if not in_pool:
-                self._store_rows(rows, res.states, writes)
+            batch.commit([i for i, wrote in enumerate(writes) if wrote])
         self.metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
         for w, wrote in zip(rows, writes):
             if wrote:
                 w.session.commit(w.args.step, w.reply)
 
-    def _store_rows(self, rows: list[_Work], states: list[FastState], keep: Sequence[bool]) -> None:
-        """Scatter the rows of ``states`` whose ``keep`` is set back into their slots."""
-        idx = [i for i, k in enumerate(keep) if k]
-        if not idx:
-            return
-        if len(idx) < len(rows):
-            index = torch.tensor(idx, device=states[0].w1.device)
-            states = [s.map(lambda t: t.index_select(0, index)) for s in states]
-        self._staging.scatter([rows[i].session.slot for i in idx], states)
-
     def _replay(self, w: _Work, session: Session) -> Outcome:
         cached = wire.unpackb(session.cached_reply)
         if cached["call"] != w.call.value:
-            raise ServeError(
+            raise protocol_error(
                 ErrorCode.WRONG_STEP,
                 f"step: step {w.args.step} of episode {w.episode_id!r} was a call to {cached['call']}; "
                 f"repeat it with {cached['call']}, or send step {session.next_step}",
@@ -561,10 +578,10 @@ class Engine:
 
     def _fail(self, w: _Work, exc: BaseException) -> None:
         w.settled = True
-        w.loop.call_soon_threadsafe(_resolve, w.future, None, as_serve_error(exc))
+        w.loop.call_soon_threadsafe(_resolve, w.future, None, as_protocol_error(exc))
 
 
-def _resolve(future: asyncio.Future[Outcome], out: Outcome | None, err: ServeError | None) -> None:
+def _resolve(future: asyncio.Future[Outcome], out: Outcome | None, err: T2MemError | None) -> None:
     if future.done():  # the client went away
         return
     if err is not None:

@@ -16,11 +16,8 @@ and the docs needs ``Authorization: Bearer <token>``.
 from __future__ import annotations
 
 import asyncio
-import base64
-import binascii
 import contextlib
 import socket
-import time
 from collections.abc import Awaitable, Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
@@ -28,25 +25,20 @@ from typing import Any
 import uvicorn
 from fastapi import FastAPI, Request, Response
 from fastapi.openapi.utils import get_openapi
-from pydantic import BaseModel, ValidationError
 
-from client import wire
+from protos import wire
+from protos.calls import CALLS, CallSpec
+from protos.errors import ErrorCode, T2MemError, protocol_error
+from protos.messages import reply_to_mapping
 from server.auth import Authenticator
-from server.engine import Engine, Outcome, server_version
-from server.errors import ErrorCode, ServeError, as_serve_error
-from server.frontend import Limits, TlsFiles, finish_timings, metadata
-from server.http_schema import (
-    BODIES,
-    ActBody,
-    EpisodeBody,
-    ObserveBody,
-    ResetBody,
-    RestoreBody,
-    SetWritesBody,
-)
+from server.calls import CallContext, CallTable, unavailable
+from server.engine import server_version
+from server.frontend import TlsFiles
+from server.http_schema import component_schemas, request_body_doc
 from server.metrics import ServerMetrics
 
 FRONTEND = "http"
+HEALTH_GRACE_S = 1.0  # /readyz answers 503 this long before the server stops taking connections
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 _MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
@@ -97,146 +89,21 @@ def _peer(scope: dict) -> str:
     return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
 
 
-def build_app(
-    engine: Engine, metrics: ServerMetrics, limits: Limits, auth: Authenticator | None
-) -> FastAPI:
+def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | None) -> FastAPI:
     app = FastAPI(
         title="t2mem",
         version=server_version(),
         description="T2Mem policy server. The protocol reference is protos/README.md.",
     )
-
-    async def handle(
-        request: Request,
-        call: str,
-        model: type[BaseModel] | None,
-        run: Callable[[Any, float, bool], Awaitable[dict[str, Any]]],
-    ) -> Response:
-        started = time.perf_counter()
-        as_msgpack = _reply_is_msgpack(request)
-        try:
-            body = None
-            if model is not None:
-                raw = await _read_body(request, limits.limit(call))
-                body = _validate(model, _decode(request, raw))
-            payload = await run(body, started, as_msgpack)
-        except Exception as exc:
-            err = as_serve_error(exc)
-            metrics.count(FRONTEND, call, err.code.label)
-            return _error_response(err)
-        metrics.count(FRONTEND, call, "ok")
-        if as_msgpack:
-            return Response(wire.packb(payload), media_type=MSGPACK)
-        return Response(wire.dumps_json(payload), media_type=JSON)
-
-    def timings(call: str, out: Outcome, started: float, decode_ms: float = 0.0) -> dict[str, float]:
-        result = finish_timings(out.timings, started, decode_ms)
-        metrics.observe_timings(call, result)
-        return result
-
-    def since(started: float) -> float:
-        return (time.perf_counter() - started) * 1e3
-
-    @app.get("/v1/metadata", summary="Model, cameras, dims, horizons, budgets (MetadataResponse)")
-    async def metadata_route(request: Request) -> Response:
-        async def run(_: None, started: float, __: bool) -> dict[str, Any]:
-            return {**metadata(engine, limits), "timings": timings("metadata", Outcome(), started)}
-
-        return await handle(request, "metadata", None, run)
-
-    @app.post(
-        "/v1/reset", summary="Start or restart an episode (ResetResponse)", openapi_extra=_doc(ResetBody)
-    )
-    async def reset_route(request: Request) -> Response:
-        async def run(b: ResetBody, started: float, _: bool) -> dict[str, Any]:
-            out = await engine.reset(b.episode_id, writes_enabled=not b.disable_writes, keep_step=b.keep_step)
-            return {
-                "episode_id": b.episode_id,
-                "next_step": out.next_step,
-                "writes_enabled": out.writes_enabled,
-                "timings": timings("reset", out, started),
-            }
-
-        return await handle(request, "reset", ResetBody, run)
-
-    @app.post("/v1/observe", summary="Read-then-write of one observation", openapi_extra=_doc(ObserveBody))
-    async def observe_route(request: Request) -> Response:
-        async def run(b: ObserveBody, started: float, _: bool) -> dict[str, Any]:
-            obs = engine.check_observation(b.observation.model_dump())
-            decode_ms = since(started)
-            out = await engine.observe(b.episode_id, b.step, obs)
-            return {
-                "episode_id": b.episode_id,
-                "step": b.step,
-                "wrote": out.wrote,
-                "replayed": out.replayed,
-                "timings": timings("observe", out, started, decode_ms),
-            }
-
-        return await handle(request, "observe", ObserveBody, run)
-
-    @app.post("/v1/act", summary="Actions for one observation (ActResponse)", openapi_extra=_doc(ActBody))
-    async def act_route(request: Request) -> Response:
-        async def run(b: ActBody, started: float, _: bool) -> dict[str, Any]:
-            obs = engine.check_observation(b.observation.model_dump())
-            decode_ms = since(started)
-            out = await engine.act(b.episode_id, b.step, obs, write=b.write, noise_seed=b.noise_seed)
-            return {
-                "episode_id": b.episode_id,
-                "step": b.step,
-                "actions": out.actions,
-                "wrote": out.wrote,
-                "replayed": out.replayed,
-                "timings": timings("act", out, started, decode_ms),
-            }
-
-        return await handle(request, "act", ActBody, run)
-
-    @app.post("/v1/end", summary="Free an episode's state", openapi_extra=_doc(EpisodeBody))
-    async def end_route(request: Request) -> Response:
-        async def run(b: EpisodeBody, started: float, _: bool) -> dict[str, Any]:
-            out = await engine.end(b.episode_id)
-            return {"episode_id": b.episode_id, "timings": timings("end", out, started)}
-
-        return await handle(request, "end", EpisodeBody, run)
-
-    @app.post("/v1/snapshot", summary="An episode's state as bytes", openapi_extra=_doc(EpisodeBody))
-    async def snapshot_route(request: Request) -> Response:
-        async def run(b: EpisodeBody, started: float, as_msgpack: bool) -> dict[str, Any]:
-            out = await engine.snapshot(b.episode_id)
-            return {
-                "episode_id": b.episode_id,
-                "data": out.data if as_msgpack else base64.b64encode(out.data).decode("ascii"),
-                "next_step": out.next_step,
-                "timings": timings("snapshot", out, started),
-            }
-
-        return await handle(request, "snapshot", EpisodeBody, run)
-
-    @app.post("/v1/restore", summary="Load a snapshot into an episode", openapi_extra=_doc(RestoreBody))
-    async def restore_route(request: Request) -> Response:
-        async def run(b: RestoreBody, started: float, _: bool) -> dict[str, Any]:
-            out = await engine.restore(b.episode_id, _snapshot_bytes(b.data), keep_step=b.keep_step)
-            return {
-                "episode_id": b.episode_id,
-                "next_step": out.next_step,
-                "writes_enabled": out.writes_enabled,
-                "timings": timings("restore", out, started),
-            }
-
-        return await handle(request, "restore", RestoreBody, run)
-
-    @app.post("/v1/set_writes", summary="Enable or disable writes", openapi_extra=_doc(SetWritesBody))
-    async def set_writes_route(request: Request) -> Response:
-        async def run(b: SetWritesBody, started: float, _: bool) -> dict[str, Any]:
-            out = await engine.set_writes(b.episode_id, b.enabled)
-            return {
-                "episode_id": b.episode_id,
-                "enabled": out.writes_enabled,
-                "timings": timings("set_writes", out, started),
-            }
-
-        return await handle(request, "set_writes", SetWritesBody, run)
+    for call in CALLS.values():
+        route = _call_route(table, call)
+        path = f"/v1/{call.path}"
+        if call.http_method == "GET":
+            app.add_api_route(path, route, methods=["GET"], summary=call.summary)
+        else:
+            app.add_api_route(
+                path, route, methods=["POST"], summary=call.summary, openapi_extra=request_body_doc(call)
+            )
 
     @app.get("/healthz", summary="Liveness: 200 while the process serves HTTP")
     async def healthz() -> Response:
@@ -244,9 +111,9 @@ def build_app(
 
     @app.get("/readyz", summary="Readiness: 200 while requests are accepted, 503 while shutting down")
     async def readyz() -> Response:
-        if engine.accepting:
+        if table.accepting:
             return Response(wire.dumps_json({"status": "ready"}), media_type=JSON)
-        return _error_response(ServeError(ErrorCode.UNAVAILABLE, "server: not accepting requests"))
+        return _error_response(unavailable("server: not accepting requests"))
 
     @app.get("/metrics", summary="Prometheus metrics")
     async def metrics_route() -> Response:
@@ -258,11 +125,7 @@ def build_app(
             schema = get_openapi(
                 title=app.title, version=app.version, description=app.description, routes=app.routes
             )
-            components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for body in BODIES:
-                doc = body.model_json_schema(ref_template="#/components/schemas/{model}")
-                components.update(doc.pop("$defs", {}))
-                components[body.__name__] = doc
+            schema.setdefault("components", {}).setdefault("schemas", {}).update(component_schemas())
             app.openapi_schema = schema
         return app.openapi_schema
 
@@ -272,13 +135,39 @@ def build_app(
     return app
 
 
+def _call_route(table: CallTable, call: CallSpec) -> Callable[[Request], Awaitable[Response]]:
+    """The route of one call: body (or nothing, for GET) -> fields -> the call table -> reply."""
+
+    async def route(request: Request) -> Response:
+        as_msgpack = _reply_is_msgpack(request)
+        limit = table.limits.limit(call.label)
+
+        async def decode() -> Any:
+            if call.http_method == "GET":
+                return {}
+            return _decode(request, await _read_body(request, limit))
+
+        declared = request.headers.get("content-length")
+        if declared is not None and declared.isdigit():
+            size = int(declared)
+        else:  # no length given (a chunked body): the budget holds the call's whole limit
+            size = 0 if call.http_method == "GET" else limit
+        ctx = CallContext(FRONTEND, _peer(request.scope), request.headers.get("authorization"))
+        try:
+            reply = await table.run(call, decode, size, ctx)
+        except T2MemError as err:
+            return _error_response(err)
+        payload = reply_to_mapping(reply)
+        if as_msgpack:
+            return Response(wire.packb(payload), media_type=MSGPACK)
+        return Response(wire.dumps_json(payload), media_type=JSON)
+
+    route.__name__ = f"{call.path}_route"
+    return route
+
+
 # ---------------------------------------------------------------------------------------------
 # Bodies
-
-
-def _doc(model: type[BaseModel]) -> dict[str, Any]:
-    ref = {"schema": {"$ref": f"#/components/schemas/{model.__name__}"}}
-    return {"requestBody": {"required": True, "content": {MSGPACK: ref, JSON: ref}}}
 
 
 def _media_type(value: str | None) -> str:
@@ -308,8 +197,8 @@ async def _read_body(request: Request, limit: int) -> bytes:
     return b"".join(chunks)
 
 
-def _too_large(limit: int, size: int) -> ServeError:
-    return ServeError(
+def _too_large(limit: int, size: int) -> T2MemError:
+    return protocol_error(
         ErrorCode.PAYLOAD_TOO_LARGE,
         f"request: expected at most {limit} bytes, got {size}",
         field="request",
@@ -326,56 +215,17 @@ def _decode(request: Request, raw: bytes) -> Any:
         return wire.unpackb(raw)
     if media == JSON:
         return wire.loads_json(raw)
-    raise ServeError(
+    raise protocol_error(
         ErrorCode.UNSUPPORTED_MEDIA_TYPE,
         f"content-type: expected {MSGPACK} or {JSON}, got {media or 'none'!r}",
         field="content-type",
     )
 
 
-def _validate(model: type[BaseModel], data: Any) -> Any:
-    try:
-        return model.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        field = ".".join(str(p) for p in first["loc"]) or "body"
-        if first["type"] == "missing":
-            expected, got = "a value", "nothing"
-        elif first["type"] == "extra_forbidden":
-            expected, got = f"no such field (fields of {model.__name__}: {sorted(model.model_fields)})", "one"
-        else:
-            expected = first["msg"].removeprefix("Input should be ")
-            got = _describe(first.get("input"))
-        raise ServeError(
-            ErrorCode.INVALID_ARGUMENT,
-            f"{field}: expected {expected}, got {got}",
-            field=field,
-            expected=expected,
-        ) from None
-
-
-def _describe(value: Any) -> str:
-    text = repr(value)
-    return f"{type(value).__name__} {text[:60]}{'...' if len(text) > 60 else ''}"
-
-
-def _snapshot_bytes(data: bytes | str) -> bytes:
-    if isinstance(data, bytes):
-        return data
-    try:
-        return base64.b64decode(data, validate=True)
-    except (binascii.Error, ValueError):
-        raise ServeError(
-            ErrorCode.INVALID_ARGUMENT,
-            "data: expected base64 text (JSON) or bytes (msgpack), got invalid base64",
-            field="data",
-        ) from None
-
-
-def _error_response(err: ServeError) -> Response:
+def _error_response(err: T2MemError) -> Response:
     return Response(
         wire.dumps_json(err.http_body()),
-        status_code=err.code.http_status,
+        status_code=err.status.http_status,
         media_type=JSON,
         headers=err.http_headers(),
     )
@@ -408,8 +258,11 @@ class HttpFrontend:
     task: asyncio.Task
     port: int
 
-    async def stop(self) -> None:
-        """Stop accepting connections, let in-flight requests finish (up to the graceful timeout)."""
+    async def stop(self, health_grace_s: float = HEALTH_GRACE_S) -> None:
+        """Keep answering for ``health_grace_s`` (``/readyz`` says 503: the server is draining), then
+        stop accepting connections and let in-flight requests finish (up to the graceful timeout)."""
+        if health_grace_s > 0:
+            await asyncio.sleep(health_grace_s)
         self.server.should_exit = True
         await self.task
 

@@ -1,19 +1,21 @@
-"""Request bodies of the HTTP front-end (pydantic): validation of the decoded body and the OpenAPI schemas.
+"""The OpenAPI schemas of the HTTP request bodies, generated from the call table (``protos.calls``).
 
-Field names are those of ``protos/t2mem.proto``. Array fields accept the wire codec's array
-objects (already decoded to numpy arrays when validated); ``client.wire.check_observation``
-checks their dtypes and shapes afterwards.
+Nothing here validates: a body's fields go through the same ``parse_request`` as a gRPC request.
+The schemas only document the bodies (``GET /openapi.json``, ``/docs``), one component per
+request message (``ActBody``, ``ResetBody``, ...) plus the shared ``Observation`` and ``NDArray``.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
+from protos.calls import CALLS, MAX_EPISODE_ID_LENGTH, CallSpec, FieldSpec
 
-from server.engine import MAX_EPISODE_ID_LENGTH
+MSGPACK = "application/msgpack"
+JSON = "application/json"
+_REF = "#/components/schemas/{}"
 
-NDARRAY_SCHEMA = {
+NDARRAY_SCHEMA: dict[str, Any] = {
     "type": "object",
     "description": "An array: msgpack data as bin, JSON data as base64 text (C order, little-endian).",
     "properties": {
@@ -24,64 +26,61 @@ NDARRAY_SCHEMA = {
     },
     "required": ["__ndarray__", "dtype", "shape", "data"],
 }
-NDArray = Annotated[Any, WithJsonSchema(NDARRAY_SCHEMA)]
-EpisodeId = Annotated[str, Field(min_length=1, max_length=MAX_EPISODE_ID_LENGTH)]
-Step = Annotated[int, Field(ge=0, lt=2**64)]
+OBSERVATION_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "properties": {
+        "images": {
+            "type": "object",
+            "description": "camera name -> uint8 [H, W, 3]; every camera of Metadata",
+            "additionalProperties": {"$ref": _REF.format("NDArray")},
+        },
+        "state": {"$ref": _REF.format("NDArray"), "description": "float32 [proprio_dim], finite"},
+        "prompt": {"type": "string", "default": ""},
+    },
+    "required": ["images", "state"],
+    "additionalProperties": False,
+}
+_KINDS: dict[str, dict[str, Any]] = {
+    "episode_id": {"type": "string", "minLength": 1, "maxLength": MAX_EPISODE_ID_LENGTH},
+    "step": {"type": "integer", "minimum": 0, "maximum": 2**64 - 1},
+    "seed": {"type": "integer", "minimum": 0, "maximum": 2**64 - 1},
+    "bool": {"type": "boolean"},
+    "observation": {"$ref": _REF.format("Observation")},
+    "bytes": {"type": "string", "format": "binary", "description": "msgpack bin, or base64 text in JSON"},
+}
 
 
-class _Body(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+def body_name(call: CallSpec) -> str:
+    return f"{call.name}Body"
 
 
-class ObservationBody(_Body):
-    images: dict[str, NDArray] = Field(description="camera name -> uint8 [H, W, 3]; every camera of Metadata")
-    state: NDArray = Field(description="float32 [proprio_dim], finite")
-    prompt: str = ""
+def _field_schema(spec: FieldSpec) -> dict[str, Any]:
+    schema = dict(_KINDS[spec.kind])
+    if spec.doc and "$ref" not in schema:
+        schema["description"] = spec.doc
+    if not spec.required and spec.default is not None:
+        schema["default"] = spec.default
+    return schema
 
 
-class ResetBody(_Body):
-    episode_id: EpisodeId
-    disable_writes: bool = False
-    keep_step: bool = False
+def body_schema(call: CallSpec) -> dict[str, Any]:
+    return {
+        "type": "object",
+        "title": body_name(call),
+        "properties": {f.name: _field_schema(f) for f in call.fields},
+        "required": [f.name for f in call.fields if f.required],
+        "additionalProperties": False,
+    }
 
 
-class ObserveBody(_Body):
-    episode_id: EpisodeId
-    step: Step
-    observation: ObservationBody
+def component_schemas() -> dict[str, Any]:
+    """Every request body's schema, by component name."""
+    out: dict[str, Any] = {"NDArray": NDARRAY_SCHEMA, "Observation": OBSERVATION_SCHEMA}
+    out.update({body_name(c): body_schema(c) for c in CALLS.values() if c.fields})
+    return out
 
 
-class ActBody(_Body):
-    episode_id: EpisodeId
-    step: Step
-    observation: ObservationBody
-    write: bool = False
-    noise_seed: Annotated[int, Field(ge=0, lt=2**64)] | None = None
-
-
-class EpisodeBody(_Body):
-    """End and Snapshot."""
-
-    episode_id: EpisodeId
-
-
-class RestoreBody(_Body):
-    episode_id: EpisodeId
-    data: bytes | str = Field(description="snapshot bytes: msgpack bin, or base64 text in JSON")
-    keep_step: bool = False
-
-
-class SetWritesBody(_Body):
-    episode_id: EpisodeId
-    enabled: bool
-
-
-BODIES: tuple[type[_Body], ...] = (
-    ObservationBody,
-    ResetBody,
-    ObserveBody,
-    ActBody,
-    EpisodeBody,
-    RestoreBody,
-    SetWritesBody,
-)
+def request_body_doc(call: CallSpec) -> dict[str, Any]:
+    """The route's ``requestBody`` (``openapi_extra``): the body schema in both media types."""
+    ref = {"schema": {"$ref": _REF.format(body_name(call))}}
+    return {"requestBody": {"required": True, "content": {MSGPACK: ref, JSON: ref}}}

@@ -3,6 +3,7 @@
 See ``sessions/README.md``. Entry point: ``SessionStore(spec, init, StoreConfig(...))``.
 """
 
+from sessions.batch import Batcher, StateBatch
 from sessions.budget import StoreConfig
 from sessions.errors import (
     Expired,
@@ -23,6 +24,8 @@ from sessions.spec import StateSpec
 from sessions.store import SessionStore
 
 __all__ = [
+    "Batcher",
+    "StateBatch",
     "Expired",
     "InvalidArgument",
     "InvalidSnapshot",

@@ -45,12 +45,13 @@ from typing import Any
 
 import torch
 
+from sessions.batch import Batcher
 from sessions.budget import StoreConfig, capacities
 from sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted, StorageError
 from sessions.host import HostBuffer, HostPool
 from sessions.metrics import StoreMetrics
 from sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
-from sessions.pool import SlotPool, Staging
+from sessions.pool import SlotPool
 from sessions.session import Session
 from sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
 from sessions.spec import StateSpec
@@ -290,9 +291,10 @@ class SessionStore:
         """The device slot pool (zero-copy views by slot index; see ``Session.slot``)."""
         return self._pool
 
-    def new_staging(self, capacity: int) -> Staging:
-        """Preallocated gather/scatter buffers for batches of up to ``capacity`` slots (one per worker)."""
-        return Staging(self._pool, capacity)
+    def batcher(self, capacity: int) -> Batcher:
+        """Gathers the states of batches of up to ``capacity`` held sessions and commits them back
+        (preallocated staging; one per worker thread). See ``sessions.batch``."""
+        return Batcher(self._pool, capacity)
 
     def stats(self) -> dict[str, Any]:
         """Episodes and bytes per tier, capacities, busy count, moves, restore latency, expirations."""

@@ -23,7 +23,7 @@ import torch.nn.functional as F
 
 from t2mem.config import PolicyConfig
 from t2mem.normalize import NormStats
-from t2mem.tokenizer import Tokenizer, encode_batch
+from t2mem.tokenizer import Tokenizer
 
 
 class ObservationError(ValueError):
@@ -95,37 +95,90 @@ def prepare(
         observations = [observations]
     if len(observations) == 0:
         raise ObservationError("observations: expected at least one")
+    for i, obs in enumerate(observations):
+        _check(obs, cfg, f"observations[{i}]")
+    token_ids = [tokenizer.encode(obs.get("prompt", "")) for obs in observations]
+    return _stack(
+        observations, token_tensor(token_ids, cfg.max_prompt_tokens, tokenizer.pad_id), cfg, norm, device
+    )
+
+
+def prepare_checked(
+    observations: Sequence[Mapping[str, Any]],
+    token_ids: Sequence[Sequence[int]],
+    pad_id: int,
+    cfg: PolicyConfig,
+    norm: NormStats,
+    device: torch.device | str | None = None,
+) -> Observation:
+    """``prepare`` for observations a caller has already validated against ``cfg`` (the server's
+    request validation: every camera, uint8 [H,W,3] images, a finite float32 state) and whose
+    prompts it has already tokenized (``token_ids``, at most ``max_prompt_tokens`` each)."""
+    return _stack(observations, token_tensor(token_ids, cfg.max_prompt_tokens, pad_id), cfg, norm, device)
+
+
+def token_tensor(
+    token_ids: Sequence[Sequence[int]], length: int, pad_id: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Token ids [B,length] int64 (right padding with ``pad_id``) and their mask [B,length] bool."""
+    ids = torch.full((len(token_ids), length), pad_id, dtype=torch.int64)
+    mask = torch.zeros((len(token_ids), length), dtype=torch.bool)
+    for i, t in enumerate(token_ids):
+        t = list(t)[:length]
+        ids[i, : len(t)] = torch.tensor(t, dtype=torch.int64)
+        mask[i, : len(t)] = True
+    return ids, mask
+
+
+def _check(obs: Mapping[str, Any], cfg: PolicyConfig, where: str) -> None:
+    imgs = obs.get("images")
+    if not isinstance(imgs, Mapping):
+        raise ObservationError(f"{where}.images: expected a mapping camera -> uint8 [H,W,3]")
+    unknown = sorted(set(imgs) - set(cfg.cameras))
+    if unknown:
+        raise ObservationError(f"{where}.images: unknown camera(s) {unknown}; expected {list(cfg.cameras)}")
+    for name in cfg.cameras:
+        if name in imgs:
+            _image(imgs[name], f"{where}.images.{name}")
+    state = np.asarray(obs.get("state"), dtype=np.float32)
+    if state.shape != (cfg.proprio_dim,):
+        raise ObservationError(
+            f"{where}.state: expected float [{cfg.proprio_dim}], got shape {list(state.shape)}"
+        )
+    prompt = obs.get("prompt", "")
+    if not isinstance(prompt, str):
+        raise ObservationError(f"{where}.prompt: expected str, got {type(prompt).__name__}")
+
+
+def _stack(
+    observations: Sequence[Mapping[str, Any]],
+    tokens: tuple[torch.Tensor, torch.Tensor],
+    cfg: PolicyConfig,
+    norm: NormStats,
+    device: torch.device | str | None,
+) -> Observation:
+    """Batch tensors of valid observations: images resized into place, a missing camera masked."""
     size, cams = cfg.vision.image_size, cfg.cameras
     b = len(observations)
     images = torch.zeros(b, len(cams), size, size, 3, dtype=torch.uint8)
+    pixels = images.numpy()  # [B,C,S,S,3] a view: received arrays are copied in by numpy
     image_mask = torch.zeros(b, len(cams), dtype=torch.bool)
     states = torch.zeros(b, cfg.proprio_dim, dtype=torch.float32)
-    prompts = []
     for i, obs in enumerate(observations):
-        imgs = obs.get("images")
-        if not isinstance(imgs, Mapping):
-            raise ObservationError(f"observations[{i}].images: expected a mapping camera -> uint8 [H,W,3]")
-        unknown = sorted(set(imgs) - set(cams))
-        if unknown:
-            raise ObservationError(
-                f"observations[{i}].images: unknown camera(s) {unknown}; expected {list(cams)}"
-            )
+        imgs = obs["images"]
         for c, name in enumerate(cams):
-            if name in imgs:
-                images[i, c] = resize_with_pad(_image(imgs[name], f"observations[{i}].images.{name}"), size)
-                image_mask[i, c] = True
-        state = torch.as_tensor(np.asarray(obs.get("state"), dtype=np.float32))
-        if state.shape != (cfg.proprio_dim,):
-            raise ObservationError(
-                f"observations[{i}].state: expected float [{cfg.proprio_dim}], got shape {list(state.shape)}"
-            )
-        states[i] = state
-        prompt = obs.get("prompt", "")
-        if not isinstance(prompt, str):
-            raise ObservationError(f"observations[{i}].prompt: expected str, got {type(prompt).__name__}")
-        prompts.append(prompt)
-    tokens, token_mask = encode_batch(tokenizer, prompts, cfg.max_prompt_tokens)
+            if name not in imgs:
+                continue
+            img = imgs[name]
+            img = img.numpy() if isinstance(img, torch.Tensor) else np.asarray(img)
+            if img.shape[:2] == (size, size):
+                pixels[i, c] = img
+            else:
+                images[i, c] = resize_with_pad(torch.from_numpy(np.array(img, dtype=np.uint8)), size)
+            image_mask[i, c] = True
+        states.numpy()[i] = np.asarray(obs["state"], dtype=np.float32)
+    token_ids, token_mask = tokens
     padded = torch.zeros(b, cfg.state_pad_dim, dtype=torch.float32)
     padded[:, : cfg.proprio_dim] = norm.normalize_state(states)
-    out = Observation(images, image_mask, tokens, token_mask, padded)
+    out = Observation(images, image_mask, token_ids, token_mask, padded)
     return out.to(device) if device is not None else out

@@ -62,7 +62,7 @@ from t2mem.kernels import dispatch
 from t2mem.kernels.dispatch import WritePlan
 from t2mem.memory import FastState, WriteStats
 from t2mem.normalize import NormStats
-from t2mem.observation import Observation, prepare
+from t2mem.observation import Observation, prepare, prepare_checked
 from t2mem.timing import StageTimer
 from t2mem.tokenizer import Tokenizer, get_tokenizer
 from t2mem.vit import VisionTransformer
@@ -293,6 +293,15 @@ class T2MemPolicy(nn.Module):
     def prepare(self, observations: Sequence[Mapping[str, Any]] | Mapping[str, Any]) -> Observation:
         """Observation dicts -> an ``Observation`` on the model's device (see t2mem.observation)."""
         return prepare(observations, self.cfg, self.tokenizer, self.norm_stats, self.device)
+
+    def prepare_checked(
+        self, observations: Sequence[Mapping[str, Any]], token_ids: Sequence[Sequence[int]]
+    ) -> Observation:
+        """``prepare`` for observations already validated and tokenized by the caller (a server's
+        request validation): no second check, no second tokenization."""
+        return prepare_checked(
+            observations, token_ids, self.tokenizer.pad_id, self.cfg, self.norm_stats, self.device
+        )
 
     def _as_obs(self, obs: Observation | Sequence[Mapping[str, Any]] | Mapping[str, Any]) -> Observation:
         return obs if isinstance(obs, Observation) else self.prepare(obs)

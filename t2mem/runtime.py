@@ -1,4 +1,4 @@
-"""Process-level settings for CPU inference.
+"""Process-level settings for CPU inference, and building a policy straight on its device.
 
 glibc's malloc serves large requests with fresh ``mmap`` pages and returns freed memory to the
 kernel, so every state-sized temporary page-faults again (a 36 MiB clone costs ~12 ms against
@@ -12,6 +12,11 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+
+import torch
+
+from t2mem.config import get_config
+from t2mem.policy import T2MemPolicy
 
 M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
@@ -39,3 +44,30 @@ def tune_allocator() -> str:
     trim_note = "off" if ok_trim else "refused"
     _tuned = f"glibc mallopt: mmap threshold 32 MiB {mmap_note}, trim {trim_note}"
     return _tuned
+
+
+def build_policy(
+    name: str, device: torch.device, dtype: torch.dtype = torch.float32, seed: int = 0
+) -> T2MemPolicy:
+    """A randomly initialized policy of config ``name``, allocated once, directly on ``device``
+    (meta -> empty -> init: no second copy of the weights), cast to ``dtype`` (W0, rho and the fast
+    state stay FP32), in eval mode."""
+    policy = T2MemPolicy(get_config(name), device="meta").to_empty(device=device)
+    policy.initialize(seed)
+    if dtype != torch.float32:
+        policy.cast_weights(dtype)
+    return policy.eval()
+
+
+def available_bytes(device: torch.device) -> int:
+    """Free memory on ``device``: CUDA free memory, or MemAvailable of /proc/meminfo (0 if unknown)."""
+    if device.type == "cuda":
+        return torch.cuda.mem_get_info(device)[0]
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 0

@@ -20,7 +20,7 @@ from client import (
     Unavailable,
     WrongStep,
 )
-from client.wire import WireError
+from protos.wire import WireError
 
 MakeClient = Callable[..., T2MemClient]
 pytestmark = pytest.mark.parametrize("transport", ["grpc", "http"])

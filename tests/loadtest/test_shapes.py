@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 import torch
 
-from loadtest.framesamp import FrameBank, FrameSampModul
-from loadtest.memer import QwenVL
-from loadtest.scaling import qwen_image_size, scaled_baselines
+from t2mem.baselines.framesamp import FrameBank, FrameSampModul
+from t2mem.baselines.memer import QwenVL
+from t2mem.baselines.scaling import qwen_image_size, scaled_baselines
 from t2mem.config import get_config
 
 META = torch.device("meta")

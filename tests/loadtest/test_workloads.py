@@ -11,12 +11,12 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from loadtest.backbone import backbone_act
 from loadtest.flops import analytic_workloads
-from loadtest.framesamp import FrameBank, FrameSampModul, framesamp_act
-from loadtest.memer import QwenVL
-from loadtest.scaling import scaled_baselines
 from loadtest.workloads import build_workloads, initialize
+from t2mem.baselines.backbone import backbone_act
+from t2mem.baselines.framesamp import FrameBank, FrameSampModul, framesamp_act
+from t2mem.baselines.memer import QwenVL
+from t2mem.baselines.scaling import scaled_baselines
 from t2mem.config import get_config
 from t2mem.memory import FastState
 from t2mem.observation import Observation

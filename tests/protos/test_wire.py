@@ -5,11 +5,12 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import msgpack
 import numpy as np
 import pytest
 
-from client import wire
 from protos import t2mem_pb2 as pb
+from protos import wire
 
 SPEC = wire.ObservationSpec(cameras=("front", "wrist"), proprio_dim=5)
 ARRAYS = [
@@ -29,10 +30,13 @@ def test_arrays_round_trip(arr):
         for got in (back["x"], back["nested"][0]["y"]):
             assert got.dtype == arr.dtype and got.shape == arr.shape
             np.testing.assert_array_equal(got, arr)
-            assert got.flags.writeable
+            assert not got.flags.writeable or got.size == 0  # a view of the received bytes
     msg = wire.tensor_to_proto(arr)
     assert (msg.dtype, list(msg.shape)) == (arr.dtype.name, list(arr.shape))
     np.testing.assert_array_equal(wire.tensor_from_proto(msg), arr)
+    copied = wire.tensor_from_proto(msg, copy=True)
+    np.testing.assert_array_equal(copied, arr)
+    assert copied.flags.writeable and (copied.size == 0 or not np.shares_memory(copied, msg.data))
 
 
 def test_msgpack_array_object_layout():
@@ -86,8 +90,10 @@ def test_malformed_arrays():
     good = wire.array_to_wire(np.zeros(4, np.float32))
     cases = [
         ({**good, "data": b"\x00" * 15}, "x.data", "16 bytes"),
-        ({**good, "shape": [-1]}, "x.shape", "integers >= 0"),
-        ({**good, "shape": "4"}, "x.shape", "integers >= 0"),
+        ({**good, "shape": [-1]}, "x.shape", "integers in [0, 2147483648)"),
+        ({**good, "shape": "4"}, "x.shape", "integers in [0, 2147483648)"),
+        ({**good, "shape": [1] * 9}, "x.shape", "at most 8 integers"),
+        ({**good, "shape": [0, 1 << 40, 1 << 40]}, "x.shape", "integers in [0, 2147483648)"),
         ({**good, "data": "not base64!"}, "x.data", "base64"),
         ({**good, "extra": 1}, "x", "only the keys"),
     ]
@@ -104,6 +110,19 @@ def test_undecodable_bodies():
         wire.loads_json(b"{")
     with pytest.raises(wire.WireError, match="^body: expected JSON-encodable"):
         wire.dumps_json({"x": float("nan")})
+
+
+def test_deeply_nested_and_enormous_documents_are_invalid_arguments():
+    deep_list: list = []
+    for _ in range(wire.MAX_DEPTH + 1):
+        deep_list = [deep_list]
+    with pytest.raises(wire.WireError, match="nested at most 16 levels"):
+        wire.unpackb(msgpack.packb(deep_list))
+    with pytest.raises(wire.WireError, match="nested at most 16 levels"):
+        wire.loads_json(b"[" * 100_000 + b"]" * 100_000)  # past the JSON parser's recursion
+    with pytest.raises(wire.WireError, match="^body: expected a JSON document"):
+        wire.loads_json(b'{"step": ' + b"9" * 5000 + b"}")  # an integer past the digit limit
+    assert wire.unpackb(msgpack.packb(deep_list[0][0])) is not None  # 15 levels are fine
 
 
 def _obs() -> dict:
@@ -188,5 +207,5 @@ def test_spec_from_metadata():
 
 
 def test_importing_the_client_never_imports_torch():
-    code = "import sys, client, client.wire; assert 'torch' not in sys.modules, 'torch was imported'"
+    code = "import sys, client, protos.wire; assert 'torch' not in sys.modules, 'torch was imported'"
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import json
 import os
-import queue
-import re
 import signal
 import ssl
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -27,9 +26,9 @@ import httpx
 import numpy as np
 import pytest
 
-from client import wire
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
+from protos import wire
 
 SERVE = Path(sys.executable).with_name("t2mem-serve")
 START_TIMEOUT_S = 90.0
@@ -64,8 +63,11 @@ class ServerProcess:
 
 
 def _start(args: list[str], env: dict[str, str] | None = None) -> ServerProcess:
+    """Start t2mem-serve and wait for its ``--ready-file`` (the machine-readable bound addresses)."""
     assert SERVE.exists(), f"{SERVE} missing: install the project (make setup) to get the t2mem-serve script"
-    cmd = [str(SERVE), "--grpc-port", "0", "--http-port", "0", "--threads", "1", *args]
+    ready_file = Path(tempfile.mkdtemp(prefix="t2mem-test-")) / "ready.json"
+    cmd = [str(SERVE), "--grpc-port", "0", "--http-port", "0", "--threads", "1"]
+    cmd += ["--ready-file", str(ready_file), *args]
     proc = subprocess.Popen(
         cmd,
         stdout=subprocess.PIPE,
@@ -74,33 +76,30 @@ def _start(args: list[str], env: dict[str, str] | None = None) -> ServerProcess:
         env={**os.environ, **(env or {})},
     )
     lines: list[str] = []
-    ready: queue.Queue[str | None] = queue.Queue()
 
     def pump() -> None:
         for line in proc.stdout:
             lines.append(line)
-            ready.put(line)
-        ready.put(None)
 
     threading.Thread(target=pump, daemon=True).start()
-    grpc_target = http_url = None
     deadline = time.monotonic() + START_TIMEOUT_S
-    while True:
-        try:
-            line = ready.get(timeout=max(0.1, deadline - time.monotonic()))
-        except queue.Empty:
+    while not ready_file.exists():
+        if proc.poll() is not None:
+            time.sleep(0.1)  # the last lines
+            raise RuntimeError(f"t2mem-serve exited with {proc.returncode}:\n" + "".join(lines))
+        if time.monotonic() > deadline:
             proc.kill()
-            raise RuntimeError("t2mem-serve did not become ready:\n" + "".join(lines)) from None
-        if line is None:
-            raise RuntimeError(f"t2mem-serve exited with {proc.wait()}:\n" + "".join(lines))
-        if m := re.search(r"grpc listening on (\S+:\d+)", line):
-            grpc_target = m.group(1)
-        if m := re.search(r"http listening on (https?://\S+:\d+)", line):
-            http_url = m.group(1)
-        if "t2mem-serve: ready" in line:
-            break
-    assert grpc_target and http_url, "".join(lines)
-    return ServerProcess(proc, grpc_target, http_url, lines)
+            raise RuntimeError("t2mem-serve did not become ready:\n" + "".join(lines))
+        time.sleep(0.05)
+    info = json.loads(ready_file.read_text())
+    ready_file.unlink()
+    ready_file.parent.rmdir()
+    host = info["grpc"]["host"]
+    host = f"[{host}]" if ":" in host else host
+    scheme = "https" if info["http"]["tls"] else "http"
+    return ServerProcess(
+        proc, f"{host}:{info['grpc']['port']}", f"{scheme}://{host}:{info['http']['port']}", lines
+    )
 
 
 @pytest.fixture(scope="session")

@@ -18,7 +18,7 @@ import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from client import wire
+from protos import wire
 
 # Batched vs one-at-a-time on the same CPU: the same math in batches of different sizes (other
 # matmul blockings), so equal up to float32 rounding accumulated over a few calls.
@@ -379,7 +379,7 @@ def test_http_bodies(server, make_obs, snapshot_content):
     err = r.json()["error"]
     assert r.status_code == 422 and err["details"]["field"] == "step", err
     r = http.post("/v1/reset", json={"episode_id": "json-ep", "keep": True})
-    assert r.status_code == 422 and r.json()["error"]["message"].startswith("keep: expected no such field")
+    assert r.status_code == 422 and r.json()["error"]["message"].startswith("keep: expected a field of ResetRequest")
 
     # JSON end to end: arrays as base64 array objects, snapshot bytes as base64 text.
     assert http.post("/v1/reset", json={"episode_id": "json-ep"}).json()["next_step"] == 0

@@ -10,9 +10,9 @@ import grpc
 import numpy as np
 import pytest
 
-from client import wire
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
+from protos import wire
 
 MAX_SESSIONS = 4
 TTL_S = 2.5

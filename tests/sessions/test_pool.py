@@ -100,22 +100,26 @@ def test_host_round_trip_is_bit_exact(spec):
 
 
 def test_a_batched_request_through_the_store(make_store, fill, read_state):
-    """The engine's pattern: hold a batch, gather its slots, compute, scatter back, commit each."""
+    """The engine's pattern: hold a batch, gather its states, write some rows in place, commit them."""
     store = make_store(device=4, host=2, disk=4)
     ids = [f"e{i}" for i in range(6)]
     for i, episode in enumerate(ids):
         fill(store, episode, float(i))
-    batch = ["e1", "e4", "e2"]  # e1 and e2 were evicted; use() brings them back
-    staging = store.new_staging(capacity=4)
-    with ExitStack() as stack:
-        sessions = [stack.enter_context(store.use(e)) for e in sorted(batch)]
-        slots = [s.slot for s in sessions]
-        states = staging.gather(slots)  # [3, ...] per field
-        staging.scatter(slots, [layer.map(lambda t: t * 2 + 1) for layer in states])
-        for session in sessions:
-            session.commit(session.next_step, b"done")
+    batch = sorted(["e1", "e4", "e2"])  # e1 and e2 were evicted; use() brings them back
+    written = [i for i, e in enumerate(batch) if e in ("e1", "e4")]
+    batcher = store.batcher(capacity=4)
+    for _ in range(2):  # the second batch finds the slots of the first
+        with ExitStack() as stack:
+            sessions = [stack.enter_context(store.use(e)) for e in batch]
+            gathered = batcher.gather(sessions)  # [3, ...] per field
+            for layer in gathered.states:
+                for t in layer:
+                    t[written] = t[written] * 2 + 1
+            gathered.commit(written)
+            for session in sessions:
+                session.commit(session.next_step, b"done")
     for i, episode in enumerate(ids):
-        expected = 2.0 * i + 1 if episode in batch else float(i)
+        expected = (2.0 * i + 1) * 2 + 1 if episode in ("e1", "e4") else float(i)
         assert all(bool((t == expected).all()) for layer in read_state(store, episode) for t in layer), (
             episode
         )

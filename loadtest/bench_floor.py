@@ -7,7 +7,7 @@ options as the SDK and the same spacing. Its round trip is what any Python gRPC 
 this machine for that request (loopback, HTTP/2 framing of the payload, thread wake-ups), so it
 bounds from below what the server overhead can be here.
 
-Run as ``python -m server.bench_floor --reply-bytes N``: serves on a free loopback port and
+Run as ``python -m loadtest.bench_floor --reply-bytes N``: serves on a free loopback port and
 prints ``port <n>`` once listening.
 """
 
@@ -49,7 +49,7 @@ def echo_floor(
 ) -> dict[str, float]:
     """p50 and p99 round trip (ms) of ``request`` through a bare ``grpc.aio`` echo server."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "server.bench_floor", "--reply-bytes", str(reply_bytes)],
+        [sys.executable, "-m", "loadtest.bench_floor", "--reply-bytes", str(reply_bytes)],
         stdout=subprocess.PIPE,
         text=True,
     )
@@ -77,7 +77,7 @@ def echo_floor(
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m server.bench_floor", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m loadtest.bench_floor", description=__doc__.splitlines()[0])
     p.add_argument("--reply-bytes", type=int, default=1500)
     args = p.parse_args(argv)
     try:

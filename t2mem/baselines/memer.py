@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from loadtest.scaling import MemERConfig, QwenDecoderConfig, QwenVisionConfig
+from t2mem.baselines.scaling import MemERConfig, QwenDecoderConfig, QwenVisionConfig
 from t2mem.blocks import (
     Attention,
     GeGLU,

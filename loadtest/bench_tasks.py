@@ -1,6 +1,6 @@
 """Environment throughput: control steps per second with both cameras rendered, and physics-only.
 
-    python -m client.tasks.bench [--image-size 224] [--steps 150] [--repeats 3] [--difficulty easy]
+    python -m loadtest.bench_tasks [--image-size 224] [--steps 150] [--repeats 3] [--difficulty easy]
 
 Each figure is the median over ``--repeats`` runs of ``--steps`` expert-driven ``env.step`` calls
 (resets, including any video prefix, are not timed).

@@ -1,6 +1,6 @@
 """Benchmark of the session store's tier moves at reference size, against plain copies of the same bytes.
 
-    python -m sessions.bench [--spill-dir DIR] [--repeats N] [--host-budget-gib G]
+    python -m loadtest.bench_sessions [--spill-dir DIR] [--repeats N] [--host-budget-gib G]
 
 For one reference state (L=18, H=16, d=64, h=256, FP32 = 36.35 MiB) it prints the median latency
 of each move the store makes (device->host, host->device, host->disk, disk->host) beside a plain
@@ -70,7 +70,9 @@ def main(argv: list[str] | None = None) -> None:
 
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m sessions.bench", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m loadtest.bench_sessions", description=__doc__.splitlines()[0]
+    )
     parser.add_argument("--spill-dir", default=tempfile.gettempdir(), help="where spill files go")
     parser.add_argument("--repeats", type=int, default=21, help="timed repetitions per figure")
     parser.add_argument(

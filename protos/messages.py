@@ -1,8 +1,9 @@
-"""The replies of the protocol as frozen dataclasses, built from a gRPC message or an HTTP body.
+"""The replies of the protocol as frozen dataclasses: the server builds them, both transports carry them.
 
 Field names are the proto's (``protos/t2mem.proto``); the HTTP front-end uses the same names, so
-one ``reply_from_proto`` / ``reply_from_mapping`` pair covers both transports. ``timings`` is a
-``{stage: ms}`` dict (``queue_ms`` ... ``total_ms``); ``actions`` a float32
+one ``reply_to_proto`` / ``reply_to_mapping`` pair encodes a reply for either transport (the
+server's side) and one ``reply_from_proto`` / ``reply_from_mapping`` pair decodes it (the SDK's).
+``timings`` is a ``{stage: ms}`` dict (``queue_ms`` ... ``total_ms``); ``actions`` a float32
 ``[prediction_horizon, action_dim]`` array.
 """
 
@@ -15,8 +16,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from client.wire import WireError, tensor_from_proto
 from protos import t2mem_pb2 as pb
+from protos.wire import WireError, tensor_from_proto, tensor_to_proto
 
 TIMING_FIELDS: tuple[str, ...] = tuple(f.name for f in pb.Timings.DESCRIPTOR.fields)
 
@@ -144,7 +145,7 @@ def _timings_from_mapping(value: Mapping[str, Any]) -> dict[str, float]:
 def _actions_from_mapping(value: object) -> np.ndarray:
     if not isinstance(value, np.ndarray):
         raise WireError("actions", "a float32 [prediction_horizon, action_dim] array", type(value).__name__)
-    return value
+    return value if value.flags.writeable else value.copy()
 
 
 def _nested(cls: type[R]) -> Callable[[Any], R]:
@@ -162,7 +163,7 @@ def _cameras(value: Any) -> tuple[CameraSpec, ...]:
 
 _FROM_PROTO: dict[str, Callable[[Any], Any]] = {
     "timings": _timings_from_proto,
-    "actions": lambda t: tensor_from_proto(t, "actions"),
+    "actions": lambda t: tensor_from_proto(t, "actions", copy=True),
     "cameras": _cameras,
     "session_budget": _nested(SessionBudget),
     "data": bytes,
@@ -199,3 +200,48 @@ def reply_from_mapping(method: str, body: Mapping[str, Any]) -> Any:
 
 def _same(value: Any) -> Any:
     return value
+
+
+# ---------------------------------------------------------------------------------------------
+# Encoding (the server's side)
+
+
+def reply_to_mapping(reply: Any) -> dict[str, Any]:
+    """A reply as the HTTP body's mapping: field names of the proto, nested messages as mappings,
+    arrays as arrays and bytes as bytes (the codec writes both as JSON base64 text)."""
+    return {f.name: _plain(getattr(reply, f.name)) for f in dataclasses.fields(reply)}
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def reply_to_proto(method: str, reply: Any) -> Any:
+    """A reply as its gRPC response message (``<method>Response``)."""
+    msg = getattr(pb, f"{method}Response")()
+    _fill(msg, reply)
+    return msg
+
+
+def _fill(msg: Any, value: Any) -> None:
+    for f in dataclasses.fields(value):
+        item = getattr(value, f.name)
+        if item is None:
+            continue
+        if f.name == "timings":
+            for key, ms in item.items():
+                setattr(msg.timings, key, ms)
+        elif isinstance(item, np.ndarray):
+            tensor_to_proto(item, f.name, getattr(msg, f.name))
+        elif dataclasses.is_dataclass(item):
+            _fill(getattr(msg, f.name), item)
+        elif isinstance(item, tuple):
+            repeated = getattr(msg, f.name)
+            for element in item:
+                _fill(repeated.add(), element)
+        else:
+            setattr(msg, f.name, item)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import grpc
 import pytest
 
-from server import bench_floor
+from loadtest import bench_floor
 
 
 def test_echo_floor_times_round_trips_of_the_request():

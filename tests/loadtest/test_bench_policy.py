@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from t2mem import bench_policy
+from loadtest import bench_policy
 from t2mem.testing import torch_threads
 
 

@@ -16,7 +16,7 @@ with q: W -> H*D, K_M = k(RMSNorm(M)), V_M = v(RMSNorm(M)): Wv -> 1*D (one KV he
 Mod: W -> 2W (zero-initialized, so the block is the identity at initialization). The memory's
 keys and values do not depend on the action tokens: they are computed once per observation
 (``memory_kv``) and reused by the 10 Euler steps; the queries, attention, output and modulation
-run at every step. Everything else is the policy's backbone (``loadtest.backbone``).
+run at every step. Everything else is the policy's backbone (``t2mem.baselines.backbone``).
 """
 
 from __future__ import annotations
@@ -28,9 +28,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from loadtest.backbone import backbone_context
-from loadtest.scaling import ModulConfig
 from t2mem import flow
+from t2mem.baselines.backbone import backbone_context
+from t2mem.baselines.scaling import ModulConfig
 from t2mem.blocks import RMSNorm, fold_mask, gated_residual, mq_attention, upcast
 from t2mem.observation import Observation
 from t2mem.policy import DenoiseContext, PrefixCache, T2MemPolicy

@@ -1,4 +1,4 @@
-"""The wire codec shared by the client SDK and the server (numpy only; never torch, never pickle).
+"""The wire codec of the protocol, shared by the SDK and the server (numpy only; never torch, never pickle).
 
 Arrays travel as a dtype name, a shape and the raw bytes (C order, little-endian):
 
@@ -8,8 +8,10 @@ Arrays travel as a dtype name, a shape and the raw bytes (C order, little-endian
 * protobuf (gRPC): the ``t2mem.v1.Tensor`` message (``dtype``, ``shape``, ``data``).
 
 Only boolean, integer and floating dtypes are accepted; object, void (structured), complex,
-string and datetime dtypes are refused with a ``WireError`` naming the field. Decoded arrays own
-their memory (they are writable copies of the received bytes).
+string and datetime dtypes are refused with a ``WireError`` naming the field, and so are shapes
+of more than ``MAX_DIMS`` dimensions or a dimension past ``MAX_DIM``, and documents nested deeper
+than ``MAX_DEPTH``. ``WireError`` is the protocol's ``invalid_argument``. Decoded arrays are
+read-only views of the received bytes (no copy); ``copy=True`` gives writable copies.
 
 Observations (one per request) are ``{"images": {camera: uint8 [H,W,3]}, "state": float32
 [proprio_dim], "prompt": str}``; ``check_observation`` validates one against an
@@ -29,20 +31,31 @@ import msgpack
 import numpy as np
 
 from protos import t2mem_pb2 as pb
+from protos.errors import InvalidArgument
 
 NDARRAY_KEY = "__ndarray__"
+MAX_DIMS = 8  # dimensions of one array
+MAX_DIM = 1 << 31  # elements along one dimension
+MAX_DEPTH = 16  # nesting of maps and lists in one document (an observation needs 4)
 ALLOWED_KINDS = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "floating"}
 _EXPECTED_DTYPE = "a bool, integer or floating dtype (not object, void or complex)"
 
 
-class WireError(ValueError):
+class WireError(InvalidArgument):
     """A value that cannot travel or does not match what was expected: names field, expected, got."""
 
     def __init__(self, field: str, expected: str, got: object) -> None:
-        super().__init__(f"{field}: expected {expected}, got {got}")
-        self.field = field
+        got_text = _short(got)
+        super().__init__(
+            f"{field}: expected {expected}, got {got_text}", {"field": field, "expected": expected}
+        )
         self.expected = expected
-        self.got = got
+        self.got = got_text
+
+
+def _short(value: object, limit: int = 120) -> str:
+    text = str(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -61,17 +74,20 @@ def wire_dtype(dtype: object, field: str) -> np.dtype:
 
 
 def _shape(shape: object, field: str) -> tuple[int, ...]:
+    expected = f"a list of at most {MAX_DIMS} integers in [0, {MAX_DIM})"
     if not isinstance(shape, Sequence) or isinstance(shape, (str, bytes)):
-        raise WireError(f"{field}.shape", "a list of integers >= 0", repr(shape))
+        raise WireError(f"{field}.shape", expected, type(shape).__name__)
+    if len(shape) > MAX_DIMS:
+        raise WireError(f"{field}.shape", expected, f"{len(shape)} dimensions")
     out = []
     for n in shape:
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise WireError(f"{field}.shape", "a list of integers >= 0", list(shape))
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n < MAX_DIM:
+            raise WireError(f"{field}.shape", expected, list(shape))
         out.append(int(n))
     return tuple(out)
 
 
-def _from_bytes(dtype: object, shape: object, data: object, field: str) -> np.ndarray:
+def _from_bytes(dtype: object, shape: object, data: object, field: str, copy: bool = False) -> np.ndarray:
     dt = wire_dtype(dtype, f"{field}.dtype")
     dims = _shape(shape, field)
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -79,7 +95,10 @@ def _from_bytes(dtype: object, shape: object, data: object, field: str) -> np.nd
     expected = math.prod(dims) * dt.itemsize
     if len(data) != expected:
         raise WireError(f"{field}.data", f"{expected} bytes ({dt.name} {list(dims)})", f"{len(data)} bytes")
-    return np.frombuffer(data, dtype=dt).reshape(dims).copy()
+    if expected == 0:
+        return np.zeros(dims, dtype=dt)
+    arr = np.frombuffer(data, dtype=dt).reshape(dims)  # a view of the received bytes
+    return arr.copy() if copy else arr
 
 
 def _as_array(value: object, field: str) -> np.ndarray:
@@ -100,7 +119,7 @@ def array_to_wire(value: object, field: str = "array", *, as_text: bool = False)
     }
 
 
-def array_from_wire(obj: Mapping[str, Any], field: str = "array") -> np.ndarray:
+def array_from_wire(obj: Mapping[str, Any], field: str = "array", *, copy: bool = False) -> np.ndarray:
     """Inverse of ``array_to_wire`` (``data`` bytes, or a base64 string from JSON)."""
     if not isinstance(obj, Mapping) or obj.get(NDARRAY_KEY) is not True:
         raise WireError(field, f"an array object with {NDARRAY_KEY!r}: true", type(obj).__name__)
@@ -113,7 +132,7 @@ def array_from_wire(obj: Mapping[str, Any], field: str = "array") -> np.ndarray:
             data = base64.b64decode(data, validate=True)
         except ValueError:
             raise WireError(f"{field}.data", "base64 text", "invalid base64") from None
-    return _from_bytes(obj.get("dtype"), obj.get("shape"), data, field)
+    return _from_bytes(obj.get("dtype"), obj.get("shape"), data, field, copy)
 
 
 def tensor_to_proto(value: object, field: str = "tensor", out: pb.Tensor | None = None) -> pb.Tensor:
@@ -126,8 +145,8 @@ def tensor_to_proto(value: object, field: str = "tensor", out: pb.Tensor | None 
     return msg
 
 
-def tensor_from_proto(msg: pb.Tensor, field: str = "tensor") -> np.ndarray:
-    return _from_bytes(msg.dtype, list(msg.shape), msg.data, field)
+def tensor_from_proto(msg: pb.Tensor, field: str = "tensor", *, copy: bool = False) -> np.ndarray:
+    return _from_bytes(msg.dtype, list(msg.shape), msg.data, field, copy)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -147,16 +166,20 @@ def _encode_tree(obj: Any, field: str, as_text: bool) -> Any:
         return [_encode_tree(v, f"{field}[{i}]", as_text) for i, v in enumerate(obj)]
     if isinstance(obj, complex):
         raise WireError(field, "a real number", "complex")
+    if as_text and isinstance(obj, (bytes, bytearray, memoryview)):
+        return base64.b64encode(obj).decode("ascii")  # JSON: bytes fields (snapshots) as base64
     return obj
 
 
-def _decode_tree(obj: Any, field: str) -> Any:
+def _decode_tree(obj: Any, field: str, depth: int = 0) -> Any:
+    if isinstance(obj, (dict, list)) and depth >= MAX_DEPTH:
+        raise WireError(field or "body", f"a document nested at most {MAX_DEPTH} levels deep", "deeper")
     if isinstance(obj, dict):
         if NDARRAY_KEY in obj:
             return array_from_wire(obj, field or "body")
-        return {k: _decode_tree(v, f"{field}.{k}" if field else str(k)) for k, v in obj.items()}
+        return {k: _decode_tree(v, f"{field}.{k}" if field else str(k), depth + 1) for k, v in obj.items()}
     if isinstance(obj, list):
-        return [_decode_tree(v, f"{field}[{i}]") for i, v in enumerate(obj)]
+        return [_decode_tree(v, f"{field}[{i}]", depth + 1) for i, v in enumerate(obj)]
     return obj
 
 
@@ -175,8 +198,8 @@ def unpackb(data: bytes) -> Any:
     """Inverse of ``packb``: array objects become numpy arrays."""
     try:
         obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
-    except (ValueError, msgpack.UnpackException) as err:
-        raise WireError("body", "a msgpack document", f"undecodable bytes ({err})") from None
+    except (ValueError, TypeError, RecursionError, msgpack.UnpackException) as err:
+        raise WireError("body", "a msgpack document", f"undecodable bytes ({type(err).__name__})") from None
     return _decode_tree(obj, "")
 
 
@@ -186,15 +209,17 @@ def dumps_json(obj: Any) -> bytes:
     try:
         return json.dumps(tree, allow_nan=False).encode()
     except (TypeError, ValueError) as err:
-        raise WireError("body", "JSON-encodable values (finite numbers; bytes only as arrays)", err) from None
+        raise WireError("body", "JSON-encodable values (finite numbers)", err) from None
 
 
 def loads_json(data: bytes) -> Any:
     """Inverse of ``dumps_json``."""
     try:
         obj = json.loads(data)
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise WireError("body", "a JSON document", f"unparsable text ({err})") from None
+    except RecursionError:
+        raise WireError("body", f"a JSON document nested at most {MAX_DEPTH} levels deep", "deeper") from None
+    except ValueError as err:  # undecodable text, bad syntax, an integer past Python's digit limit
+        raise WireError("body", "a JSON document", f"unparsable text ({_short(err, 80)})") from None
     return _decode_tree(obj, "")
 
 

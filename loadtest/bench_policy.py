@@ -1,4 +1,4 @@
-"""Per-stage latency of the policy at batch 1: ``python -m t2mem.bench_policy`` (``make bench-policy``).
+"""Per-stage latency of the policy at batch 1: ``python -m loadtest.bench_policy`` (``make bench-policy``).
 
 For each config (tiny, small, reference where it fits) it times one ``act`` with its write
 committed afterwards and one ``observe``, stage by stage (prefix, interface + reads, denoise,
@@ -24,35 +24,12 @@ import torch
 from t2mem import memory
 from t2mem.config import get_config
 from t2mem.policy import T2MemPolicy
-from t2mem.runtime import tune_allocator
+from t2mem.runtime import available_bytes, build_policy, tune_allocator
 from t2mem.testing import random_observation
 from t2mem.timing import synchronize
 
 ACT_STAGES = ("prefix", "interface", "denoise", "write")
 OBSERVE_STAGES = ("prefix", "interface", "write")
-
-
-def available_bytes(device: torch.device) -> int:
-    """Free memory on the device: CUDA free memory, or MemAvailable of /proc/meminfo."""
-    if device.type == "cuda":
-        return torch.cuda.mem_get_info(device)[0]
-    try:
-        with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
-
-
-def build(name: str, device: torch.device, dtype: torch.dtype, seed: int = 0) -> T2MemPolicy:
-    """A randomly initialized policy allocated once, directly on ``device`` (meta -> empty -> init)."""
-    policy = T2MemPolicy(get_config(name), device="meta").to_empty(device=device)
-    policy.initialize(seed)
-    if dtype != torch.float32:
-        policy.cast_weights(dtype)
-    return policy.eval()
 
 
 def _name(dtype: torch.dtype) -> str:
@@ -66,7 +43,7 @@ def _median_stages(runs: list[dict[str, float]], stages: tuple[str, ...]) -> dic
 def bench_config(name: str, device: torch.device, dtype: torch.dtype, warmup: int, iters: int) -> str:
     cfg = get_config(name)
     t0 = time.perf_counter()
-    policy = build(name, device, dtype)
+    policy = build_policy(name, device, dtype)
     build_s = time.perf_counter() - t0
     n_params = sum(p.numel() for p in policy.parameters())
     rng = np.random.default_rng(0)
@@ -138,7 +115,9 @@ def bench_config(name: str, device: torch.device, dtype: torch.dtype, warmup: in
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m t2mem.bench_policy", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m loadtest.bench_policy", description=__doc__.split("\n")[0]
+    )
     parser.add_argument("--configs", default="tiny,small,reference")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=3)

@@ -1,4 +1,4 @@
-"""Serving benchmark: ``make bench-server`` (``python -m server.bench``).
+"""Serving benchmark: ``make bench-server`` (``python -m loadtest.bench_server``).
 
 Two ``t2mem-serve`` processes of the same checkpoint on loopback: batching on
 (``--max-batch 16``) and off (``--max-batch 1``). Every request is an Act with its scheduled
@@ -10,7 +10,7 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   denoise). p50 and p99, with the median of each part.
   Beside it, two floors with the same spacing: the round trip of a Metadata call (no payload, no
   model), and that of the same Act request through a bare ``grpc.aio`` echo server with no
-  t2mem code (``server.bench_floor``): what any Python gRPC server pays for it on the machine.
+  t2mem code (``loadtest.bench_floor``): what any Python gRPC server pays for it on the machine.
 * Throughput at 1, 4 and 16 concurrent episodes (each sends its next Act as soon as the previous
   reply arrives), batching off and on, alternating between the two servers run by run (medians),
   and their ratio; the mean batch size from /metrics.
@@ -33,12 +33,12 @@ import grpc
 import httpx
 import numpy as np
 
-from client import wire
 from client.local_server import LocalServer
 from client.transports import GRPC_OPTIONS
+from loadtest.bench_floor import echo_floor
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
-from server.bench_floor import echo_floor
+from protos import wire
 
 IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
@@ -230,7 +230,7 @@ def _timed(fn, requests: int, gap_s: float) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m server.bench", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m loadtest.bench_server", description=__doc__.splitlines()[0])
     p.add_argument("--ckpt", type=Path, help="checkpoint directory (default: the bundled one)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads of the servers (0: the server's default)"
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> None:
         )
     print("(floor: p50 round trip of Metadata with the same spacing - no payload, no model)")
     print(
-        f"bare grpc.aio echo of the same Act request (server.bench_floor: no t2mem code, same spacing): "
+        f"bare grpc.aio echo of the same Act request (loadtest.bench_floor: no t2mem code, same spacing): "
         f"p50 {bare['p50']:.2f} ms, p99 {bare['p99']:.2f} ms"
     )
     print()
