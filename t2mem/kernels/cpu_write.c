@@ -36,7 +36,7 @@
  *   - register tiles of the products: as many accumulators as the register file holds beside the
  *     B row and the broadcast A value: 16 of 32 zmm registers with 16 lanes (4x4, 8x2, 16x1
  *     vectors), 12 of 16 ymm registers with 8 lanes (6x2 vectors, rows left over in 5x2).
- *   - cache blocking: the K panel of a product is sized so that its slice of B fits half the L1
+ *   - cache blocking: the K panel of a product is sized so that its slice of B fits the L1
  *     data cache, read with sysconf(_SC_LEVEL1_DCACHE_SIZE) at load (32 KiB when unknown;
  *     -DT2MEM_L1_BYTES forces one). The L2 size (sysconf(_SC_LEVEL2_CACHE_SIZE)) is reported
  *     beside the head's working set (t2mem_kernel_info): scratch buffers with disjoint lives
@@ -106,8 +106,16 @@ static void trickle_refill(Trickle *tr) {
     }
 }
 
+/* 8 lanes: each tile is its own function, so its row pointers stay in registers (inlined into
+ * the column loops, GCC spilled them); 16 lanes: inlined, as that build was tuned. */
+#if VL == 16
+#define TILE_LINKAGE static inline
+#else
+#define TILE_LINKAGE __attribute__((noinline)) static
+#endif
+
 #define DEF_TILE(RB, CW)                                                                            \
-    __attribute__((noinline)) static void tile_##RB##_##CW(int K, const float *A, long rsa, long csa, const float *B, \
+    TILE_LINKAGE void tile_##RB##_##CW(int K, const float *A, long rsa, long csa, const float *B, \
                                         long ldb, float *C, long ldc, float alpha, int acc,         \
                                         const float *bias, Trickle *tr) {                           \
         const char *pp = tr->p;                                                                     \
@@ -200,12 +208,12 @@ __attribute__((constructor)) static void read_cache_sizes(void) {
     if (l2 > 0) l2_bytes = l2;
 }
 
-/* K is split so that the slice of B one column block reads (up to WIDE_CW vectors wide) fills
- * at most half the L1, staying there while every row block passes over it. */
+/* K is split so that the slice of B one column block reads (up to WIDE_CW vectors wide) fits
+ * the L1, staying there while every row block passes over it (A is broadcast, C in registers). */
 static void gemm(int M, int NC, int K, const float *A, long rsa, long csa, const float *B, long ldb,
                  float *C, long ldc, float alpha, int acc, const float *bias, Trickle *tr) {
     const int width = NC < WIDE_CW * VL ? NC : WIDE_CW * VL;
-    int kc = (int)(l1_bytes / 2 / ((long)sizeof(float) * width)) / 16 * 16;
+    int kc = (int)(l1_bytes / ((long)sizeof(float) * width)) / 16 * 16;
     if (kc < 16) kc = 16;
     for (int k0 = 0; k0 < K; k0 += kc) {
         const int kk = K - k0 < kc ? K - k0 : kc;
