@@ -98,7 +98,9 @@ class TokenAuth(grpc.aio.ServerInterceptor):
         reason = self._auth.verify(header if isinstance(header, str) else None)
         if reason is None:
             return handler
-        self._metrics.count(FRONTEND, details.method.rsplit("/", 1)[-1], "unauthenticated")
+        service, _, name = details.method.lstrip("/").partition("/")
+        label = CALLS[name].label if service == SERVICE_NAME and name in CALLS else "other"  # bounded
+        self._metrics.count(FRONTEND, label, "unauthenticated")
         return _refusal(handler, self._auth, reason)
 
 

@@ -45,10 +45,7 @@ _MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/v
 OPEN_PATHS = frozenset({"/healthz", "/readyz", "/docs", "/docs/oauth2-redirect", "/openapi.json"})
 
 
-_COUNTED_PATHS = frozenset(
-    f"/v1/{call}"
-    for call in ("metadata", "reset", "observe", "act", "end", "snapshot", "restore", "set_writes")
-) | {"/metrics"}
+_COUNTED_PATHS = frozenset(f"/v1/{c.path}" for c in CALLS.values()) | {"/metrics"}
 
 
 class TokenMiddleware:

@@ -391,6 +391,8 @@ def test_a_scan_of_random_tokens_and_paths_keeps_metrics_bounded(token_server, m
     new_series = series(first) - series(before)
     assert all(s.startswith("t2mem_requests_total{") for s in new_series), new_series
     assert len(new_series) <= 2 * 12, new_series  # a fixed set per front-end, whatever was scanned
+    grpc_calls = {re.search(r'call="([^"]*)"', s).group(1) for s in new_series if 'frontend="grpc"' in s}
+    assert grpc_calls <= {"reset", "other"}, grpc_calls  # the call table's labels; reflection: other
     assert series(second) == series(first)  # a second scan adds no series at all
     assert len(second) - len(first) < 400  # only digits changed
     for (frontend, reason), n in sent.items():
