@@ -38,6 +38,7 @@ import uuid
 from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from types import TracebackType
 from typing import Any
 
@@ -118,6 +119,9 @@ class T2MemClient:
         control_hz: the robot's control rate, for ``replan_lead="auto"``; measured from the
             intervals between ``act`` calls when None.
         max_in_flight: background calls queued or on the wire before the next one waits.
+        tls, root_certs: TLS to the server (both transports): ``tls=True`` verifies it against
+            the system's roots, ``root_certs=PATH`` against a PEM bundle (a private CA); either
+            turns TLS on (``client.transports``).
     """
 
     def __init__(
@@ -135,6 +139,8 @@ class T2MemClient:
         replan_lead: int | str | None = None,
         control_hz: float | None = None,
         max_in_flight: int = 4,
+        tls: bool = False,
+        root_certs: str | Path | None = None,
     ) -> None:
         if timeout_s <= 0:
             raise ValueError(f"timeout_s: expected > 0, got {timeout_s}")
@@ -146,7 +152,9 @@ class T2MemClient:
         if isinstance(max_in_flight, bool) or not isinstance(max_in_flight, int) or max_in_flight < 1:
             raise ValueError(f"max_in_flight: expected an integer >= 1, got {max_in_flight!r}")
         self._transport = (
-            make_transport(transport, address, token) if isinstance(transport, str) else transport
+            make_transport(transport, address, token, tls=tls, root_certs=root_certs)
+            if isinstance(transport, str)
+            else transport
         )
         self.address = address
         self.timeout_s = timeout_s

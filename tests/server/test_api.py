@@ -379,7 +379,9 @@ def test_http_bodies(server, make_obs, snapshot_content):
     err = r.json()["error"]
     assert r.status_code == 422 and err["details"]["field"] == "step", err
     r = http.post("/v1/reset", json={"episode_id": "json-ep", "keep": True})
-    assert r.status_code == 422 and r.json()["error"]["message"].startswith("keep: expected a field of ResetRequest")
+    assert r.status_code == 422 and r.json()["error"]["message"].startswith(
+        "keep: expected a field of ResetRequest"
+    )
 
     # JSON end to end: arrays as base64 array objects, snapshot bytes as base64 text.
     assert http.post("/v1/reset", json={"episode_id": "json-ep"}).json()["next_step"] == 0
