@@ -23,6 +23,7 @@ import logging
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
 
 import torch
@@ -229,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"t2mem-serve: {err}", file=sys.stderr)
         return 2
     _log_security_events()
+    signal.signal(signal.SIGHUP, _hup_during_start)  # not fatal while the model loads
     allocator = tune_allocator()
     torch.set_num_threads(args.threads or default_threads())
     device = _device(args.device)
@@ -311,6 +313,9 @@ async def _serve(
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     loop.add_signal_handler(signal.SIGHUP, _reload_tokens, auth)
+    if _HUP_PENDING.is_set():  # a rotation while the model loaded
+        _HUP_PENDING.clear()
+        _reload_tokens(auth)
     limits = Limits.for_state(int(args.max_request_mb * _MIB), engine.info.state_bytes)
     tls = TlsFiles(args.tls_cert, args.tls_key) if args.tls_cert else None
     token_note = "token required" if auth is not None else "no token"
@@ -363,6 +368,14 @@ def write_ready_file(path: Path, info: dict) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(info, sort_keys=True) + "\n")
     os.replace(tmp, path)
+
+
+_HUP_PENDING = threading.Event()
+
+
+def _hup_during_start(signum: int, frame: object) -> None:
+    """SIGHUP before the server runs: remembered, acted on once ``_serve`` takes the signal over."""
+    _HUP_PENDING.set()
 
 
 def _reload_tokens(auth: Authenticator | None) -> None:

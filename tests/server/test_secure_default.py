@@ -167,16 +167,81 @@ class TokenServer:
     started: float
 
 
+@dataclasses.dataclass
+class StartedServer:
+    """The parts of conftest's ServerProcess these tests use."""
+
+    proc: subprocess.Popen
+    grpc_target: str
+    http_url: str
+    lines: list[str]
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def terminate(self) -> int:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            return self.proc.wait(WAIT_S)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            raise
+
+
+def start_with_sighup_while_loading(args: list[str]) -> StartedServer:
+    """``t2mem-serve ARGS`` sent SIGHUP once it prints its model line (it is still loading: the
+    front-ends start later); returns once it is ready."""
+    cmd = [str(SERVE), "--grpc-port", "0", "--http-port", "0", "--threads", "1", *args]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, **NO_TOKEN_ENV}
+    )
+    lines: list[str] = []
+    ready = threading.Event()
+
+    def pump() -> None:
+        for line in proc.stdout:
+            lines.append(line)
+            if line.startswith("t2mem-serve: model "):
+                proc.send_signal(signal.SIGHUP)
+            if line.strip() == "t2mem-serve: ready":
+                ready.set()
+
+    threading.Thread(target=pump, daemon=True).start()
+    wait_for(lambda: ready.is_set() or proc.poll() is not None, "t2mem-serve ready")
+    assert ready.is_set(), (
+        f"t2mem-serve exited with {proc.poll()} after SIGHUP while loading:\n{''.join(lines)}"
+    )
+    out = "".join(lines)
+    grpc_target = re.search(r"grpc listening on (\S+:\d+)", out).group(1)
+    http_url = re.search(r"http listening on (https?://\S+:\d+)", out).group(1)
+    return StartedServer(proc, grpc_target, http_url, lines)
+
+
 @pytest.fixture(scope="module")
-def token_server(serve, tmp_path_factory):
+def token_server(checkpoint, tmp_path_factory):
+    """On 0.0.0.0 with a token file; a SIGHUP while it loads neither stops it nor is lost."""
     path = tmp_path_factory.mktemp("auth") / "tokens"
     path.write_text(f"# fleet tokens\n{OLD}  # robots of cell A\n{SPARE}\n")
     started = time.monotonic()
-    server = serve(
-        "--host", "0.0.0.0", "--token-file", str(path), "--auth-backoff-max-s", "0", env=NO_TOKEN_ENV
-    )
-    yield TokenServer(via_loopback(server), path, [OLD, SPARE], started)
-    assert server.terminate() == 0
+    args = [
+        "--ckpt",
+        str(checkpoint),
+        "--host",
+        "0.0.0.0",
+        "--token-file",
+        str(path),
+        "--auth-backoff-max-s",
+        "0",
+    ]
+    server = start_with_sighup_while_loading(args)
+    try:
+        wait_for(
+            lambda: "reloaded: 2 tokens" in server.output, "the SIGHUP sent while loading acted on", server
+        )
+        yield TokenServer(via_loopback(server), path, [OLD, SPARE], started)
+    finally:
+        assert server.terminate() == 0
     for token in (OLD, SPARE, NEW, OTHER):
         assert token not in server.output
 
