@@ -24,7 +24,7 @@ import tempfile
 import threading
 from pathlib import Path
 
-from sessions.errors import ResourceExhausted, StorageError
+from sessions.errors import InvalidArgument, ResourceExhausted, StorageError
 from sessions.host import HostBuffer
 
 SPARE_FILES = 2
@@ -38,8 +38,13 @@ class SpillDir:
     """A fresh ``t2mem-spill-*`` directory under ``root`` holding at most ``capacity`` files."""
 
     def __init__(self, root: str | os.PathLike[str], capacity: int, episode_bytes: int) -> None:
-        Path(root).mkdir(parents=True, exist_ok=True)
-        self.path = Path(tempfile.mkdtemp(prefix="t2mem-spill-", dir=root))
+        try:
+            Path(root).mkdir(parents=True, exist_ok=True)
+            self.path = Path(tempfile.mkdtemp(prefix="t2mem-spill-", dir=root))
+        except OSError as exc:  # at start-up: the operator's own path is named
+            raise InvalidArgument(
+                "spill_dir", "a directory this process can create files in", f"{root} ({_reason(exc)})"
+            ) from None
         self.capacity = capacity
         self.episode_bytes = episode_bytes
         self._names = itertools.count()

@@ -613,12 +613,19 @@ class SessionStore:
         self._lru[tier][entry] = None
 
     def _take_lru_idle_locked(self, tier: Tier) -> _Entry:
-        """Hold the least recently used idle entry of ``tier`` (the plan guarantees there is one)."""
+        """Hold the least recently used idle entry of ``tier`` (the plan guarantees there is one),
+        preferring one with no request queued: a queued episode is about to be brought back."""
+        chosen = None
         for entry in self._lru[tier]:
             if not entry.held:
-                entry.held, entry.owner = True, threading.get_ident()
-                return entry
-        raise AssertionError(f"no idle entry on the {tier.value} tier despite the plan")
+                if entry.session.episode_id not in self._in_flight:
+                    chosen = entry
+                    break
+                chosen = chosen or entry
+        if chosen is None:
+            raise AssertionError(f"no idle entry on the {tier.value} tier despite the plan")
+        chosen.held, chosen.owner = True, threading.get_ident()
+        return chosen
 
     def _occupancy_locked(self) -> Occupancy:
         device, host, disk = (self._lru[t] for t in (Tier.DEVICE, Tier.HOST, Tier.DISK))

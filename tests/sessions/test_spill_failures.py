@@ -150,3 +150,17 @@ def test_the_spill_directory_is_removed_with_the_store(make_store, fill, tmp_pat
     store.close()
     assert not spill.exists()
     shutil.rmtree(tmp_path / "spill")
+
+
+def test_an_unusable_spill_dir_at_start_is_a_typed_error(spec, init, tmp_path):
+    from sessions import InvalidArgument, SessionStore, StoreConfig
+
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_bytes(b"")
+    config = StoreConfig(
+        max_sessions=1, host_bytes=3 * spec.nbytes, disk_bytes=2 * spec.nbytes, spill_dir=not_a_dir
+    )
+    with pytest.raises(
+        InvalidArgument, match="spill_dir: expected a directory this process can create files in"
+    ):
+        SessionStore(spec, init, config)

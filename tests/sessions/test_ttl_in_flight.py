@@ -99,3 +99,18 @@ def test_expired_markers_are_bounded_in_count(spec, init, clock):
 def test_retention_settings_are_checked(spec, init, field, value):
     with pytest.raises(InvalidArgument, match=field):
         SessionStore(spec, init, StoreConfig(max_sessions=1, **{field: value}))
+
+
+def test_eviction_spares_an_episode_with_a_request_queued(make_store, fill, read_state):
+    store = make_store(device=2, host=2)
+    fill(store, "queued", 1.0)  # the least recently used device episode
+    fill(store, "other", 2.0)
+    store.request_started("queued")
+    fill(store, "new", 3.0)  # needs a slot: the LRU idle episode without a queued request goes
+    assert store.tier_of("queued") is Tier.DEVICE and store.tier_of("other") is Tier.HOST
+    store.request_finished("queued")
+    store.request_started("new")
+    store.request_started("queued")
+    fill(store, "last", 4.0)  # every idle device episode has a request queued: the LRU one goes
+    assert store.tier_of("new") is Tier.HOST and store.tier_of("queued") is Tier.DEVICE
+    assert all(bool((t == 3.0).all()) for layer in read_state(store, "new") for t in layer)
