@@ -36,6 +36,8 @@ from server.frontend import Limits, TlsFiles
 from server.grpc_service import start_grpc
 from server.http_app import build_app, start_http
 from server.metrics import ServerMetrics
+from server.openpi_presets import PRESET_NAMES, ObservationMap, PresetError, shapes_from_metadata
+from server.openpi_ws import start_openpi
 from server.profiling import TraceWindow
 from sessions import SessionError, SessionStore, StoreConfig
 from sessions.budget import read_snapshot_key
@@ -67,6 +69,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--host", default="127.0.0.1", help="address both front-ends bind (default 127.0.0.1)")
     p.add_argument("--http-port", type=int, default=8000, help="0: a free port")
     p.add_argument("--grpc-port", type=int, default=50051, help="0: a free port")
+    p.add_argument("--openpi-port", type=int, help="serve openpi's WebSocket protocol here (0: a free port)")
+    p.add_argument(
+        "--openpi-preset", choices=PRESET_NAMES, default="native", help="openpi request keys (default native)"
+    )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument(
         "--threads",
@@ -132,7 +138,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--ready-file",
         type=Path,
-        help="when ready, write the bound addresses here as JSON (pid, grpc/http host, port, tls)",
+        help="when ready, write the bound addresses here as JSON (pid, grpc/http/openpi host, port, tls)",
     )
     args = p.parse_args(argv)
     try:
@@ -324,6 +330,11 @@ async def _serve(
         print(f"t2mem-serve: {line}", file=out, flush=True)
     inflight = int(args.max_inflight_mb * _MIB) if args.max_inflight_mb else None
     table = CallTable(engine, limits, metrics, max_inflight_bytes=inflight, audit=AuditLog(auth))
+    try:
+        openpi_map = ObservationMap(args.openpi_preset, shapes_from_metadata(table.metadata_fields))
+    except PresetError as err:
+        print(f"t2mem-serve: {err}", file=sys.stderr)
+        return 2
     engine.start()
     grpc_fe = await start_grpc(table, metrics, host=args.host, port=args.grpc_port, auth=auth, tls=tls)
     http_fe = await start_http(
@@ -333,17 +344,29 @@ async def _serve(
         tls=tls,
         grace_s=args.grace_s,
     )
+    openpi_fe = None
+    if args.openpi_port is not None:
+        openpi_fe = await start_openpi(
+            table, metrics, openpi_map, host=args.host, port=args.openpi_port, auth=auth, tls=tls
+        )
     host = f"[{args.host}]" if ":" in args.host else args.host
     security = "tls" if tls else "insecure"
     print(f"t2mem-serve: grpc listening on {host}:{grpc_fe.port} ({security}, {token_note})")
     print(
         f"t2mem-serve: http listening on {'https' if tls else 'http'}://{host}:{http_fe.port} ({token_note})"
     )
+    if openpi_fe is not None:
+        ws = f"{'wss' if tls else 'ws'}://{host}:{openpi_fe.port}"
+        print(f"t2mem-serve: openpi listening on {ws} (preset {openpi_map.describe()}; {token_note})")
     print(
         f"t2mem-serve: at most {table.budget.limit / _MIB:.0f} MiB of requests in flight "
         f"(larger floods: overloaded)",
         flush=True,
     )
+    openpi_ready = {}
+    if openpi_fe is not None:
+        openpi_ready["openpi"] = {"host": args.host, "port": openpi_fe.port, "tls": tls is not None}
+        openpi_ready["openpi"]["preset"] = args.openpi_preset
     if args.ready_file is not None:
         write_ready_file(
             args.ready_file,
@@ -351,13 +374,15 @@ async def _serve(
                 "pid": os.getpid(),
                 "grpc": {"host": args.host, "port": grpc_fe.port, "tls": tls is not None},
                 "http": {"host": args.host, "port": http_fe.port, "tls": tls is not None},
+                **openpi_ready,
             },
         )
     print("t2mem-serve: ready", flush=True)
     await stop.wait()
     print("t2mem-serve: draining: no new calls; finishing in-flight requests and writes", flush=True)
     table.stop_accepting()  # new calls: unavailable; health NOT_SERVING for a grace, then closed
-    await asyncio.gather(grpc_fe.stop(args.grace_s), http_fe.stop())
+    openpi_stop = [openpi_fe.stop(args.grace_s)] if openpi_fe is not None else []
+    await asyncio.gather(grpc_fe.stop(args.grace_s), http_fe.stop(), *openpi_stop)
     await engine.drain()
     print("t2mem-serve: stopped", flush=True)
     return 0

@@ -1,0 +1,509 @@
+"""The openpi front-end: openpi's WebSocket policy protocol on its own port, an adapter on the call
+table (``server.calls``), so an unchanged ``openpi_client.WebsocketClientPolicy`` drives a T2Mem
+episode with server-side memory.
+
+Protocol (as openpi's ``websocket_policy_server`` and ``openpi_client`` speak it):
+
+- on connect the server sends one binary msgpack frame: the policy metadata (t2mem's Metadata
+  fields, plus ``t2mem/preset`` and ``t2mem/cameras``: checkpoint camera -> request key);
+- each request is one binary frame (the observation dict of the preset, ``server.openpi_presets``),
+  each reply one binary frame ``{"actions": float32 [prediction_horizon, action_dim],
+  "server_timing": {"infer_ms", "prev_total_ms" (from the second request on)}, "t2mem/step",
+  "t2mem/wrote"}``; arrays in openpi's msgpack-numpy form (``server.openpi_codec``);
+- an error is a text frame ``t2mem <code>: <message>`` followed by close code 1011; the
+  connection's episode is then left as on any close;
+- ``GET /healthz`` on the same port answers 200 ``OK`` without a token.
+
+Episodes. A connection is an episode: its first request starts it (a Reset), closing the
+connection ends it (an End frees its state). Optional request keys:
+
+    reset: true                  restart: a fresh episode (the same ID unless episode_id names another)
+    episode_id: "..."            name the episode; a new value ends the current one and starts that
+                                 one. A named episode outlives a dropped connection for ``resume_s``
+                                 (60 s): a connection whose first request names it continues it
+                                 (same memory, same step count); later it is ended.
+    t2mem/observe: true          write the observation (an Observe, read-then-write); no actions
+    t2mem/write: false           this request's Act does not write (default: written after the reply)
+    t2mem/disable_writes: true   with a reset (or an episode's first request): every write skipped
+    t2mem/noise_seed: int        fixed initial noise of this Act's sampler
+
+The adapter keeps each episode's next step (steps are t2mem's, one per request). Every call goes
+through ``CallTable.run``: the size limit and byte budget, the one validation of the mapped
+observation, batching with every other front-end's requests, sessions, metrics (front-end
+``openpi``) and the audit hook.
+
+Tokens. With ``--token`` / ``--token-file`` the WebSocket handshake needs ``Authorization:
+Api-Key <token>`` (what ``WebsocketClientPolicy(api_key=...)`` sends) or ``Bearer <token>``; a
+refused handshake is answered HTTP 401 after ``server.auth``'s backoff.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import http
+import logging
+import ssl
+import time
+import uuid
+from collections import OrderedDict
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from protos.calls import CALLS, CallSpec
+from protos.errors import ErrorCode, T2MemError, invalid
+from protos.messages import reply_to_mapping
+from server.auth import Authenticator
+from server.calls import CallContext, CallTable
+from server.frontend import TlsFiles
+from server.metrics import ServerMetrics
+from server.openpi_codec import error_text, pack_frame, unpack_frame
+from server.openpi_presets import ObservationMap
+
+log = logging.getLogger("t2mem.openpi")
+
+FRONTEND = "openpi"
+RESUME_S = 60.0  # a named episode of a dropped connection waits this long for a reconnect
+MAX_DETACHED = 256  # named episodes waiting for a reconnect; past it the oldest is ended
+CLOSE_INTERNAL = 1011  # openpi's close code after an error frame
+CLOSE_GOING_AWAY = 1001  # the server drains
+_SLACK_BYTES = 64 << 10  # frame limit above the call limit (the table names the error below it)
+CONTROL_KEYS = frozenset(
+    {"reset", "episode_id", "t2mem/observe", "t2mem/write", "t2mem/disable_writes", "t2mem/noise_seed"}
+)
+
+
+# ---------------------------------------------------------------------------------------------
+# Request keys
+
+
+@dataclass(frozen=True)
+class Controls:
+    """A request's control keys. ``write``, ``disable_writes`` and ``noise_seed`` go to the call
+    table as they came (it validates them); ``reset`` and ``observe`` steer the adapter."""
+
+    reset: bool = False
+    episode_id: Any = None
+    observe: bool = False
+    write: Any = None
+    disable_writes: Any = None
+    noise_seed: Any = None
+
+
+def _flag(frame: Mapping[str, Any], key: str) -> bool:
+    value = frame.get(key, False)
+    if not isinstance(value, (bool, np.bool_)):
+        raise invalid(key, "a boolean", type(value).__name__)
+    return bool(value)
+
+
+def split_request(frame: Mapping[str, Any]) -> tuple[Controls, dict[str, Any]]:
+    """(control keys, observation keys) of a request dict; ``invalid_argument`` for an unknown
+    ``t2mem/`` key or a combination that does not fit an Observe."""
+    unknown = sorted(k for k in frame if k.startswith("t2mem/") and k not in CONTROL_KEYS)
+    if unknown:
+        known = sorted(k for k in CONTROL_KEYS if k.startswith("t2mem/"))
+        raise invalid(unknown[0][:60], f"one of the t2mem keys {known}", f"unknown {unknown[:5]}")
+    controls = Controls(
+        reset=_flag(frame, "reset"),
+        episode_id=frame.get("episode_id"),
+        observe=_flag(frame, "t2mem/observe"),
+        write=frame.get("t2mem/write"),
+        disable_writes=frame.get("t2mem/disable_writes"),
+        noise_seed=frame.get("t2mem/noise_seed"),
+    )
+    if controls.observe:
+        for key, value in (("t2mem/write", controls.write), ("t2mem/noise_seed", controls.noise_seed)):
+            if value is not None:
+                raise invalid(key, "nothing with t2mem/observe: true (an Observe always writes)", value)
+    return controls, {k: v for k, v in frame.items() if k not in CONTROL_KEYS}
+
+
+def api_key_as_bearer(header: str | None) -> str | None:
+    """openpi's ``Api-Key <key>`` as the ``Bearer <key>`` that ``Authenticator`` checks (scheme
+    case-insensitive); any other value unchanged."""
+    if header is None:
+        return None
+    scheme, _, value = header.strip().partition(" ")
+    return f"Bearer {value.strip()}" if scheme.lower() == "api-key" else header
+
+
+# ---------------------------------------------------------------------------------------------
+# Episodes
+
+
+@dataclass
+class Episode:
+    """The episode a connection drives."""
+
+    episode_id: str
+    next_step: int
+    named: bool  # the client gave its ID (it may reconnect to it)
+    used: bool = False  # a call of this connection took effect after the start
+
+
+@dataclass
+class EpisodeBook:
+    """Which episodes connections hold, and the named ones of dropped connections waiting for a
+    reconnect (with their next step), oldest first. Event-loop only."""
+
+    attached: set[str] = field(default_factory=set)
+    detached: OrderedDict[str, tuple[int, asyncio.TimerHandle | None]] = field(default_factory=OrderedDict)
+
+    def claim(self, episode_id: str) -> int | None:
+        """Attach ``episode_id`` to a connection; its next step if it was waiting for a reconnect."""
+        if episode_id in self.attached:
+            raise invalid("episode_id", "an episode no other connection is driving", f"{episode_id!r:.80}")
+        self.attached.add(episode_id)
+        entry = self.detached.pop(episode_id, None)
+        if entry is None:
+            return None
+        if entry[1] is not None:
+            entry[1].cancel()
+        return entry[0]
+
+    def release(self, episode_id: str) -> None:
+        self.attached.discard(episode_id)
+
+    def detach(self, episode_id: str, next_step: int, timer: asyncio.TimerHandle | None) -> list[str]:
+        """Keep a named episode for a reconnect; returns the IDs evicted past ``MAX_DETACHED``."""
+        self.attached.discard(episode_id)
+        self.detached[episode_id] = (next_step, timer)
+        evicted = []
+        while len(self.detached) > MAX_DETACHED:
+            old, (_, handle) = self.detached.popitem(last=False)
+            if handle is not None:
+                handle.cancel()
+            evicted.append(old)
+        return evicted
+
+    def expire(self, episode_id: str) -> bool:
+        """Drop a waiting episode; whether it was still waiting."""
+        return self.detached.pop(episode_id, None) is not None
+
+
+# ---------------------------------------------------------------------------------------------
+# The server
+
+
+async def _no_fields() -> dict[str, Any]:
+    return {}
+
+
+def _peer(connection: ServerConnection) -> str:
+    address = connection.remote_address
+    if not address:
+        return "unknown"
+    host, port = address[0], address[1]
+    return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
+
+
+class OpenpiServer:
+    """The connections of the openpi port and their episodes (one per process)."""
+
+    def __init__(
+        self,
+        table: CallTable,
+        metrics: ServerMetrics,
+        mapping: ObservationMap,
+        auth: Authenticator | None,
+        resume_s: float = RESUME_S,
+    ) -> None:
+        self.table = table
+        self.metrics = metrics
+        self.mapping = mapping
+        self.auth = auth
+        self.resume_s = resume_s
+        self.book = EpisodeBook()
+        self.connections: set[Connection] = set()
+        self.draining = False
+        self.background: set[asyncio.Task] = set()
+
+    # -- handshake --------------------------------------------------------------------------
+
+    async def process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        """``/healthz``; refusals while draining (503) and without an accepted token (401)."""
+        if request.path.split("?", 1)[0] == "/healthz":
+            return connection.respond(http.HTTPStatus.OK, "OK\n")
+        if self.draining or not self.table.accepting:
+            return connection.respond(
+                http.HTTPStatus.SERVICE_UNAVAILABLE, "t2mem unavailable: shutting down\n"
+            )
+        if self.auth is None:
+            return None
+        reason = self.auth.verify(api_key_as_bearer(request.headers.get("Authorization")))
+        if reason is None:
+            return None
+        self.metrics.count(FRONTEND, "metadata", "unauthenticated")
+        await self.auth.refuse(FRONTEND, _peer(connection), reason)
+        return connection.respond(
+            http.HTTPStatus.UNAUTHORIZED,
+            "t2mem unauthenticated: authorization: expected 'Api-Key <token>' (openpi_client's api_key) "
+            f"or 'Bearer <token>' with one of the server's tokens, got a {reason.replace('_', ' ')} token\n",
+        )
+
+    async def handle(self, ws: ServerConnection) -> None:
+        """One connection: metadata, then request / reply frames until it closes."""
+        header = ws.request.headers.get("Authorization") if ws.request is not None else None
+        conn = Connection(self, ws, CallContext(FRONTEND, _peer(ws), api_key_as_bearer(header)))
+        self.connections.add(conn)
+        try:
+            await conn.serve()
+        finally:
+            self.connections.discard(conn)
+            await conn.leave()
+
+    def metadata_frame(self, reply: Any) -> dict[str, Any]:
+        fields = {k: v for k, v in reply_to_mapping(reply).items() if k != "timings"}
+        return {**fields, "t2mem/preset": self.mapping.name, "t2mem/cameras": self.mapping.camera_keys}
+
+    # -- episodes of dropped connections ----------------------------------------------------
+
+    def keep_for_reconnect(self, episode: Episode, ctx: CallContext) -> None:
+        loop = asyncio.get_running_loop()
+        timer = loop.call_later(self.resume_s, self._expire, episode.episode_id, ctx)
+        for old in self.book.detach(episode.episode_id, episode.next_step, timer):
+            self._end_later(old, ctx)
+
+    def _expire(self, episode_id: str, ctx: CallContext) -> None:
+        if self.book.expire(episode_id):
+            self._end_later(episode_id, ctx)
+
+    def _end_later(self, episode_id: str, ctx: CallContext) -> None:
+        task = asyncio.create_task(self.end(episode_id, ctx))
+        self.background.add(task)
+        task.add_done_callback(self.background.discard)
+
+    async def end(self, episode_id: str, ctx: CallContext) -> None:
+        """End an episode through the table; an episode already gone (or a draining server) is fine."""
+        try:
+            await self.table.run(CALLS["End"], _fields({"episode_id": episode_id}), 0, ctx)
+        except T2MemError as err:
+            if err.status not in (ErrorCode.NOT_FOUND, ErrorCode.EXPIRED, ErrorCode.UNAVAILABLE):
+                log.warning("openpi: End of %r failed: %s", episode_id, err.message)
+
+    # -- drain ------------------------------------------------------------------------------
+
+    async def close_idle(self) -> None:
+        """The drain: connections waiting for a request are closed (1001); busy ones close after
+        their reply."""
+        self.draining = True
+        for conn in list(self.connections):
+            if not conn.busy:
+                with contextlib.suppress(ConnectionClosed):
+                    await conn.ws.close(CLOSE_GOING_AWAY, "server shutting down")
+
+
+def _fields(values: dict[str, Any]):
+    async def decode() -> dict[str, Any]:
+        return values
+
+    return decode
+
+
+class Connection:
+    """One WebSocket connection and the episode it drives (requests handled one at a time)."""
+
+    def __init__(self, server: OpenpiServer, ws: ServerConnection, ctx: CallContext) -> None:
+        self.server = server
+        self.ws = ws
+        self.ctx = ctx
+        self.episode: Episode | None = None
+        self.busy = False
+
+    async def serve(self) -> None:
+        table = self.server.table
+        try:
+            meta = await table.run(CALLS["Metadata"], _no_fields, 0, self.ctx)
+            await self.ws.send(pack_frame(self.server.metadata_frame(meta)))
+            prev_total_ms: float | None = None
+            while not self.server.draining:
+                try:
+                    message = await self.ws.recv()
+                except ConnectionClosed:
+                    return
+                received = time.perf_counter()
+                self.busy = True
+                try:
+                    reply = await self.request(message)
+                    reply["server_timing"] = {"infer_ms": (time.perf_counter() - received) * 1e3}
+                    if prev_total_ms is not None:
+                        reply["server_timing"]["prev_total_ms"] = prev_total_ms
+                    await self.ws.send(pack_frame(reply))
+                finally:
+                    self.busy = False
+                prev_total_ms = (time.perf_counter() - received) * 1e3
+            await self.ws.close(CLOSE_GOING_AWAY, "server shutting down")
+        except T2MemError as err:
+            with contextlib.suppress(ConnectionClosed):
+                await self.ws.send(self._error_text(err))
+                await self.ws.close(CLOSE_INTERNAL, f"t2mem {err.status.label}")
+        except ConnectionClosed:
+            return
+
+    def _error_text(self, err: T2MemError) -> str:
+        text = error_text(err)
+        if err.status is ErrorCode.INVALID_ARGUMENT and (err.field or "").startswith("observation."):
+            text += f" (openpi preset {self.server.mapping.describe()})"
+        return text
+
+    async def run(self, call: CallSpec, fields: Any, size: int) -> Any:
+        decode = fields if callable(fields) else _fields(fields)
+        return await self.server.table.run(call, decode, size, self.ctx)
+
+    async def request(self, message: bytes | str) -> dict[str, Any]:
+        """One request frame: episode control, then an Act (or an Observe); the reply's keys."""
+        if isinstance(message, str):
+            raise invalid("frame", "a binary msgpack frame (openpi's msgpack-numpy)", "a text frame")
+        controls, keys = split_request(unpack_frame(message))
+        await self.start(controls)
+        episode = self.episode
+        assert episode is not None
+        mapping = self.server.mapping
+
+        async def decode() -> dict[str, Any]:
+            values: dict[str, Any] = {
+                "episode_id": episode.episode_id,
+                "step": episode.next_step,
+                "observation": mapping.observation(keys),
+            }
+            if not controls.observe:
+                values["write"] = True if controls.write is None else controls.write
+                values["noise_seed"] = controls.noise_seed
+            return values
+
+        call = CALLS["Observe"] if controls.observe else CALLS["Act"]
+        reply = await self.run(call, decode, len(message))
+        episode.next_step = reply.step + 1
+        episode.used = True
+        out: dict[str, Any] = {}
+        if not controls.observe:
+            out["actions"] = np.ascontiguousarray(reply.actions, dtype=np.float32)
+        out["t2mem/step"] = reply.step
+        out["t2mem/wrote"] = reply.wrote
+        return out
+
+    async def start(self, controls: Controls) -> None:
+        """Start, restart, switch or resume the connection's episode as the control keys say."""
+        current, want = self.episode, controls.episode_id
+        starting = current is None or controls.reset or (want is not None and want != current.episode_id)
+        if not starting:
+            if controls.disable_writes is not None:
+                raise invalid(
+                    "t2mem/disable_writes",
+                    "only with reset: true or on an episode's first request",
+                    "it later",
+                )
+            return
+        if want is not None:
+            new_id = want
+        elif current is not None:
+            new_id = current.episode_id
+        else:
+            new_id = f"openpi-{uuid.uuid4().hex}"
+        named = want is not None or (current is not None and current.named and new_id == current.episode_id)
+        book = self.server.book
+        resumed: int | None = None
+        if current is None or new_id != current.episode_id:
+            if current is not None:
+                self.episode = None
+                book.release(current.episode_id)
+                await self.server.end(current.episode_id, self.ctx)
+            if isinstance(new_id, str):
+                resumed = book.claim(new_id)
+                if resumed is not None and not controls.reset:
+                    if controls.disable_writes is not None:
+                        book.detach(new_id, resumed, None)
+                        raise invalid(
+                            "t2mem/disable_writes",
+                            "only with reset: true or a new episode (this request resumes one)",
+                            controls.disable_writes,
+                        )
+                    self.episode = Episode(new_id, resumed, named=True, used=True)
+                    return
+        fields = {"episode_id": new_id, "disable_writes": controls.disable_writes}
+        try:
+            reply = await self.run(CALLS["Reset"], fields, 0)
+        except T2MemError:
+            if isinstance(new_id, str) and (current is None or new_id != current.episode_id):
+                book.release(new_id)
+                if resumed is not None:
+                    self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
+            raise
+        self.episode = Episode(new_id, reply.next_step, named=named, used=resumed is not None)
+
+    async def leave(self) -> None:
+        """The connection closed: a named episode waits for a reconnect, any other is ended."""
+        episode, self.episode = self.episode, None
+        if episode is None:
+            return
+        server = self.server
+        if server.draining or not server.table.accepting:
+            server.book.release(episode.episode_id)
+            return
+        if episode.named and episode.used:
+            server.keep_for_reconnect(episode, self.ctx)
+            return
+        server.book.release(episode.episode_id)
+        await server.end(episode.episode_id, self.ctx)
+
+
+@dataclass
+class OpenpiFrontend:
+    server: Server
+    app: OpenpiServer
+    port: int
+
+    async def stop(self, grace_s: float) -> None:
+        """Stop listening, close idle connections (1001), give busy ones ``grace_s`` to send their
+        reply, then close whatever is left."""
+        self.server.close(close_connections=False)
+        await self.app.close_idle()
+        try:
+            await asyncio.wait_for(self.server.wait_closed(), grace_s)
+        except asyncio.TimeoutError:
+            self.server.close(close_connections=True)
+            await self.server.wait_closed()
+        for _, timer in self.app.book.detached.values():
+            if timer is not None:
+                timer.cancel()
+        if self.app.background:
+            await asyncio.gather(*self.app.background, return_exceptions=True)
+
+
+def _ssl_context(tls: TlsFiles) -> ssl.SSLContext:
+    context = ssl.create_default_context(ssl.Purpose.CLIENT_AUTH)
+    context.load_cert_chain(str(tls.cert), str(tls.key))
+    return context
+
+
+async def start_openpi(
+    table: CallTable,
+    metrics: ServerMetrics,
+    mapping: ObservationMap,
+    *,
+    host: str,
+    port: int,
+    auth: Authenticator | None,
+    tls: TlsFiles | None,
+    resume_s: float = RESUME_S,
+) -> OpenpiFrontend:
+    """Bind (``port`` 0: a free port) and serve openpi's protocol; returns once it accepts."""
+    app = OpenpiServer(table, metrics, mapping, auth, resume_s)
+    server = await serve(
+        app.handle,
+        host,
+        port,
+        process_request=app.process_request,
+        compression=None,
+        max_size=table.limits.max_request_bytes + _SLACK_BYTES,
+        ssl=_ssl_context(tls) if tls is not None else None,
+    )
+    bound = next(iter(server.sockets)).getsockname()[1]
+    return OpenpiFrontend(server, app, bound)
