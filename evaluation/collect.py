@@ -10,7 +10,8 @@ or as a LeRobotDataset v3.0 (``t2mem.train.lerobot``).
 the resumable record) and then writes its usable episodes to ``--out`` as a LeRobot dataset: the
 demonstration prefix and the execution steps as frames (the prefix flagged ``demonstration``),
 the cameras as H.264 MP4 (``--crf``: 0, the default, keeps every pixel within 2 of 255; higher
-values trade edges for size), the expert's tail per episode. ``--convert`` does the second step for an existing native dataset.
+values trade edges for size), the expert's tail per episode. ``--convert`` does the second step
+for an existing native dataset.
 
 Episode i uses seed ``seed-start + i``. Images are rendered at ``--image-size`` directly (the
 tiny model's 64 x 64 by default). The manifest is rewritten after every episode, so an

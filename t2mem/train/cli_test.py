@@ -1,10 +1,10 @@
 """``t2mem-train``: ``--init`` starts a fresh run from another checkpoint's weights, also under
 ``--resume`` while there is nothing to resume (the bundled checkpoint's second step); ``--data``
-takes a LeRobot dataset, ``--lerobot-map`` says which of its features are what."""
+takes a LeRobot dataset, ``--lerobot-map`` says which of its features are what (training on one:
+``tests/evaluation/test_lerobot_collect.py``)."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -16,14 +16,13 @@ BASE = ["--recipe", "test", "--set", "stage1_batch=4", "--set", "demo_offset=2"]
 POLICY_ONLY = ["--set", "stage1_updates=0", "--set", "memory_updates=0", "--set", "policy_updates=1"]
 
 
-def run_cli(*args: str, expect: int = 0) -> subprocess.CompletedProcess:
+def run_cli(*args: str) -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
     cmd = [sys.executable, "-m", "t2mem.train.cli", "--config", "tiny", "--threads", "1", "--no-progress"]
     run = subprocess.run(
         [*cmd, *args], capture_output=True, text=True, timeout=240, env={**env, "OMP_NUM_THREADS": "1"}
     )
-    assert run.returncode == expect, run.stdout[-2000:] + run.stderr[-4000:]
-    return run
+    assert run.returncode == 0, run.stdout[-2000:] + run.stderr[-4000:]
 
 
 def test_init_applies_under_resume_until_a_state_exists(synthetic_data: Path, tmp_path: Path):
@@ -42,17 +41,6 @@ def test_init_applies_under_resume_until_a_state_exists(synthetic_data: Path, tm
     # ... and the policy moved from it (not a fresh random init: that would differ everywhere)
     moved = [k for k in a if not (a[k] == b[k]).all()]
     assert moved and not set(moved) & set(memory)
-
-
-def test_trains_on_a_lerobot_dataset(synthetic_data: Path, tmp_path: Path):
-    from t2mem.train import lerobot
-
-    lerobot.convert(synthetic_data, tmp_path / "lr")
-    out = tmp_path / "ckpt"
-    run_cli("--data", str(tmp_path / "lr"), "--out", str(out), *BASE, *POLICY_ONLY)
-    summary = json.loads((out / "training.json").read_text())["data"]
-    assert (summary["root"], summary["episodes"], summary["task"]) == (str(tmp_path / "lr"), 6, "Synthetic")
-    assert (out / "model.safetensors").is_file()
 
 
 def test_bad_maps_and_misfits_are_usage_errors(synthetic_data: Path, tmp_path: Path, capsys):
