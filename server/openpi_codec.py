@@ -81,46 +81,44 @@ def _generic(obj: Mapping[bytes, Any]) -> np.generic:
         raise _Refused(f"a value that fits {dtype.str}", repr(value)[:40]) from None
 
 
-def _hook(obj: dict) -> Any:
-    if NDARRAY in obj:
-        return _array(obj)
-    if NPGENERIC in obj:
-        return _generic(obj)
-    return obj
-
-
-def _depth(value: Any, limit: int) -> int:
-    """Nesting depth of maps and lists in ``value`` (stops counting past ``limit``)."""
-    if limit < 0:
-        return 0
-    if isinstance(value, Mapping):
-        return 1 + max((_depth(v, limit - 1) for v in value.values()), default=0)
+def _decode(value: Any, where: str, depth: int) -> Any:
+    """``value`` with its array and scalar maps as numpy values; ``where`` names it in errors."""
+    if depth > MAX_DEPTH:
+        raise invalid(where, f"maps and lists nested at most {MAX_DEPTH} deep", "deeper")
+    if isinstance(value, dict):
+        try:
+            if NDARRAY in value:
+                return _array(value)
+            if NPGENERIC in value:
+                return _generic(value)
+        except _Refused as err:
+            raise invalid(where, err.expected, err.got) from None
+        out = {}
+        for key, item in value.items():
+            if not isinstance(key, str):
+                raise invalid(where, "string keys", f"key {key!r:.40}")
+            out[key] = _decode(item, key if depth == 0 else f"{where}.{key}", depth + 1)
+        return out
     if isinstance(value, list):
-        return 1 + max((_depth(v, limit - 1) for v in value), default=0)
-    return 0
+        return [_decode(item, f"{where}[{i}]", depth + 1) for i, item in enumerate(value)]
+    return value
 
 
 def unpack_frame(raw: bytes, field: str = "frame") -> dict[str, Any]:
-    """A request frame as a dict with str keys (arrays as numpy arrays), or ``invalid_argument``.
+    """A request frame as a dict with str keys (arrays as numpy arrays), or ``invalid_argument``
+    naming the key (``observation/state``, ``images.cam_high``).
 
-    Cost: one msgpack pass over ``raw``; array data is not copied again.
+    Cost: one msgpack pass over ``raw`` and one walk of the document; array data is not copied again.
     """
     try:
-        value = msgpack.unpackb(raw, raw=False, object_hook=_hook, strict_map_key=False)
-    except _Refused as err:
-        raise invalid(field, err.expected, err.got) from None
+        value = msgpack.unpackb(raw, raw=False, strict_map_key=False)
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as err:
         raise invalid(
             field, "one msgpack document (openpi's msgpack-numpy form)", type(err).__name__
         ) from None
     if not isinstance(value, dict):
         raise invalid(field, "a msgpack map (the observation dict)", type(value).__name__)
-    if _depth(value, MAX_DEPTH + 1) > MAX_DEPTH:
-        raise invalid(field, f"maps and lists nested at most {MAX_DEPTH} deep", "deeper")
-    bad = next((k for k in value if not isinstance(k, str)), None)
-    if bad is not None:
-        raise invalid(field, "string keys", f"key {bad!r:.40}")
-    return value
+    return _decode(value, field, 0)
 
 
 def _default(obj: Any) -> Any:

@@ -1,0 +1,152 @@
+"""The openpi observation presets (server.openpi_presets): openpi's example requests (the keys of
+its LIBERO, DROID and ALOHA clients) mapped to t2mem's observation, and the refusals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from protos.errors import InvalidArgument
+from server.openpi_presets import CheckpointShapes, ObservationMap, PresetError
+
+SHAPES = CheckpointShapes("tiny", ("front", "wrist"), 64, 5)
+RNG = np.random.default_rng(0)
+
+
+def _img(*shape: int) -> np.ndarray:
+    return RNG.integers(0, 256, shape, dtype=np.uint8)
+
+
+def test_libero_keys_map_to_the_checkpoint_cameras_in_order() -> None:
+    image, wrist = _img(224, 224, 3), _img(224, 224, 3)
+    state = RNG.random(5)  # float64, as LIBERO's loop sends it
+    obs = ObservationMap("libero", SHAPES).observation(
+        {
+            "observation/image": image,
+            "observation/wrist_image": wrist,
+            "observation/state": state,
+            "prompt": "p",
+        }
+    )
+    assert set(obs) == {"images", "state", "prompt"}
+    np.testing.assert_array_equal(obs["images"]["front"], image)
+    np.testing.assert_array_equal(obs["images"]["wrist"], wrist)
+    assert obs["state"].dtype == np.float32
+    np.testing.assert_array_equal(obs["state"], state.astype(np.float32))
+    assert obs["prompt"] == "p"
+
+
+def test_droid_state_is_joints_then_gripper() -> None:
+    shapes = CheckpointShapes("droid-model", ("front", "wrist"), 224, 8)
+    joints, gripper = RNG.random(7), np.float64(0.25)  # a scalar gripper, as DROID's loop may send
+    obs = ObservationMap("droid", shapes).observation(
+        {
+            "observation/exterior_image_1_left": _img(180, 320, 3),
+            "observation/wrist_image_left": _img(180, 320, 3),
+            "observation/joint_position": joints,
+            "observation/gripper_position": gripper,
+            "prompt": "pick",
+        }
+    )
+    np.testing.assert_array_equal(obs["state"], np.r_[joints, 0.25].astype(np.float32))
+    assert obs["images"]["front"].shape == (180, 320, 3)  # resized by the engine, not here
+
+
+def test_aloha_channel_first_images_are_made_channel_last() -> None:
+    shapes = CheckpointShapes("aloha-model", ("high", "low", "left", "right"), 224, 14)
+    cams = {c: _img(3, 48, 64) for c in ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")}
+    obs = ObservationMap("aloha", shapes).observation({"images": cams, "state": np.ones(14), "prompt": "x"})
+    for ours, theirs in zip(("high", "low", "left", "right"), cams):
+        np.testing.assert_array_equal(obs["images"][ours], cams[theirs].transpose(1, 2, 0))
+        assert obs["images"][ours].flags.c_contiguous
+
+
+def test_aloha_on_a_two_camera_checkpoint_reads_the_first_two() -> None:
+    mapping = ObservationMap("aloha", SHAPES)
+    assert mapping.camera_keys == {"front": "images.cam_high", "wrist": "images.cam_low"}
+    obs = mapping.observation(
+        {"images": {"cam_high": _img(3, 8, 8), "cam_low": _img(3, 8, 8)}, "state": np.zeros(5)}
+    )
+    assert set(obs["images"]) == {"front", "wrist"} and obs["prompt"] == ""
+    assert "unused: images.cam_left_wrist, images.cam_right_wrist" in mapping.describe()
+
+
+def test_float_images_in_unit_range_become_uint8() -> None:
+    image = np.linspace(0, 1, 4 * 4 * 3, dtype=np.float32).reshape(4, 4, 3)
+    obs = ObservationMap("libero", SHAPES).observation(
+        {"observation/image": image, "observation/wrist_image": image, "observation/state": np.zeros(5)}
+    )
+    assert obs["images"]["front"].dtype == np.uint8
+    np.testing.assert_array_equal(obs["images"]["front"], np.round(image * 255).astype(np.uint8))
+
+
+def test_a_state_of_the_wrong_length_names_the_preset_and_the_checkpoint() -> None:
+    mapping = ObservationMap("libero", SHAPES)
+    with pytest.raises(InvalidArgument) as info:
+        mapping.observation(
+            {"observation/image": _img(8, 8, 3), "observation/wrist_image": _img(8, 8, 3),
+             "observation/state": np.zeros(8)}
+        )  # fmt: skip
+    assert info.value.message == (
+        "observation/state: expected 5 values for openpi preset libero (checkpoint 'tiny': 2 cameras "
+        "[front, wrist] at 64x64, state [5]), got 8 values"
+    )
+
+
+def test_a_missing_camera_names_the_key_and_the_checkpoint() -> None:
+    with pytest.raises(InvalidArgument, match=r"^observation/wrist_image: expected a camera image \(openpi "
+                       r"preset libero; checkpoint 'tiny': 2 cameras \[front, wrist\]"):  # fmt: skip
+        ObservationMap("libero", SHAPES).observation(
+            {"observation/image": _img(8, 8, 3), "observation/state": np.zeros(5)}
+        )
+
+
+def test_a_preset_with_fewer_cameras_than_the_checkpoint_is_refused_at_start() -> None:
+    three = CheckpointShapes("big", ("a", "b", "c"), 224, 8)
+    with pytest.raises(PresetError) as info:
+        ObservationMap("droid", three)
+    assert str(info.value) == (
+        "--openpi-preset droid: sends 2 camera(s) (observation/exterior_image_1_left, "
+        "observation/wrist_image_left); checkpoint 'big': 3 cameras [a, b, c] at 224x224, state [8]: "
+        "expected a preset with at least 3 cameras"
+    )
+    with pytest.raises(PresetError, match="expected one of"):
+        ObservationMap("bridge", SHAPES)
+
+
+@pytest.mark.parametrize(
+    ("request_", "message"),
+    [
+        ({"observation/imag": 1}, r"^observation/imag: expected a key of openpi preset libero"),
+        ({"observation/image": [1, 2]}, r"^observation/image: expected an image array"),
+        (
+            {"observation/image": _img(8, 8, 3), "observation/wrist_image": _img(8, 8, 3),
+             "observation/state": np.array(["a", "b"])},
+            r"^observation/state: expected a numeric array",
+        ),
+        (
+            {"observation/image": _img(8, 8, 3), "observation/wrist_image": _img(8, 8, 3),
+             "observation/state": True},
+            r"^observation/state: expected a numeric array",
+        ),
+    ],
+)  # fmt: skip
+def test_bad_libero_requests_are_refused(request_: dict, message: str) -> None:
+    with pytest.raises(InvalidArgument, match=message):
+        ObservationMap("libero", SHAPES).observation(request_)
+
+
+def test_aloha_unknown_camera_is_refused() -> None:
+    with pytest.raises(InvalidArgument, match=r"^images: expected only the keys \['cam_high'"):
+        ObservationMap("aloha", SHAPES).observation(
+            {"images": {"cam_high": _img(3, 8, 8), "cam_low": _img(3, 8, 8), "cam_top": _img(3, 8, 8)},
+             "state": np.zeros(5)}
+        )  # fmt: skip
+
+
+def test_native_passes_t2mems_dict_with_the_state_cast() -> None:
+    obs = {"images": {"front": _img(8, 8, 3)}, "state": np.arange(5.0), "prompt": "p"}
+    out = ObservationMap("native", SHAPES).observation(obs)
+    assert out["images"] is obs["images"] and out["state"].dtype == np.float32
+    with pytest.raises(InvalidArgument, match=r"^observation/image: expected a key of openpi preset native"):
+        ObservationMap("native", SHAPES).observation({"observation/image": _img(8, 8, 3)})
