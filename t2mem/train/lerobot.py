@@ -36,7 +36,8 @@ task facts. ``meta/t2mem.json`` names the task and difficulty. LeRobot's readers
 
 Reading (``load``) takes any v3.0 dataset through a ``FeatureMap`` (which keys are the cameras,
 the state, the action, the prefix flag, the prompt); the defaults fit t2mem's own datasets and the
-usual LeRobot names. It returns the ``t2mem.train.data.Dataset`` the trainer takes, with norm
+usual LeRobot names. Cameras may be videos or LeRobot's "image" features (PNG/JPEG bytes in the
+rows). It returns the ``t2mem.train.data.Dataset`` the trainer takes, with norm
 stats computed from the execution frames as for the native format. Problems raise
 ``LeRobotError`` naming the file and the key.
 
@@ -699,20 +700,21 @@ class FeatureMap:
 
     def resolve(self, features: Mapping[str, Mapping[str, Any]], where: str) -> FeatureMap:
         """This map with defaults filled in from ``features``, every key checked: a missing key,
-        a camera that is not a video, or a state/action that is not a float vector raises."""
+        a camera that is not a video or image, or a state/action that is not a float vector raises."""
         cams = self.cameras or tuple(
             (k[len(CAMERA_PREFIX) :] if k.startswith(CAMERA_PREFIX) else k, k)
             for k, f in features.items()
             if f.get("dtype") in ("video", "image")  # LeRobot's camera keys
         )
         if not cams:
-            raise LeRobotError(f"{where}: features: no video feature (a camera) to train on")
+            raise LeRobotError(f"{where}: features: no video or image feature (a camera) to train on")
         for name, key in cams:
             f = _feature(features, key, where, f"camera {name!r}")
-            if f.get("dtype") != "video":
+            if f.get("dtype") not in ("video", "image"):
                 raise LeRobotError(
                     f"{where}: features[{key!r}] (camera {name!r}): "
-                    f"expected dtype 'video' (MP4 frames), got {f.get('dtype')!r}"
+                    f"expected dtype 'video' (MP4 frames) or 'image' (PNG/JPEG in the rows), "
+                    f"got {f.get('dtype')!r}"
                 )
             shape = f.get("shape")
             if not (isinstance(shape, list) and len(shape) == 3 and shape[2] == 3):
@@ -895,6 +897,29 @@ class _Tables:
         return self.cache[rel]
 
 
+def _decode_images(column: Any, key: str, where: str) -> np.ndarray:
+    """An image column (LeRobot's ``{"bytes", "path"}`` structs, the bytes a PNG or JPEG) as uint8
+    [N,H,W,3] RGB. Images stored only as paths outside the table are refused."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    out = []
+    for i, cell in enumerate(column.to_pylist()):
+        raw = cell.get("bytes") if isinstance(cell, dict) else None
+        if not raw:
+            raise LeRobotError(f"{where}: row {i}: no image bytes in the table (expected embedded images)")
+        try:
+            with Image.open(io.BytesIO(raw)) as img:
+                out.append(np.asarray(img.convert("RGB")))  # [H,W,3]
+        except (UnidentifiedImageError, OSError) as err:
+            raise LeRobotError(f"{where}: row {i}: unreadable image ({err})") from None
+    try:
+        return np.stack(out)
+    except ValueError:
+        raise LeRobotError(f"{where}: images of different sizes") from None
+
+
 def _vectors(column: Any, dim: int, where: str) -> np.ndarray:
     """A list / fixed-size-list column of N rows as float32 [N,dim] (a wrong length raises)."""
     flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
@@ -942,8 +967,9 @@ def load(
     a = int(features[fmap.action]["shape"][0])
     columns = ["episode_index", "index", "frame_index", "timestamp", "task_index", fmap.state, fmap.action]
     columns += [c for c in (fmap.demonstration, None if fmap.prompt == "task" else fmap.prompt) if c]
+    columns += [key for _, key in fmap.cameras if features[key]["dtype"] == "image"]
     tables = _Tables(root, info["data_path"], list(dict.fromkeys(columns)))
-    videos = {key: _Frames() for _, key in fmap.cameras}
+    videos = {key: _Frames() for _, key in fmap.cameras if features[key]["dtype"] == "video"}
     shapes = {key: tuple(features[key]["shape"]) for _, key in fmap.cameras}
     episodes: list[data.Episode] = []
     problems: list[str] = []
@@ -1043,9 +1069,15 @@ def _read_episode(
         prompt = str(rows[fmap.prompt][td].as_py())
     images: dict[str, np.ndarray] = {}
     for name, key in fmap.cameras:
-        chunk_col, file_col, from_col, _ = video_columns(key)
-        path = root / video_file(key, row[chunk_col], row[file_col], info.get("video_path") or VIDEO_PATH)
-        frames = videos[key].at(path, row[from_col] + col["timestamp"].astype(np.float64), key, tolerance_s)
+        if key in videos:
+            chunk_col, file_col, from_col, _ = video_columns(key)
+            path = root / video_file(key, row[chunk_col], row[file_col], info.get("video_path") or VIDEO_PATH)
+            frames = videos[key].at(
+                path, row[from_col] + col["timestamp"].astype(np.float64), key, tolerance_s
+            )
+        else:
+            path = root / rel
+            frames = _decode_images(rows[key], key, f"{where}: {key}")
         if frames.shape[1:] != shapes[key]:
             raise LeRobotError(
                 f"{path}: {key}: frames are {list(frames.shape[1:])}, info.json says {list(shapes[key])}"

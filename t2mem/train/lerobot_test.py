@@ -11,6 +11,7 @@ the RGB <-> YUV 4:4:4 rounding), which is the image tolerance every comparison b
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import shutil
 from pathlib import Path
@@ -23,6 +24,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 import torch
+from PIL import Image
 
 from t2mem.config import get_config
 from t2mem.policy import T2MemPolicy
@@ -358,6 +360,41 @@ def test_a_foreign_dataset_through_a_feature_map(converted: Path, tmp_path: Path
     assert ep.info.seed == 0 and ep.tail_actions is None
 
 
+def test_image_features_in_the_rows(converted: Path, tmp_path: Path, native: data.Dataset):
+    """LeRobot's other camera storage: PNG bytes in the data rows (dtype "image"), read losslessly."""
+    root = tmp_path / "images"
+    shutil.copytree(converted, root)
+    key = "observation.images.front"
+    info = json.loads((root / "meta/info.json").read_text())
+    info["features"][key] = {"dtype": "image", "shape": [64, 64, 3], "names": ["height", "width", "channels"]}
+    (root / "meta/info.json").write_text(json.dumps(info))
+    shutil.rmtree(root / "videos" / key)
+    ep_path = root / "meta/episodes/chunk-000/file-000.parquet"
+    eps = pq.read_table(ep_path)
+    pq.write_table(eps.drop_columns([c for c in eps.column_names if c.startswith(f"videos/{key}/")]), ep_path)
+    pngs = []
+    for ep in native.episodes:
+        for img in np.concatenate([ep.demo_images["front"], ep.images["front"]]):
+            buf = io.BytesIO()
+            Image.fromarray(img).save(buf, format="PNG")
+            pngs.append({"bytes": buf.getvalue(), "path": None})
+    path = root / "data/chunk-000/file-000.parquet"
+    rows = pq.read_table(path)
+    image_type = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    pq.write_table(rows.append_column(key, pa.array(pngs, image_type)), path)
+    ds = lerobot.load(root)
+    for got, want in zip(ds.episodes, native.episodes, strict=True):
+        np.testing.assert_array_equal(got.images["front"], want.images["front"])  # PNG: exact
+        np.testing.assert_array_equal(got.demo_images["front"], want.demo_images["front"])
+        assert np.abs(got.images["wrist"].astype(int) - want.images["wrist"]).max() <= PIXEL_TOLERANCE
+    broken = rows.append_column(
+        key, pa.array([{"bytes": b"not a png", "path": None}] * len(pngs), image_type)
+    )
+    pq.write_table(broken, path)
+    with pytest.raises(lerobot.LeRobotError, match="observation.images.front: row 0: unreadable image"):
+        lerobot.load(root)
+
+
 # ---------------------------------------------------------------------------------------------
 # Bad inputs: typed errors naming the key or file
 
@@ -377,6 +414,7 @@ def _edit_info(root: Path, edit) -> None:
             "camera_dtype",
             r"features\['observation.images.front'\] \(camera 'front'\): expected dtype 'video'",
         ),
+        ("image_column", r"column\(s\) \['observation.images.front'\] missing"),
         ("version", r"codebase_version: expected 'v3.0', got 'v2.1'"),
         ("no_video", r"file-000.mp4: missing \(video of 'observation.images.wrist'\)"),
         ("no_data", r"data/chunk-000/file-000.parquet: missing \(data file\)"),
@@ -396,6 +434,8 @@ def test_bad_datasets_raise_typed_errors(converted: Path, tmp_path: Path, damage
     elif damage == "state_shape":
         _edit_info(root, lambda i: i["features"]["observation.state"].update(shape=[7]))
     elif damage == "camera_dtype":
+        _edit_info(root, lambda i: i["features"]["observation.images.front"].update(dtype="float32"))
+    elif damage == "image_column":  # declared as images in the rows, but the rows have none
         _edit_info(root, lambda i: i["features"]["observation.images.front"].update(dtype="image"))
     elif damage == "version":
         _edit_info(root, lambda i: i.update(codebase_version="v2.1"))
@@ -417,8 +457,11 @@ def test_bad_datasets_raise_typed_errors(converted: Path, tmp_path: Path, damage
             fi[[3, 4]] = fi[[4, 3]]
             t = t.set_column(t.schema.get_field_index("frame_index"), "frame_index", pa.array(fi))
         pq.write_table(t, data_path)
+    fmap = lerobot.FeatureMap()
+    if damage == "camera_dtype":  # named by the map: the defaults take only video and image features
+        fmap = lerobot.FeatureMap(cameras=(("front", "observation.images.front"),))
     with pytest.raises(lerobot.LeRobotError, match=match):
-        lerobot.load(root)
+        lerobot.load(root, fmap)
     assert isinstance(lerobot.LeRobotError("x"), data.DataError)
 
 
