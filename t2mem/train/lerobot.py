@@ -818,6 +818,13 @@ def read_episode_rows(root: Path, features: Mapping[str, Any]) -> list[dict[str,
     return rows
 
 
+def nearest_index(sorted_times: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """For each query [N], the index of the nearest of ``sorted_times`` [F] (F >= 1): int64 [N]."""
+    hi = np.clip(np.searchsorted(sorted_times, queries), 0, len(sorted_times) - 1)
+    lo = np.maximum(hi - 1, 0)
+    return np.where(np.abs(sorted_times[lo] - queries) <= np.abs(sorted_times[hi] - queries), lo, hi)
+
+
 class _Frames:
     """Decoded frames of one video file at a time (per camera): times [F] s, frames uint8 [F,H,W,3]."""
 
@@ -832,15 +839,7 @@ class _Frames:
             self._decode(path, key)
         if not len(self.times):
             raise LeRobotError(f"{path}: {key}: no video frames")
-        i = (
-            np.clip(np.searchsorted(self.times, times), 1, len(self.times) - 1)
-            if len(self.times) > 1
-            else None
-        )
-        if i is None:
-            nearest = np.zeros(len(times), np.int64)
-        else:
-            nearest = np.where(np.abs(self.times[i - 1] - times) <= np.abs(self.times[i] - times), i - 1, i)
+        nearest = nearest_index(self.times, times)
         off = np.abs(self.times[nearest] - times)
         if (off > tolerance).any():
             bad = int(np.argmax(off > tolerance))

@@ -417,6 +417,7 @@ def _edit_info(root: Path, edit) -> None:
         ("image_column", r"column\(s\) \['observation.images.front'\] missing"),
         ("version", r"codebase_version: expected 'v3.0', got 'v2.1'"),
         ("no_video", r"file-000.mp4: missing \(video of 'observation.images.wrist'\)"),
+        ("bad_video", r"file-000.mp4: unreadable video of 'observation.images.wrist'"),
         ("no_data", r"data/chunk-000/file-000.parquet: missing \(data file\)"),
         ("no_tasks", r"meta/tasks.parquet: missing"),
         ("episode_column", r"column\(s\) \['dataset_to_index'\] missing"),
@@ -441,6 +442,8 @@ def test_bad_datasets_raise_typed_errors(converted: Path, tmp_path: Path, damage
         _edit_info(root, lambda i: i.update(codebase_version="v2.1"))
     elif damage == "no_video":
         (root / "videos/observation.images.wrist/chunk-000/file-000.mp4").unlink()
+    elif damage == "bad_video":
+        (root / "videos/observation.images.wrist/chunk-000/file-000.mp4").write_bytes(b"\0" * 4096)
     elif damage == "no_data":
         data_path.unlink()
     elif damage == "no_tasks":
@@ -507,6 +510,19 @@ def test_writer_refuses_to_replace_other_directories(stamped: Path, tmp_path: Pa
     with pytest.raises(lerobot.LeRobotError, match="not a LeRobot dataset"):
         lerobot.convert(stamped, out)
     assert (out / "notes.txt").read_text() == "keep" and not (tmp_path / "precious.partial").exists()
+
+
+def test_nearest_index():
+    times = np.array([0.0, 0.05, 0.1, 0.15])
+    assert lerobot.nearest_index(times, np.array([-1.0, 0.0, 0.024, 0.026, 0.1, 9.0])).tolist() == [
+        0,
+        0,
+        0,
+        1,
+        2,
+        3,
+    ]
+    assert lerobot.nearest_index(np.array([0.5]), np.array([0.0, 0.5, 2.0])).tolist() == [0, 0, 0]
 
 
 def test_writer_refuses_a_bad_episode_whole(native: data.Dataset, tmp_path: Path):
