@@ -191,6 +191,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--noise-seed", type=int, help="fixed initial noise (seed + control step) per chunk")
     p.add_argument("--timeout-s", type=float, default=30.0, help="deadline of one call")
     p.add_argument("--control-hz", type=float, help="run the env on a real-time clock at this rate")
+    p.add_argument("--execution-horizon", type=int, help="actions executed per chunk (default: the server's)")
     p.add_argument(
         "--replan-lead", help="request each chunk K control steps before its boundary (K or 'auto')"
     )
@@ -229,6 +230,7 @@ def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
         timeout_s=args.timeout_s,
         replan_lead=args.replan_lead,
         control_hz=args.control_hz,
+        execution_horizon=args.execution_horizon,
     )
     with client:
         meta = client.metadata
@@ -238,7 +240,8 @@ def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
             f"model {meta.model_name!r} via {args.transport} at {address}; "
             f"images {size}x{size}{'; writes disabled' if args.disable_writes else ''}"
             + (f"; real-time at {args.control_hz:g} Hz" if args.control_hz else "")
-            + (f"; replan lead {args.replan_lead}" if args.replan_lead is not None else ""),
+            + (f"; replan lead {args.replan_lead}" if args.replan_lead is not None else "")
+            + (f"; execution horizon {args.execution_horizon}" if args.execution_horizon else ""),
             flush=True,
         )
         env = make(args.task, image_size=size)
