@@ -15,6 +15,9 @@ $(STAMP): pyproject.toml
 	# torch first: the CPU build from local disk, which the project's torch range accepts.
 	$(PYTHON) -m pip install --quiet torch==2.13.0
 	$(PYTHON) -m pip install --quiet -e '.[server,sim,dev]'
+	# openpi's client, for the tests of the openpi front-end: it pins numpy<2, yet runs on the
+	# project's numpy 2; its other dependencies come from the extras (dm-tree: dev).
+	$(PYTHON) -m pip install --quiet --no-deps openpi-client==0.1.2
 	touch $(STAMP)
 
 setup: $(STAMP)
