@@ -11,11 +11,16 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   Beside it, two floors with the same spacing: the round trip of a Metadata call (no payload, no
   model), and that of the same Act request through a bare ``grpc.aio`` echo server with no
   t2mem code (``loadtest.bench_floor``): what any Python gRPC server pays for it on the machine.
+  And the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body.
+* Memory under a flood: 32 concurrent Acts of ~14 MiB each (two 1920x1216 images) against a
+  fresh server with a 64 MiB in-flight byte budget and one with an unbounded budget: the servers'
+  peak RSS (VmHWM) and how many requests were refused as overloaded.
 * Throughput at 1, 4 and 16 concurrent episodes (each sends its next Act as soon as the previous
   reply arrives), batching off and on, alternating between the two servers run by run (medians),
   and their ratio; the mean batch size from /metrics.
 
-Targets: overhead p50 <= 2 ms and p99 <= 5 ms; batching at 16 episodes >= 1.5x batching off.
+Targets: gRPC overhead per Act <= 1.5x the bare echo floor at p50 and <= 2x at p99; HTTP within
+2x of its own floor; batching at 16 episodes >= 1.5x batching off.
 Figures depend on the machine's load: the script prints the load average beside them.
 """
 
@@ -35,7 +40,7 @@ import numpy as np
 
 from client.local_server import LocalServer
 from client.transports import GRPC_OPTIONS
-from loadtest.bench_floor import echo_floor
+from loadtest.bench_floor import echo_floor, http_echo_floor
 from protos import t2mem_pb2 as pb
 from protos import t2mem_pb2_grpc as pb_grpc
 from protos import wire
@@ -96,6 +101,7 @@ class SyncHttpEpisode:
         r = self.http.post("/v1/act", content=body, headers={"content-type": "application/msgpack"})
         r.raise_for_status()
         self.step += 1
+        self.reply_bytes = len(r.content)
         return wire.unpackb(r.content)["timings"]
 
 
@@ -144,6 +150,7 @@ def overhead(episode: SyncGrpcEpisode | SyncHttpEpisode, requests: int, warmup: 
             )
         time.sleep(gap_s)
     out = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
+    out["reply_bytes"] = getattr(episode, "reply_bytes", 0)
     out["p50"] = _pct([r["overhead"] for r in rows], 0.50)
     out["p99"] = _pct([r["overhead"] for r in rows], 0.99)
     return out
@@ -190,8 +197,8 @@ async def _metadata(server: LocalServer) -> pb.MetadataResponse:
 
 def _overheads(
     server: LocalServer, meta: pb.MetadataResponse, args: argparse.Namespace
-) -> tuple[dict[str, dict], dict[str, float]]:
-    """Overhead figures per front-end, and the bare gRPC echo floor for the same request."""
+) -> tuple[dict[str, dict], dict[str, dict[str, float]]]:
+    """Overhead figures per front-end, and the bare echo floors (gRPC, HTTP) for the same request."""
     obs = observation(meta, 0)
     gap_s = args.gap_ms / 1e3
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
@@ -201,10 +208,64 @@ def _overheads(
         http_figures = overhead(
             SyncHttpEpisode(http, "overhead-http", obs), args.requests, args.warmup, gap_s
         )
-    bare = echo_floor(
-        episode.request.SerializeToString(), episode.reply_bytes, args.requests, args.warmup, gap_s
-    )
+    bare = {
+        "grpc": echo_floor(
+            episode.request.SerializeToString(), episode.reply_bytes, args.requests, args.warmup, gap_s
+        )
+    }
+    body = wire.packb({"episode_id": "floor", "step": 0, "observation": obs, "write": True})
+    bare["http"] = http_echo_floor(body, http_figures["reply_bytes"], args.requests, args.warmup, gap_s)
     return {"grpc": grpc_figures, "http": http_figures}, bare
+
+
+FLOOD_REQUESTS = 32
+FLOOD_IMAGE = (1216, 1920)  # two cameras of this size: ~14 MiB of request
+
+
+def _peak_rss_mib(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def flood(args: argparse.Namespace, budget_mb: float) -> dict[str, float]:
+    """Peak RSS of a fresh server under ``FLOOD_REQUESTS`` concurrent ~14 MiB Acts, and the outcomes."""
+    with serving(args.ckpt, args.threads, "--max-inflight-mb", f"{budget_mb:g}") as server:
+        meta = asyncio.run(_metadata(server))
+        rng = np.random.default_rng(0)
+        big = {
+            "images": {c.name: rng.integers(0, 256, (*FLOOD_IMAGE, 3), dtype=np.uint8) for c in meta.cameras},
+            "state": np.zeros(meta.proprio_dim, np.float32),
+            "prompt": "pick",
+        }
+        before = _peak_rss_mib(server.process.pid)
+
+        async def one(i: int, stub: pb_grpc.PolicyServiceStub) -> str:
+            await stub.Reset(pb.ResetRequest(episode_id=f"flood-{i}"))
+            req = pb.ActRequest(episode_id=f"flood-{i}", step=0)
+            wire.observation_to_proto(big, req.observation)
+            try:
+                await stub.Act(req, timeout=300)
+                return "ok"
+            except grpc.aio.AioRpcError as err:
+                return dict(err.trailing_metadata() or ()).get("t2mem-error-code", err.code().name)
+
+        async def run() -> list[str]:
+            options = [("grpc.max_send_message_length", -1), ("grpc.max_receive_message_length", -1)]
+            async with grpc.aio.insecure_channel(server.grpc_address, options=options) as channel:
+                stub = pb_grpc.PolicyServiceStub(channel)
+                return await asyncio.gather(*(one(i, stub) for i in range(FLOOD_REQUESTS)))
+
+        outcomes = asyncio.run(run())
+        return {
+            "request_mib": sum(a.nbytes for a in big["images"].values()) / 2**20,
+            "before": before,
+            "peak": _peak_rss_mib(server.process.pid),
+            "ok": outcomes.count("ok"),
+            "overloaded": outcomes.count("overloaded"),
+            "other": len(outcomes) - outcomes.count("ok") - outcomes.count("overloaded"),
+        }
 
 
 def floor(server: LocalServer, requests: int, gap_s: float) -> dict[str, float]:
@@ -242,6 +303,8 @@ def main(argv: list[str] | None = None) -> None:
         "--acts-each", type=int, default=6, help="Acts per episode in a throughput run (>= 24 in all)"
     )
     p.add_argument("--repeats", type=int, default=3, help="throughput runs per setting, alternating (median)")
+    p.add_argument("--flood-budget-mb", type=float, default=64.0, help="in-flight budget of the flood run")
+    p.add_argument("--no-flood", action="store_true", help="skip the memory-under-flood runs")
     args = p.parse_args(argv)
 
     print(f"load average at start: {os.getloadavg()[0]:.2f} (machine: {os.cpu_count()} CPUs)")
@@ -287,10 +350,13 @@ def main(argv: list[str] | None = None) -> None:
             f"{o['outside']:>12.2f}{base[name]:>7.2f}"
         )
     print("(floor: p50 round trip of Metadata with the same spacing - no payload, no model)")
-    print(
-        f"bare grpc.aio echo of the same Act request (loadtest.bench_floor: no t2mem code, same spacing): "
-        f"p50 {bare['p50']:.2f} ms, p99 {bare['p99']:.2f} ms"
-    )
+    for name, what in (("grpc", "grpc.aio"), ("http", "uvicorn")):
+        b, o = bare[name], over[name]
+        print(
+            f"bare {what} echo of the same Act request (loadtest.bench_floor: no t2mem code, same spacing): "
+            f"p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms; overhead / echo: "
+            f"p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
+        )
     print()
     print(
         f"Throughput (Acts with their writes per second, gRPC; each episode sends back to back; "
@@ -303,16 +369,32 @@ def main(argv: list[str] | None = None) -> None:
         (off_rate, _), (on_rate, batch) = tp[(n, "off")], tp[(n, "on")]
         print(f"{n:>8}{off_rate:>14.1f}{on_rate:>13.1f}{on_rate / off_rate:>7.2f}x{batch:>17.1f}")
     print()
+    if not args.no_flood:
+        print(
+            f"Memory under a flood of {FLOOD_REQUESTS} concurrent Acts of two "
+            f"{FLOOD_IMAGE[0]}x{FLOOD_IMAGE[1]} images (fresh servers, gRPC):"
+        )
+        header = (
+            f"{'in-flight budget':>18}{'request MiB':>13}{'RSS before':>12}{'peak RSS':>10}{'ok':>5}"
+            f"{'overloaded':>12}{'other':>7}"
+        )
+        print(header)
+        print("-" * len(header))
+        for budget in (args.flood_budget_mb, 1e6):
+            f = flood(args, budget)
+            label = f"{budget:g} MiB" if budget < 1e6 else "unbounded"
+            print(
+                f"{label:>18}{f['request_mib']:>13.1f}{f['before']:>12.0f}{f['peak']:>10.0f}{f['ok']:>5}"
+                f"{f['overloaded']:>12}{f['other']:>7}"
+            )
+        print()
     g, h = over["grpc"], over["http"]
     ratio = tp[(16, "on")][0] / tp[(16, "off")][0]
+    bg, bh = bare["grpc"], bare["http"]
     print(
-        f"targets: overhead p50 <= 2 ms (grpc {g['p50']:.2f}, http {h['p50']:.2f}), "
-        f"p99 <= 5 ms (grpc {g['p99']:.2f}, http {h['p99']:.2f}); "
-        f"batching at 16 episodes >= 1.5x ({ratio:.2f}x)"
-    )
-    print(
-        f"  the machine's floor for the overhead: a bare grpc.aio echo of the request takes "
-        f"p50 {bare['p50']:.2f} / p99 {bare['p99']:.2f} ms"
+        f"targets: grpc overhead <= 1.5x echo at p50 ({g['p50'] / bg['p50']:.2f}x) and <= 2x at p99 "
+        f"({g['p99'] / bg['p99']:.2f}x); http <= 2x its echo at p50 ({h['p50'] / bh['p50']:.2f}x) and p99 "
+        f"({h['p99'] / bh['p99']:.2f}x); batching at 16 episodes >= 1.5x ({ratio:.2f}x)"
     )
     print(f"load average at end: {os.getloadavg()[0]:.2f}")
 

@@ -14,6 +14,13 @@ def test_echo_floor_times_round_trips_of_the_request():
     assert 0.0 < figures["p50"] <= figures["p99"] < 5_000.0
 
 
+def test_http_echo_floor_times_round_trips_of_the_body():
+    figures = bench_floor.http_echo_floor(
+        b"\x01" * 200_000, reply_bytes=1_234, requests=8, warmup=2, gap_s=0.0
+    )
+    assert 0.0 < figures["p50"] <= figures["p99"] < 5_000.0  # each reply was checked for its size
+
+
 def test_echo_server_answers_the_fixed_reply_size(monkeypatch):
     calls = []
     real = grpc.insecure_channel
