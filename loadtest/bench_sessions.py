@@ -7,7 +7,9 @@ of each move the store makes (device->host, host->device, host->disk, disk->host
 copy of the same bytes (``copy_`` between two preallocated flat tensors; a plain write of a new
 file / read into a preallocated buffer in the same directory) and their ratio; the end-to-end
 restore through ``store.use()`` beside the plain copies of the moves it implies; the cost of
-``use()`` itself; and how many episodes a host budget plus the spill directory's free space hold.
+``use()`` itself; snapshot export and import (validated: structure, integrity tag, finiteness)
+beside a plain copy plus a sha256 pass over the same bytes; and how many episodes a host budget plus
+the spill directory's free space hold.
 
 Each store figure and its plain counterpart are timed alternately in the same loop, so load
 from other processes affects both alike. Disk figures include the page cache (no fsync, no cache
@@ -65,6 +67,8 @@ def main(argv: list[str] | None = None) -> None:
         _bench_moves(spec, spill_root, args.repeats, plain)
         print()
         _bench_store(spec, spill_root, args.repeats, plain)
+    print()
+    _bench_snapshots(spec, args.repeats)
     print()
     _capacity(spec, spill_root, args.host_budget_gib)
 
@@ -250,6 +254,36 @@ def _restore_vs_plain(
 
 # ---------------------------------------------------------------------------------------------
 # Capacity within a host budget plus disk
+
+
+def _bench_snapshots(spec: StateSpec, repeats: int) -> None:
+    """Export / import of one reference episode (digest and HMAC) beside copy + sha256 of its bytes."""
+    import hashlib
+
+    src = torch.randn(spec.numel)  # [numel] float32 on the CPU
+    dst = torch.empty_like(src)
+
+    def copy_and_hash() -> None:
+        dst.copy_(src)
+        hashlib.sha256(src.numpy()).digest()
+
+    print("snapshot of one state       store (ms)   copy + sha256 (ms)   ratio")
+    for label, key in (("digest", None), ("HMAC", b"bench-key-of-16-bytes")):
+        init = [
+            init_state(spec.heads, spec.head_dim, spec.hidden, device=spec.device) for _ in range(spec.layers)
+        ]
+        store = SessionStore(spec, init, StoreConfig(max_sessions=2, snapshot_key=key))
+        store.reset("a")
+        data = store.export_snapshot("a")
+        for name, fn in (
+            (f"export ({label})", lambda store=store: store.export_snapshot("a")),
+            (f"import ({label})", lambda store=store, data=data: store.import_snapshot("b", data)),
+        ):
+            ours, base = _paired_ms(lambda fn=fn: (fn(), _sync(spec.device)), copy_and_hash, repeats)
+            print(f"{name:<24} {ours:>12.2f}   {base:>18.2f}   {ours / base:>5.2f}x")
+        store.close()
+    print("  (import: parse and check the header, the integrity pass, one copy into CPU tensors with a")
+    print("   finiteness check, one copy into the slot; export: one copy out and the integrity pass)")
 
 
 def _capacity(spec: StateSpec, spill_root: Path, host_budget_gib: float) -> None:

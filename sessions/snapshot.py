@@ -132,7 +132,8 @@ def encode_snapshot(
     """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device).
 
     Deterministic: the same state, step, reply, flag and key give the same bytes. Cost: one copy of
-    the state into the output (from the device when it lives there) and one hash pass over it.
+    the state into the output (from the device when it lives there), one hash pass over it, and
+    the copy of the output into the returned ``bytes``.
     """
     spec.check_states(states, batch=1)
     if isinstance(next_step, bool) or not isinstance(next_step, int) or not 0 <= next_step <= MAX_NEXT_STEP:
@@ -140,26 +141,34 @@ def encode_snapshot(
     if reply is not None and not isinstance(reply, bytes):
         raise InvalidArgument("reply", "bytes or None", type(reply).__name__)
     table = _layout(spec, None if reply is None else len(reply))
-    entries = dict(table)
-    data = bytearray(table[-1][1].stop)
-    for layer, state in enumerate(states):
-        for name, tensor in zip(FIELDS, state):
-            entry = entries[_key(layer, name)]
-            target = torch.frombuffer(
-                data, dtype=torch.uint8, count=entry.stop - entry.start, offset=entry.start
-            )
-            target.view(spec.dtype).view(entry.shape).copy_(tensor[0])  # one copy, device -> bytes
-    if reply:
-        entry = entries["reply"]
-        data[entry.start : entry.stop] = reply
     meta = _model_metadata(spec)
     meta["next_step"] = str(next_step)
     meta["writes_enabled"] = "true" if writes_enabled else "false"
     header = {"__metadata__": meta, **{name: _entry_json(e) for name, e in table}}
-    meta["integrity"] = _integrity(header, memoryview(data), key)
-    text = _canonical(header)
-    text += b" " * (-len(text) % _ALIGN)
-    return len(text).to_bytes(_HEADER_LEN_BYTES, "little") + text + bytes(data)
+    meta["integrity"] = _integrity_placeholder(key)  # the tag's length is fixed: the header's too
+    head = _padded(_canonical(header))
+    base = _HEADER_LEN_BYTES + len(head)
+    out = bytearray(base + table[-1][1].stop)  # the whole snapshot, filled in place
+    for (_, entry), tensor in zip(table, (t for state in states for t in state)):
+        target = torch.frombuffer(
+            out, dtype=torch.uint8, count=entry.stop - entry.start, offset=base + entry.start
+        )
+        target.view(spec.dtype).view(entry.shape).copy_(tensor[0])  # the one copy (device -> bytes)
+    if reply:
+        out[base + table[-1][1].start :] = reply
+    meta["integrity"] = _integrity(header, memoryview(out)[base:], key)
+    head = _padded(_canonical(header))
+    assert len(head) == base - _HEADER_LEN_BYTES
+    out[:base] = len(head).to_bytes(_HEADER_LEN_BYTES, "little") + head
+    return bytes(out)
+
+
+def _integrity_placeholder(key: bytes | None) -> str:
+    return f"{'hmac-sha256' if key is not None else 'sha256'}:{'0' * 64}"
+
+
+def _padded(text: bytes) -> bytes:
+    return text + b" " * (-len(text) % _ALIGN)
 
 
 def _layout(spec: StateSpec, reply_len: int | None) -> list[tuple[str, _Entry]]:
@@ -417,13 +426,11 @@ def _parse_next_step(text: str) -> int:
 
 
 def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -> list[FastState]:
-    """CPU tensors ``[1,...]`` of every layer (one copy of the data), each checked finite."""
+    """CPU tensors ``[1,...]`` of every layer (one copy of the data), checked finite in one pass
+    (the failing tensor is named)."""
     span = header[_key(spec.layers - 1, FIELDS[-1])].stop
-    flat = (
-        torch.frombuffer(bytearray(body[:span]), dtype=spec.dtype)
-        if span
-        else torch.empty(0, dtype=spec.dtype)
-    )
+    flat = torch.frombuffer(bytearray(body[:span]), dtype=spec.dtype)  # [numel]; span > 0 (sizes >= 1)
+    all_finite = bool(torch.isfinite(flat).all())
     states = []
     itemsize = spec.itemsize
     for layer in range(spec.layers):
@@ -432,7 +439,8 @@ def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -
             key = _key(layer, name)
             entry = header[key]
             tensor = flat[entry.start // itemsize : entry.stop // itemsize].view(entry.shape)
-            _check_finite(key, tensor)
+            if not all_finite:
+                _check_finite(key, tensor)
             fields.append(tensor.unsqueeze(0))
         states.append(FastState(*fields))
     return states
