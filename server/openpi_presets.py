@@ -4,12 +4,17 @@ observation ``{"images": {camera: uint8 [H,W,3]}, "state": float32 [proprio_dim]
     libero   observation/image, observation/wrist_image, observation/state, prompt
     droid    observation/exterior_image_1_left, observation/wrist_image_left,
              observation/joint_position + observation/gripper_position (concatenated), prompt
-    aloha    images.{cam_high, cam_low, cam_left_wrist, cam_right_wrist} (a nested map), state, prompt
+    aloha    images.{cam_high, cam_left_wrist, cam_right_wrist, cam_low} (a nested map), state, prompt
     native   t2mem's own observation dict (images, state, prompt)
 
-The checkpoint's cameras take the preset's camera keys in order (a two-camera checkpoint served
-with ``aloha`` reads ``cam_high`` and ``cam_low``; the other keys are accepted and unused). A
-preset with fewer cameras than the checkpoint is refused when the server starts. Images may be
+The checkpoint's cameras take the preset's camera slots in order. The slots follow openpi's own
+input transforms for pi0 / pi0.5 (base, left wrist, right wrist): LIBERO and DROID send two
+images and their third slot is a black image of the first one's size (openpi pads the right
+wrist with zeros); ALOHA's are cam_high, cam_left_wrist, cam_right_wrist, then cam_low. So a
+three-camera pi0.5 checkpoint served with ``libero`` sees image, wrist image, black; the bundled
+two-camera one sees image and wrist image; with ``aloha`` it reads cam_high and cam_left_wrist
+(the other keys are accepted and unused). A checkpoint with more cameras than the preset has
+slots is refused when the server starts. Images may be
 channel-last or channel-first (``[3,H,W]``, as ALOHA sends them), uint8 or float in [0, 1]; any
 size (the engine resizes with padding). The state may be any integer or floating dtype (openpi
 clients send float64): it is cast to float32. A state of the wrong length is refused naming the
@@ -35,13 +40,24 @@ def key_name(key: Key) -> str:
     return ".".join(key)
 
 
+def _slot_name(key: Key | None) -> str:
+    return "(black image)" if key is None else key_name(key)
+
+
 @dataclass(frozen=True)
 class Preset:
-    """The request keys of one openpi robot stack (cameras in order; state parts concatenated)."""
+    """The request keys of one openpi robot stack: camera slots in order (``cameras``, then
+    ``black_slots`` black images), state parts concatenated."""
 
     name: str
     cameras: tuple[Key, ...]
     state: tuple[Key, ...]
+    black_slots: int = 0
+
+    @property
+    def slots(self) -> tuple[Key | None, ...]:
+        """Camera slots: a request key, or None for a black image."""
+        return (*self.cameras, *([None] * self.black_slots))
 
 
 PRESETS: dict[str, Preset] = {
@@ -49,15 +65,17 @@ PRESETS: dict[str, Preset] = {
         "libero",
         (("observation/image",), ("observation/wrist_image",)),
         (("observation/state",),),
+        black_slots=1,
     ),
     "droid": Preset(
         "droid",
         (("observation/exterior_image_1_left",), ("observation/wrist_image_left",)),
         (("observation/joint_position",), ("observation/gripper_position",)),
+        black_slots=1,
     ),
     "aloha": Preset(
         "aloha",
-        tuple(("images", c) for c in ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")),
+        tuple(("images", c) for c in ("cam_high", "cam_left_wrist", "cam_right_wrist", "cam_low")),
         (("state",),),
     ),
 }
@@ -116,10 +134,10 @@ class ObservationMap:
         self.name = preset_name
         self.shapes = shapes
         self.preset = PRESETS.get(preset_name)
-        if self.preset is not None and len(self.preset.cameras) < len(shapes.cameras):
-            keys = ", ".join(key_name(k) for k in self.preset.cameras)
+        if self.preset is not None and len(self.preset.slots) < len(shapes.cameras):
+            keys = ", ".join(_slot_name(k) for k in self.preset.slots)
             raise PresetError(
-                f"--openpi-preset {preset_name}: sends {len(self.preset.cameras)} camera(s) ({keys}); "
+                f"--openpi-preset {preset_name}: has {len(self.preset.slots)} camera slots ({keys}); "
                 f"{shapes.describe()}: expected a preset with at least {len(shapes.cameras)} cameras"
             )
 
@@ -128,7 +146,7 @@ class ObservationMap:
         """Checkpoint camera -> the request key it is read from."""
         if self.preset is None:
             return {c: f"images.{c}" for c in self.shapes.cameras}
-        return {c: key_name(k) for c, k in zip(self.shapes.cameras, self.preset.cameras)}
+        return {c: _slot_name(k) for c, k in zip(self.shapes.cameras, self.preset.slots)}
 
     def describe(self) -> str:
         """``libero: observation/image -> front, ...; observation/state -> state`` (start-up line)."""
@@ -136,7 +154,7 @@ class ObservationMap:
             return "native: t2mem's observation dict (images, state, prompt)"
         cams = ", ".join(f"{key} -> {cam}" for cam, key in self.camera_keys.items())
         state = " + ".join(key_name(k) for k in self.preset.state)
-        unused = [key_name(k) for k in self.preset.cameras[len(self.shapes.cameras) :]]
+        unused = [key_name(k) for k in self.preset.slots[len(self.shapes.cameras) :] if k is not None]
         tail = f"; unused: {', '.join(unused)}" if unused else ""
         return f"{self.name}: {cams}; {state} -> state; prompt{tail}"
 
@@ -164,10 +182,17 @@ class ObservationMap:
             return self._native(request)
         preset, shapes = self.preset, self.shapes
         images = {}
-        for camera, key in zip(shapes.cameras, preset.cameras):
-            images[camera] = _image(self._lookup(request, key, "a camera image"), key_name(key))
-        for key in preset.cameras[len(shapes.cameras) :]:  # accepted, unused: only its type is checked
+        slots = preset.slots[: len(shapes.cameras)]
+        for camera, key in zip(shapes.cameras, slots):
+            if key is not None:
+                images[camera] = _image(self._lookup(request, key, "a camera image"), key_name(key))
+        for key in preset.cameras[len(slots) :]:  # accepted and unused (an unknown key is refused)
             self._lookup(request, key, None)
+        first = images[shapes.cameras[0]]
+        for camera, key in zip(shapes.cameras, slots):
+            if key is None:
+                images[camera] = np.zeros_like(first)  # openpi's padding camera: black, the first's size
+        images = {c: images[c] for c in shapes.cameras}  # the checkpoint's order
         parts = [_state_part(self._lookup(request, k, "a state array"), key_name(k)) for k in preset.state]
         state = np.concatenate(parts) if len(parts) > 1 else parts[0]
         if state.shape[0] != shapes.proprio_dim:

@@ -53,22 +53,41 @@ def test_droid_state_is_joints_then_gripper() -> None:
 
 
 def test_aloha_channel_first_images_are_made_channel_last() -> None:
-    shapes = CheckpointShapes("aloha-model", ("high", "low", "left", "right"), 224, 14)
-    cams = {c: _img(3, 48, 64) for c in ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")}
+    shapes = CheckpointShapes("aloha-model", ("high", "left", "right", "low"), 224, 14)
+    cams = {c: _img(3, 48, 64) for c in ("cam_high", "cam_left_wrist", "cam_right_wrist", "cam_low")}
     obs = ObservationMap("aloha", shapes).observation({"images": cams, "state": np.ones(14), "prompt": "x"})
-    for ours, theirs in zip(("high", "low", "left", "right"), cams):
+    for ours, theirs in zip(("high", "left", "right", "low"), cams):
         np.testing.assert_array_equal(obs["images"][ours], cams[theirs].transpose(1, 2, 0))
         assert obs["images"][ours].flags.c_contiguous
 
 
-def test_aloha_on_a_two_camera_checkpoint_reads_the_first_two() -> None:
+def test_aloha_on_a_two_camera_checkpoint_reads_openpis_first_two_slots() -> None:
     mapping = ObservationMap("aloha", SHAPES)
-    assert mapping.camera_keys == {"front": "images.cam_high", "wrist": "images.cam_low"}
+    assert mapping.camera_keys == {"front": "images.cam_high", "wrist": "images.cam_left_wrist"}
+    high, left = _img(3, 8, 8), _img(3, 8, 8)
     obs = mapping.observation(
-        {"images": {"cam_high": _img(3, 8, 8), "cam_low": _img(3, 8, 8)}, "state": np.zeros(5)}
+        {"images": {"cam_high": high, "cam_left_wrist": left, "cam_low": _img(3, 8, 8)}, "state": np.zeros(5)}
     )
-    assert set(obs["images"]) == {"front", "wrist"} and obs["prompt"] == ""
-    assert "unused: images.cam_left_wrist, images.cam_right_wrist" in mapping.describe()
+    np.testing.assert_array_equal(obs["images"]["wrist"], left.transpose(1, 2, 0))
+    assert list(obs["images"]) == ["front", "wrist"] and obs["prompt"] == ""
+    assert "unused: images.cam_right_wrist, images.cam_low" in mapping.describe()
+
+
+def test_libero_on_a_three_camera_pi05_checkpoint_pads_a_black_right_wrist() -> None:
+    shapes = CheckpointShapes("reference", ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"), 224, 8)
+    mapping = ObservationMap("libero", shapes)
+    assert mapping.camera_keys["right_wrist_0_rgb"] == "(black image)"
+    image = _img(96, 128, 3)
+    obs = mapping.observation(
+        {
+            "observation/image": image,
+            "observation/wrist_image": _img(96, 128, 3),
+            "observation/state": np.ones(8),
+        }
+    )
+    assert list(obs["images"]) == list(shapes.cameras)
+    black = obs["images"]["right_wrist_0_rgb"]
+    assert black.shape == image.shape and black.dtype == np.uint8 and not black.any()
 
 
 def test_float_images_in_unit_range_become_uint8() -> None:
@@ -102,13 +121,13 @@ def test_a_missing_camera_names_the_key_and_the_checkpoint() -> None:
 
 
 def test_a_preset_with_fewer_cameras_than_the_checkpoint_is_refused_at_start() -> None:
-    three = CheckpointShapes("big", ("a", "b", "c"), 224, 8)
+    four = CheckpointShapes("big", ("a", "b", "c", "d"), 224, 8)
     with pytest.raises(PresetError) as info:
-        ObservationMap("droid", three)
+        ObservationMap("droid", four)
     assert str(info.value) == (
-        "--openpi-preset droid: sends 2 camera(s) (observation/exterior_image_1_left, "
-        "observation/wrist_image_left); checkpoint 'big': 3 cameras [a, b, c] at 224x224, state [8]: "
-        "expected a preset with at least 3 cameras"
+        "--openpi-preset droid: has 3 camera slots (observation/exterior_image_1_left, "
+        "observation/wrist_image_left, (black image)); checkpoint 'big': 4 cameras [a, b, c, d] at "
+        "224x224, state [8]: expected a preset with at least 4 cameras"
     )
     with pytest.raises(PresetError, match="expected one of"):
         ObservationMap("bridge", SHAPES)
