@@ -40,6 +40,40 @@ class SessionBudget:
 
 
 @dataclass(frozen=True)
+class WriteRange:
+    min_batch: int
+    max_batch: int  # 0: no upper limit
+    path: str  # "fused" | "torch"
+
+
+@dataclass(frozen=True)
+class WriteTiming:
+    batch: int
+    fused_ms: float | None = None  # None: not timed (the path cannot run there)
+    torch_ms: float | None = None
+
+
+@dataclass(frozen=True)
+class WritePlan:
+    """Which memory write serves each batch size, chosen at start-up (by measurement under auto)."""
+
+    mode: str = ""
+    ranges: tuple[WriteRange, ...] = ()
+    measured: tuple[WriteTiming, ...] = ()
+    reason: str = ""
+    cpu: str = ""
+    isa: str = ""
+    kernel: str = ""
+    threads: int = 0
+
+    def path_for(self, batch: int) -> str:
+        for r in self.ranges:
+            if batch >= r.min_batch and (r.max_batch == 0 or batch <= r.max_batch):
+                return r.path
+        return self.ranges[-1].path if self.ranges else ""
+
+
+@dataclass(frozen=True)
 class Metadata:
     """What the server serves: model, cameras, dims, horizons, limits."""
 
@@ -61,6 +95,7 @@ class Metadata:
     max_restore_bytes: int
     max_episode_id_length: int
     action_pad_dim: int = 0  # width of an Act's initial noise (the noise_seed recipe)
+    write_plan: WritePlan = field(default_factory=WritePlan)
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -161,11 +196,28 @@ def _cameras(value: Any) -> tuple[CameraSpec, ...]:
     return tuple(_nested(CameraSpec)(c) for c in value)
 
 
+def _write_plan(value: Any) -> WritePlan:
+    """From a ``WritePlan`` message or its mapping (an HTTP body)."""
+    get = value.get if isinstance(value, Mapping) else lambda k, d=None: getattr(value, k, d)
+
+    def timing(t: Any) -> WriteTiming:
+        if isinstance(t, Mapping):
+            return WriteTiming(int(t["batch"]), t.get("fused_ms"), t.get("torch_ms"))
+        present = {k: getattr(t, k) if t.HasField(k) else None for k in ("fused_ms", "torch_ms")}
+        return WriteTiming(t.batch, **present)
+
+    ranges = tuple(_nested(WriteRange)(r) for r in get("ranges", ()))
+    measured = tuple(timing(t) for t in get("measured", ()))
+    scalars = {k: get(k, "") for k in ("mode", "reason", "cpu", "isa", "kernel")}
+    return WritePlan(ranges=ranges, measured=measured, threads=int(get("threads", 0) or 0), **scalars)
+
+
 _FROM_PROTO: dict[str, Callable[[Any], Any]] = {
     "timings": _timings_from_proto,
     "actions": lambda t: tensor_from_proto(t, "actions", copy=True),
     "cameras": _cameras,
     "session_budget": _nested(SessionBudget),
+    "write_plan": _write_plan,
     "data": bytes,
 }
 _FROM_MAPPING: dict[str, Callable[[Any], Any]] = {
@@ -173,6 +225,7 @@ _FROM_MAPPING: dict[str, Callable[[Any], Any]] = {
     "actions": _actions_from_mapping,
     "cameras": _cameras,
     "session_budget": _nested(SessionBudget),
+    "write_plan": _write_plan,
     "data": bytes,
 }
 

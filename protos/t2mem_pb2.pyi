@@ -84,7 +84,7 @@ class SessionBudget(_message.Message):
     def __init__(self, device_sessions: _Optional[int] = ..., host_sessions: _Optional[int] = ..., disk_sessions: _Optional[int] = ..., idle_ttl_s: _Optional[float] = ...) -> None: ...
 
 class MetadataResponse(_message.Message):
-    __slots__ = ("protocol_version", "server_version", "model_name", "model_fingerprint", "cameras", "proprio_dim", "action_dim", "prediction_horizon", "execution_horizon", "write_stride", "max_prompt_tokens", "state_bytes", "session_budget", "max_batch", "max_request_bytes", "max_restore_bytes", "max_episode_id_length", "action_pad_dim", "timings")
+    __slots__ = ("protocol_version", "server_version", "model_name", "model_fingerprint", "cameras", "proprio_dim", "action_dim", "prediction_horizon", "execution_horizon", "write_stride", "max_prompt_tokens", "state_bytes", "session_budget", "max_batch", "max_request_bytes", "max_restore_bytes", "max_episode_id_length", "action_pad_dim", "write_plan", "timings")
     PROTOCOL_VERSION_FIELD_NUMBER: _ClassVar[int]
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     MODEL_NAME_FIELD_NUMBER: _ClassVar[int]
@@ -103,6 +103,7 @@ class MetadataResponse(_message.Message):
     MAX_RESTORE_BYTES_FIELD_NUMBER: _ClassVar[int]
     MAX_EPISODE_ID_LENGTH_FIELD_NUMBER: _ClassVar[int]
     ACTION_PAD_DIM_FIELD_NUMBER: _ClassVar[int]
+    WRITE_PLAN_FIELD_NUMBER: _ClassVar[int]
     TIMINGS_FIELD_NUMBER: _ClassVar[int]
     protocol_version: int
     server_version: str
@@ -122,8 +123,49 @@ class MetadataResponse(_message.Message):
     max_restore_bytes: int
     max_episode_id_length: int
     action_pad_dim: int
+    write_plan: WritePlan
     timings: Timings
-    def __init__(self, protocol_version: _Optional[int] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., model_fingerprint: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., proprio_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., prediction_horizon: _Optional[int] = ..., execution_horizon: _Optional[int] = ..., write_stride: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., state_bytes: _Optional[int] = ..., session_budget: _Optional[_Union[SessionBudget, _Mapping]] = ..., max_batch: _Optional[int] = ..., max_request_bytes: _Optional[int] = ..., max_restore_bytes: _Optional[int] = ..., max_episode_id_length: _Optional[int] = ..., action_pad_dim: _Optional[int] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ...) -> None: ...
+    def __init__(self, protocol_version: _Optional[int] = ..., server_version: _Optional[str] = ..., model_name: _Optional[str] = ..., model_fingerprint: _Optional[str] = ..., cameras: _Optional[_Iterable[_Union[CameraSpec, _Mapping]]] = ..., proprio_dim: _Optional[int] = ..., action_dim: _Optional[int] = ..., prediction_horizon: _Optional[int] = ..., execution_horizon: _Optional[int] = ..., write_stride: _Optional[int] = ..., max_prompt_tokens: _Optional[int] = ..., state_bytes: _Optional[int] = ..., session_budget: _Optional[_Union[SessionBudget, _Mapping]] = ..., max_batch: _Optional[int] = ..., max_request_bytes: _Optional[int] = ..., max_restore_bytes: _Optional[int] = ..., max_episode_id_length: _Optional[int] = ..., action_pad_dim: _Optional[int] = ..., write_plan: _Optional[_Union[WritePlan, _Mapping]] = ..., timings: _Optional[_Union[Timings, _Mapping]] = ...) -> None: ...
+
+class WritePlan(_message.Message):
+    __slots__ = ("mode", "ranges", "measured", "reason", "cpu", "isa", "kernel", "threads")
+    MODE_FIELD_NUMBER: _ClassVar[int]
+    RANGES_FIELD_NUMBER: _ClassVar[int]
+    MEASURED_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    CPU_FIELD_NUMBER: _ClassVar[int]
+    ISA_FIELD_NUMBER: _ClassVar[int]
+    KERNEL_FIELD_NUMBER: _ClassVar[int]
+    THREADS_FIELD_NUMBER: _ClassVar[int]
+    mode: str
+    ranges: _containers.RepeatedCompositeFieldContainer[WriteRange]
+    measured: _containers.RepeatedCompositeFieldContainer[WriteTiming]
+    reason: str
+    cpu: str
+    isa: str
+    kernel: str
+    threads: int
+    def __init__(self, mode: _Optional[str] = ..., ranges: _Optional[_Iterable[_Union[WriteRange, _Mapping]]] = ..., measured: _Optional[_Iterable[_Union[WriteTiming, _Mapping]]] = ..., reason: _Optional[str] = ..., cpu: _Optional[str] = ..., isa: _Optional[str] = ..., kernel: _Optional[str] = ..., threads: _Optional[int] = ...) -> None: ...
+
+class WriteRange(_message.Message):
+    __slots__ = ("min_batch", "max_batch", "path")
+    MIN_BATCH_FIELD_NUMBER: _ClassVar[int]
+    MAX_BATCH_FIELD_NUMBER: _ClassVar[int]
+    PATH_FIELD_NUMBER: _ClassVar[int]
+    min_batch: int
+    max_batch: int
+    path: str
+    def __init__(self, min_batch: _Optional[int] = ..., max_batch: _Optional[int] = ..., path: _Optional[str] = ...) -> None: ...
+
+class WriteTiming(_message.Message):
+    __slots__ = ("batch", "fused_ms", "torch_ms")
+    BATCH_FIELD_NUMBER: _ClassVar[int]
+    FUSED_MS_FIELD_NUMBER: _ClassVar[int]
+    TORCH_MS_FIELD_NUMBER: _ClassVar[int]
+    batch: int
+    fused_ms: float
+    torch_ms: float
+    def __init__(self, batch: _Optional[int] = ..., fused_ms: _Optional[float] = ..., torch_ms: _Optional[float] = ...) -> None: ...
 
 class ResetRequest(_message.Message):
     __slots__ = ("episode_id", "disable_writes", "keep_step")

@@ -119,6 +119,25 @@ def metadata_reply(engine: Engine, limits: Limits) -> messages.Metadata:
         max_request_bytes=limits.max_request_bytes,
         max_restore_bytes=limits.max_restore_bytes,
         max_episode_id_length=MAX_EPISODE_ID_LENGTH,
+        write_plan=write_plan_message(engine.policy.write_plan.as_dict()),
+    )
+
+
+def write_plan_message(plan: Mapping[str, Any]) -> messages.WritePlan:
+    """The policy's write plan (``WritePlan.as_dict()``) as the protocol's message."""
+    return messages.WritePlan(
+        mode=plan["mode"],
+        ranges=tuple(
+            messages.WriteRange(r["min_batch"], r["max_batch"] or 0, r["path"]) for r in plan["ranges"]
+        ),
+        measured=tuple(
+            messages.WriteTiming(m["batch"], m["fused_ms"], m["torch_ms"]) for m in plan["measured"]
+        ),
+        reason=plan["reason"],
+        cpu=plan["cpu"],
+        isa=plan["isa"],
+        kernel=plan["kernel"],
+        threads=plan["threads"],
     )
 
 

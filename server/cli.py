@@ -291,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         policy.plan_writes(args.fused_write, max_batch=args.max_batch)  # measured here, before ready
         print(f"t2mem-serve: memory writes: {policy.write_kernel()}", flush=True)
+        metrics.set_write_plan(policy.write_plan.as_dict())
         ttl = f"{info.idle_ttl_s:g} s" if info.idle_ttl_s else "never"
         mib = info.state_bytes / _MIB
         print(

@@ -5,6 +5,9 @@ t2mem_stage_seconds{call, stage}               per-stage latency (the reply's ti
                                                Act's write when it lands)
 t2mem_queue_depth                              requests waiting for a batch
 t2mem_batch_size                               requests per batch run by the worker
+t2mem_write_path{min_batch, max_batch, path}   1 per batch-size range of the serving write
+                                               (max_batch "" for no limit; path fused|torch)
+t2mem_write_measured_ms{batch, path}           the start-up timings the write was chosen by
 t2mem_sessions_*                               the session store (episodes per tier, moves,
                                                restores, refusals; see sessions.metrics)
 t2mem_auth_failures_total{frontend, reason}    refused calls (labels from fixed sets, so a scan
@@ -67,6 +70,30 @@ class ServerMetrics:
             "t2mem_auth_backoff_waiting", "Refused calls waiting out their backoff", registry=self.registry
         )
         self.registry.register(prometheus_collector(store))
+
+    def set_write_plan(self, plan: Mapping[str, object]) -> None:
+        """The serving write's plan (``t2mem.kernels.dispatch.WritePlan.as_dict()``): which path
+        serves each batch-size range, and the timings it was chosen by (a few series, once)."""
+        path = Gauge(
+            "t2mem_write_path",
+            "Memory write path serving a batch-size range",
+            ["min_batch", "max_batch", "path"],
+            registry=self.registry,
+        )
+        for r in plan["ranges"]:  # type: ignore[union-attr]
+            path.labels(
+                str(r["min_batch"]), "" if r["max_batch"] is None else str(r["max_batch"]), r["path"]
+            ).set(1)
+        measured = Gauge(
+            "t2mem_write_measured_ms",
+            "Start-up timing of each write path (ms per write of all layers)",
+            ["batch", "path"],
+            registry=self.registry,
+        )
+        for m in plan["measured"]:  # type: ignore[union-attr]
+            for name in ("fused", "torch"):
+                if m[f"{name}_ms"] is not None:
+                    measured.labels(str(m["batch"]), name).set(m[f"{name}_ms"])
 
     def count(self, frontend: str, call: str, code: str) -> None:
         self._requests.labels(frontend, call, code).inc()
