@@ -104,7 +104,9 @@ class WritePlan:
         if self.measured:
             figs = ", ".join(f"B={b} fused {_ms(f)} / torch {_ms(t)}" for b, f, t in self.measured)
             line += f"; ms per write: {figs} ({self.threads} threads)"
-        return f"{line}; CPU {self.cpu} ({self.isa}); fused kernel: {self.kernel}"
+        if self.cpu:
+            line += f"; CPU {self.cpu} ({self.isa})"
+        return f"{line}; fused kernel: {self.kernel}" if self.kernel else line
 
     def as_dict(self) -> dict:
         """JSON-safe form (for Metadata and /metrics)."""
@@ -207,19 +209,18 @@ def measure(
     for b in sorted(batches):
         if out and time.perf_counter() - start > budget_s:
             break
-        per_path = {}
-        states = {p: synthetic_inputs(init, tokens, b, seed=b) for p in paths}
+        inputs = synthetic_inputs(init, tokens, b, seed=b)  # both paths write these, in turn
         for p in paths:  # warm-up (and, for the fused path, the build)
-            _write(p, *states[p], init, rho, mults, adaptive)
+            _write(p, *inputs, init, rho, mults, adaptive)
         times: dict[str, list[float]] = {p: [] for p in paths}
         for _ in range(repeats):
             for p in paths:
                 t0 = time.perf_counter()
-                _write(p, *states[p], init, rho, mults, adaptive)
+                _write(p, *inputs, init, rho, mults, adaptive)
                 times[p].append((time.perf_counter() - t0) * 1e3)
-        for p in paths:
-            per_path[p] = statistics.median(times[p])
+        per_path = {p: statistics.median(ts) for p, ts in times.items()}
         out.append((b, per_path.get("fused"), per_path.get("torch")))
+        del inputs
     return out
 
 
