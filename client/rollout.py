@@ -104,8 +104,7 @@ def run_episode(
         execution = client.horizons.execution
         startup_ms = None
         while True:
-            if clock is not None and steps > 0:
-                clock.wait()
+            wake_ms = clock.wait() if clock is not None and steps > 0 else None
             boundary = client.t % execution == 0
             act_started = time.perf_counter()
             action = client.act(obs)
@@ -119,7 +118,7 @@ def run_episode(
                 else:
                     assert ticks is not None
                     step_ms = (time.perf_counter() - act_done) * 1e3
-                    ticks.add((act_done - act_started) * 1e3, late_ms, boundary, step_ms)
+                    ticks.add((act_done - act_started) * 1e3, late_ms, boundary, step_ms, wake_ms)
                     clock.finish()
             steps += 1
             if record:

@@ -14,9 +14,11 @@ machine's load shows in all three):
 
 Each robot is a thread with its own client running ``loadtest.load`` episodes (prefix at the
 write stride, 96 control steps) on a ``client.control`` clock; ticks are counted after each
-episode's first action. Prints, per mode and robot count: ticks, late ticks (% and by how much),
-``act`` ms p50 / p99 / max between boundaries and at boundaries, the p99 ratio of blocking to
-each mode, and the load average around each run (the machine is shared: rerun when it is high).
+episode's first action. Prints, per mode and robot count: ticks, late ticks (% and by how much;
+how many of them had an ``act`` longer than a period, the others started late: behind the clock
+or woken late by a busy host), ms p50 / p99 / max of the ticks' start delay and of ``act``
+between boundaries and at boundaries, the p99 ratio of blocking to each mode, and the load
+average around each run (the machine is shared: rerun when it is high).
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ def row(lv: dict[str, Any], blocking_p99: float | None) -> str:
     late = f"{t['late']} ({100 * t['late_fraction']:.2f}%)"
     return (
         f"| {lv['concurrency']} | {lv['mode']} | {t['ticks']} | {late} | "
-        f"{late_by} | {spread(t['act_ms'])} | {ratio} | {spread(t['act_boundary_ms'])} | "
+        f"{late_by} | {t['late_act']} | {spread(t['wake_ms'])} | {spread(t['act_ms'])} | {ratio} | "
+        f"{spread(t['act_boundary_ms'])} | "
         f"{sum(lv['errors'].values())} | {format_load(lv['load_before']).split(' (')[0]} -> "
         f"{format_load(lv['load_after']).split(' (')[0]} |"
     )
@@ -101,9 +104,9 @@ def bench(args: argparse.Namespace, address: str) -> list[str]:
         "act ms p50 / p99 / max; ratio = blocking p99 / this mode's p99 (between boundaries); "
         "load average 1 / 5 / 15 min before -> after",
         "",
-        "| robots | mode | ticks | late | late by ms p99 / max | act between boundaries | p99 ratio "
-        "| act at boundaries | errors | load |",
-        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| robots | mode | ticks | late | late by ms p99 / max | late with an act over a period "
+        "| started late by | act between boundaries | p99 ratio | act at boundaries | errors | load |",
+        "|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     print("\n".join(lines), flush=True)
     for _ in range(args.rounds):

@@ -108,9 +108,8 @@ class Completed:
 class WorkerLog:
     calls: list[Completed] = field(default_factory=list)
     steps: list[float] = field(default_factory=list)  # completion times of control steps
-    ticks: list[tuple[float, float, float, bool]] = field(
-        default_factory=list
-    )  # (done, act ms, late ms, boundary)
+    # (done, act ms, late ms, boundary, started late by ms) of each tick after the first
+    ticks: list[tuple[float, float, float, bool, float | None]] = field(default_factory=list)
     whole: list[tuple[float, float]] = field(default_factory=list)  # (Reset sent, End done): whole episodes
     errors: Counter[str] = field(default_factory=Counter)
     episodes: int = 0  # episodes ended (a worker's last one may be cut short by the level's end)
@@ -179,8 +178,7 @@ def run_worker(
             for t in range(shape.steps):
                 if stop.is_set() or not budget.take():
                     break
-                if clock is not None and t > 0:
-                    clock.wait()
+                wake_ms = clock.wait() if clock is not None and t > 0 else None
                 started = time.perf_counter()
                 client.act(observations[t % len(observations)])
                 if shape.wait_writes:
@@ -191,7 +189,7 @@ def run_worker(
                     clock.start()  # the first action exists: the robot's clock starts
                 elif t > 0:
                     late_ms = clock.finish() if clock is not None else 0.0
-                    log.ticks.append((done, (done - started) * 1e3, late_ms, t % execution == 0))
+                    log.ticks.append((done, (done - started) * 1e3, late_ms, t % execution == 0, wake_ms))
                 if shape.step_period_s:
                     time.sleep(shape.step_period_s)
             client.end()
@@ -224,9 +222,9 @@ def level_stats(
     steps = sum(1 for log in logs for t in log.steps if start <= t <= end)
     ticks = TickLog(control_hz or 0.0)  # lateness is 0 throughout without a clock
     for log in logs:
-        for done, act_ms, late_ms, boundary in log.ticks:
+        for done, act_ms, late_ms, boundary, wake_ms in log.ticks:
             if start <= done <= end:
-                ticks.add(act_ms, late_ms, boundary)
+                ticks.add(act_ms, late_ms, boundary, wake_ms=wake_ms)
     errors: Counter[str] = Counter()
     for log in logs:
         errors.update(log.errors)
@@ -390,14 +388,20 @@ def table(levels: Sequence[dict[str, Any]]) -> list[str]:
         f"Control ticks after each episode's first action, {clock}; act wall ms p50 / p99 / max:",
         "",
         "| concurrency | ticks | late | late % | late by ms p50 / p99 / max "
-        "| act between boundaries | act at boundaries |",
-        "|---:|---:|---:|---:|---:|---:|---:|",
+        "| act between boundaries | act at boundaries | late with an act over a period "
+        "| started late by ms p50 / p99 / max |",
+        "|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for lv in levels:
         t = lv["ticks"]
         cells = [
             " / ".join(f"{t[k][q]:.2f}" for q in ("p50", "p99", "max")) if t[k] else "–"
             for k in ("lateness_ms", "act_ms", "act_boundary_ms")
+        ]
+        wake = t["wake_ms"]
+        cells += [
+            str(t["late_act"]),
+            " / ".join(f"{wake[q]:.2f}" for q in ("p50", "p99", "max")) if wake else "–",
         ]
         lines.append(
             f"| {lv['concurrency']} | {t['ticks']} | {t['late']} | {100 * t['late_fraction']:.2f} | "

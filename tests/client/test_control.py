@@ -31,15 +31,16 @@ def test_ticks_are_late_when_they_end_past_their_period_and_the_clock_never_shif
     clock = ControlClock(50.0, now=fake.now, sleep=fake.sleep)  # 20 ms
     clock.start()
     work_ms = [5, 19, 65, 1, 1, 1, 30]
-    late = []
+    late, started_late = [], []
     for ms in work_ms:
-        clock.wait()
+        started_late.append(clock.wait())
         fake.t += ms / 1e3
         late.append(clock.finish())
     # Tick 2, due at 40 ms, ends at 105: 45 ms past its deadline (60). Ticks 3 and 4 start at
     # once, behind the clock, and end at 106 and 107: late by 26 and 7. Tick 5 (due 100) ends at
     # 108, before 120: on time. Tick 6 waits for 120 and ends at 150: 10 ms late.
     assert late == pytest.approx([0, 0, 45, 26, 7, 0, 10], abs=1e-6)
+    assert started_late == pytest.approx([0, 0, 0, 45, 26, 7, 0], abs=1e-6)
     assert fake.t == pytest.approx(100.150)
     assert clock.lateness_ms(at=100.165) == pytest.approx(5.0) and clock.lateness_ms(at=100.155) == 0.0
     with pytest.raises(ValueError, match="control_hz"):
@@ -58,6 +59,7 @@ def test_tick_log_summaries_and_merge() -> None:
     assert (s["ticks"], s["late"]) == (12, 2) and s["late_fraction"] == pytest.approx(2 / 12)
     assert s["lateness_ms"]["max"] == 55.0 and s["act_boundary_ms"] == {"p50": 70.0, "p99": 70.0, "max": 70.0}
     assert s["act_ms"]["max"] == 1.0
+    assert s["late_act"] == 1  # the 70 ms act; the other late tick's act took 0.5 ms of its 20
     line = format_ticks(s)
     assert (
         line.startswith("late ticks 2/12 = 16.67% (late by ms p50 28.50")
