@@ -61,6 +61,7 @@ from protos.errors import ErrorCode, T2MemError, invalid
 from protos.messages import reply_to_mapping
 from server.auth import Authenticator
 from server.calls import CallContext, CallTable
+from server.errors import as_protocol_error
 from server.frontend import TlsFiles
 from server.metrics import ServerMetrics
 from server.openpi_codec import error_text, pack_frame, unpack_frame
@@ -340,12 +341,18 @@ class Connection:
                     self.busy = False
                 prev_total_ms = (time.perf_counter() - received) * 1e3
             await self.ws.close(CLOSE_GOING_AWAY, "server shutting down")
-        except T2MemError as err:
+        except ConnectionClosed:
+            return
+        except Exception as exc:  # a T2MemError, or a fault of the adapter (logged, reported as internal)
+            err = as_protocol_error(exc)
             with contextlib.suppress(ConnectionClosed):
                 await self.ws.send(self._error_text(err))
                 await self.ws.close(CLOSE_INTERNAL, f"t2mem {err.status.label}")
-        except ConnectionClosed:
-            return
+
+    def refused(self, label: str, err: T2MemError) -> T2MemError:
+        """``err``, counted like the table's own refusals (for what the adapter refuses before it)."""
+        self.server.metrics.count(FRONTEND, label, err.status.label)
+        return err
 
     def _error_text(self, err: T2MemError) -> str:
         text = error_text(err)
@@ -359,9 +366,12 @@ class Connection:
 
     async def request(self, message: bytes | str) -> dict[str, Any]:
         """One request frame: episode control, then an Act (or an Observe); the reply's keys."""
-        if isinstance(message, str):
-            raise invalid("frame", "a binary msgpack frame (openpi's msgpack-numpy)", "a text frame")
-        controls, keys = split_request(unpack_frame(message))
+        try:
+            if isinstance(message, str):
+                raise invalid("frame", "a binary msgpack frame (openpi's msgpack-numpy)", "a text frame")
+            controls, keys = split_request(unpack_frame(message))
+        except T2MemError as err:
+            raise self.refused("act", err) from None
         await self.start(controls)
         episode = self.episode
         assert episode is not None
@@ -395,10 +405,13 @@ class Connection:
         starting = current is None or controls.reset or (want is not None and want != current.episode_id)
         if not starting:
             if controls.disable_writes is not None:
-                raise invalid(
-                    "t2mem/disable_writes",
-                    "only with reset: true or on an episode's first request",
-                    "it later",
+                raise self.refused(
+                    "reset",
+                    invalid(
+                        "t2mem/disable_writes",
+                        "only with reset: true or on an episode's first request",
+                        "it later",
+                    ),
                 )
             return
         if want is not None:
@@ -416,14 +429,20 @@ class Connection:
                 book.release(current.episode_id)
                 await self.server.end(current.episode_id, self.ctx)
             if isinstance(new_id, str):
-                resumed = book.claim(new_id)
+                try:
+                    resumed = book.claim(new_id)
+                except T2MemError as err:
+                    raise self.refused("reset", err) from None
                 if resumed is not None and not controls.reset:
                     if controls.disable_writes is not None:
                         book.detach(new_id, resumed, None)
-                        raise invalid(
-                            "t2mem/disable_writes",
-                            "only with reset: true or a new episode (this request resumes one)",
-                            controls.disable_writes,
+                        raise self.refused(
+                            "reset",
+                            invalid(
+                                "t2mem/disable_writes",
+                                "only with reset: true or a new episode (this request resumes one)",
+                                controls.disable_writes,
+                            ),
                         )
                     self.episode = Episode(new_id, resumed, named=True, used=True)
                     return

@@ -208,10 +208,13 @@ def test_openpi_array_forms_are_accepted(server) -> None:
 def test_dtype_refusal_is_an_error_frame_then_close_1011(server) -> None:
     bad = {**_libero(3)}
     bad["observation/state"] = {b"__ndarray__": True, b"data": b"\0" * 40, b"dtype": "<c8", b"shape": [5]}
+    sample = 't2mem_requests_total{call="act",code="invalid_argument",frontend="openpi"}'
+    refused = metric(server, sample)
     with connect_ws(server.port) as ws:
         text, code = _error(ws, msgpack_numpy.packb(bad))
     assert text.startswith("t2mem invalid_argument: observation/state: expected a bool, integer or floating")
     assert code == 1011
+    assert metric(server, sample) == refused + 1  # refused before the table, counted as the table does
 
 
 def test_openpi_client_raises_the_typed_message(server) -> None:
