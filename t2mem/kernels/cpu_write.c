@@ -162,12 +162,14 @@ DEF_TILE(6, 1)
 DEF_TILE(5, 1)
 #define WIDE_CW 2
 #endif
+#if VL == 16
 DEF_TILE(1, 4)
+#endif
 DEF_TILE(1, 2)
 DEF_TILE(1, 1)
 
-/* Column blocks of CW vectors; rows in blocks of RB, then RB2 (the split RB a + RB2 b = M with
- * the fewest RB2 blocks, RB2 = RB - 1, where M allows), then one by one. */
+/* Column blocks of CW vectors; rows in blocks of RB, then of RB2 (with RB2 = RB - 1, the split
+ * RB a + RB2 b = M with the fewest RB2 blocks where M allows: 16 = 6 + 5 + 5), then one by one. */
 #define COLUMN_BLOCKS(CW, RB, RB2)                                                                  \
     for (; j + CW * VL <= NC; j += CW * VL) {                                                       \
         int b2 = (RB - M % RB) % RB, i = 0;                                                         \
