@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval bench-train clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -54,6 +54,11 @@ bench-tasks: $(STAMP)
 
 bench-sessions: $(STAMP)
 	$(PYTHON) -m loadtest.bench_sessions
+
+# One training update of Stage 1, 2A and 2B at small scale on the CPU (paper groups, VLM LoRA):
+# medians of 3 updates each after a warm-up, small batches (loadtest/bench_train.py).
+bench-train: $(STAMP)
+	$(PYTHON) -m loadtest.bench_train
 
 bench-server: $(STAMP)
 	$(PYTHON) -m loadtest.bench_server
