@@ -435,7 +435,8 @@ class Connection:
                     raise self.refused("reset", err) from None
                 if resumed is not None and not controls.reset:
                     if controls.disable_writes is not None:
-                        book.detach(new_id, resumed, None)
+                        book.release(new_id)
+                        self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
                         raise self.refused(
                             "reset",
                             invalid(
@@ -455,7 +456,7 @@ class Connection:
                 if resumed is not None:
                     self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
             raise
-        self.episode = Episode(new_id, reply.next_step, named=named, used=resumed is not None)
+        self.episode = Episode(new_id, reply.next_step, named=named)
 
     async def leave(self) -> None:
         """The connection closed: a named episode waits for a reconnect, any other is ended."""

@@ -1,5 +1,5 @@
 """openpi's msgpack-numpy frames (server.openpi_codec) against the real ``openpi_client`` package,
-and the request's control keys and the Api-Key header (server.openpi_ws)."""
+the request's control keys, the Api-Key header and the book of named episodes (server.openpi_ws)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from openpi_client import msgpack_numpy
 
 from protos.errors import InvalidArgument
 from server.openpi_codec import error_text, pack_frame, unpack_frame
-from server.openpi_ws import api_key_as_bearer, split_request
+from server.openpi_ws import MAX_DETACHED, EpisodeBook, api_key_as_bearer, split_request
 
 
 def _raw_array(dtype: str, shape: list[int], data: bytes) -> dict:
@@ -147,3 +147,24 @@ def test_bad_control_keys_are_refused(frame: dict, message: str) -> None:
 )
 def test_api_key_header_becomes_the_bearer_the_authenticator_checks(header, expected) -> None:
     assert api_key_as_bearer(header) == expected
+
+
+# ---------------------------------------------------------------------------------------------
+# Named episodes waiting for a reconnect
+
+
+def test_episode_book_claims_detaches_resumes_and_evicts_the_oldest() -> None:
+    book = EpisodeBook()
+    assert book.claim("a") is None  # a new episode
+    with pytest.raises(InvalidArgument, match="^episode_id: expected an episode no other connection"):
+        book.claim("a")
+    assert book.detach("a", 7, None) == []
+    assert book.claim("a") == 7  # resumed at its next step
+    book.release("a")
+    assert book.claim("a") is None  # released (ended), not waiting: a new episode again
+    for i in range(MAX_DETACHED):
+        book.claim(f"e{i}")
+        assert book.detach(f"e{i}", i, None) == []
+    assert book.detach("a", 1, None) == ["e0"]  # past the bound the oldest waiting one goes
+    assert book.expire("e1") and not book.expire("e1")
+    assert book.claim("e2") == 2 and "e0" not in book.detached
