@@ -136,6 +136,33 @@ def test_cut_replies_of_background_writes_are_retried_once_and_leave_the_clean_s
     assert not same_state(cut_state, fast_state(reference))
 
 
+def test_cut_replies_under_latency_hiding_replans_leave_the_clean_state(
+    make_client: MakeClient, proxy: Any, transport: str, observations: list[dict[str, Any]]
+) -> None:
+    records: list[CallRecord] = []
+
+    def rearm(record: CallRecord) -> None:  # cut the reply of every step (0 .. 6) once
+        records.append(record)
+        if record.step is not None and record.step < 6 and record.attempts > 1:
+            proxy.armed.set()
+
+    address = f"127.0.0.1:{proxy.port}"
+    client = make_client(transport, address=address, retry_policy=RETRY, on_call=rearm, replan_lead=5)
+    assert client.metadata.write_stride == 16
+    # Prefix (0-2), Act at t = 0 (3), Observe at 16 (4), the chunk of 32 asked at 27 (5), the write of 32 (6).
+    episode(client, observations, after_reset=proxy.armed.set)
+
+    stepped = [r for r in records if r.step is not None]
+    assert [(r.step, r.method, r.background) for r in stepped] == [
+        (0, "Observe", True), (1, "Observe", True), (2, "Observe", True), (3, "Act", False),
+        (4, "Observe", True), (5, "Act", True), (6, "Observe", True),
+    ]  # fmt: skip
+    assert proxy.cuts == 7 and all(r.attempts > 1 and r.replayed for r in stepped)
+    assert client.snapshot().next_step == 7
+    reference = clean_run(make_client, transport, observations)  # the same writes, synchronously
+    assert same_state(fast_state(client), fast_state(reference))
+
+
 def test_pipelined_prefix_keeps_the_steps_in_order(
     make_client: MakeClient, transport: str, observations: list[dict[str, Any]]
 ) -> None:
