@@ -466,6 +466,23 @@ def test_openpi_client_succeeds_as_often_as_the_sdk(server) -> None:
     assert sum(e.success for e in sdk) >= 2  # the checkpoint's memory works (148/150 in its README)
 
 
+@pytest.mark.slow
+def test_a_checkpoint_with_more_cameras_than_the_preset_is_refused_at_start(tmp_path) -> None:
+    from t2mem.checkpoint import save
+    from t2mem.testing import tiny_policy
+
+    ckpt = tmp_path / "four-cameras"
+    save(tiny_policy(0, cameras=("a", "b", "c", "d")), ckpt)
+    cmd = [str(Path(sys.executable).with_name("t2mem-serve")), "--ckpt", str(ckpt), "--threads", "1"]
+    cmd += ["--grpc-port", "0", "--http-port", "0", "--openpi-port", "0", "--openpi-preset", "droid"]
+    cmd += ["--fused-write", "off"]  # no start-up measurement: the refusal comes after it
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert "--openpi-preset droid: has 3 camera slots" in done.stderr
+    assert "checkpoint 'tiny': 4 cameras [a, b, c, d] at 64x64, state [5]" in done.stderr
+    assert "listening" not in done.stdout  # refused before any port was bound
+
+
 # ---------------------------------------------------------------------------------------------
 # The drain (last: it stops the server)
 
