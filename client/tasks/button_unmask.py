@@ -1,24 +1,36 @@
-"""ButtonUnmask: the cubes are visible until the robot presses the button; then cups cover them."""
+"""ButtonUnmask: the cubes are visible until the robot presses the button; then cups cover them.
+
+At the ``*-continuous`` difficulties the cue is remembered over more than one execution horizon:
+after covering (and any swaps) the cups stay down ``READY_HOLD_STEPS`` control steps before the
+button cap lights up green; only then are they released (liftable), so the expert's lift starts
+more than 32 control steps after the last frame that showed a colour.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
-from client.tasks.cups import CupGameTask, LiftCupExpert
+from client.tasks import scene
+from client.tasks.cups import CONTINUOUS, CupGameTask, LiftCupExpert
 from client.tasks.env import RUNNING, Outcome
 from client.tasks.expert import Action
 from client.tasks.scene import SceneSpec
 
 BUTTON_XY = (0.0, -0.14)
+CONTINUOUS_BUTTON_X = (-0.08, 0.08)  # continuous difficulties: button x (m), uniform
+CONTINUOUS_BUTTON_Y = (-0.17, -0.12)  # ... and y (m), clear of the cups (row y >= -0.045)
+READY_HOLD_STEPS = 40  # continuous difficulties: still, covered steps before the cups are released
+RGBA_READY = (0.1, 0.8, 0.25, 1.0)  # the lit button cap: the cups may be lifted
 
 
 class ButtonUnmask(CupGameTask):
     """Pressing the button makes the hovering cups descend over the cubes (and shuffle, if harder)."""
 
     name = "ButtonUnmask"
-    step_limits = {"easy": 100, "medium": 130, "hard": 160}
+    step_limits = {"easy": 100, "medium": 130, "hard": 160, "easy-continuous": 160, "medium-continuous": 190}
 
     @classmethod
     def scene_spec(cls, difficulty: str) -> SceneSpec:
@@ -26,15 +38,34 @@ class ButtonUnmask(CupGameTask):
         return SceneSpec(cubes=count, cups=count, buttons=1)
 
     def _begin_episode(self, rng: np.random.Generator) -> None:
-        self.place_static(self.index.buttons[0], np.array([*BUTTON_XY, 0.0]))
-        self._lay_out_cups(rng)
+        if self.difficulty in CONTINUOUS:
+            self._lay_out_cups(rng)
+            xy = (rng.uniform(*CONTINUOUS_BUTTON_X), rng.uniform(*CONTINUOUS_BUTTON_Y))
+            self.place_static(self.index.buttons[0], np.array([*xy, 0.0]))
+            self._set_ready_light(False)
+        else:
+            self.place_static(self.index.buttons[0], np.array([*BUTTON_XY, 0.0]))
+            self._lay_out_cups(rng)
+        self.ready = False
         self.prompt = f"press the button, then lift the cup hiding the {self.prompt_color} cube"
+
+    def layout_params(self) -> dict[str, Any]:
+        return {**super().layout_params(), "button": self.button_xy().tolist()}
+
+    def _set_ready_light(self, on: bool) -> None:
+        cap = self.model.geom("button0_cap").id
+        self.model.geom_rgba[cap] = RGBA_READY if on else scene.RGBA_BUTTON_CAP
 
     def _evaluate(self) -> Outcome:
         if self._shuffle is None:
             if self.button_press_started():
-                self._start_shuffle(hover_steps=0)
+                hold = READY_HOLD_STEPS if self.difficulty in CONTINUOUS else 0
+                self._start_shuffle(hover_steps=0, hold_steps=hold)
             return RUNNING
+        if self.cups_settled and not self.ready:
+            self.ready = True
+            if self.difficulty in CONTINUOUS:
+                self._set_ready_light(True)
         return self._judge_cups()
 
 

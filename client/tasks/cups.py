@@ -12,11 +12,12 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from client.tasks import scene
-from client.tasks.env import LIFT_HEIGHT, RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
+from client.tasks.env import DIFFICULTIES, LIFT_HEIGHT, RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
 from client.tasks.expert import KNOB_GRASP_HEIGHT, Action, ScriptedExpert
 
 HOVER_HEIGHT = 0.32
@@ -28,6 +29,14 @@ SWAP_SWING_LIMITS = (0.09, 0.16)
 CUP_LIFT_TARGET = 0.28  # TCP height that lifts a grasped cup's rim to ~0.2 m
 
 CUP_COLORS = ("red", "green", "blue", "yellow")
+
+# Continuous layouts (the ``*-continuous`` difficulties): a row of cups with random gaps, a random
+# row offset and a random depth per cup, so no two seeds share a layout.
+CONTINUOUS = {"easy-continuous": "easy", "medium-continuous": "medium"}  # -> the difficulty it varies
+CONTINUOUS_GAP = (0.10, 0.13)  # neighbour distance along x (m): grippable, clear of each other
+CONTINUOUS_ROW_X = (-0.03, 0.03)  # row centre x (m)
+CONTINUOUS_ROW_Y = (-0.02, 0.06)  # row y (m)
+CONTINUOUS_DEPTH = 0.025  # each cup's own y offset from the row, uniform in +-this (m)
 
 
 def _eased(fraction: float) -> float:
@@ -43,9 +52,12 @@ class CupLayout:
 
 
 class CupShuffle:
-    """Keyframes (one per control step) of every cup's rim centre: hover, descend, swaps."""
+    """Keyframes (one per control step) of every cup's rim centre: hover, descend, swaps, hold.
 
-    def __init__(self, layout: CupLayout, hover_steps: int) -> None:
+    ``hold_steps`` still frames after the last swap keep the cups driven (not yet liftable).
+    """
+
+    def __init__(self, layout: CupLayout, hover_steps: int, hold_steps: int = 0) -> None:
         slots = np.asarray(layout.slots, dtype=np.float64)
         frames = [self._frame(slots, HOVER_HEIGHT)] * hover_steps
         frames += [
@@ -62,6 +74,7 @@ class CupShuffle:
                 xy[cup_a], xy[cup_b] = _half_ellipse(slots[a], slots[b], _eased(i / SWAP_STEPS))
                 frames.append(self._frame(xy, 0.0))
             xy[cup_a], xy[cup_b] = slots[b], slots[a]
+        frames += [self._frame(xy, 0.0)] * hold_steps
         self.frames = frames
 
     @staticmethod
@@ -106,25 +119,76 @@ def cup_layout(rng: np.random.Generator, count: int, spacing: float, jitter: flo
     return CupLayout(slots, tuple(pairs))
 
 
+def continuous_cup_layout(rng: np.random.Generator, count: int, swaps: int) -> CupLayout:
+    """A row of ``count`` slots with random gaps (``CONTINUOUS_GAP``), centre, row y and per-cup
+    depth, then ``swaps`` random swaps. O(count) draws; every parameter is continuous."""
+    gaps = rng.uniform(*CONTINUOUS_GAP, size=count - 1)
+    xs = np.concatenate([[0.0], np.cumsum(gaps)])
+    xs += rng.uniform(*CONTINUOUS_ROW_X) - xs[-1] / 2
+    ys = rng.uniform(*CONTINUOUS_ROW_Y) + rng.uniform(-CONTINUOUS_DEPTH, CONTINUOUS_DEPTH, size=count)
+    pairs = []
+    for _ in range(swaps):
+        a, b = rng.choice(count, size=2, replace=False)
+        pairs.append((int(a), int(b)))
+    return CupLayout(np.column_stack([xs, ys]), tuple(pairs))
+
+
+@dataclass(frozen=True)
+class CupEpisode:
+    """What a seed draws for a cup task: the layout, the colour under each cup, the prompted cup."""
+
+    layout: CupLayout
+    colors: tuple[str, ...]
+    target_cup: int
+
+    def params(self) -> dict[str, Any]:
+        """JSON-ready layout parameters (positions in m, full float64 precision)."""
+        return {
+            "slots": self.layout.slots.tolist(),
+            "swaps": [list(p) for p in self.layout.swaps],
+            "colors": list(self.colors),
+            "target_cup": self.target_cup,
+        }
+
+
 class CupGameTask(MemoryTaskEnv):
     """Common state and predicates of the cup tasks."""
 
+    difficulties = (*DIFFICULTIES, *CONTINUOUS)
     cup_spacing: dict[str, float] = {"easy": 0.12, "medium": 0.12, "hard": 0.11}
-    cup_counts: dict[str, int] = {"easy": 3, "medium": 3, "hard": 4}
+    cup_counts: dict[str, int] = {
+        "easy": 3,
+        "medium": 3,
+        "hard": 4,
+        "easy-continuous": 3,
+        "medium-continuous": 3,
+    }
     cup_jitter: dict[str, float] = {"easy": 0.0, "medium": 0.015, "hard": 0.01}
-    cup_swaps: dict[str, int] = {"easy": 0, "medium": 1, "hard": 2}
+    cup_swaps: dict[str, int] = {
+        "easy": 0,
+        "medium": 1,
+        "hard": 2,
+        "easy-continuous": 0,
+        "medium-continuous": 1,
+    }
+
+    @classmethod
+    def draw_cups(cls, rng: np.random.Generator, difficulty: str) -> CupEpisode:
+        """The seed's first draws (layout, colours, prompted cup): a pure function of ``rng``'s state."""
+        count, swaps = cls.cup_counts[difficulty], cls.cup_swaps[difficulty]
+        if difficulty in CONTINUOUS:
+            layout = continuous_cup_layout(rng, count, swaps)
+        else:
+            layout = cup_layout(rng, count, cls.cup_spacing[difficulty], cls.cup_jitter[difficulty], swaps)
+        colors = tuple(CUP_COLORS[i] for i in rng.permutation(count))
+        return CupEpisode(layout, colors, int(rng.integers(count)))
 
     def _lay_out_cups(self, rng: np.random.Generator) -> None:
-        count = self.cup_counts[self.difficulty]
-        layout = cup_layout(
-            rng,
-            count,
-            self.cup_spacing[self.difficulty],
-            self.cup_jitter[self.difficulty],
-            self.cup_swaps[self.difficulty],
-        )
-        self.colors = [CUP_COLORS[i] for i in rng.permutation(count)]
-        self.target_cup = int(rng.integers(count))
+        episode = self.draw_cups(rng, self.difficulty)
+        layout = episode.layout
+        self.colors = list(episode.colors)
+        self.target_cup = episode.target_cup
+        self.cup_episode = episode
         for cube, color in enumerate(self.colors):
             self.set_cube_color(cube, scene.COLORS[color])
             self.set_free_pose(self.index.cubes[cube], np.array([*layout.slots[cube], scene.CUBE_HALF]))
@@ -138,8 +202,11 @@ class CupGameTask(MemoryTaskEnv):
         for cup, xy in zip(self.index.cups, slots):
             self.drive(cup, np.array([*xy, HOVER_HEIGHT]))
 
-    def _start_shuffle(self, hover_steps: int) -> None:
-        self._shuffle = CupShuffle(self.layout, hover_steps)
+    def layout_params(self) -> dict[str, Any]:
+        return self.cup_episode.params()
+
+    def _start_shuffle(self, hover_steps: int, hold_steps: int = 0) -> None:
+        self._shuffle = CupShuffle(self.layout, hover_steps, hold_steps)
         self._shuffle_step = 0
 
     def _advance_motion(self) -> None:

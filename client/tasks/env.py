@@ -38,6 +38,8 @@ PLACE_RADIUS = scene.TARGET_RADIUS
 ON_TABLE_HEIGHT = 0.01
 BUTTON_PRESS_DEPTH = 0.005
 GRASP_NORMAL_ALIGNMENT = 0.7
+# Privileged task facts that ``layout_params`` reports where a task has them.
+LAYOUT_FACTS = ("colors", "target_cup", "method", "required_swings", "required_pass", "highlighted")
 
 
 class Observation(TypedDict):
@@ -177,6 +179,7 @@ class MemoryTaskEnv(ABC):
 
     name: ClassVar[str]
     step_limits: ClassVar[Mapping[str, int]]
+    difficulties: ClassVar[tuple[str, ...]] = DIFFICULTIES  # what ``reset`` accepts
 
     def __init__(self, image_size: int = 224, render: bool = True) -> None:
         if not isinstance(image_size, int) or image_size < 16:
@@ -196,6 +199,7 @@ class MemoryTaskEnv(ABC):
         self._driven: dict[int, np.ndarray] = {}
         self._pressed = np.zeros(0, dtype=bool)
         self._new_presses = np.zeros(0, dtype=bool)
+        self.episode_layout: dict[str, Any] = {}  # layout_params() of the current episode
 
     # ------------------------------------------------------------------ task hooks
     @classmethod
@@ -215,6 +219,22 @@ class MemoryTaskEnv(ABC):
         """Plays the video prefix (if the task has one) and returns its frames."""
         return []
 
+    def layout_params(self) -> dict[str, Any]:
+        """The episode's layout as JSON-ready numbers, read right after it is laid out (before any
+        prefix): free-body xyz, button and target xy, and the task's privileged facts. Read-only."""
+        data, model, index = self.data, self.model, self.index
+        params: dict[str, Any] = {
+            "cubes": [data.qpos[b.qpos : b.qpos + 3].tolist() for b in index.cubes],
+            "cups": [data.qpos[b.qpos : b.qpos + 3].tolist() for b in index.cups],
+            "buttons": [model.body_pos[b, :2].tolist() for b in index.buttons],
+            "targets": [model.body_pos[b, :2].tolist() for b in index.targets],
+        }
+        for key in LAYOUT_FACTS:
+            value = getattr(self, key, None)
+            if value is not None:
+                params[key] = value.tolist() if isinstance(value, np.ndarray) else value
+        return params
+
     def _advance_motion(self) -> None:
         """Updates kinematically driven bodies (see :meth:`drive`) before a control step's physics.
 
@@ -226,24 +246,26 @@ class MemoryTaskEnv(ABC):
     def reset(self, seed: int, difficulty: str = "easy") -> tuple[Observation, dict[str, Any]]:
         """Starts the episode that ``seed`` and ``difficulty`` determine (after its video prefix, if any).
 
-        ``info["demo"]`` holds the prefix frames (observations; an empty list without a prefix).
+        ``info["demo"]`` holds the prefix frames (observations; an empty list without a prefix),
+        ``info["layout"]`` the episode's layout parameters (:meth:`layout_params`).
         """
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed: expected a non-negative int, got {seed!r}")
-        if difficulty not in DIFFICULTIES:
-            raise ValueError(f"difficulty: expected one of {DIFFICULTIES}, got {difficulty!r}")
+        if difficulty not in self.difficulties:
+            raise ValueError(f"difficulty: expected one of {self.difficulties}, got {difficulty!r}")
         self._scene = self._compiled(difficulty)
         self.difficulty = difficulty
         self.seed = int(seed)
         self.episode_index += 1
         self._restart_physics()
         self._begin_episode(np.random.default_rng(self.seed))
+        layout = self.episode_layout = self.layout_params()
         mujoco.mj_forward(self.model, self.data)
         demo = self._record_demo()
         mujoco.mj_forward(self.model, self.data)
         self.steps = 0
         self._done = False
-        info = {"demo": demo, "success": False, "failure": False, "reason": "", "step": 0}
+        info = {"demo": demo, "layout": layout, "success": False, "failure": False, "reason": "", "step": 0}
         return self._observe(), info
 
     def step(self, action: Any) -> tuple[Observation, float, bool, bool, dict[str, Any]]:

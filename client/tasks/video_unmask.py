@@ -24,7 +24,7 @@ class VideoUnmask(CupGameTask):
     """The video prefix shows the coloured cubes, then identical cups cover them (frame 32)."""
 
     name = "VideoUnmask"
-    step_limits = {"easy": 80, "medium": 80, "hard": 100}
+    step_limits = {"easy": 80, "medium": 80, "hard": 100, "easy-continuous": 80, "medium-continuous": 80}
 
     @classmethod
     def scene_spec(cls, difficulty: str) -> SceneSpec:
