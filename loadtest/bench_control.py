@@ -5,8 +5,10 @@ takes between chunk boundaries and how many ticks are late.
                                      [--rounds 1] [--server ADDR] [--ckpt DIR]
 
 Modes, each run for every robot count in every round (modes interleaved, so a change of the
-machine's load shows in all three):
+machine's load shows in all of them):
 
+- ``no-policy``: the same threads on the same clock with no policy at all (the host's floor:
+  ticks woken late by a busy machine);
 - ``blocking``: every write waited for inside its tick (``act`` then ``wait()``: the SDK before
   writes left the control loop); chunks replanned at the boundary;
 - ``background``: writes in the background lane, chunks replanned at the boundary (the default);
@@ -26,24 +28,51 @@ from __future__ import annotations
 import argparse
 import shlex
 import sys
+import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from client.control import ControlClock, TickLog
 from client.local_server import LocalServer
 from client.sdk import T2MemClient
 from loadtest import load
 from loadtest.stats import format_load, load_average
 
 MODES: dict[str, dict[str, Any]] = {
+    "no-policy": {},
     "blocking": {"replan_lead": None, "wait_writes": True},
     "background": {"replan_lead": None, "wait_writes": False},
     "lead-auto": {"replan_lead": "auto", "wait_writes": False},
 }
 
 
+def idle_ticks(robots: int, args: argparse.Namespace) -> dict[str, Any]:
+    """``robots`` threads ticking on their clocks for ``--duration-s`` with nothing to do."""
+    logs = [TickLog(args.control_hz) for _ in range(robots)]
+
+    def tick(log: TickLog) -> None:
+        clock = ControlClock(args.control_hz)
+        clock.start()
+        end = time.perf_counter() + args.duration_s
+        while time.perf_counter() < end:
+            wake_ms = clock.wait()
+            log.add(0.0, clock.finish(), False, wake_ms=wake_ms)
+
+    threads = [threading.Thread(target=tick, args=(log,), daemon=True) for log in logs]
+    for th in threads:
+        th.start()
+    for th in threads:
+        th.join()
+    return {"concurrency": robots, "ticks": TickLog.merge(logs).summary(), "errors": {}}
+
+
 def run_mode(address: str, meta: Any, robots: int, mode: str, args: argparse.Namespace) -> dict[str, Any]:
     """One level of ``robots`` episodes in ``mode``; returns ``load.level_stats`` plus the load."""
+    if mode == "no-policy":
+        before = load_average()
+        return {**idle_ticks(robots, args), "mode": mode, "load_before": before, "load_after": load_average()}
     settings = MODES[mode]
 
     def make_client() -> T2MemClient:
