@@ -47,7 +47,10 @@ class ButtonUnmask(CupGameTask):
             self.place_static(self.index.buttons[0], np.array([*BUTTON_XY, 0.0]))
             self._lay_out_cups(rng)
         self.ready = False
-        self.prompt = f"press the button, then lift the cup hiding the {self.prompt_color} cube"
+        if self.difficulty in CONTINUOUS:  # 48 byte tokens at most: what the shipped configs take
+            self.prompt = f"press the button, then uncover the {self.prompt_color} cube"
+        else:
+            self.prompt = f"press the button, then lift the cup hiding the {self.prompt_color} cube"
 
     def layout_params(self) -> dict[str, Any]:
         return {**super().layout_params(), "button": self.button_xy().tolist()}
