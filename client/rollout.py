@@ -177,7 +177,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         prog="t2mem-rollout", description="Run MuJoCo memory-task episodes against a T2Mem server."
     )
     p.add_argument("--task", default="VideoUnmask", help="a client.tasks task (default VideoUnmask)")
-    p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
+    p.add_argument(
+        "--difficulty",
+        default="easy",
+        choices=("easy", "medium", "hard", "easy-continuous", "medium-continuous"),
+        help="the task must have it (the continuous layouts: VideoUnmask, ButtonUnmask)",
+    )
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=0, help="episode i uses seed S + i")
     p.add_argument("--server", help="host:port of a running server (default: start a local one)")

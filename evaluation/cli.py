@@ -1,16 +1,22 @@
 """``t2mem-eval``: success under the memory interventions, through a real server and the SDK.
 
     t2mem-eval --ckpt CKPT --task VideoUnmask --episodes 50 --seeds 3 [--out DIR]
-               [--conditions normal no_writes ...] [--first-seed 100000] [--workers 2]
-               [--server HOST:PORT] [--retention-episodes 20] [--data DIR]
+               [--difficulty easy] [--conditions normal no_writes ...] [--first-seed 100000]
+               [--workers 2] [--server HOST:PORT] [--retention-episodes 20] [--data DIR]
 
+Every shipped task is accepted (``--task``, any difficulty the task has, e.g. ``easy-continuous``);
+``--conditions`` defaults to the task's (``evaluation.conditions.default_conditions``: VideoUnmask's
+seven, the others every condition defined for them) and must be among those defined for it.
 Without ``--server`` a local ``t2mem-serve --ckpt CKPT`` runs for the evaluation. Environment
 seeds ``first-seed ..`` (held out: training data starts at seed 0) are the target episodes of
 every condition; ``--seeds`` sampling seeds per episode. Writes ``eval.md``, ``eval.json`` and
 ``eval.png`` to ``--out`` (default ``out/eval/<checkpoint name>``). ``--data`` reports how many
-target episodes share their (colour order, target) configuration with a training episode.
-``--privileged-prompt`` (sanity check of a model trained with ``t2mem-train
---privileged-prompt``) replaces every prompt by one naming the target cup.
+target episodes share their (colour order, target) configuration with a training episode, and,
+where the training data records layouts, how many share a layout (every parameter within
+``LAYOUT_MATCH_M``). The adaptive-writing diagnostic runs for VideoUnmask (it needs the prefix
+frames that show the binding). ``--privileged-prompt`` (sanity check of a model trained with
+``t2mem-train --privileged-prompt``; the cup tasks) replaces every prompt by one naming the
+target cup.
 """
 
 from __future__ import annotations
@@ -27,8 +33,21 @@ from tqdm import tqdm
 
 from client.local_server import LocalServer, LocalServerError
 from evaluation import report
-from evaluation.conditions import CONDITIONS, SANITY, Outcome, conflicting_donors
+from evaluation.conditions import (
+    CONDITIONS,
+    CUP_PREFIX_TASKS,
+    SANITY,
+    Outcome,
+    conflicting_donors,
+    default_conditions,
+    task_conditions,
+)
 from evaluation.runner import Job, run_jobs
+from protos.errors import InvalidArgument
+
+FIRST_EVAL_SEED = 100_000  # held-out target episodes start here (t2mem-collect starts at 0)
+DONOR_POOL = 60  # seeds after the targets searched for conflicting donors
+LAYOUT_MATCH_M = 1e-3  # two layouts are the same when every position differs by less (m)
 
 
 class PrivilegedPrompt:
@@ -60,17 +79,20 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         prog="t2mem-eval", description="Evaluate a checkpoint under memory interventions."
     )
     p.add_argument("--ckpt", type=Path, required=True)
-    p.add_argument(
-        "--task",
-        default="VideoUnmask",
-        choices=("VideoUnmask",),
-        help="the conditions (occlusion window, donor pairing) are defined for VideoUnmask",
-    )
-    p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
+    from client.tasks import TASKS
+
+    difficulties = list(dict.fromkeys(d for t in TASKS.values() for d in t.difficulties))
+    p.add_argument("--task", default="VideoUnmask", choices=sorted(TASKS))
+    p.add_argument("--difficulty", default="easy", choices=difficulties)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seeds", type=int, default=3, help="sampling seeds per episode")
-    p.add_argument("--first-seed", type=int, default=100_000)
-    p.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=CONDITIONS + SANITY)
+    p.add_argument("--first-seed", type=int, default=FIRST_EVAL_SEED)
+    p.add_argument(
+        "--conditions",
+        nargs="+",
+        choices=CONDITIONS + SANITY,
+        help="default: the task's (VideoUnmask: the seven of the paper's protocol)",
+    )
     p.add_argument("--workers", type=int, default=2, help="concurrent episodes (worker threads)")
     p.add_argument("--server", help="host:port of a running server with this checkpoint")
     p.add_argument("--transport", choices=("grpc", "http"), default="grpc")
@@ -87,28 +109,95 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error("--episodes and --seeds: expected >= 1")
     if not args.server and not (args.ckpt / "config.json").is_file():
         p.error(f"--ckpt {args.ckpt}: expected a checkpoint directory (with config.json)")
+    task = TASKS[args.task]
+    if args.difficulty not in task.difficulties:
+        p.error(f"--difficulty {args.difficulty}: {args.task} has {', '.join(task.difficulties)}")
+    allowed = task_conditions(args.task)
+    if args.conditions is None:
+        args.conditions = list(default_conditions(args.task))
+    wrong = [c for c in args.conditions if c not in allowed]
+    if wrong:
+        p.error(
+            f"--conditions {' '.join(wrong)}: not defined for {args.task}; expected among {' '.join(allowed)}"
+        )
+    if args.privileged_prompt and not hasattr(task, "draw_cups"):
+        p.error(
+            f"--privileged-prompt: names a target cup; {args.task} has none (VideoUnmask, ButtonUnmask do)"
+        )
     return args
 
 
 def task_facts(task: str, difficulty: str, seeds: Sequence[int]) -> dict[int, dict[str, Any]]:
-    """Prompt colour, target cup and colour order of each seed (physics only, no rendering)."""
+    """Each seed's layout parameters (``info["layout"]``) and prompt; for the cup tasks also the
+    prompt colour, target cup and colour order. Physics only, no rendering."""
     from client.tasks import make
 
     env = make(task, render=False)
     try:
         out = {}
         for s in seeds:
-            env.reset(seed=s, difficulty=difficulty)
-            out[s] = {"colour": env.prompt_color, "cup": int(env.target_cup), "colors": list(env.colors)}
+            obs, info = env.reset(seed=s, difficulty=difficulty)
+            facts: dict[str, Any] = {"layout": info["layout"], "prompt": obs["prompt"]}
+            if hasattr(env, "target_cup"):
+                facts |= {"colour": env.prompt_color, "cup": int(env.target_cup), "colors": list(env.colors)}
+            out[s] = facts
         return out
     finally:
         env.close()
 
 
+def layout_vector(layout: dict[str, Any]) -> tuple[tuple[Any, ...], list[float]]:
+    """A layout's discrete facts (colours, target, swaps, counts: a hashable key) and its positions
+    (every number under a position key, flattened; metres)."""
+    positions: list[float] = []
+    key: list[Any] = []
+    for name in sorted(layout):
+        value = layout[name]
+        if name in ("slots", "cubes", "cups", "buttons", "targets", "button"):
+            flat = list(_flatten(value))
+            positions += flat
+            key.append((name, len(flat)))
+        else:
+            key.append((name, json.dumps(value, sort_keys=True)))
+    return tuple(key), positions
+
+
+def _flatten(value: Any) -> Any:
+    if isinstance(value, (list, tuple)):
+        for v in value:
+            yield from _flatten(v)
+    else:
+        yield float(value)
+
+
+def shared_layouts(
+    targets: dict[int, dict[str, Any]], train: Sequence[dict[str, Any]], tol: float = LAYOUT_MATCH_M
+) -> list[int]:
+    """The target seeds whose layout equals a training layout: same discrete facts and every
+    position within ``tol`` (m). ``targets``: seed -> layout; O(targets x train x positions)."""
+    import numpy as np
+
+    groups: dict[tuple[Any, ...], list[list[float]]] = {}
+    for layout in train:
+        key, pos = layout_vector(layout)
+        groups.setdefault(key, []).append(pos)
+    shared = []
+    for seed, layout in targets.items():
+        key, pos = layout_vector(layout)
+        if key not in groups:
+            continue
+        dist = (
+            np.abs(np.asarray(groups[key]) - np.asarray(pos)).max(axis=1) if pos else np.zeros(1)
+        )  # [train]
+        if float(dist.min()) < tol:
+            shared.append(seed)
+    return shared
+
+
 def build_jobs(args: argparse.Namespace, seeds: list[int]) -> tuple[list[Job], dict[int, int]]:
     donors: dict[int, int] = {}
     if "conflict" in args.conditions:
-        pool = list(range(seeds[-1] + 1, seeds[-1] + 1 + 60))
+        pool = list(range(seeds[-1] + 1, seeds[-1] + 1 + DONOR_POOL))
         facts = task_facts(args.task, args.difficulty, seeds + pool)
         donors = conflicting_donors(seeds, lambda s: (facts[s]["colour"], facts[s]["cup"]), pool)
     jobs = [
@@ -121,16 +210,24 @@ def build_jobs(args: argparse.Namespace, seeds: list[int]) -> tuple[list[Job], d
 
 
 def overlap(data_dir: Path, facts: dict[int, dict[str, Any]]) -> dict[str, Any]:
+    """How many targets repeat a training episode: its (colour order, target cup) configuration
+    (cup tasks) and, where the training episodes record ``layout``, its whole layout."""
     from t2mem.train.data import read_manifest
 
-    train = {(tuple(e.meta["colors"]), e.meta["target_cup"]) for e in read_manifest(data_dir).episodes}
-    seen = sum((tuple(f["colors"]), f["cup"]) in train for f in facts.values())
-    configs = {(tuple(f["colors"]), f["cup"]) for f in facts.values()}
-    return {
-        "targets_with_seen_configuration": seen,
-        "targets": len(facts),
-        "distinct_configurations": len(configs),
-    }
+    episodes = read_manifest(data_dir).episodes
+    out: dict[str, Any] = {"targets": len(facts)}
+    if all("cup" in f for f in facts.values()) and all("colors" in e.meta for e in episodes):
+        train = {(tuple(e.meta["colors"]), e.meta["target_cup"]) for e in episodes}
+        out["targets_with_seen_configuration"] = sum(
+            (tuple(f["colors"]), f["cup"]) in train for f in facts.values()
+        )
+        out["distinct_configurations"] = len({(tuple(f["colors"]), f["cup"]) for f in facts.values()})
+    layouts = [e.meta["layout"] for e in episodes if "layout" in e.meta]
+    if layouts:
+        shared = shared_layouts({s: f["layout"] for s, f in facts.items()}, layouts)
+        out["targets_with_seen_layout"] = len(shared)
+        out["training_layouts"] = len(layouts)
+    return out
 
 
 def evaluate(args: argparse.Namespace, address: str) -> tuple[list[Outcome], dict[int, int], int]:
@@ -184,8 +281,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except LocalServerError as err:
         print(f"t2mem-eval: {err}", file=sys.stderr)
         return 2
+    except InvalidArgument as err:  # e.g. the task's prompts are longer than the checkpoint takes
+        print(f"t2mem-eval: --task {args.task}: the server refused an episode: {err}", file=sys.stderr)
+        return 2
     retention = None
-    if args.retention_episodes > 0:
+    if args.retention_episodes > 0 and args.task in CUP_PREFIX_TASKS:
         retention = run_retention(args)
     seeds = list(range(args.first_seed, args.first_seed + args.episodes))
     meta: dict[str, Any] = {
@@ -199,7 +299,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "write_stride": write_stride,
         "wall_s": round(time.perf_counter() - started, 1),
         "privileged_prompt": args.privileged_prompt,
+        "conditions": list(args.conditions),
     }
+    if args.retention_episodes > 0 and retention is None:
+        meta["retention"] = (
+            f"not run: defined for {', '.join(CUP_PREFIX_TASKS)} (prefix frames 2..30 show the binding)"
+        )
     if args.data:
         meta["training_overlap"] = overlap(args.data, task_facts(args.task, args.difficulty, seeds))
     summary = report.summarize(outcomes)

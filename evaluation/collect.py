@@ -73,6 +73,8 @@ def task_meta(env: Any) -> dict[str, Any]:
         value = getattr(env, key, None)
         if value is not None:
             meta[key] = value.tolist() if isinstance(value, np.ndarray) else value
+    if getattr(env, "episode_layout", None):
+        meta["layout"] = env.episode_layout  # client.tasks: the episode's layout parameters
     return meta
 
 
@@ -173,7 +175,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     from client.tasks import TASKS
 
     p.add_argument("--task", default="VideoUnmask", choices=sorted(TASKS))
-    p.add_argument("--difficulty", default="easy", choices=("easy", "medium", "hard"))
+    difficulties = list(dict.fromkeys(d for t in TASKS.values() for d in t.difficulties))
+    p.add_argument("--difficulty", default="easy", choices=difficulties)
     p.add_argument("--episodes", type=int, help="episodes to collect (required unless --convert)")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--format", choices=("native", "lerobot"), default="native")
@@ -203,6 +206,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.episodes is None or args.episodes < 1:
         p.error("--episodes: expected >= 1")
+    if args.difficulty not in TASKS[args.task].difficulties:
+        p.error(f"--difficulty {args.difficulty}: {args.task} has {', '.join(TASKS[args.task].difficulties)}")
     if args.tail_steps < 0:
         p.error("--tail-steps: expected >= 0")
     if args.native is not None and args.format != "lerobot":

@@ -13,6 +13,12 @@ is given:
     prefix_all   writes restricted to the prefix frames of the schedule (execution writes off)
     prefix_pre   ... to those before the occlusion (frame 32): the binding is visible
     prefix_post  ... to those from the occlusion on: equal budget, nothing to remember
+    no_exec_writes  prefix writes only, execution writes disabled: the client's own prefix schedule
+                 (``WriteSchedule(execution=False)``), neither the Act-committed nor the midpoint
+                 writes of the act loop. Same write set as prefix_all, chosen by the SDK rather
+                 than the evaluator, and defined for every task. Where the cue comes during
+                 execution (ButtonUnmask, no prefix) those writes are what carries it; without
+                 them the memory stays W0
 
 Sanity check (not a memory intervention): ``view`` replaces the images of the first observation
 by prefix frame 8 (the binding visible, the gripper at the same start pose), with every write
@@ -36,8 +42,43 @@ from client.sdk import T2MemClient
 
 OCCLUSION_FRAME = 32  # VideoUnmask: the cups cover the cubes completely from this prefix frame
 VIEW_FRAME = 8  # the prefix frame shown by the privileged "view" check (cubes uncovered)
-CONDITIONS = ("normal", "no_writes", "conflict", "empty", "prefix_all", "prefix_pre", "prefix_post")
+CONDITIONS = (
+    "normal",
+    "no_writes",
+    "conflict",
+    "empty",
+    "prefix_all",
+    "prefix_pre",
+    "prefix_post",
+    "no_exec_writes",
+)
 SANITY = ("view",)
+VIDEO_UNMASK_DEFAULT = CONDITIONS[:7]  # what ``t2mem-eval --task VideoUnmask`` runs unless told
+PREFIX_TASKS = ("VideoUnmask", "MoveCube")  # the tasks with a demonstration prefix
+CUP_PREFIX_TASKS = ("VideoUnmask",)  # ... whose prefix shows the binding before frame 32
+
+
+def task_conditions(task: str) -> tuple[str, ...]:
+    """The conditions defined for ``task`` (conditions and sanity checks, in report order).
+
+    Every task: normal, no_writes, no_exec_writes. With a prefix: empty and prefix_all too (without
+    one they repeat normal and no_exec_writes). VideoUnmask only: conflict (donor pairing by prompt
+    colour and cup), prefix_pre / prefix_post (its occlusion frame) and view (its prefix frame 8).
+    """
+    allowed = {"normal", "no_writes", "no_exec_writes"}
+    if task in PREFIX_TASKS:
+        allowed |= {"empty", "prefix_all"}
+    if task in CUP_PREFIX_TASKS:
+        allowed |= {"conflict", "prefix_pre", "prefix_post", "view"}
+    return tuple(c for c in CONDITIONS + SANITY if c in allowed)
+
+
+def default_conditions(task: str) -> tuple[str, ...]:
+    """What ``t2mem-eval`` runs without ``--conditions``: VideoUnmask's original seven, else every
+    condition of :func:`task_conditions` except the sanity checks."""
+    if task == "VideoUnmask":
+        return VIDEO_UNMASK_DEFAULT
+    return tuple(c for c in task_conditions(task) if c not in SANITY)
 
 
 @dataclass(frozen=True)
@@ -144,6 +185,8 @@ def run_condition(
             kwargs["disable_writes"] = True
         elif condition == "empty":
             kwargs["schedule"] = WriteSchedule(demo=())
+        elif condition == "no_exec_writes":
+            kwargs["schedule"] = WriteSchedule(execution=False)
         elif condition.startswith("prefix_"):
             n = len(env.reset(seed=seed, difficulty=difficulty)[1]["demo"])
             frames = prefix_window(n, client.horizons.write_stride, condition.removeprefix("prefix_"))

@@ -2,11 +2,22 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
+import safetensors.numpy
 
+from client.schedule import WriteSchedule
 from client.sdk import CallRecord, T2MemClient
 from client.tasks import make
-from evaluation.conditions import conflicting_donors, prefix_window, run_condition
+from evaluation.conditions import (
+    CONDITIONS,
+    VIDEO_UNMASK_DEFAULT,
+    conflicting_donors,
+    default_conditions,
+    prefix_window,
+    run_condition,
+    task_conditions,
+)
 
 SEED = 100_000
 
@@ -83,3 +94,67 @@ def test_privileged_view_writes_nothing(env, server):
     calls = calls_of("view", env, server)
     assert demo_observes(calls) == [] and not any(c.wrote for c in calls)
     assert [c.method for c in calls if c.method != "Metadata"][:2] == ["Reset", "Act"]
+
+
+def execution_calls(calls: list[CallRecord]) -> list[CallRecord]:
+    """Act and Observe calls from the (last) episode's first Act on."""
+    last_reset = max(i for i, c in enumerate(calls) if c.method == "Reset")
+    first_act = next(i for i, c in enumerate(calls) if i > last_reset and c.method == "Act")
+    return [c for c in calls[first_act:] if c.method in ("Act", "Observe")]
+
+
+def test_no_exec_writes_writes_the_prefix_schedule_only(env, server):
+    normal, off = calls_of("normal", env, server), calls_of("no_exec_writes", env, server)
+    assert [c.wrote for c in demo_observes(off)] == [True] * 4  # prefix frames 8, 24, 40, 56
+    written = [c.method for c in execution_calls(normal) if c.wrote]
+    assert "Act" in written and "Observe" in written  # the Act-committed and midpoint writes ...
+    acts = [c for c in execution_calls(off) if c.method == "Act"]
+    assert acts and not any(c.wrote for c in acts)  # ... are gone, and no midpoint Observe is sent
+    assert [c.method for c in execution_calls(off)] == ["Act"] * len(acts)
+    # the same writes as the evaluator-chosen window over all prefix frames: the same episode
+    window = calls_of("prefix_all", env, server)
+    episode = [(c.method, c.wrote) for c in off if c.method != "Metadata"]
+    assert [(c.method, c.wrote) for c in window if c.method != "Metadata"] == episode
+
+
+def _memory(snapshot: bytes) -> dict[str, np.ndarray]:
+    return {k: v for k, v in safetensors.numpy.load(snapshot).items() if k.startswith("layers.")}
+
+
+@pytest.mark.parametrize("task", ["VideoUnmask", "ButtonUnmask"])
+def test_no_exec_writes_leaves_the_memory_as_the_prefix_made_it(task, server):
+    """Through the server: 33 act steps (Acts at 0 and 32, the midpoint Observe at 16) change the
+    memory under the normal schedule and leave it bit-identical under execution=False."""
+    env = make(task, image_size=64)
+    try:
+        changed = {}
+        for execution in (True, False):
+            with T2MemClient(server.address("grpc")) as client:
+                obs, info = env.reset(SEED, "easy-continuous")
+                client.reset(prompt=obs["prompt"], schedule=WriteSchedule(execution=execution), noise_seed=3)
+                client.observe_demo(info["demo"])
+                before = _memory(client.snapshot().data)
+                for _ in range(33):
+                    obs, *_ = env.step(client.act(obs))
+                after = _memory(client.snapshot().data)
+                client.end()
+            assert before.keys() == after.keys() and before
+            changed[execution] = any(not np.array_equal(before[k], after[k]) for k in before)
+        assert changed == {True: True, False: False}
+    finally:
+        env.close()
+
+
+def test_every_task_has_its_conditions():
+    from client.tasks import TASKS
+
+    assert default_conditions("VideoUnmask") == VIDEO_UNMASK_DEFAULT == CONDITIONS[:7]
+    for name in TASKS:
+        defined = task_conditions(name)
+        assert {"normal", "no_writes", "no_exec_writes"} <= set(defined)
+        task_env = make(name, render=False)
+        _, info = task_env.reset(0)
+        task_env.close()
+        assert ("empty" in defined) == ("prefix_all" in defined) == bool(info["demo"])  # a prefix
+        assert ("conflict" in defined) == (name == "VideoUnmask")
+        assert set(default_conditions(name)) <= set(defined)
