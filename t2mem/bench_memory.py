@@ -22,7 +22,8 @@ of its own), and the served write, the fused kernel and the torch form (3 rounds
 the first not counted). The other columns are timed one after another.
 
 The floor (``t2mem.kernels.floor``): the write's FLOPs and bytes per episode, the FMA peak of
-the threads measured by a register-only FMA probe at the kernel's vector width, and the copy
+the threads measured by a register-only FMA probe at the kernel's vector width right after each
+B's write (same load), and the copy
 bandwidth from the copy column; the floor is the larger of compute and memory time.
 
 It prints the CPU, the load average, the table, the floor and the targets: served write no
@@ -207,6 +208,7 @@ def run(batches: list[int], repeats: int, autograd_repeats: int, plan: dispatch.
             if fused:
                 paths["fused"] = fused_write_all
             trio = interleaved_medians_ms(paths, rounds=3, block=3, settle=1)
+            gflops = floor.fma_gflops(torch.get_num_threads())  # beside the write: same load
             row = {
                 "batch": batch,
                 "path": plan.path_for(batch),
@@ -217,6 +219,7 @@ def run(batches: list[int], repeats: int, autograd_repeats: int, plan: dispatch.
                 "torch_write_ms": trio["torch"] / batch,
                 "write_with_kv_ms": median_ms(project_and_write_all, 3, repeats) / batch,
                 "copy_ms": pair["copy"],
+                "fma_gflops": gflops,
             }
         row["autograd_write_ms"] = median_ms(autograd_all, 1, autograd_repeats) / batch
         row["autograd_over_write"] = row["autograd_write_ms"] / row["write_ms"]
@@ -291,10 +294,12 @@ def _format_row(r: dict) -> str:
     )
 
 
-def floor_rows(rows: list[dict], gflops: float, state_bytes: int, flops: int) -> list[dict]:
-    """Per B: the floor (per episode) and the served write's multiple of it."""
+def floor_rows(rows: list[dict], state_bytes: int, flops: int) -> list[dict]:
+    """Per B: the floor (per episode, from the row's copy and FMA peak, both measured beside
+    its write) and the served write's multiple of it."""
     out = []
     for r in rows:
+        gflops = r["fma_gflops"]
         gbps = 2 * state_bytes / (r["copy_ms"] * 1e-3) / 1e9  # the copy reads and writes the state
         f = floor.Floor(flops, floor.write_bytes(state_bytes, r["batch"]), gflops, gbps)
         out.append(
@@ -304,6 +309,7 @@ def floor_rows(rows: list[dict], gflops: float, state_bytes: int, flops: int) ->
                 "memory_ms": f.memory_ms,
                 "floor_ms": f.ms,
                 "copy_gbps": gbps,
+                "fma_gflops": gflops,
                 "write_over_floor": r["write_ms"] / f.ms,
             }
         )
@@ -351,17 +357,18 @@ def main(argv: list[str] | None = None) -> int:
     print("median ms per episode (all layers)")
     print(HEADER)
     rows = run(args.batches, args.repeats, args.autograd_repeats, plan)
-    gflops = floor.fma_gflops(torch.get_num_threads())
-    floors = floor_rows(rows, gflops, state_bytes, flops)
+    floors = floor_rows(rows, state_bytes, flops)
+    lanes = cpu_write.native().lanes if cpu_write.available() else "?"
     print(
         f"floor: {flops / 1e9:.3f} GFLOP and {state_bytes / 2**20:.2f} MiB of state per episode; "
-        f"FMA peak {gflops:.1f} GFLOP/s on {torch.get_num_threads()} threads (fma_probe.c: 12 register-only "
-        f"FMA chains per thread at {cpu_write.native().lanes if cpu_write.available() else '?'} lanes); "
-        f"bytes per episode (2 + 1/B) x state at the copy's bandwidth"
+        f"FMA peak on {torch.get_num_threads()} threads measured beside each B's write (fma_probe.c: 12 "
+        f"register-only FMA chains per thread at {lanes} lanes, best of 3); bytes per episode "
+        f"(2 + 1/B) x state at the copy's bandwidth"
     )
     for f in floors:
         print(
-            f"  B={f['batch']:<3} compute {f['compute_ms']:.2f} ms, memory {f['memory_ms']:.2f} ms "
+            f"  B={f['batch']:<3} compute {f['compute_ms']:.2f} ms ({f['fma_gflops']:.1f} GFLOP/s), "
+            f"memory {f['memory_ms']:.2f} ms "
             f"(copy {f['copy_gbps']:.1f} GB/s) -> floor {f['floor_ms']:.2f} ms; "
             f"served write {f['write_over_floor']:.2f}x the floor"
         )
@@ -388,7 +395,6 @@ def main(argv: list[str] | None = None) -> int:
             report = {
                 "rows": rows,
                 "floor": floors,
-                "fma_gflops": gflops,
                 "flops_per_episode": flops,
                 "state_bytes": state_bytes,
                 "allocator": allocator,
