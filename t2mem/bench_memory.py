@@ -23,8 +23,8 @@ the first not counted). The other columns are timed one after another.
 
 The floor (``t2mem.kernels.floor``): the write's FLOPs and bytes per episode, the FMA peak of
 the threads measured by a register-only FMA probe at the kernel's vector width right after each
-B's write (same load), and the copy
-bandwidth from the copy column; the floor is the larger of compute and memory time.
+B's write (same load), and the copy bandwidth from the copy column; the floor is the larger of
+compute and memory time.
 
 It prints the CPU, the load average, the table, the floor and the targets: served write no
 slower than the faster path at every B, within 10x of the copy (8x on AVX-512), the fused
