@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -17,7 +18,7 @@ from t2mem import checkpoint
 from t2mem.config import get_config
 from t2mem.openpi_layout import tiny_sentencepiece, write_openpi_checkpoint
 
-IMPORT = [sys.executable, "-m", "t2mem.openpi_import"]
+IMPORT = [str(Path(sys.executable).with_name("t2mem-import"))]  # the installed console script
 ATOL = 1e-4
 RTOL = 1e-4
 STATS = {
