@@ -7,11 +7,12 @@
         policy.observe_demo(prefix_frames)
         action = policy.act(obs)                       # float32 [action_dim], one per control step
 
-Modules: ``sdk`` (the client), ``schedule`` (when to replan and write), ``transports`` (gRPC,
-HTTP), ``errors`` (one exception per protocol error), ``retry``, ``messages`` (reply types),
-``wire`` (the array codec shared with the server), ``rollout`` (``run_episode`` and the
-``t2mem-rollout`` CLI), ``local_server``, ``video``; ``client.tasks``: the MuJoCo memory tasks
-(needs the ``sim`` extra).
+Modules: ``sdk`` (the client, its background write lane and latency-hiding replans),
+``schedule`` (when to replan and write), ``control`` (a real-time control clock and its late-tick
+report), ``transports`` (gRPC, HTTP, TLS), ``errors`` (the protocol's exceptions), ``retry``,
+``rollout`` (``run_episode`` and the ``t2mem-rollout`` CLI), ``local_server``, ``video``;
+``client.tasks``: the MuJoCo memory tasks (needs the ``sim`` extra). The wire codec, the call
+table and the reply types are the protocol's (``protos``), shared with the server.
 """
 
 from client.errors import (
