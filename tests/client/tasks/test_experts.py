@@ -10,8 +10,12 @@ SEEDS = range(20)
 REQUIRED_SUCCESSES = 19
 
 
-@pytest.mark.parametrize("difficulty", DIFFICULTIES)
-@pytest.mark.parametrize("task", sorted(TASKS))
+CASES = [(task, d) for task in sorted(TASKS) for d in DIFFICULTIES] + [
+    (task, d) for task in sorted(TASKS) for d in TASKS[task].difficulties if d not in DIFFICULTIES
+]
+
+
+@pytest.mark.parametrize(("task", "difficulty"), CASES)
 def test_expert_success_rate(task, difficulty, make_env, run_episode):
     env = make_env(task)
     outcomes = [run_episode(env, seed, difficulty)[0] for seed in SEEDS]
