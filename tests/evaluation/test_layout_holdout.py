@@ -127,3 +127,15 @@ def test_nearest_training_layouts_render_other_first_frames(task):
 
 def test_continuous_difficulties_are_the_recipes():
     assert {r["difficulty"] for r in recipe()} <= set(CONTINUOUS)
+
+
+def test_eval_data_overlap_counts_targets_that_repeat_a_collected_layout(tmp_path):
+    """``t2mem-eval --data``: the layouts t2mem-collect recorded, against the targets' resets."""
+    from evaluation.cli import overlap, task_facts
+    from evaluation.collect import collect
+
+    collect("ButtonUnmask", "easy-continuous", 2, tmp_path, image_size=16, tail_steps=0)
+    facts = task_facts("ButtonUnmask", "easy-continuous", [0, 1, FIRST_EVAL_SEED])
+    report = overlap(tmp_path, facts)
+    assert report["targets_with_seen_layout"] == 2 and report["training_layouts"] == 2  # seeds 0, 1
+    assert report["targets"] == 3 and report["targets_with_seen_configuration"] >= 2
