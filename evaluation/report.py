@@ -25,6 +25,7 @@ LABELS = {
     "prefix_all": "prefix writes only: all",
     "prefix_pre": "prefix writes only: before occlusion",
     "prefix_post": "prefix writes only: after occlusion",
+    "no_exec_writes": "prefix writes only, execution writes disabled",
     "view": "sanity: binding in view at step 0, no writes",
 }
 
