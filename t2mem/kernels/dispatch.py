@@ -200,15 +200,19 @@ def measure(
 
     Each (B, path) gets one warm-up call and ``repeats`` timed calls, the paths taking turns, so
     a change of load moves both alike. Batch sizes are measured in increasing order and the
-    measurement stops once ``budget_s`` seconds have been spent (later B are left out; the
-    first is always measured). Inputs: W0 per layer [1,H,...], rho [L].
+    measurement stops before a B whose projected cost (the last B's call times, scaled by the
+    batch ratio) would take it past ``budget_s`` seconds (later B are left out; the first is
+    always measured). Inputs: W0 per layer [1,H,...], rho [L].
     """
     out = []
     start = time.perf_counter()
     mults = (0.5 * F.softplus(rho.detach().float())).cpu()
     for b in sorted(batches):
-        if out and time.perf_counter() - start > budget_s:
-            break
+        if out:
+            last_b, *last_ms = out[-1]
+            projected = sum(m for m in last_ms if m is not None) * 1e-3 * b / last_b * (repeats + 1)
+            if time.perf_counter() - start + projected > budget_s:
+                break
         inputs = synthetic_inputs(init, tokens, b, seed=b)  # both paths write these, in turn
         for p in paths:  # warm-up (and, for the fused path, the build)
             _write(p, *inputs, init, rho, mults, adaptive)
