@@ -9,8 +9,9 @@ cameras); only the batch sizes are scaled down for a CPU (``--frames`` single fr
 update, ``--sequences`` sequences per Stage-2 update; the paper's are 64 and 32). Each stage
 runs ``repeats + 1`` updates; the first (optimizer creation, allocator warm-up) is dropped and
 the median of the rest is printed with its trainable parameter count, in milliseconds per
-update and per frame. Stages run one after another in one process, so their ratios compare
-like with like; absolute figures depend on the machine (the CPU is printed).
+update. Each stage has its own trainer and the stages are timed in alternation (one update of
+each per round), so a change of load on a shared machine hits all three alike and the ratios
+to Stage 1 hold; absolute figures depend on the machine (the CPU is printed).
 """
 
 from __future__ import annotations
@@ -97,38 +98,40 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     n = args.repeats + 1
-    recipe = get_recipe(
-        "paper",
-        stage1_updates=n,
-        stage1_batch=args.frames,
-        cycles=1,
-        memory_updates=n,
-        policy_updates=n,
-        sequence_batch=args.sequences,
-        warmup=1,
-    )
+    base = dict(stage1_batch=args.frames, sequence_batch=args.sequences, warmup=1, cycles=1)
+    recipes = {  # one single-stage recipe per stage, so the stages can be timed in alternation
+        STAGE1: get_recipe("paper", **base, stage1_updates=n, memory_updates=0, policy_updates=0),
+        MEMORY_PHASE: get_recipe("paper", **base, stage1_updates=0, memory_updates=n, policy_updates=0),
+        POLICY_PHASE: get_recipe("paper", **base, stage1_updates=0, memory_updates=0, policy_updates=n),
+    }
     cfg = get_config(args.config)
+    times: dict[str, list[float]] = {phase: [] for phase in recipes}
     with tempfile.TemporaryDirectory(prefix="t2mem-bench-train-") as tmp:
         ds = write_dataset(Path(tmp) / "data")
-        policy = T2MemPolicy(cfg, norm_stats=ds.norm_stats, seed=0).train()
-        trainer = Trainer(policy, ds, recipe, Path(tmp) / "run", progress=False, save_every=10**9)
-        times: dict[str, list[float]] = {}
-        steps: dict[str, int] = {}  # time steps of one update's batch (1 for Stage 1)
-        for _ in range(recipe.total_updates):
-            phase, _, _ = recipe.phase_at(trainer.update)
-            steps.setdefault(phase, len(trainer.batch(trainer.update)))
-            t0 = time.perf_counter()
-            trainer.train_step()
-            times.setdefault(phase, []).append(time.perf_counter() - t0)
-            print(
-                f"  stage {STAGE_NAMES[phase].split()[0]}: {times[phase][-1] * 1e3:.0f} ms",
-                file=sys.stderr,
-                flush=True,
+        trainers = {
+            phase: Trainer(
+                T2MemPolicy(cfg, norm_stats=ds.norm_stats, seed=0).train(),
+                ds,
+                r,
+                Path(tmp) / phase,
+                progress=False,
+                save_every=10**9,
             )
-        trainable = {
-            phase: sum(p.numel() for _, p in groups.named(policy, groups.phase_groups(recipe, phase)))
-            for phase in times
+            for phase, r in recipes.items()
         }
+        steps = {phase: len(t.batch(0)) for phase, t in trainers.items()}  # time steps per update
+        for k in range(n):  # round k: one update of each stage, back to back
+            for phase, trainer in trainers.items():
+                t0 = time.perf_counter()
+                trainer.train_step()
+                times[phase].append(time.perf_counter() - t0)
+                print(f"  round {k} stage {STAGE_NAMES[phase].split()[0]}: {times[phase][-1] * 1e3:.0f} ms",
+                      file=sys.stderr, flush=True)  # fmt: skip
+        trainable = {
+            phase: sum(p.numel() for _, p in groups.named(t.policy, groups.phase_groups(t.recipe, phase)))
+            for phase, t in trainers.items()
+        }
+    recipe = recipes[STAGE1]
     print(f"bench-train: config {cfg.name!r}, recipe 'paper' groups (VLM LoRA rank {recipe.vlm_lora_rank})")
     print(f"CPU: {cpu_name()}, torch {torch.__version__}, {torch.get_num_threads()} intra-op thread(s)")
     print(
