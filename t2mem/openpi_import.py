@@ -189,6 +189,10 @@ def plan_import(
     Builds the T2Mem model on the meta device (nothing allocated). Raises ``OpenpiImportError``
     listing every unmapped, missing and mis-shaped tensor.
     """
+    if cfg.vlm_lora.enabled:
+        raise OpenpiImportError(
+            path, problem="config.vlm_lora: expected rank 0 (import the base model; a recipe attaches LoRA)"
+        )
     model = T2MemPolicy(cfg, device="meta", tokenizer=_NoTokenizer(cfg.vocab_size))
     shapes = {n: tuple(p.shape) for n, p in model.named_parameters()}
     rs = rules(cfg)

@@ -18,7 +18,7 @@ from transformers import GemmaConfig, GemmaForCausalLM, PaliGemmaConfig, SiglipV
 from transformers.models.paligemma.modeling_paligemma import PaliGemmaForConditionalGeneration
 
 from t2mem import checkpoint
-from t2mem.config import get_config
+from t2mem.config import LoRAConfig, get_config
 from t2mem.openpi_import import (
     EMBED,
     LM_HEAD,
@@ -173,6 +173,11 @@ def test_refuses_unmapped_missing_and_mis_shaped_tensors_by_name():
     with pytest.raises(OpenpiImportError, match="mis-shaped") as e:
         plan_import(layout(), get_config("tiny", vocab_size=300))
     assert {n for n, _, _ in e.value.mis_shaped} == {LM_HEAD, P + "gemma_expert.lm_head.weight"}
+
+
+def test_refuses_a_config_with_lora():
+    with pytest.raises(OpenpiImportError, match="config.vlm_lora: expected rank 0"):
+        plan_import(layout(), get_config("tiny", vlm_lora=LoRAConfig(4)))
 
 
 def test_refuses_a_pi0_checkpoint():
