@@ -22,11 +22,13 @@ import json
 import logging
 import os
 import signal
+import socket
 import sys
 import threading
 from pathlib import Path
 
 import torch
+from redis.exceptions import RedisError
 
 from server.audit import AuditLog
 from server.auth import Authenticator, BackoffConfig, TokenError, TokenSource, is_loopback
@@ -39,6 +41,8 @@ from server.metrics import ServerMetrics
 from server.openpi_presets import PRESET_NAMES, ObservationMap, PresetError, shapes_from_metadata
 from server.openpi_ws import start_openpi
 from server.profiling import TraceWindow
+from server.replication import Replication, ReplicationConfig
+from server.shared_store import SharedStore
 from sessions import SessionError, SessionStore, StoreConfig
 from sessions.budget import read_snapshot_key
 from t2mem.checkpoint import CheckpointError, load
@@ -140,7 +144,22 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         type=Path,
         help="when ready, write the bound addresses here as JSON (pid, grpc/http/openpi host, port, tls)",
     )
+    p.add_argument(
+        "--store",
+        help="a fleet replica: write every episode through to this shared store (redis://HOST:PORT/DB, "
+        "rediss://, unix://PATH) and restore episodes it does not hold from it (server.replication)",
+    )
+    p.add_argument(
+        "--store-every",
+        type=int,
+        default=1,
+        help="with --store: store an episode every N committed steps (1: every step; larger: cheaper, "
+        "but a replica's death then loses up to N-1 steps, which fails the episode); drain stores all",
+    )
+    p.add_argument("--replica-id", help="this replica's name in the store's leases (default: host-pid)")
     args = p.parse_args(argv)
+    if args.store_every < 1:
+        p.error(f"--store-every: expected an integer >= 1, got {args.store_every}")
     try:
         if args.fused_write is not None:
             args.fused_write = parse_mode(args.fused_write, "--fused-write")
@@ -281,6 +300,12 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as err:
             print(f"t2mem-serve: {err}", file=sys.stderr)
             return 2
+        if args.store is not None:
+            try:
+                engine.replication = _replication(args, store, metrics)
+            except (ValueError, OSError, RedisError) as err:
+                print(f"t2mem-serve: --store {args.store}: {err}", file=sys.stderr)
+                return 2
         n = sum(p.numel() for p in policy.parameters())
         info = engine.info
         print(
@@ -385,8 +410,21 @@ async def _serve(
     openpi_stop = [openpi_fe.stop(args.grace_s)] if openpi_fe is not None else []
     await asyncio.gather(grpc_fe.stop(args.grace_s), http_fe.stop(), *openpi_stop)
     await engine.drain()
+    if engine.replication is not None:
+        stored = await asyncio.to_thread(engine.replication.drain)
+        print(f"t2mem-serve: stored {stored} episodes with unstored steps; every write done", flush=True)
     print("t2mem-serve: stopped", flush=True)
     return 0
+
+
+def _replication(args: argparse.Namespace, store: SessionStore, metrics: ServerMetrics) -> Replication:
+    """The write-through to ``--store`` (checked reachable now, before the replica is ready)."""
+    replica_id = args.replica_id or f"{socket.gethostname()}-{os.getpid()}"
+    shared = SharedStore(args.store, replica_id)
+    shared.ping()
+    every = args.store_every
+    print(f"t2mem-serve: replica {replica_id!r}: episodes stored in {args.store} every {every} steps")
+    return Replication(shared, store, ReplicationConfig(every=args.store_every), registry=metrics.registry)
 
 
 def write_ready_file(path: Path, info: dict) -> None:

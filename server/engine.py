@@ -73,6 +73,7 @@ from server.batching import BatchQueue, QueueClosed, QueueFull
 from server.errors import as_protocol_error, internal_error, log_internal
 from server.metrics import ServerMetrics
 from server.profiling import TraceWindow
+from server.replication import Replication
 from sessions import Session, SessionStore, StateBatch, StateSpec, StepKind
 from t2mem.memory import FastState
 from t2mem.observation import Observation
@@ -225,6 +226,7 @@ class Engine:
         store.set_reply_check(self.check_cached_reply)  # a restored snapshot's reply must be ours
         self._generator = torch.Generator(device="cpu").manual_seed(int.from_bytes(os.urandom(8), "little"))
         self._thread = threading.Thread(target=self._worker, name="t2mem-engine", daemon=True)
+        self.replication: Replication | None = None  # a fleet replica's write-through (server.replication)
         caps = store.stats()["capacity"]
         self.info = ModelInfo(
             model_name=cfg.name,
@@ -335,6 +337,8 @@ class Engine:
         return await self._submit(Call.SET_WRITES, req.episode_id, req)
 
     async def _submit(self, call: Call, episode_id: str, args: Any) -> Outcome:
+        if self.replication is not None:  # the episode's last committed step is stored first
+            await self.replication.admitted(episode_id)
         loop = asyncio.get_running_loop()
         work = _Work(call, episode_id, args, loop, loop.create_future(), time.perf_counter())
         self.store.request_started(episode_id)  # in flight (not idle) from admission until settled
@@ -408,6 +412,9 @@ class Engine:
                     self._fail(w, err)
             if not isinstance(exc, Exception):
                 raise
+        finally:
+            if self.replication is not None:  # write-through of the committed steps, off the replies
+                self.replication.after_steps(w.episode_id for w in steps)
 
     # -- control calls ---------------------------------------------------------------------------
 
@@ -415,6 +422,8 @@ class Engine:
         store, ep = self.store, w.episode_id
         try:
             with record_function("t2mem.control"):
+                if self.replication is not None:
+                    self.replication.before_call(w.call.value, ep)
                 out = Outcome(timings=w.timings)
                 if w.call is Call.RESET:
                     store.reset(ep, writes_enabled=not w.args.disable_writes, keep_step=w.args.keep_step)
@@ -435,6 +444,13 @@ class Engine:
         except Exception as exc:
             self._fail(w, exc)
             return
+        if self.replication is not None and w.call in (Call.RESET, Call.RESTORE, Call.SET_WRITES, Call.END):
+            then = lambda _err, w=w, out=out: self._settle(w, out)  # noqa: E731 (answered once stored)
+            if w.call is Call.END:
+                self.replication.delete_then(ep, then)
+            else:
+                self.replication.store_then(ep, then)
+            return
         self._settle(w, out)
 
     def _read_status(self, episode_id: str, out: Outcome) -> None:
@@ -448,6 +464,8 @@ class Engine:
         rows: list[_Work] = []
         for w in steps:
             try:
+                if self.replication is not None:
+                    self.replication.before_call(w.call.value, w.episode_id)
                 session = held.enter_context(self.store.use(w.episode_id))
                 kind = session.classify(w.args.step)
                 if kind is StepKind.REPEAT:
@@ -573,6 +591,8 @@ class Engine:
     # -- settling futures (worker thread -> event loop) -------------------------------------------
 
     def _settle(self, w: _Work, out: Outcome) -> None:
+        if self.replication is not None and w.call in (Call.OBSERVE, Call.ACT) and not out.replayed:
+            self.replication.step_answered(w.episode_id, w.args.step)  # its next call waits for the store
         w.settled = True
         w.loop.call_soon_threadsafe(_resolve, w.future, out, None)
 

@@ -1,0 +1,229 @@
+"""Write-through of a replica's episodes to the fleet's shared store, leases and restore-on-miss.
+
+The engine calls in at four points (all but ``admitted`` from its worker thread, which owns the
+session store):
+
+* ``admitted(episode)`` (event loop, before a call is queued): waits until the episode's last
+  committed step is stored. So an episode's next call never runs before the state it follows is
+  durable, exactly as it never runs before the Act's deferred write landed.
+* ``before_call(call, episode)``: the lease. An episode this replica holds at a current epoch
+  runs at once (one HGET). Otherwise the replica takes the lease and restores the stored snapshot
+  (restore-on-miss; counted); a held copy whose lease another replica took is dropped first
+  (a lease loss; counted). Reset and Restore take the lease without reading the stored state.
+* ``step_answered(episode, step)``: an Observe/Act reply is about to be sent; its store is due
+  (every ``every``-th step) and the episode's next call waits for it.
+* ``after_steps(episodes)``: the batch's sessions are released; each due episode's snapshot is
+  exported here (worker thread, off the reply path) and written by the writer thread, fenced by
+  the lease epoch.
+
+Control calls that change an episode (Reset, Restore, SetWrites, End) answer only once stored.
+``drain`` (after the worker stopped) stores every episode with unstored steps and waits.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+
+from server.shared_store import LeaseLost, SharedStore
+from sessions import SessionStore
+
+log = logging.getLogger("t2mem.server.replication")
+
+STORE_BUCKETS_S = (0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+@dataclass(frozen=True)
+class ReplicationConfig:
+    every: int = 1  # store every N-th committed step of an episode (and always on drain)
+
+    def __post_init__(self) -> None:
+        if self.every < 1:
+            raise ValueError(f"store_every: expected an integer >= 1, got {self.every}")
+
+
+@dataclass(eq=False)
+class _Job:
+    episode_id: str
+    epoch: int
+    snapshot: bytes | None  # None: delete (End)
+    done: concurrent.futures.Future[None]
+    then: Callable[[BaseException | None], None] | None = None
+
+
+class Replication:
+    def __init__(
+        self,
+        shared: SharedStore,
+        store: SessionStore,
+        config: ReplicationConfig,
+        registry: CollectorRegistry | None = None,
+    ) -> None:
+        self.shared = shared
+        self.store = store
+        self.config = config
+        self._epochs: dict[str, int] = {}  # episode -> lease epoch held (worker thread)
+        self._pending: dict[str, concurrent.futures.Future[None]] = {}  # episode -> its store
+        self._due: set[str] = set()  # answered steps whose snapshot is to be exported
+        self._dirty: set[str] = set()  # committed steps not stored (every > 1)
+        self._lock = threading.Lock()
+        self._jobs: queue.Queue[_Job | None] = queue.Queue()
+        self._writer = threading.Thread(target=self._write_loop, name="t2mem-store-writer", daemon=True)
+        self._writer.start()
+        self.restores = Counter(
+            "t2mem_fleet_restores", "Episodes restored from the shared store", registry=registry
+        )
+        self.lease_losses = Counter(
+            "t2mem_fleet_lease_losses", "Held episodes whose lease another replica took", registry=registry
+        )
+        self.store_errors = Counter(
+            "t2mem_fleet_store_errors", "Writes to the shared store that failed", registry=registry
+        )
+        self.write_seconds = Histogram(
+            "t2mem_fleet_store_write_seconds",
+            "Time to store one snapshot (fenced write)",
+            buckets=STORE_BUCKETS_S,
+            registry=registry,
+        )
+        self.export_seconds = Histogram(
+            "t2mem_fleet_snapshot_export_seconds",
+            "Time to export one snapshot in the worker",
+            buckets=STORE_BUCKETS_S,
+            registry=registry,
+        )
+
+    # -- event loop --------------------------------------------------------------------------
+
+    async def admitted(self, episode_id: str) -> None:
+        """Return once the episode's last due store is done (at once when none is pending)."""
+        with self._lock:
+            pending = self._pending.get(episode_id)
+        if pending is not None and not pending.done():
+            await asyncio.wrap_future(pending)
+
+    # -- worker thread -----------------------------------------------------------------------
+
+    def before_call(self, call: str, episode_id: str) -> None:
+        """Own the episode before ``call`` touches it (see the module docstring)."""
+        epoch = self._epochs.get(episode_id)
+        held = episode_id in self.store
+        if call in ("reset", "restore"):
+            if epoch is None or not self.shared.owns(episode_id, epoch):
+                self._epochs[episode_id] = self.shared.acquire(episode_id).epoch
+            return
+        if held and epoch is not None:
+            if self.shared.owns(episode_id, epoch):
+                return
+            self.lease_losses.inc()
+            log.info("episode %r: lease epoch %d taken over; dropping the local copy", episode_id, epoch)
+        if held:
+            self.store.end(episode_id)
+        self._epochs.pop(episode_id, None)
+        lease = self.shared.acquire(episode_id)
+        self._epochs[episode_id] = lease.epoch
+        if lease.state is not None:  # else: unknown everywhere; the call fails "not found"
+            self.store.import_snapshot(episode_id, lease.state)
+            self.restores.inc()
+
+    def step_answered(self, episode_id: str, step: int) -> None:
+        """Observe/Act of ``step`` answered: hold the episode's next call if its store is due."""
+        if (step + 1) % self.config.every:
+            self._dirty.add(episode_id)
+            return
+        self._due.add(episode_id)
+        with self._lock:
+            self._pending[episode_id] = concurrent.futures.Future()
+
+    def after_steps(self, episode_ids: Iterable[str]) -> None:
+        """Export and queue the due episodes among ``episode_ids`` (sessions released)."""
+        for ep in dict.fromkeys(episode_ids):
+            if ep not in self._due:
+                continue
+            self._due.discard(ep)
+            with self._lock:
+                done = self._pending[ep]
+            self._queue(ep, done, None)
+
+    def store_then(self, episode_id: str, then: Callable[[BaseException | None], None]) -> None:
+        """Store the episode now (a control call changed it); ``then(error)`` once written."""
+        done: concurrent.futures.Future[None] = concurrent.futures.Future()
+        with self._lock:
+            self._pending[episode_id] = done
+        self._queue(episode_id, done, then)
+
+    def delete_then(self, episode_id: str, then: Callable[[BaseException | None], None]) -> None:
+        """The episode ended: forget it in the store; ``then(error)`` once done."""
+        epoch = self._epochs.pop(episode_id, None)
+        self._dirty.discard(episode_id)
+        if epoch is None:
+            then(None)
+            return
+        done: concurrent.futures.Future[None] = concurrent.futures.Future()
+        with self._lock:
+            self._pending[episode_id] = done
+        self._jobs.put(_Job(episode_id, epoch, None, done, then))
+
+    def _queue(
+        self,
+        episode_id: str,
+        done: concurrent.futures.Future[None],
+        then: Callable[[BaseException | None], None] | None,
+    ) -> None:
+        epoch = self._epochs.get(episode_id)
+        try:
+            started = time.perf_counter()
+            snapshot = self.store.export_snapshot(episode_id)
+            self.export_seconds.observe(time.perf_counter() - started)
+        except Exception as exc:  # the episode is gone (ended, expired): nothing to store
+            done.set_result(None)
+            if then is not None:
+                then(exc)
+            return
+        if epoch is None:
+            epoch = self._epochs[episode_id] = self.shared.acquire(episode_id).epoch
+        self._dirty.discard(episode_id)
+        self._jobs.put(_Job(episode_id, epoch, snapshot, done, then))
+
+    # -- writer thread -----------------------------------------------------------------------
+
+    def _write_loop(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            error: BaseException | None = None
+            try:
+                if job.snapshot is None:
+                    self.shared.delete(job.episode_id, job.epoch)
+                else:
+                    self.write_seconds.observe(self.shared.put(job.episode_id, job.epoch, job.snapshot))
+            except LeaseLost as exc:
+                self.lease_losses.inc()
+                error = exc
+            except Exception as exc:  # the store is unreachable: the episode goes on, unstored
+                self.store_errors.inc()
+                log.warning("episode %r: store write failed: %s", job.episode_id, exc)
+                error = exc
+            job.done.set_result(None)
+            if job.then is not None:
+                job.then(error)
+
+    # -- shutdown ----------------------------------------------------------------------------
+
+    def drain(self) -> int:
+        """Store every episode with unstored steps, wait for every write; returns how many were
+        stored here. Call after the engine's worker stopped (this thread then owns the store)."""
+        dirty = sorted(self._dirty)
+        for ep in dirty:
+            self._queue(ep, concurrent.futures.Future(), None)
+        self._jobs.put(None)
+        self._writer.join()
+        return len(dirty)
