@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from client.errors import EpisodeExpired, EpisodeNotFound, T2MemError
+from client.errors import EpisodeExpired, EpisodeNotFound, T2MemError, WrongStep
 from client.retry import RetryPolicy, call_with_retries
 from client.schedule import (
     Horizons,
@@ -182,6 +182,7 @@ class T2MemClient:
         self._act_latencies: deque[float] = deque(maxlen=LATENCY_WINDOW)  # seconds
         self._tick_intervals: deque[float] = deque(maxlen=TICK_WINDOW)  # seconds between act calls
         self._last_tick: float | None = None
+        self._last_step_call: tuple[str, dict[str, Any]] | None = None  # repeated if a fleet lost it
 
     # -- server description -------------------------------------------------------------------
 
@@ -572,10 +573,20 @@ class T2MemClient:
             if on_retry is not None:
                 on_retry(attempt)
 
+        def send() -> Any:
+            call = lambda: self._transport.call(method, request, self.timeout_s)  # noqa: E731
+            return call_with_retries(call, self.retry_policy, on_retry=retried)
+
         started = time.perf_counter()
-        reply = call_with_retries(
-            lambda: self._transport.call(method, request, self.timeout_s), self.retry_policy, on_retry=retried
-        )
+
+        try:
+            reply = send()
+        except WrongStep as error:
+            if not self._repeat_lost_step(request, error):
+                raise
+            reply = send()
+        if method in ("Act", "Observe"):
+            self._last_step_call = (method, {**request, "observation": _owned(request["observation"])})
         if self.on_call is not None:
             self.on_call(
                 CallRecord(
@@ -590,6 +601,20 @@ class T2MemClient:
                 )
             )
         return reply
+
+    def _repeat_lost_step(self, request: dict[str, Any], error: WrongStep) -> bool:
+        """The fleet rule (protos/README.md): told the expected step is the one before ``request``'s,
+        the replica that answered it died before storing it; repeat that call, then go on."""
+        last = self._last_step_call
+        if last is None or error.expected is None:
+            return False
+        method, previous = last
+        if previous["episode_id"] != request.get("episode_id") or previous["step"] != error.expected:
+            return False
+        if request.get("step") != error.expected + 1:
+            return False
+        call_with_retries(lambda: self._transport.call(method, previous, self.timeout_s), self.retry_policy)
+        return True
 
 
 def _owned(obs: dict[str, Any]) -> dict[str, Any]:

@@ -1,0 +1,238 @@
+"""A 3-replica fleet (``t2mem-fleet``: embedded Redis, Envoy) against one plain ``t2mem-serve``.
+
+Concurrent VideoUnmask episodes run through Envoy's gRPC front with fixed noise seeds. One test
+SIGKILLs the replica that owns the most of them mid-episode, after making one of its episodes'
+last answered step look unstored (its stored snapshot set back one step: the window where the
+replica died between the reply and the write); the other restarts every replica in turn under
+load. Either way no episode errors, and every action and the final snapshot (state, step, cached
+reply: deterministic bytes) are bit-identical to the same episodes on the single server.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import redis
+
+from client import tasks
+from client.local_server import LocalServer
+from client.sdk import T2MemClient
+
+REPLICA_ARGS = ["--threads", "1", "--max-batch", "1"]  # batches of one: bit-identical to one server
+EPISODES = 4
+SEED = 100000
+
+
+class FleetProcess:
+    """``t2mem-fleet`` as a process, read through its ``--ready-file``."""
+
+    def __init__(self, workdir: Path) -> None:
+        self.ready = workdir / "fleet.json"
+        command = [sys.executable, "-m", "server.fleet", "--replicas", "3", "--grpc-port", "0"]
+        command += ["--http-port", "0", "--admin-port", "0", "--ready-file", str(self.ready), "--"]
+        self.log = workdir / "fleet.log"
+        with open(self.log, "wb") as out:
+            self.process = subprocess.Popen(command + REPLICA_ARGS, stdout=out, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 240
+        while not self.ready.exists():
+            assert self.process.poll() is None, self.log.read_text()
+            assert time.monotonic() < deadline, self.log.read_text()
+            time.sleep(0.2)
+
+    def info(self) -> dict[str, Any]:
+        return json.loads(self.ready.read_text())
+
+    @property
+    def front(self) -> str:
+        grpc = self.info()["grpc"]
+        return f"{grpc['host']}:{grpc['port']}"
+
+    def replica_metric(self, name: str) -> float:
+        """``name`` summed over the replicas answering now (their own /metrics; one being
+        started again is left out)."""
+        total = 0.0
+        for member in self.info()["replicas"]:
+            try:
+                with urllib.request.urlopen(
+                    f"http://127.0.0.1:{member['http_port']}/metrics", timeout=5
+                ) as r:
+                    text = r.read().decode()
+            except OSError:
+                continue
+            total += sum(float(line.split()[1]) for line in text.splitlines() if line.startswith(name + " "))
+        return total
+
+    def wait_replaced(self, name: str, old_pid: int, timeout_s: float = 240) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            member = next(m for m in self.info()["replicas"] if m["name"] == name)
+            if member["pid"] != old_pid:
+                return
+            assert self.process.poll() is None, self.log.read_text()
+            assert time.monotonic() < deadline, self.log.read_text()
+            time.sleep(0.2)
+
+
+@pytest.fixture(scope="module")
+def fleet() -> Iterator[FleetProcess]:
+    with tempfile.TemporaryDirectory(prefix="t2mem-fleet-test-") as tmp:
+        process = FleetProcess(Path(tmp))
+        try:
+            yield process
+        finally:
+            process.process.send_signal(signal.SIGTERM)
+            code = process.process.wait(120)
+            assert code == 0, process.log.read_text()[-3000:]
+            assert "fleet: stopped" in process.log.read_text()
+
+
+@pytest.fixture(scope="module")
+def single() -> Iterator[LocalServer]:
+    with LocalServer.start(args=REPLICA_ARGS) as server:
+        yield server
+
+
+@pytest.fixture(scope="module")
+def frames(single: LocalServer) -> list[list[dict[str, Any]]]:
+    """Per episode, its VideoUnmask frames (demonstration prefix, then the first observation)."""
+    with T2MemClient(single.grpc_address) as client:
+        size = client.metadata.cameras[0].height
+    env = tasks.make("VideoUnmask", image_size=size)
+    out = []
+    for i in range(EPISODES):
+        obs, info = env.reset(seed=SEED + i, difficulty="easy")
+        out.append([*info["demo"], obs])
+    return out
+
+
+def step(client: T2MemClient, frames: list[dict[str, Any]], episode: int, k: int) -> np.ndarray | None:
+    """Call ``k`` of an episode: Observe on even ``k``, Act (writing, fixed noise) on odd."""
+    frame = frames[k % len(frames)]
+    if k % 2 == 0:
+        client.observe(frame)
+        return None
+    return client.infer(frame, write=True, noise_seed=1000 * episode + k)
+
+
+def run_reference(
+    address: str, frames: list[list[dict[str, Any]]], counts: list[int]
+) -> list[dict[str, Any]]:
+    """The same episodes, one after another, on one server: actions and final snapshot each."""
+    out = []
+    for i, n in enumerate(counts):
+        with T2MemClient(address) as client:
+            client.reset(f"fleet-{i}-{n}")
+            actions = [a for k in range(n) if (a := step(client, frames[i], i, k)) is not None]
+            out.append({"actions": actions, "snapshot": client.snapshot().data})
+            client.end()
+    return out
+
+
+def owners(fleet: FleetProcess, episode_ids: list[str]) -> dict[str, str]:
+    store = redis.Redis.from_url(fleet.info()["store"])
+    return {ep: store.hget("t2mem:lease:{" + ep + "}", "owner").decode() for ep in episode_ids}
+
+
+def assert_identical(results: list[dict[str, Any]], reference: list[dict[str, Any]]) -> None:
+    for i, (got, want) in enumerate(zip(results, reference, strict=True)):
+        assert len(got["actions"]) == len(want["actions"]), f"episode {i}"
+        for k, (a, b) in enumerate(zip(got["actions"], want["actions"])):
+            assert a.tobytes() == b.tobytes(), f"episode {i}: action chunk {k} differs"
+        assert got["snapshot"] == want["snapshot"], f"episode {i}: final state differs"
+
+
+def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: LocalServer, frames) -> None:
+    before, after = 4, 8  # calls before the kill (the last one's write made to look unstored), total
+    ids = [f"fleet-{i}-{after}" for i in range(EPISODES)]
+    results: list[dict[str, Any]] = [{} for _ in range(EPISODES)]
+    rewind: dict[str, bytes] = {}
+    errors: list[BaseException] = []
+    paused, resume = threading.Barrier(EPISODES + 1), threading.Event()
+
+    def episode(i: int) -> None:
+        try:
+            with T2MemClient(fleet.front) as client:
+                client.reset(ids[i])
+                actions = []
+                for k in range(after):
+                    if k == before - 1:
+                        rewind[ids[i]] = client.snapshot().data  # the state before call k
+                    if k == before:
+                        paused.wait(60)
+                        resume.wait(60)
+                    if (a := step(client, frames[i], i, k)) is not None:
+                        actions.append(a)
+                results[i] = {"actions": actions, "snapshot": client.snapshot().data}
+                client.end()
+        except BaseException as exc:  # surfaced below
+            errors.append(exc)
+            if not paused.broken:
+                paused.abort()
+
+    threads = [threading.Thread(target=episode, args=(i,)) for i in range(EPISODES)]
+    for t in threads:
+        t.start()
+    paused.wait(120)
+    owned = owners(fleet, ids)
+    victim = max(sorted(set(owned.values())), key=lambda name: list(owned.values()).count(name))
+    lost = next(ep for ep in ids if owned[ep] == victim)
+    member = next(m for m in fleet.info()["replicas"] if m["name"] == victim)
+    os.kill(member["pid"], signal.SIGKILL)
+    store = redis.Redis.from_url(fleet.info()["store"])
+    store.set("t2mem:state:{" + lost + "}", rewind[lost])  # call before-1 answered, its write not stored
+    resume.set()
+    for t in threads:
+        t.join(180)
+    assert not errors, errors
+    assert fleet.replica_metric("t2mem_fleet_restores_total") >= 1
+    assert_identical(results, run_reference(single.grpc_address, frames, [after] * EPISODES))
+    fleet.wait_replaced(victim, member["pid"])  # the launcher started it again on its ports
+
+
+def test_rolling_restart_under_load_loses_nothing(fleet: FleetProcess, single: LocalServer, frames) -> None:
+    done = threading.Event()
+    counts, results = [0] * EPISODES, [{} for _ in range(EPISODES)]
+    errors: list[BaseException] = []
+
+    def episode(i: int) -> None:
+        try:
+            with T2MemClient(fleet.front) as client:
+                n = 0
+                client.reset(f"roll-{i}")
+                actions = []
+                while not done.is_set() or n < 4:
+                    if (a := step(client, frames[i], i, n)) is not None:
+                        actions.append(a)
+                    n += 1
+                counts[i] = n
+                results[i] = {"actions": actions, "snapshot": client.snapshot().data}
+                client.end()
+        except BaseException as exc:
+            errors.append(exc)
+
+    threads = [threading.Thread(target=episode, args=(i,)) for i in range(EPISODES)]
+    for t in threads:
+        t.start()
+    for member in fleet.info()["replicas"]:
+        os.kill(member["pid"], signal.SIGTERM)  # drain: stores every episode, exits
+        fleet.wait_replaced(member["name"], member["pid"])
+        assert not errors, errors
+    done.set()
+    for t in threads:
+        t.join(180)
+    assert not errors, errors
+    assert min(counts) > 4
+    assert_identical(results, run_reference(single.grpc_address, frames, counts))
