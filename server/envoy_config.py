@@ -50,6 +50,7 @@ class EnvoyConfig:
     grpc_port: int = 50051
     http_port: int = 8000
     admin_port: int = 9901  # Envoy's own stats: GET /stats, /clusters
+    admin_host: str | None = None  # default: listen_host (keep it off public networks)
     health_interval_s: float = 0.5
     ejection_s: float = 5.0
     retries: int = 3
@@ -164,7 +165,7 @@ def render_envoy(replicas: Sequence[Replica], cfg: EnvoyConfig = EnvoyConfig()) 
     if not replicas:
         raise ValueError("replicas: expected at least one replica, got none")
     return {
-        "admin": {"address": _address(cfg.listen_host, cfg.admin_port)},
+        "admin": {"address": _address(cfg.admin_host or cfg.listen_host, cfg.admin_port)},
         "static_resources": {
             "listeners": [
                 _listener("t2mem_grpc", cfg, cfg.grpc_port, "replicas_grpc", grpc=True),
