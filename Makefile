@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval bench-train clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval bench-train bench-fleet clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -62,6 +62,12 @@ bench-train: $(STAMP)
 
 bench-server: $(STAMP)
 	$(PYTHON) -m loadtest.bench_server
+
+# A fleet (embedded Redis, 2 replicas, Envoy) vs one server direct: Act throughput and p50/p99,
+# the write-through cost per write beside the write, and the time from a replica's death to its
+# episode's next successful call (loadtest/bench_fleet.py).
+bench-fleet: $(STAMP)
+	$(PYTHON) -m loadtest.bench_fleet
 
 # The paper's latency comparison in process (small scale on a CPU), then a concurrency sweep
 # against a local tiny t2mem-serve; both write their tables and figures under out/.
