@@ -17,6 +17,7 @@ SLOW_PATHS = (
     "tests/client/test_live_",
     "tests/client/test_rollout",
     "t2mem/train/",
+    "tests/server/test_secure_default.py",  # starts servers of its own
 )
 
 
