@@ -582,9 +582,12 @@ class T2MemClient:
         try:
             reply = send()
         except WrongStep as error:
-            if not self._repeat_lost_step(request, error):
+            if not self._repeat_lost_step(request.get("episode_id"), error.expected, request.get("step")):
                 raise
             reply = send()
+        episode = request.get("episode_id")
+        if method == "Snapshot" and self._repeat_lost_step(episode, reply.next_step, self.next_step):
+            reply = send()  # it was of the state before the lost step: taken again after it
         if method in ("Act", "Observe"):
             self._last_step_call = (method, {**request, "observation": _owned(request["observation"])})
         if self.on_call is not None:
@@ -602,16 +605,14 @@ class T2MemClient:
             )
         return reply
 
-    def _repeat_lost_step(self, request: dict[str, Any], error: WrongStep) -> bool:
-        """The fleet rule (protos/README.md): told the expected step is the one before ``request``'s,
-        the replica that answered it died before storing it; repeat that call, then go on."""
+    def _repeat_lost_step(self, episode_id: object, expected: int | None, step: object) -> bool:
+        """The fleet rule (protos/README.md): told the expected step is the one before ``step``,
+        the replica that answered it did not store it; repeat that call (True), then go on."""
         last = self._last_step_call
-        if last is None or error.expected is None:
+        if last is None or expected is None:
             return False
         method, previous = last
-        if previous["episode_id"] != request.get("episode_id") or previous["step"] != error.expected:
-            return False
-        if request.get("step") != error.expected + 1:
+        if previous["episode_id"] != episode_id or previous["step"] != expected or step != expected + 1:
             return False
         call_with_retries(lambda: self._transport.call(method, previous, self.timeout_s), self.retry_policy)
         return True

@@ -380,6 +380,8 @@ class Engine:
                 self.metrics.set_queue_depth(len(self._queue))
                 if not batch:
                     self.store.expire_idle()
+                    if self.replication is not None:  # free the slots of episodes now served elsewhere
+                        self.replication.drop_moved()
                     continue
                 self._run_batch(batch)
                 if self._trace is not None:

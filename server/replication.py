@@ -32,7 +32,9 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
+from redis.exceptions import RedisError
 
+from protos.errors import ErrorCode, protocol_error
 from server.shared_store import LeaseLost, SharedStore
 from sessions import SessionStore
 
@@ -112,7 +114,17 @@ class Replication:
     # -- worker thread -----------------------------------------------------------------------
 
     def before_call(self, call: str, episode_id: str) -> None:
-        """Own the episode before ``call`` touches it (see the module docstring)."""
+        """Own the episode before ``call`` touches it (see the module docstring). An unreachable
+        store fails the call ``unavailable`` (retried by clients and the balancer)."""
+        try:
+            self._own(call, episode_id)
+        except RedisError as exc:
+            self.store_errors.inc()
+            raise protocol_error(
+                ErrorCode.UNAVAILABLE, f"store: expected the shared store to answer, got {type(exc).__name__}"
+            ) from None
+
+    def _own(self, call: str, episode_id: str) -> None:
         epoch = self._epochs.get(episode_id)
         held = episode_id in self.store
         if call in ("reset", "restore"):
@@ -132,6 +144,26 @@ class Replication:
         if lease.state is not None:  # else: unknown everywhere; the call fails "not found"
             self.store.import_snapshot(episode_id, lease.state)
             self.restores.inc()
+
+    def drop_moved(self) -> int:
+        """Drop the held episodes whose lease another replica took (idle worker; one HGET each), so
+        their slots are free before the episodes' next call would find them stale. Returns how many."""
+        dropped = 0
+        for ep, epoch in list(self._epochs.items()):
+            try:
+                if ep not in self.store:  # expired here: a later call restores it
+                    self._epochs.pop(ep, None)
+                    continue
+                if self.shared.owns(ep, epoch):
+                    continue
+                self.store.end(ep)
+            except Exception as exc:  # the store is unreachable, or the episode just ended
+                log.debug("episode %r: not dropped: %s", ep, exc)
+                continue
+            self._epochs.pop(ep, None)
+            self.lease_losses.inc()
+            dropped += 1
+        return dropped
 
     def step_answered(self, episode_id: str, step: int) -> None:
         """Observe/Act of ``step`` answered: hold the episode's next call if its store is due."""
