@@ -9,8 +9,9 @@ The recipe defaults to the config's name when it names one (``tiny``), else ``pa
 ``--set`` overrides recipe fields (``--set cycles=1 --set demo_offset=none``), ``--model-set``
 top-level config fields (``--model-set horizon=16``). ``--resume`` continues the run saved in
 ``CKPT/training`` bit-exactly (same recipe and data); ``--init`` starts a fresh run from another
-checkpoint's weights (same config); with both, ``--init`` applies only while there is nothing to
-resume. ``CKPT`` is a loadable checkpoint after every save.
+checkpoint's weights, config and tokenizer (``--config`` may then be left out; given, it must be
+the checkpoint's: an imported pi0.5 is trained this way); with both, ``--init`` applies only
+while there is nothing to resume. ``CKPT`` is a loadable checkpoint after every save.
 
 ``--data`` takes the native format or a LeRobotDataset v3.0 directory (``t2mem.train.lerobot``);
 ``--lerobot-map`` says which of a LeRobot dataset's features are what (JSON, inline or a file).
@@ -19,6 +20,7 @@ resume. ``CKPT`` is a loadable checkpoint after every save.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -35,7 +37,9 @@ from t2mem.train.trainer import Trainer, init_distributed
 
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="t2mem-train", description="Train T2Mem (Stage 1, alternating 2A/2B).")
-    p.add_argument("--config", required=True, choices=names())
+    p.add_argument(
+        "--config", choices=names(), help="model config (required without --init; default: --init's)"
+    )
     p.add_argument(
         "--data",
         type=Path,
@@ -121,17 +125,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     for problem in dataset.skipped:
         print(f"t2mem-train: skipped {problem}", file=sys.stderr)
-    cfg = get_config(args.config, **_model_overrides(args.model_overrides))
+    source = None
+    if args.init is not None:  # its config and tokenizer (an imported pi0.5 has its own)
+        try:
+            source = checkpoint.load(args.init, device=device)
+        except checkpoint.CheckpointError as err:
+            print(f"t2mem-train: --init {args.init}: {err}", file=sys.stderr)
+            return 2
+    if args.config is None and source is None:
+        print(
+            "t2mem-train: --config: expected a config name (or --init CKPT to take its config)",
+            file=sys.stderr,
+        )
+        return 2
+    if args.config is None:
+        cfg = dataclasses.replace(source.cfg, **_model_overrides(args.model_overrides))
+    else:
+        cfg = get_config(args.config, **_model_overrides(args.model_overrides))
+    if source is not None and source.cfg != cfg:
+        print(
+            f"t2mem-train: --init {args.init}: another config ({source.cfg.name}); leave --config and "
+            "--model-set out to train with the checkpoint's",
+            file=sys.stderr,
+        )
+        return 2
     misfit = data_misfit(cfg, dataset.manifest)
     if misfit:
         print(f"t2mem-train: --data {args.data}: {misfit}", file=sys.stderr)
         return 2
-    policy = T2MemPolicy(cfg, device=device, norm_stats=dataset.norm_stats, seed=r.seed)
-    if args.init and not (args.resume and state.latest(args.out) is not None):
-        source = checkpoint.load(args.init, device=device)
-        if source.cfg != cfg:
-            print(f"t2mem-train: --init {args.init}: another config ({source.cfg.name})", file=sys.stderr)
-            return 2
+    tokenizer = source.tokenizer if source is not None else None
+    policy = T2MemPolicy(cfg, device=device, norm_stats=dataset.norm_stats, seed=r.seed, tokenizer=tokenizer)
+    if source is not None and not (args.resume and state.latest(args.out) is not None):
         policy.load_state_dict(source.state_dict())
     policy.train()
     trainer = Trainer(

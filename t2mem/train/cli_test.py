@@ -16,9 +16,10 @@ BASE = ["--recipe", "test", "--set", "stage1_batch=4", "--set", "demo_offset=2"]
 POLICY_ONLY = ["--set", "stage1_updates=0", "--set", "memory_updates=0", "--set", "policy_updates=1"]
 
 
-def run_cli(*args: str) -> None:
+def run_cli(*args: str, config: str | None = "tiny") -> None:
     env = {k: v for k, v in os.environ.items() if k not in ("RANK", "WORLD_SIZE", "LOCAL_RANK")}
-    cmd = [sys.executable, "-m", "t2mem.train.cli", "--config", "tiny", "--threads", "1", "--no-progress"]
+    cmd = [sys.executable, "-m", "t2mem.train.cli", "--threads", "1", "--no-progress"]
+    cmd += ["--config", config] if config else []
     run = subprocess.run(
         [*cmd, *args], capture_output=True, text=True, timeout=240, env={**env, "OMP_NUM_THREADS": "1"}
     )
@@ -41,6 +42,42 @@ def test_init_applies_under_resume_until_a_state_exists(synthetic_data: Path, tm
     # ... and the policy moved from it (not a fresh random init: that would differ everywhere)
     moved = [k for k in a if not (a[k] == b[k]).all()]
     assert moved and not set(moved) & set(memory)
+
+
+def test_init_from_an_imported_pi05_takes_its_config_and_tokenizer(synthetic_data: Path, tmp_path: Path):
+    """Stage 0 from pi0.5: ``t2mem-import`` then ``t2mem-train --init`` with no ``--config``."""
+    from t2mem import checkpoint
+    from t2mem.config import get_config
+    from t2mem.openpi_import import main as import_main
+    from t2mem.openpi_layout import tiny_sentencepiece, write_openpi_checkpoint
+
+    dims = {"state": 5, "actions": 5}  # the synthetic episodes' state and action sizes
+    stats = {
+        k: {"mean": [0.0] * n, "std": [1.0] * n, "q01": [-1.0] * n, "q99": [1.0] * n} for k, n in dims.items()
+    }
+    pi05, imported, trained = tmp_path / "pi05", tmp_path / "imported", tmp_path / "trained"
+    write_openpi_checkpoint(
+        pi05, get_config("tiny"), seed=3, norm_stats=stats, tokenizer_model=tiny_sentencepiece(200)
+    )
+    assert import_main(["--openpi", str(pi05), "--config", "tiny", "--out", str(imported)]) == 0
+    run_cli(
+        "--data",
+        str(synthetic_data),
+        "--out",
+        str(trained),
+        "--init",
+        str(imported),
+        *BASE,
+        *POLICY_ONLY,
+        config=None,
+    )
+    start, end = checkpoint.load(imported), checkpoint.load(trained)
+    assert end.cfg == start.cfg and end.cfg.tokenizer == "gemma"
+    assert end.tokenizer.encode("pick") == start.tokenizer.encode("pick")  # its tokenizer.model came along
+    a = load_file(str(imported / "model.safetensors"))
+    b = load_file(str(trained / "model.safetensors"))
+    moved = [k for k in a if not (a[k] == b[k]).all()]
+    assert moved and len(moved) < len(a)  # trained from the import, not from a fresh init
 
 
 def test_bad_maps_and_misfits_are_usage_errors(synthetic_data: Path, tmp_path: Path, capsys):
