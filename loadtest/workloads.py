@@ -94,6 +94,7 @@ def build_workloads(scale: str, device: torch.device, dtype: torch.dtype, seed: 
     mcfg, ecfg = scaled_baselines(cfg)
     policy = build_policy(scale, device, dtype, seed)
     policy.requires_grad_(False)
+    policy.plan_writes(max_batch=1)  # the serving write, chosen as t2mem-serve chooses it (batch 1)
     modul = _materialize(FrameSampModul(mcfg, cfg.norm_eps, device="meta"), device, dtype, seed + 1)
     memer = _materialize(QwenVL(ecfg, cfg.norm_eps, device="meta"), device, dtype, seed + 2)
 
