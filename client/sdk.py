@@ -579,15 +579,22 @@ class T2MemClient:
 
         started = time.perf_counter()
 
-        try:
-            reply = send()
-        except WrongStep as error:
-            if not self._repeat_lost_step(request.get("episode_id"), error.expected, request.get("step")):
-                raise
-            reply = send()
-        episode = request.get("episode_id")
-        if method == "Snapshot" and self._repeat_lost_step(episode, reply.next_step, self.next_step):
-            reply = send()  # it was of the state before the lost step: taken again after it
+        episode, repeats = request.get("episode_id"), 0
+        while True:  # the lost-step rule, at most retries + 1 times (while a balancer's routing settles)
+            try:
+                reply = send()
+            except WrongStep as error:
+                if repeats > self.retry_policy.retries or not self._repeat_lost_step(
+                    episode, error.expected, request.get("step")
+                ):
+                    raise
+                repeats += 1
+                continue
+            if method != "Snapshot" or repeats > self.retry_policy.retries:
+                break
+            if not self._repeat_lost_step(episode, reply.next_step, self.next_step):
+                break  # else it was of the state before the lost step: taken again after it
+            repeats += 1
         if method in ("Act", "Observe"):
             self._last_step_call = (method, {**request, "observation": _owned(request["observation"])})
         if self.on_call is not None:

@@ -1,6 +1,6 @@
 """A 3-replica fleet (``t2mem-fleet``: embedded Redis, Envoy) against one plain ``t2mem-serve``.
 
-Concurrent VideoUnmask episodes run through Envoy's gRPC front with fixed noise seeds. One test
+Concurrent VideoUnmask episodes run through Envoy's front (gRPC and HTTP) with fixed noise seeds. One test
 SIGKILLs the replica that owns the most of them mid-episode, after making one of its episodes'
 last answered step look unstored (its stored snapshot set back one step: the window where the
 replica died between the reply and the write); the other restarts every replica in turn under
@@ -55,10 +55,17 @@ class FleetProcess:
     def info(self) -> dict[str, Any]:
         return json.loads(self.ready.read_text())
 
-    @property
-    def front(self) -> str:
-        grpc = self.info()["grpc"]
-        return f"{grpc['host']}:{grpc['port']}"
+    def client(self, episode: int) -> T2MemClient:
+        """A client of Envoy's front: gRPC for even episodes, HTTP for odd ones (both listeners)."""
+        info = self.info()
+        if episode % 2 == 0:
+            return T2MemClient(f"{info['grpc']['host']}:{info['grpc']['port']}")
+        return T2MemClient(f"http://{info['http']['host']}:{info['http']['port']}", transport="http")
+
+    def envoy_stats(self) -> str:
+        admin = self.info()["admin"]
+        with urllib.request.urlopen(f"http://{admin['host']}:{admin['port']}/stats", timeout=5) as r:
+            return r.read().decode()
 
     def replica_metric(self, name: str) -> float:
         """``name`` summed over the replicas answering now (their own /metrics; one being
@@ -164,7 +171,7 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
 
     def episode(i: int) -> None:
         try:
-            with T2MemClient(fleet.front) as client:
+            with fleet.client(i) as client:
                 client.reset(ids[i])
                 actions = []
                 for k in range(after):
@@ -198,6 +205,10 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
         t.join(180)
     assert not errors, errors
     assert fleet.replica_metric("t2mem_fleet_restores_total") >= 1
+    stats = fleet.envoy_stats()  # Envoy's own stats stay reachable; both clusters carried calls
+    for cluster in ("replicas_grpc", "replicas_http"):
+        (line,) = [x for x in stats.splitlines() if x.startswith(f"cluster.{cluster}.upstream_rq_total:")]
+        assert int(line.split(":")[1]) > 0
     assert_identical(results, run_reference(single.grpc_address, frames, [after] * EPISODES))
     fleet.wait_replaced(victim, member["pid"])  # the launcher started it again on its ports
 
@@ -209,7 +220,7 @@ def test_rolling_restart_under_load_loses_nothing(fleet: FleetProcess, single: L
 
     def episode(i: int) -> None:
         try:
-            with T2MemClient(fleet.front) as client:
+            with fleet.client(i) as client:
                 n = 0
                 client.reset(f"roll-{i}")
                 actions = []
