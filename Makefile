@@ -29,10 +29,12 @@ demo: $(STAMP)
 	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --disable-writes
 
 # Tests run torch single-threaded: results do not depend on it, and a shared machine's other
-# processes cannot stall a two-thread barrier.
+# processes cannot stall a two-thread barrier. Two test workers share the two cores (conftest.py:
+# the fleet tests run alone afterwards).
 test: $(STAMP)
 	$(BIN)/ruff check .
-	OMP_NUM_THREADS=1 $(BIN)/pytest -q
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile -m "not serial"
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -m serial
 
 # The fast tier: no server processes, episodes or training runs (conftest.py marks those slow).
 test-fast: $(STAMP)

@@ -232,6 +232,7 @@ def error_for(
 # gRPC statuses a call can fail with before the server's handler named an error code.
 _GRPC_FALLBACK: dict[grpc.StatusCode, str] = {
     grpc.StatusCode.UNAVAILABLE: "unavailable",
+    grpc.StatusCode.CANCELLED: "unavailable",  # a server (or proxy) stopping cut the call: retried
     grpc.StatusCode.DEADLINE_EXCEEDED: "deadline_exceeded",
     grpc.StatusCode.RESOURCE_EXHAUSTED: "payload_too_large",  # a message over a transport limit
     grpc.StatusCode.UNAUTHENTICATED: "unauthenticated",

@@ -78,6 +78,7 @@ def test_grpc_error_reads_the_code_step_and_hint_from_trailing_metadata() -> Non
     ("status", "cls"),
     [
         (grpc.StatusCode.UNAVAILABLE, Unavailable),
+        (grpc.StatusCode.CANCELLED, Unavailable),  # a stopping server or proxy cut the call
         (grpc.StatusCode.RESOURCE_EXHAUSTED, PayloadTooLarge),  # a transport message-size limit
         (grpc.StatusCode.UNIMPLEMENTED, InternalError),
     ],
