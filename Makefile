@@ -46,7 +46,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 
 bench-memory: $(STAMP)
-	$(PYTHON) -m t2mem.bench_memory
+	$(PYTHON) -m loadtest.bench_memory
 
 bench-policy: $(STAMP)
 	$(PYTHON) -m loadtest.bench_policy
