@@ -8,9 +8,7 @@ synchronous run of the same observations.
 
 from __future__ import annotations
 
-import importlib.util
-from collections.abc import Callable, Iterator
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -18,37 +16,10 @@ import pytest
 from safetensors.numpy import load as load_safetensors
 
 from client import CallRecord, EpisodeNotFound, InvalidArgument, RetryPolicy, T2MemClient, WrongStep
-from client.local_server import LocalServer
 
 MakeClient = Callable[..., T2MemClient]
 PROMPT = "lift the cup hiding the red cube"
 RETRY = RetryPolicy(retries=5, base_s=0.02, max_s=0.2)
-
-
-def _retry_module() -> Any:
-    """``test_live_retry`` (its ``CuttingProxy``): the suite imports test files by path."""
-    path = Path(__file__).with_name("test_live_retry.py")
-    spec = importlib.util.spec_from_file_location("t2mem_test_live_retry", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
-CuttingProxy = _retry_module().CuttingProxy
-
-
-@pytest.fixture(params=["grpc", "http"])
-def transport(request: pytest.FixtureRequest) -> str:
-    return request.param
-
-
-@pytest.fixture
-def proxy(live_server: LocalServer, transport: str) -> Iterator[Any]:
-    host, port = live_server.address(transport).removeprefix("http://").rsplit(":", 1)
-    proxy = CuttingProxy((host, int(port)), http2=transport == "grpc")
-    yield proxy
-    proxy.close()
 
 
 @pytest.fixture(scope="module")

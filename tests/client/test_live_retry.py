@@ -1,17 +1,13 @@
 """A connection cut after the server has run a request but before its reply arrives: the client
 re-sends the same step, the server answers from its cache, and nothing is written twice.
 
-``CuttingProxy`` forwards TCP between the client and the live server; once armed, it drops both
-connections at the first byte of the next reply (HTTP/1.1: any byte from the server; HTTP/2: the
-next HEADERS frame of a stream, so the server's SETTINGS, PINGs and WINDOW_UPDATEs pass).
+The ``proxy`` fixture (tests/client/conftest.py, ``CuttingProxy``) forwards TCP between the client
+and the live server and, once armed, drops both connections at the first byte of the next reply.
 """
 
 from __future__ import annotations
 
-import socket
-import struct
-import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -19,117 +15,8 @@ import pytest
 from safetensors.numpy import load as load_safetensors
 
 from client import CallRecord, RetryPolicy, T2MemClient
-from client.local_server import LocalServer
 
 MakeClient = Callable[..., T2MemClient]
-HTTP2_HEADERS = 0x1
-
-
-class CuttingProxy:
-    def __init__(self, upstream: tuple[str, int], http2: bool) -> None:
-        self.upstream = upstream
-        self.http2 = http2
-        self.armed = threading.Event()
-        self.cuts = 0
-        self._listener = socket.create_server(("127.0.0.1", 0))
-        self.port = self._listener.getsockname()[1]
-        self._sockets: list[socket.socket] = []
-        threading.Thread(target=self._accept, daemon=True).start()
-
-    def _accept(self) -> None:
-        while True:
-            try:
-                client, _ = self._listener.accept()
-            except OSError:
-                return
-            server = socket.create_connection(self.upstream)
-            self._sockets += [client, server]
-            threading.Thread(target=self._forward, args=(client, server), daemon=True).start()
-            threading.Thread(target=self._replies, args=(server, client), daemon=True).start()
-
-    def _forward(self, src: socket.socket, dst: socket.socket) -> None:
-        try:
-            while data := src.recv(65536):
-                dst.sendall(data)
-        except OSError:
-            pass
-        _close(src, dst)
-
-    def _replies(self, server: socket.socket, client: socket.socket) -> None:
-        pending = b""
-        try:
-            while data := server.recv(65536):
-                pending += data
-                ready, pending = self._split(pending)
-                client.sendall(ready)
-                if pending and self.armed.is_set() and self._is_reply(pending):
-                    self.armed.clear()
-                    self.cuts += 1
-                    break
-        except OSError:
-            pass
-        _close(server, client)
-
-    def _split(self, buffer: bytes) -> tuple[bytes, bytes]:
-        """(bytes to forward now, bytes held back: from a reply's start while armed)."""
-        if not self.armed.is_set():
-            return buffer, b""
-        if not self.http2:
-            return b"", buffer
-        at = 0
-        while len(buffer) - at >= 9:
-            length = int.from_bytes(buffer[at : at + 3], "big")
-            kind = buffer[at + 3]
-            stream = struct.unpack(">I", buffer[at + 5 : at + 9])[0] & 0x7FFFFFFF
-            if kind == HTTP2_HEADERS and stream:
-                return buffer[:at], buffer[at:]
-            if len(buffer) - at < 9 + length:
-                break
-            at += 9 + length
-        return buffer[:at], buffer[at:]
-
-    def _is_reply(self, held: bytes) -> bool:
-        return not self.http2 or (len(held) >= 9 and held[3] == HTTP2_HEADERS)
-
-    def close(self) -> None:
-        self._listener.close()
-        for sock in self._sockets:
-            _close(sock)
-
-
-def _close(*socks: socket.socket) -> None:
-    for sock in socks:
-        try:
-            sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
-        sock.close()
-
-
-@pytest.fixture(params=["grpc", "http"])
-def transport(request: pytest.FixtureRequest) -> str:
-    return request.param
-
-
-@pytest.fixture
-def proxy(live_server: LocalServer, transport: str) -> Iterator[CuttingProxy]:
-    host, port = live_server.address(transport).removeprefix("http://").rsplit(":", 1)
-    proxy = CuttingProxy((host, int(port)), http2=transport == "grpc")
-    yield proxy
-    proxy.close()
-
-
-@pytest.fixture(scope="module")
-def observations() -> list[dict[str, Any]]:
-    rng = np.random.default_rng(0)
-    return [
-        {
-            "images": {cam: rng.integers(0, 256, (64, 64, 3), dtype=np.uint8) for cam in ("front", "wrist")},
-            "state": rng.standard_normal(5).astype(np.float32),
-            "prompt": "lift the cup hiding the red cube",
-        }
-        for _ in range(3)
-    ]
 
 
 def fast_state(client: T2MemClient) -> dict[str, np.ndarray]:
@@ -138,9 +25,7 @@ def fast_state(client: T2MemClient) -> dict[str, np.ndarray]:
     return tensors
 
 
-def run_calls(
-    client: T2MemClient, observations: list[dict[str, Any]], cut: CuttingProxy | None, at: str
-) -> Any:
+def run_calls(client: T2MemClient, observations: list[dict[str, Any]], cut: Any | None, at: str) -> Any:
     """Act (step 0, with its write), Observe (step 1), Observe (step 2); cut the reply of ``at``."""
     client.reset(prompt="lift the cup hiding the red cube")
     assert client.metadata.prediction_horizon == 64  # fetched before the cut
@@ -156,7 +41,7 @@ def run_calls(
 
 @pytest.mark.parametrize("at", ["Act", "Observe"])
 def test_cut_connection_is_retried_once_and_writes_once(
-    make_client: MakeClient, proxy: CuttingProxy, transport: str, at: str, observations: list[dict[str, Any]]
+    make_client: MakeClient, proxy: Any, transport: str, at: str, observations: list[dict[str, Any]]
 ) -> None:
     address = f"127.0.0.1:{proxy.port}"
     records: list[CallRecord] = []
