@@ -46,30 +46,30 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check .
 
 bench-memory: $(STAMP)
-	$(PYTHON) -m loadtest.bench_memory
+	$(PYTHON) -m t2mem_loadtest.bench_memory
 
 bench-policy: $(STAMP)
-	$(PYTHON) -m loadtest.bench_policy
+	$(PYTHON) -m t2mem_loadtest.bench_policy
 
 bench-tasks: $(STAMP)
-	$(PYTHON) -m loadtest.bench_tasks
+	$(PYTHON) -m t2mem_loadtest.bench_tasks
 
 bench-sessions: $(STAMP)
-	$(PYTHON) -m loadtest.bench_sessions
+	$(PYTHON) -m t2mem_loadtest.bench_sessions
 
 # One training update of Stage 1, 2A and 2B at small scale on the CPU (paper groups, VLM LoRA):
 # medians of 3 updates each after a warm-up, small batches (loadtest/bench_train.py).
 bench-train: $(STAMP)
-	$(PYTHON) -m loadtest.bench_train
+	$(PYTHON) -m t2mem_loadtest.bench_train
 
 bench-server: $(STAMP)
-	$(PYTHON) -m loadtest.bench_server
+	$(PYTHON) -m t2mem_loadtest.bench_server
 
 # A fleet (embedded Redis, 2 replicas, Envoy) vs one server direct: Act throughput and p50/p99,
 # the write-through cost per write beside the write, and the time from a replica's death to its
 # episode's next successful call (loadtest/bench_fleet.py).
 bench-fleet: $(STAMP)
-	$(PYTHON) -m loadtest.bench_fleet
+	$(PYTHON) -m t2mem_loadtest.bench_fleet
 
 # The paper's latency comparison in process (small scale on a CPU), then a concurrency sweep
 # against a local tiny t2mem-serve; both write their tables and figures under out/.
@@ -80,9 +80,14 @@ bench-load: $(STAMP)
 	$(PYTHON) loadtest/load.py
 
 # Regenerate protos/t2mem_pb2{,_grpc}.py and .pyi (commit them; tests/protos checks they are current).
-# The proto is compiled from the repo root, so the generated grpc module imports `protos.t2mem_pb2`.
+# protos/ is installed as t2mem_protos, so the proto is compiled under that virtual path: the
+# generated gRPC module then imports `t2mem_protos.t2mem_pb2`.
 protos: $(STAMP)
-	$(PYTHON) -m grpc_tools.protoc -I . --python_out=. --grpc_python_out=. --pyi_out=. protos/t2mem.proto
+	rm -rf build/protos && mkdir -p build/protos
+	$(PYTHON) -m grpc_tools.protoc -I t2mem_protos=protos --python_out=build/protos \
+		--grpc_python_out=build/protos --pyi_out=build/protos t2mem_protos/t2mem.proto
+	cp build/protos/t2mem_protos/t2mem_pb2.py build/protos/t2mem_protos/t2mem_pb2_grpc.py \
+		build/protos/t2mem_protos/t2mem_pb2.pyi protos/
 
 # The bundled checkpoint's two steps (checkpoints/tiny-videounmask/README.md), 2 processes
 # (DistributedDataParallel, gloo), each resumable: the tiny recipe (t2mem/train/recipe.py) on

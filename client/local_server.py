@@ -42,10 +42,10 @@ class LocalServer:
     def start(
         cls, ckpt: str | Path | None = None, args: Sequence[str] = (), timeout_s: float = 120.0
     ) -> LocalServer:
-        """Start ``t2mem-serve`` (``python -m server.cli``) with ``args`` and wait until it is ready."""
+        """Start ``t2mem-serve`` (``python -m t2mem_server.cli``) with ``args`` and wait until it is ready."""
         with tempfile.TemporaryDirectory(prefix="t2mem-serve-") as tmp:
             ready_file = Path(tmp) / "ready.json"
-            command = [sys.executable, "-u", "-m", "server.cli", "--grpc-port", "0", "--http-port", "0"]
+            command = [sys.executable, "-u", "-m", "t2mem_server.cli", "--grpc-port", "0", "--http-port", "0"]
             command += ["--ready-file", str(ready_file)]
             if ckpt is not None:
                 command += ["--ckpt", str(ckpt)]

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TypeVar
 
-from client.errors import DeadlineExceeded, Overloaded, T2MemError, Unavailable
+from t2mem_client.errors import DeadlineExceeded, Overloaded, T2MemError, Unavailable
 
 T = TypeVar("T")
 

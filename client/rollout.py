@@ -12,7 +12,7 @@ for the duration of the rollout. Images are rendered at the server's camera size
 ``--image-size`` says otherwise. Prints one progress line per episode, the success rate and
 per-call latency percentiles; ``--video`` writes the first episode as a GIF.
 
-``--control-hz HZ`` runs the env on a real-time clock (``client.control``): after the first
+``--control-hz HZ`` runs the env on a real-time clock (``t2mem_client.control``): after the first
 action, tick ``k`` (``act``, then ``env.step``) is due at ``k / HZ`` seconds and late when its
 action comes after ``(k + 1) / HZ``; each episode's line and the summary then give the late ticks
 and by how much, ``act``'s latency between and at chunk boundaries, and the env step's time.
@@ -32,11 +32,11 @@ from typing import Any
 
 import numpy as np
 
-from client.control import ControlClock, TickLog, format_ticks
-from client.errors import T2MemError
-from client.local_server import LocalServer, LocalServerError
-from client.schedule import WriteSchedule
-from client.sdk import CallRecord, T2MemClient
+from t2mem_client.control import ControlClock, TickLog, format_ticks
+from t2mem_client.errors import T2MemError
+from t2mem_client.local_server import LocalServer, LocalServerError
+from t2mem_client.schedule import WriteSchedule
+from t2mem_client.sdk import CallRecord, T2MemClient
 
 PERCENTILES = (50, 90, 99)
 
@@ -73,12 +73,12 @@ def run_episode(
     record: bool = False,
     control_hz: float | None = None,
 ) -> EpisodeResult:
-    """One episode of ``env`` (a ``client.tasks`` env): reset, prefix, act loop, end.
+    """One episode of ``env`` (a ``t2mem_client.tasks`` env): reset, prefix, act loop, end.
 
     The env's ``info["demo"]`` prefix goes through ``client.observe_demo``; then
     ``client.act(obs)`` drives ``env.step`` until it terminates or truncates. ``record`` keeps the
-    observations (for ``client.video.write_gif``). ``control_hz``: every step after the first
-    runs on a ``client.control.ControlClock`` of that rate and goes into ``result.ticks``.
+    observations (for ``t2mem_client.video.write_gif``). ``control_hz``: every step after the first
+    runs on a ``t2mem_client.control.ControlClock`` of that rate and goes into ``result.ticks``.
     """
     calls: list[CallRecord] = []
     chained = client.on_call
@@ -176,7 +176,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(
         prog="t2mem-rollout", description="Run MuJoCo memory-task episodes against a T2Mem server."
     )
-    p.add_argument("--task", default="VideoUnmask", help="a client.tasks task (default VideoUnmask)")
+    p.add_argument("--task", default="VideoUnmask", help="a t2mem_client.tasks task (default VideoUnmask)")
     p.add_argument(
         "--difficulty",
         default="easy",
@@ -223,8 +223,8 @@ def parse_lead(p: argparse.ArgumentParser, text: str | None) -> int | str | None
 
 def rollout(args: argparse.Namespace, address: str) -> list[EpisodeResult]:
     """The episodes of ``args`` against the server at ``address``; prints progress and the summary."""
-    from client.tasks import make  # mujoco: imported only for rollouts
-    from client.video import write_gif
+    from t2mem_client.tasks import make  # mujoco: imported only for rollouts
+    from t2mem_client.video import write_gif
 
     results: list[EpisodeResult] = []
     client = T2MemClient(

@@ -7,11 +7,11 @@
             obs, done = robot.step(policy.act(obs))          # one action per control step
     # leaving the block ends the episode (frees its state on the server)
 
-``act`` runs the episode protocol (``client.schedule``): an ``Act`` with the scheduled write at
+``act`` runs the episode protocol (``t2mem_client.schedule``): an ``Act`` with the scheduled write at
 each chunk boundary, an ``Observe`` of the midpoint observation, the chunk's actions in between.
 Every call carries the episode's next step number; a lost connection or a deadline re-sends the
 same step (the server answers a repeat from its cache and writes nothing), protocol errors surface
-as ``client.errors`` exceptions. Not thread-safe: one client per robot loop.
+as ``t2mem_client.errors`` exceptions. Not thread-safe: one client per robot loop.
 
 What blocks. Writes leave the control loop: the midpoint ``Observe`` and the demonstration
 prefix (``observe_demo``) go to the episode's background lane, one thread that sends them in
@@ -23,7 +23,7 @@ call is raised by the episode's next ``act`` or call (the same exception class a
 raises); the calls queued behind it are dropped unsent, ``next_step`` returns to the failed step,
 and the episode goes on from there. With ``replan_lead`` the next chunk is also requested in the
 lane, ``K`` ticks before its boundary, and ``act`` does not block at boundaries either (see
-``client.schedule``); it waits only if the current chunk runs out before the next one arrives.
+``t2mem_client.schedule``); it waits only if the current chunk runs out before the next one arrives.
 Observations sent in the background are copied first: the caller may reuse its buffers.
 """
 
@@ -44,9 +44,9 @@ from typing import Any
 
 import numpy as np
 
-from client.errors import EpisodeExpired, EpisodeNotFound, T2MemError, WrongStep
-from client.retry import RetryPolicy, call_with_retries
-from client.schedule import (
+from t2mem_client.errors import EpisodeExpired, EpisodeNotFound, T2MemError, WrongStep
+from t2mem_client.retry import RetryPolicy, call_with_retries
+from t2mem_client.schedule import (
     Horizons,
     WriteSchedule,
     auto_lead,
@@ -55,10 +55,10 @@ from client.schedule import (
     max_replan_lead,
     plan_step,
 )
-from client.transports import Transport, make_transport
-from protos.calls import PROTOCOL_VERSION  # the t2mem.v1 protocol this client speaks
-from protos.messages import ActReply, Metadata, ObserveReply, RestoreReply, SnapshotReply
-from protos.wire import ObservationSpec, check_observation
+from t2mem_client.transports import Transport, make_transport
+from t2mem_protos.calls import PROTOCOL_VERSION  # the t2mem.v1 protocol this client speaks
+from t2mem_protos.messages import ActReply, Metadata, ObserveReply, RestoreReply, SnapshotReply
+from t2mem_protos.wire import ObservationSpec, check_observation
 
 LATENCY_WINDOW = 8  # Act latencies kept for replan_lead="auto" (it hides the largest)
 TICK_WINDOW = 32  # intervals between act calls kept to measure the control period
@@ -105,7 +105,7 @@ class T2MemClient:
     """A T2Mem policy behind ``address`` (``host:port``; for HTTP also ``http(s)://host:port``).
 
     Args:
-        transport: ``"grpc"``, ``"http"``, or a ``client.transports.Transport`` to use as is.
+        transport: ``"grpc"``, ``"http"``, or a ``t2mem_client.transports.Transport`` to use as is.
         token: the server's bearer token, if it has one.
         timeout_s: deadline of one call attempt.
         retries: attempts after the first on unavailability, overload or a deadline.
@@ -113,7 +113,7 @@ class T2MemClient:
         on_call: told of every server call (``CallRecord``), e.g. to collect latencies; calls of
             the background lane tell it from the lane's thread.
         replan_lead: None (replan at the boundary, blocking), ``K`` ticks (request each chunk
-            ``K`` control steps before its boundary, ``1 .. client.schedule.max_replan_lead``), or
+            ``K`` control steps before its boundary, ``1 .. t2mem_client.schedule.max_replan_lead``), or
             ``"auto"`` (the largest of the last Act latencies in ticks of the control period,
             plus one).
         control_hz: the robot's control rate, for ``replan_lead="auto"``; measured from the
@@ -121,7 +121,7 @@ class T2MemClient:
         max_in_flight: background calls queued or on the wire before the next one waits.
         tls, root_certs: TLS to the server (both transports): ``tls=True`` verifies it against
             the system's roots, ``root_certs=PATH`` against a PEM bundle (a private CA); either
-            turns TLS on (``client.transports``).
+            turns TLS on (``t2mem_client.transports``).
     """
 
     def __init__(

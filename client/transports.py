@@ -1,8 +1,8 @@
 """Two ways to the server, one interface: ``call(method, request, timeout_s) -> reply``.
 
-``method`` is a call of the protocol's table (``protos.calls.CALLS``: ``"Act"``, ``"Observe"``,
+``method`` is a call of the protocol's table (``t2mem_protos.calls.CALLS``: ``"Act"``, ``"Observe"``,
 ...); ``request`` holds the proto's field names with the observation as a dict of numpy arrays;
-the reply is the call's ``protos.messages`` dataclass. A failed call raises the ``client.errors``
+the reply is the call's ``t2mem_protos.messages`` dataclass. A failed call raises the ``t2mem_client.errors``
 class of its code. Every call of an episode also carries the episode ID outside the body
 (``EPISODE_HEADER``, as gRPC metadata or an HTTP header), so a load balancer can route by it.
 
@@ -10,7 +10,7 @@ class of its code. Every call of an episode also carries the episode ID outside 
   reconnects after a dropped connection), TLS when asked; errors from the ``t2mem-error-*``
   trailing metadata.
 - ``HttpTransport``: one ``httpx.Client`` (a keep-alive connection pool), msgpack bodies
-  (``protos.wire``), ``POST /v1/<call>``; errors from the ``{"error": {...}}`` body.
+  (``t2mem_protos.wire``), ``POST /v1/<call>``; errors from the ``{"error": {...}}`` body.
 
 TLS: ``tls=True`` verifies the server against the system's roots, ``root_certs=PATH`` against a
 PEM bundle of one's own (a private CA); either one turns TLS on. ``https://`` addresses use TLS.
@@ -26,11 +26,11 @@ from typing import Any, Protocol
 import grpc
 import httpx
 
-from client.errors import DeadlineExceeded, T2MemError, Unavailable
-from protos import errors, wire
-from protos import t2mem_pb2_grpc as pb_grpc
-from protos.calls import CALLS, request_fields
-from protos.messages import reply_from_mapping, reply_from_proto
+from t2mem_client.errors import DeadlineExceeded, T2MemError, Unavailable
+from t2mem_protos import errors, wire
+from t2mem_protos import t2mem_pb2_grpc as pb_grpc
+from t2mem_protos.calls import CALLS, request_fields
+from t2mem_protos.messages import reply_from_mapping, reply_from_proto
 
 MSGPACK = "application/msgpack"
 EPISODE_HEADER = "x-t2mem-episode-id"  # the episode of a call, for routing (balancers hash it)

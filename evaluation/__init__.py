@@ -1,6 +1,6 @@
 """Data collection and evaluation on the MuJoCo memory tasks (the simulator side of training).
 
-This package may import the simulator (``client.tasks``), the SDK and ``t2mem``; ``t2mem`` never
+This package may import the simulator (``t2mem_client.tasks``), the SDK and ``t2mem``; ``t2mem`` never
 imports it. Modules:
 
     collect        ``t2mem-collect``: expert episodes in the ``t2mem.train.data`` format

@@ -5,7 +5,7 @@
                [--workers 2] [--server HOST:PORT] [--retention-episodes 20] [--data DIR]
 
 Every shipped task is accepted (``--task``, any difficulty the task has, e.g. ``easy-continuous``);
-``--conditions`` defaults to the task's (``evaluation.conditions.default_conditions``: VideoUnmask's
+``--conditions`` defaults to the task's (``t2mem_evaluation.conditions.default_conditions``: VideoUnmask's
 seven, the others every condition defined for them) and must be among those defined for it.
 Without ``--server`` a local ``t2mem-serve --ckpt CKPT`` runs for the evaluation. Environment
 seeds ``first-seed ..`` (held out: training data starts at seed 0) are the target episodes of
@@ -31,9 +31,9 @@ from typing import Any
 
 from tqdm import tqdm
 
-from client.local_server import LocalServer, LocalServerError
-from evaluation import report
-from evaluation.conditions import (
+from t2mem_client.local_server import LocalServer, LocalServerError
+from t2mem_evaluation import report
+from t2mem_evaluation.conditions import (
     CONDITIONS,
     CUP_PREFIX_TASKS,
     SANITY,
@@ -42,8 +42,8 @@ from evaluation.conditions import (
     default_conditions,
     task_conditions,
 )
-from evaluation.runner import Job, run_jobs
-from protos.errors import InvalidArgument
+from t2mem_evaluation.runner import Job, run_jobs
+from t2mem_protos.errors import InvalidArgument
 
 FIRST_EVAL_SEED = 100_000  # held-out target episodes start here (t2mem-collect starts at 0)
 DONOR_POOL = 60  # seeds after the targets searched for conflicting donors
@@ -79,7 +79,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         prog="t2mem-eval", description="Evaluate a checkpoint under memory interventions."
     )
     p.add_argument("--ckpt", type=Path, required=True)
-    from client.tasks import TASKS
+    from t2mem_client.tasks import TASKS
 
     difficulties = list(dict.fromkeys(d for t in TASKS.values() for d in t.difficulties))
     p.add_argument("--task", default="VideoUnmask", choices=sorted(TASKS))
@@ -130,7 +130,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def task_facts(task: str, difficulty: str, seeds: Sequence[int]) -> dict[int, dict[str, Any]]:
     """Each seed's layout parameters (``info["layout"]``) and prompt; for the cup tasks also the
     prompt colour, target cup and colour order. Physics only, no rendering."""
-    from client.tasks import make
+    from t2mem_client.tasks import make
 
     env = make(task, render=False)
     try:
@@ -232,8 +232,8 @@ def overlap(data_dir: Path, facts: dict[int, dict[str, Any]]) -> dict[str, Any]:
 
 def evaluate(args: argparse.Namespace, address: str) -> tuple[list[Outcome], dict[int, int], int]:
     """Every job against the server at ``address``: (outcomes, donors, the server's write stride)."""
-    from client.sdk import T2MemClient
-    from client.tasks import make
+    from t2mem_client.sdk import T2MemClient
+    from t2mem_client.tasks import make
 
     with T2MemClient(address, args.transport) as probe:
         size, stride = probe.metadata.cameras[0].height, probe.horizons.write_stride
@@ -325,9 +325,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def run_retention(args: argparse.Namespace) -> dict[str, Any]:
-    from client.tasks import make
-    from evaluation.retention import retention
     from t2mem.checkpoint import load
+    from t2mem_client.tasks import make
+    from t2mem_evaluation.retention import retention
 
     policy = load(args.ckpt)
     env = make(args.task, image_size=policy.cfg.vision.image_size)

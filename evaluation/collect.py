@@ -74,7 +74,7 @@ def task_meta(env: Any) -> dict[str, Any]:
         if value is not None:
             meta[key] = value.tolist() if isinstance(value, np.ndarray) else value
     if getattr(env, "episode_layout", None):
-        meta["layout"] = env.episode_layout  # client.tasks: the episode's layout parameters
+        meta["layout"] = env.episode_layout  # t2mem_client.tasks: the episode's layout parameters
     return meta
 
 
@@ -88,7 +88,7 @@ def collect(
     tail_steps: int = 32,
 ) -> data.Manifest:
     """Collect (or complete) a dataset; returns its manifest. Prints what it reuses and redoes."""
-    from client.tasks import ACTION_FIELDS, CAMERAS, make, make_expert  # the simulator: only here
+    from t2mem_client.tasks import ACTION_FIELDS, CAMERAS, make, make_expert  # the simulator: only here
 
     out.mkdir(parents=True, exist_ok=True)
     env = make(task, image_size=image_size)
@@ -151,8 +151,8 @@ def collect(
 def to_lerobot(native: Path, out: Path, crf: int = lerobot.VideoSettings.crf) -> dict[str, Any]:
     """Write the usable episodes of the native dataset ``native`` as a LeRobot dataset at ``out``,
     at the tasks' control rate, with the tasks' state and action names; returns info.json."""
-    from client.tasks import ACTION_FIELDS
-    from client.tasks.scene import CONTROL_HZ
+    from t2mem_client.tasks import ACTION_FIELDS
+    from t2mem_client.tasks.scene import CONTROL_HZ
 
     manifest = data.read_manifest(native)
     info = lerobot.convert(
@@ -172,7 +172,7 @@ def to_lerobot(native: Path, out: Path, crf: int = lerobot.VideoSettings.crf) ->
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="t2mem-collect", description=__doc__.split("\n\n")[0])
-    from client.tasks import TASKS
+    from t2mem_client.tasks import TASKS
 
     p.add_argument("--task", default="VideoUnmask", choices=sorted(TASKS))
     difficulties = list(dict.fromkeys(d for t in TASKS.values() for d in t.difficulties))

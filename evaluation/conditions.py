@@ -36,9 +36,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from client.rollout import run_episode
-from client.schedule import WriteSchedule, demo_frames
-from client.sdk import T2MemClient
+from t2mem_client.rollout import run_episode
+from t2mem_client.schedule import WriteSchedule, demo_frames
+from t2mem_client.sdk import T2MemClient
 
 OCCLUSION_FRAME = 32  # VideoUnmask: the cups cover the cubes completely from this prefix frame
 VIEW_FRAME = 8  # the prefix frame shown by the privileged "view" check (cubes uncovered)

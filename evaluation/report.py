@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from evaluation.conditions import CONDITIONS, SANITY, Outcome
+from t2mem_evaluation.conditions import CONDITIONS, SANITY, Outcome
 
 LABELS = {
     "normal": "normal (demo memory)",

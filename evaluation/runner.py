@@ -13,8 +13,8 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from client.sdk import T2MemClient
-from evaluation.conditions import Outcome, run_condition
+from t2mem_client.sdk import T2MemClient
+from t2mem_evaluation.conditions import Outcome, run_condition
 
 
 @dataclass(frozen=True)

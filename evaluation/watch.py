@@ -1,6 +1,6 @@
 """Success during training: evaluate each new save of a ``t2mem-train`` run as it appears.
 
-    python -m evaluation.watch --run CKPT [--episodes 18] [--conditions normal no_writes]
+    python -m t2mem_evaluation.watch --run CKPT [--episodes 18] [--conditions normal no_writes]
 
 Polls ``CKPT/training/latest.json``; for every new update it copies that save's checkpoint (the
 trainer may delete it later), plays the episodes through a local ``t2mem-serve`` and the SDK
@@ -20,18 +20,18 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from client.local_server import LocalServer
-from evaluation.conditions import CONDITIONS, SANITY
-from evaluation.report import summarize
-from evaluation.runner import Job, run_jobs
 from t2mem.train.recipe import Recipe
+from t2mem_client.local_server import LocalServer
+from t2mem_evaluation.conditions import CONDITIONS, SANITY
+from t2mem_evaluation.report import summarize
+from t2mem_evaluation.runner import Job, run_jobs
 
 SUCCESS_FILE = "success.jsonl"
 
 
 def evaluate_save(step_dir: Path, conditions: Sequence[str], episodes: int, first_seed: int) -> dict:
     """Success per condition of one saved checkpoint (copied first), through a local server."""
-    from client.tasks import make
+    from t2mem_client.tasks import make
 
     with tempfile.TemporaryDirectory() as tmp:
         ckpt = Path(tmp) / "ckpt"
@@ -50,7 +50,7 @@ def evaluate_save(step_dir: Path, conditions: Sequence[str], episodes: int, firs
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m evaluation.watch", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m t2mem_evaluation.watch", description=__doc__.split("\n\n")[0])
     p.add_argument("--run", type=Path, required=True, help="the --out directory of t2mem-train")
     p.add_argument("--episodes", type=int, default=18)
     p.add_argument("--first-seed", type=int, default=100_000)

@@ -14,8 +14,8 @@ machine's load shows in all of them):
 - ``background``: writes in the background lane, chunks replanned at the boundary (the default);
 - ``lead-auto``: writes in the background, chunks requested ``replan_lead="auto"`` ticks early.
 
-Each robot is a thread with its own client running ``loadtest.load`` episodes (prefix at the
-write stride, 96 control steps) on a ``client.control`` clock; ticks are counted after each
+Each robot is a thread with its own client running ``t2mem_loadtest.load`` episodes (prefix at the
+write stride, 96 control steps) on a ``t2mem_client.control`` clock; ticks are counted after each
 episode's first action. Prints, per mode and robot count: ticks, late ticks (% and by how much;
 how many of them had an ``act`` longer than a period, the others started late: behind the clock
 or woken late by a busy host), ms p50 / p99 / max of the ticks' start delay and of ``act``
@@ -34,11 +34,11 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from client.control import ControlClock, TickLog
-from client.local_server import LocalServer
-from client.sdk import T2MemClient
-from loadtest import load
-from loadtest.stats import format_load, load_average
+from t2mem_client.control import ControlClock, TickLog
+from t2mem_client.local_server import LocalServer
+from t2mem_client.sdk import T2MemClient
+from t2mem_loadtest import load
+from t2mem_loadtest.stats import format_load, load_average
 
 MODES: dict[str, dict[str, Any]] = {
     "no-policy": {},

@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 import redis
 
-from client import tasks
-from client.local_server import LocalServer
-from client.sdk import T2MemClient
-from server.fleet import Fleet
+from t2mem_client import tasks
+from t2mem_client.local_server import LocalServer
+from t2mem_client.sdk import T2MemClient
+from t2mem_server.fleet import Fleet
 
 
 def cpu_name() -> str:

@@ -11,7 +11,7 @@ The HTTP floor is the same for the HTTP front-end: a bare ASGI app on uvicorn (t
 front-end runs on, with the same options) that reads the whole msgpack body and answers a fixed
 body of an Act reply's size, timed with an ``httpx.Client`` as the SDK uses it.
 
-Run as ``python -m loadtest.bench_floor [--http] --reply-bytes N``: serves on a free loopback
+Run as ``python -m t2mem_loadtest.bench_floor [--http] --reply-bytes N``: serves on a free loopback
 port and prints ``port <n>`` once listening.
 """
 
@@ -27,7 +27,7 @@ import time
 import grpc
 import httpx
 
-from client.transports import GRPC_OPTIONS
+from t2mem_client.transports import GRPC_OPTIONS
 
 METHOD = "/t2mem.bench.Echo/Echo"
 
@@ -76,7 +76,7 @@ def _serve_http(reply_bytes: int) -> None:
 
 
 def _start(reply_bytes: int, http: bool) -> tuple[subprocess.Popen, int]:
-    command = [sys.executable, "-m", "loadtest.bench_floor", "--reply-bytes", str(reply_bytes)]
+    command = [sys.executable, "-m", "t2mem_loadtest.bench_floor", "--reply-bytes", str(reply_bytes)]
     proc = subprocess.Popen([*command, *(["--http"] if http else [])], stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline() if proc.stdout else ""
     if not line.startswith("port "):
@@ -135,7 +135,9 @@ def http_echo_floor(
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m loadtest.bench_floor", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m t2mem_loadtest.bench_floor", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--reply-bytes", type=int, default=1500)
     p.add_argument("--http", action="store_true", help="a bare uvicorn echo app instead of grpc.aio")
     args = p.parse_args(argv)

@@ -1,4 +1,5 @@
-"""Per-stage latency of the policy at batch 1: ``python -m loadtest.bench_policy`` (``make bench-policy``).
+"""Per-stage latency of the policy at batch 1: ``python -m t2mem_loadtest.bench_policy``
+(``make bench-policy``).
 
 For each config (tiny, small, reference where it fits) it times one ``act`` with its write
 committed afterwards and one ``observe``, stage by stage (prefix, interface + reads, denoise,
@@ -116,7 +117,7 @@ def bench_config(name: str, device: torch.device, dtype: torch.dtype, warmup: in
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m loadtest.bench_policy", description=__doc__.split("\n")[0]
+        prog="python -m t2mem_loadtest.bench_policy", description=__doc__.split("\n")[0]
     )
     parser.add_argument("--configs", default="tiny,small,reference")
     parser.add_argument("--threads", type=int, default=2)

@@ -1,4 +1,4 @@
-"""Serving benchmark: ``make bench-server`` (``python -m loadtest.bench_server``).
+"""Serving benchmark: ``make bench-server`` (``python -m t2mem_loadtest.bench_server``).
 
 Two ``t2mem-serve`` processes of the same checkpoint on loopback: batching on
 (``--max-batch 16``) and off (``--max-batch 1``). Every request is an Act with its scheduled
@@ -10,7 +10,7 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   denoise). p50 and p99, with the median of each part.
   Beside it, two floors with the same spacing: the round trip of a Metadata call (no payload, no
   model), and that of the same Act request through a bare ``grpc.aio`` echo server with no
-  t2mem code (``loadtest.bench_floor``): what any Python gRPC server pays for it on the machine.
+  t2mem code (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine.
   And the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body.
 * Memory under a flood: 32 concurrent Acts of ~14 MiB each (two 1920x1216 images) against a
   fresh server with a 64 MiB in-flight byte budget and one with an unbounded budget: the servers'
@@ -38,12 +38,12 @@ import grpc
 import httpx
 import numpy as np
 
-from client.local_server import LocalServer
-from client.transports import GRPC_OPTIONS
-from loadtest.bench_floor import echo_floor, http_echo_floor
-from protos import t2mem_pb2 as pb
-from protos import t2mem_pb2_grpc as pb_grpc
-from protos import wire
+from t2mem_client.local_server import LocalServer
+from t2mem_client.transports import GRPC_OPTIONS
+from t2mem_loadtest.bench_floor import echo_floor, http_echo_floor
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos import t2mem_pb2_grpc as pb_grpc
+from t2mem_protos import wire
 
 IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
@@ -51,7 +51,7 @@ CONCURRENCY = (1, 4, 16)
 
 
 def serving(ckpt: Path | None, threads: int, *extra: str) -> LocalServer:
-    """A local ``t2mem-serve`` on free ports (``client.local_server``), stopped on exit."""
+    """A local ``t2mem-serve`` on free ports (``t2mem_client.local_server``), stopped on exit."""
     return LocalServer.start(ckpt, [*extra, *(["--threads", str(threads)] if threads else [])])
 
 
@@ -291,7 +291,9 @@ def _timed(fn, requests: int, gap_s: float) -> float:
 
 
 def main(argv: list[str] | None = None) -> None:
-    p = argparse.ArgumentParser(prog="python -m loadtest.bench_server", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="python -m t2mem_loadtest.bench_server", description=__doc__.splitlines()[0]
+    )
     p.add_argument("--ckpt", type=Path, help="checkpoint directory (default: the bundled one)")
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads of the servers (0: the server's default)"
@@ -353,7 +355,8 @@ def main(argv: list[str] | None = None) -> None:
     for name, what in (("grpc", "grpc.aio"), ("http", "uvicorn")):
         b, o = bare[name], over[name]
         print(
-            f"bare {what} echo of the same Act request (loadtest.bench_floor: no t2mem code, same spacing): "
+            f"bare {what} echo of the same Act request "
+            "(t2mem_loadtest.bench_floor: no t2mem code, same spacing): "
             f"p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms; overhead / echo: "
             f"p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
         )

@@ -1,6 +1,6 @@
 """Benchmark of the session store's tier moves at reference size, against plain copies of the same bytes.
 
-    python -m loadtest.bench_sessions [--spill-dir DIR] [--repeats N] [--host-budget-gib G]
+    python -m t2mem_loadtest.bench_sessions [--spill-dir DIR] [--repeats N] [--host-budget-gib G]
 
 For one reference state (L=18, H=16, d=64, h=256, FP32 = 36.35 MiB) it prints the median latency
 of each move the store makes (device->host, host->device, host->disk, disk->host) beside a plain
@@ -32,13 +32,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from sessions.budget import StoreConfig
-from sessions.host import HostPool, plan_chunks
-from sessions.pool import SlotPool
-from sessions.spec import StateSpec
-from sessions.spill import SpillDir
-from sessions.store import SessionStore
 from t2mem.memory import init_state
+from t2mem_sessions.budget import StoreConfig
+from t2mem_sessions.host import HostPool, plan_chunks
+from t2mem_sessions.pool import SlotPool
+from t2mem_sessions.spec import StateSpec
+from t2mem_sessions.spill import SpillDir
+from t2mem_sessions.store import SessionStore
 
 REFERENCE = {"layers": 18, "heads": 16, "head_dim": 64, "hidden": 256}
 GIB = 1 << 30
@@ -75,7 +75,7 @@ def main(argv: list[str] | None = None) -> None:
 
 def _parse(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="python -m loadtest.bench_sessions", description=__doc__.splitlines()[0]
+        prog="python -m t2mem_loadtest.bench_sessions", description=__doc__.splitlines()[0]
     )
     parser.add_argument("--spill-dir", default=tempfile.gettempdir(), help="where spill files go")
     parser.add_argument("--repeats", type=int, default=21, help="timed repetitions per figure")

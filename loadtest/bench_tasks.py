@@ -1,6 +1,6 @@
 """Environment throughput: control steps per second with both cameras rendered, and physics-only.
 
-    python -m loadtest.bench_tasks [--image-size 224] [--steps 150] [--repeats 3] [--difficulty easy]
+    python -m t2mem_loadtest.bench_tasks [--image-size 224] [--steps 150] [--repeats 3] [--difficulty easy]
 
 Each figure is the median over ``--repeats`` runs of ``--steps`` expert-driven ``env.step`` calls
 (resets, including any video prefix, are not timed).
@@ -12,7 +12,7 @@ import argparse
 import statistics
 import time
 
-from client.tasks import DIFFICULTIES, TASKS, make, make_expert
+from t2mem_client.tasks import DIFFICULTIES, TASKS, make, make_expert
 
 
 def steps_per_second(task: str, render: bool, image_size: int, steps: int, difficulty: str) -> float:

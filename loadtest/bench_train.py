@@ -1,6 +1,6 @@
 """Time one training update of each stage (1, 2A, 2B) at the ``small`` scale on this CPU.
 
-``python -m loadtest.bench_train [--repeats N] [--frames B1] [--sequences B2]`` (``make bench-train``)
+``python -m t2mem_loadtest.bench_train [--repeats N] [--frames B1] [--sequences B2]`` (``make bench-train``)
 
 The real ``t2mem.train.Trainer`` runs the ``paper`` recipe's groups (VLM LoRA rank 16 in Stages
 1 and 2B, base VLM and vision frozen, proprio projection from 2B) on a synthetic dataset written
@@ -87,7 +87,7 @@ def write_dataset(root: Path, episodes: int = 4, demo: int = 9, steps: int = 6) 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m loadtest.bench_train", description=__doc__.split("\n")[0]
+        prog="python -m t2mem_loadtest.bench_train", description=__doc__.split("\n")[0]
     )
     parser.add_argument("--config", default="small")
     parser.add_argument("--repeats", type=int, default=3, help="timed updates per stage (after one warm-up)")

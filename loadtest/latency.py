@@ -3,7 +3,7 @@
     python loadtest/profile.py [--scale small] [--device cpu|cuda] [--dtype float32|bfloat16]
                                [--quick] [--out out/profile] [--threads 1]
 
-Three workloads at the same scale, precision and backbone sizes (``loadtest.workloads``; shapes
+Three workloads at the same scale, precision and backbone sizes (``t2mem_loadtest.workloads``; shapes
 and their scaling in ``t2mem.baselines.scaling``), random weights:
 
     T2Mem            ``T2MemPolicy.act`` with its scheduled write, then ``commit_write`` (in place,
@@ -34,7 +34,7 @@ Memory-only latency, the latency the memory adds over the memory-free policy:
 End-to-end latency: T2Mem act + write; FrameSamp+Modul one call; MemER high level + low level
 (their sum's distribution is that of every pair of a high-level and a low-level measurement).
 Medians with p10-p90; ratios are baseline / T2Mem of the medians. Beside the measurements it
-prints the analytic FLOPs and bytes of each workload (``loadtest.flops``) at reference scale
+prints the analytic FLOPs and bytes of each workload (``t2mem_loadtest.flops``) at reference scale
 (BF16 weights, as MemER ran in the paper; FP32 fast state) and at the run's scale and dtype.
 
 Outputs in ``--out``: profile.md (the printed tables), profile.json, profile.png (memory-only
@@ -57,12 +57,12 @@ from typing import Any
 import torch
 from tqdm import tqdm
 
-from loadtest.flops import A5000_BYTES_S, A5000_FLOPS, Analytic, analytic_workloads
-from loadtest.stats import format_load, load_average, pairwise_sums, summary
-from loadtest.workloads import build_workloads, model_bytes
 from t2mem.config import get_config, names
 from t2mem.runtime import available_bytes, tune_allocator
 from t2mem.timing import synchronize
+from t2mem_loadtest.flops import A5000_BYTES_S, A5000_FLOPS, Analytic, analytic_workloads
+from t2mem_loadtest.stats import format_load, load_average, pairwise_sums, summary
+from t2mem_loadtest.workloads import build_workloads, model_bytes
 
 WORKLOADS = ("t2mem", "framesamp_modul", "memer")
 LABELS = {

@@ -8,7 +8,7 @@ At each concurrency level N, N threads each drive their own ``client.T2MemClient
 whole episodes of the real protocol: ``reset``, the demonstration prefix (``observe_demo``, at
 the write stride), then ``act`` at every control step (an ``Act`` with its scheduled write at
 each chunk boundary, an ``Observe`` at the midpoint, the chunk's actions in between; the SDK's
-``client.schedule``), then ``end``. Observations are synthetic: random uint8 images of the
+``t2mem_client.schedule``), then ``end``. Observations are synthetic: random uint8 images of the
 cameras' sizes and a random state of the proprio dim from the server's Metadata. A level ends
 when its measured control steps reach ``--steps`` or after ``--duration-s`` (the first
 ``--warmup-s`` are not measured), whichever comes first; episodes in flight are ended.
@@ -17,7 +17,7 @@ whole episodes, Reset to End, fell inside its measured window, so every call typ
 ``--quick``: levels of 1 and 2 episodes, 1.5 s each (and at least one whole episode), 40-step
 episodes (for tests).
 
-``--control-hz HZ`` runs every robot on a real-time clock (``client.control``: after the first
+``--control-hz HZ`` runs every robot on a real-time clock (``t2mem_client.control``: after the first
 action, tick k is due at k / HZ and late when its ``act`` returns after (k + 1) / HZ) instead of
 back to back; ``--replan-lead`` requests chunks ahead of their boundaries
 (``T2MemClient(replan_lead=)``); ``--wait-writes`` waits for each background write inside its
@@ -31,7 +31,7 @@ client latency p50/p90/p95/p99 per call type (retries included), the server's pe
 total) and errors by type. Outputs in ``--out``: load.csv (one row per level and call type),
 load.json, load.png (latency and throughput against concurrency).
 
-Without ``--server`` a local ``t2mem-serve`` (``client.local_server``; ``--ckpt``, default its
+Without ``--server`` a local ``t2mem-serve`` (``t2mem_client.local_server``; ``--ckpt``, default its
 bundled tiny checkpoint) runs on free loopback ports for the sweep and is stopped at the end.
 Addresses other than loopback are refused unless ``--allow-remote``.
 """
@@ -57,12 +57,12 @@ from urllib.parse import urlsplit
 import numpy as np
 from tqdm import tqdm
 
-from client.control import ControlClock, TickLog
-from client.errors import T2MemError
-from client.local_server import LocalServer, LocalServerError
-from client.sdk import CallRecord, T2MemClient
-from loadtest.stats import format_load, load_average, percentiles
-from protos.messages import TIMING_FIELDS, Metadata
+from t2mem_client.control import ControlClock, TickLog
+from t2mem_client.errors import T2MemError
+from t2mem_client.local_server import LocalServer, LocalServerError
+from t2mem_client.sdk import CallRecord, T2MemClient
+from t2mem_loadtest.stats import format_load, load_average, percentiles
+from t2mem_protos.messages import TIMING_FIELDS, Metadata
 
 PERCENTILES = (50, 90, 95, 99)
 METHODS = ("Reset", "Observe", "Act", "End")

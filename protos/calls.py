@@ -2,7 +2,7 @@
 
 Each ``CallSpec`` names a ``PolicyService`` call (``"Act"``), its HTTP route (``POST /v1/act``),
 its gRPC messages, its request type (a frozen dataclass below) and its reply type
-(``protos.messages``). ``parse_request`` is the one validation of a request: both front-ends turn
+(``t2mem_protos.messages``). ``parse_request`` is the one validation of a request: both front-ends turn
 what they received into a plain mapping of field names to values and hand it here (through the
 engine, which adds the model's own rules for an observation); the SDK uses the same rules to fail
 early. A failure is an ``invalid_argument`` naming the field and what was expected.
@@ -12,7 +12,7 @@ Field rules (the proto's types, enforced the same on every transport):
     episode_id   a string of 1 to MAX_EPISODE_ID_LENGTH characters
     step         an integer in [0, 2**64)            noise_seed  the same, or absent
     write, keep_step, disable_writes, enabled        booleans (no 0/1, no strings)
-    observation  an observation (``protos.wire.check_observation`` and the model's checks)
+    observation  an observation (``t2mem_protos.wire.check_observation`` and the model's checks)
     data         snapshot bytes (base64 text in JSON)
 """
 
@@ -26,10 +26,10 @@ from typing import Any
 
 import numpy as np
 
-from protos import messages
-from protos import t2mem_pb2 as pb
-from protos.errors import invalid
-from protos.wire import WireError, observation_from_proto
+from t2mem_protos import messages
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.errors import invalid
+from t2mem_protos.wire import WireError, observation_from_proto
 
 PROTOCOL_VERSION = 1
 MAX_EPISODE_ID_LENGTH = 256

@@ -16,8 +16,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
-from protos import t2mem_pb2 as pb
-from protos.wire import WireError, tensor_from_proto, tensor_to_proto
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.wire import WireError, tensor_from_proto, tensor_to_proto
 
 TIMING_FIELDS: tuple[str, ...] = tuple(f.name for f in pb.Timings.DESCRIPTOR.fields)
 

@@ -3,7 +3,7 @@
 import grpc
 import warnings
 
-from protos import t2mem_pb2 as protos_dot_t2mem__pb2
+from t2mem_protos import t2mem_pb2 as t2mem__protos_dot_t2mem__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
 GRPC_VERSION = grpc.__version__
@@ -18,7 +18,7 @@ except ImportError:
 if _version_not_supported:
     raise RuntimeError(
         f'The grpc package installed is at version {GRPC_VERSION},'
-        + ' but the generated code in protos/t2mem_pb2_grpc.py depends on'
+        + ' but the generated code in t2mem_protos/t2mem_pb2_grpc.py depends on'
         + f' grpcio>={GRPC_GENERATED_VERSION}.'
         + f' Please upgrade your grpc module to grpcio>={GRPC_GENERATED_VERSION}'
         + f' or downgrade your generated code using grpcio-tools<={GRPC_VERSION}.'
@@ -38,43 +38,43 @@ class PolicyServiceStub:
         """
         self.Metadata = channel.unary_unary(
                 '/t2mem.v1.PolicyService/Metadata',
-                request_serializer=protos_dot_t2mem__pb2.MetadataRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.MetadataResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.MetadataRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.MetadataResponse.FromString,
                 _registered_method=True)
         self.Reset = channel.unary_unary(
                 '/t2mem.v1.PolicyService/Reset',
-                request_serializer=protos_dot_t2mem__pb2.ResetRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.ResetResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.ResetRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.ResetResponse.FromString,
                 _registered_method=True)
         self.Observe = channel.unary_unary(
                 '/t2mem.v1.PolicyService/Observe',
-                request_serializer=protos_dot_t2mem__pb2.ObserveRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.ObserveResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.ObserveRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.ObserveResponse.FromString,
                 _registered_method=True)
         self.Act = channel.unary_unary(
                 '/t2mem.v1.PolicyService/Act',
-                request_serializer=protos_dot_t2mem__pb2.ActRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.ActResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.ActRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.ActResponse.FromString,
                 _registered_method=True)
         self.End = channel.unary_unary(
                 '/t2mem.v1.PolicyService/End',
-                request_serializer=protos_dot_t2mem__pb2.EndRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.EndResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.EndRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.EndResponse.FromString,
                 _registered_method=True)
         self.Snapshot = channel.unary_unary(
                 '/t2mem.v1.PolicyService/Snapshot',
-                request_serializer=protos_dot_t2mem__pb2.SnapshotRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.SnapshotResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.SnapshotRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.SnapshotResponse.FromString,
                 _registered_method=True)
         self.Restore = channel.unary_unary(
                 '/t2mem.v1.PolicyService/Restore',
-                request_serializer=protos_dot_t2mem__pb2.RestoreRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.RestoreResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.RestoreRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.RestoreResponse.FromString,
                 _registered_method=True)
         self.SetWrites = channel.unary_unary(
                 '/t2mem.v1.PolicyService/SetWrites',
-                request_serializer=protos_dot_t2mem__pb2.SetWritesRequest.SerializeToString,
-                response_deserializer=protos_dot_t2mem__pb2.SetWritesResponse.FromString,
+                request_serializer=t2mem__protos_dot_t2mem__pb2.SetWritesRequest.SerializeToString,
+                response_deserializer=t2mem__protos_dot_t2mem__pb2.SetWritesResponse.FromString,
                 _registered_method=True)
 
 
@@ -145,43 +145,43 @@ def add_PolicyServiceServicer_to_server(servicer, server):
     rpc_method_handlers = {
             'Metadata': grpc.unary_unary_rpc_method_handler(
                     servicer.Metadata,
-                    request_deserializer=protos_dot_t2mem__pb2.MetadataRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.MetadataResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.MetadataRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.MetadataResponse.SerializeToString,
             ),
             'Reset': grpc.unary_unary_rpc_method_handler(
                     servicer.Reset,
-                    request_deserializer=protos_dot_t2mem__pb2.ResetRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.ResetResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.ResetRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.ResetResponse.SerializeToString,
             ),
             'Observe': grpc.unary_unary_rpc_method_handler(
                     servicer.Observe,
-                    request_deserializer=protos_dot_t2mem__pb2.ObserveRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.ObserveResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.ObserveRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.ObserveResponse.SerializeToString,
             ),
             'Act': grpc.unary_unary_rpc_method_handler(
                     servicer.Act,
-                    request_deserializer=protos_dot_t2mem__pb2.ActRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.ActResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.ActRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.ActResponse.SerializeToString,
             ),
             'End': grpc.unary_unary_rpc_method_handler(
                     servicer.End,
-                    request_deserializer=protos_dot_t2mem__pb2.EndRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.EndResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.EndRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.EndResponse.SerializeToString,
             ),
             'Snapshot': grpc.unary_unary_rpc_method_handler(
                     servicer.Snapshot,
-                    request_deserializer=protos_dot_t2mem__pb2.SnapshotRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.SnapshotResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.SnapshotRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.SnapshotResponse.SerializeToString,
             ),
             'Restore': grpc.unary_unary_rpc_method_handler(
                     servicer.Restore,
-                    request_deserializer=protos_dot_t2mem__pb2.RestoreRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.RestoreResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.RestoreRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.RestoreResponse.SerializeToString,
             ),
             'SetWrites': grpc.unary_unary_rpc_method_handler(
                     servicer.SetWrites,
-                    request_deserializer=protos_dot_t2mem__pb2.SetWritesRequest.FromString,
-                    response_serializer=protos_dot_t2mem__pb2.SetWritesResponse.SerializeToString,
+                    request_deserializer=t2mem__protos_dot_t2mem__pb2.SetWritesRequest.FromString,
+                    response_serializer=t2mem__protos_dot_t2mem__pb2.SetWritesResponse.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -211,8 +211,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/Metadata',
-            protos_dot_t2mem__pb2.MetadataRequest.SerializeToString,
-            protos_dot_t2mem__pb2.MetadataResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.MetadataRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.MetadataResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -238,8 +238,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/Reset',
-            protos_dot_t2mem__pb2.ResetRequest.SerializeToString,
-            protos_dot_t2mem__pb2.ResetResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.ResetRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.ResetResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -265,8 +265,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/Observe',
-            protos_dot_t2mem__pb2.ObserveRequest.SerializeToString,
-            protos_dot_t2mem__pb2.ObserveResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.ObserveRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.ObserveResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -292,8 +292,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/Act',
-            protos_dot_t2mem__pb2.ActRequest.SerializeToString,
-            protos_dot_t2mem__pb2.ActResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.ActRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.ActResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -319,8 +319,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/End',
-            protos_dot_t2mem__pb2.EndRequest.SerializeToString,
-            protos_dot_t2mem__pb2.EndResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.EndRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.EndResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -346,8 +346,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/Snapshot',
-            protos_dot_t2mem__pb2.SnapshotRequest.SerializeToString,
-            protos_dot_t2mem__pb2.SnapshotResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.SnapshotRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.SnapshotResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -373,8 +373,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/Restore',
-            protos_dot_t2mem__pb2.RestoreRequest.SerializeToString,
-            protos_dot_t2mem__pb2.RestoreResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.RestoreRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.RestoreResponse.FromString,
             options,
             channel_credentials,
             insecure,
@@ -400,8 +400,8 @@ class PolicyService:
             request,
             target,
             '/t2mem.v1.PolicyService/SetWrites',
-            protos_dot_t2mem__pb2.SetWritesRequest.SerializeToString,
-            protos_dot_t2mem__pb2.SetWritesResponse.FromString,
+            t2mem__protos_dot_t2mem__pb2.SetWritesRequest.SerializeToString,
+            t2mem__protos_dot_t2mem__pb2.SetWritesResponse.FromString,
             options,
             channel_credentials,
             insecure,

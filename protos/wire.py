@@ -30,8 +30,8 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from protos import t2mem_pb2 as pb
-from protos.errors import InvalidArgument
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.errors import InvalidArgument
 
 NDARRAY_KEY = "__ndarray__"
 MAX_DIMS = 8  # dimensions of one array

@@ -22,10 +22,10 @@ from collections.abc import Callable
 from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
-from server.auth import ANONYMOUS, Authenticator, peer_address
+from t2mem_server.auth import ANONYMOUS, Authenticator, peer_address
 
 if TYPE_CHECKING:  # the call table imports the engine; the audit needs only the context's type
-    from server.calls import CallContext
+    from t2mem_server.calls import CallContext
 
 log = logging.getLogger("t2mem.audit")
 

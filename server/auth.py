@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from protos.errors import ErrorCode, T2MemError, protocol_error
+from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
 
 log = logging.getLogger("t2mem.auth")
 

@@ -2,7 +2,7 @@
 
 A front-end (gRPC, HTTP, openpi WebSocket) is an adapter: it turns what it received into the
 call's fields (a mapping of the proto's field names) and a ``CallContext``, hands both to
-``CallTable.run``, and encodes the reply dataclass (``protos.messages``) or the protocol error it
+``CallTable.run``, and encodes the reply dataclass (``t2mem_protos.messages``) or the protocol error it
 gets back. ``run`` does the rest, the same for every front-end:
 
 1. the size limit of the call and the server-wide in-flight byte budget (``overloaded`` with
@@ -21,13 +21,13 @@ from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from protos import messages
-from protos.calls import CALLS, MAX_EPISODE_ID_LENGTH, PROTOCOL_VERSION, CallSpec
-from protos.errors import ErrorCode, T2MemError, protocol_error
-from server.engine import Engine, Outcome, server_version
-from server.errors import as_protocol_error
-from server.frontend import Limits
-from server.metrics import ServerMetrics
+from t2mem_protos import messages
+from t2mem_protos.calls import CALLS, MAX_EPISODE_ID_LENGTH, PROTOCOL_VERSION, CallSpec
+from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
+from t2mem_server.engine import Engine, Outcome, server_version
+from t2mem_server.errors import as_protocol_error
+from t2mem_server.frontend import Limits
+from t2mem_server.metrics import ServerMetrics
 
 TIMING_KEYS: tuple[str, ...] = messages.TIMING_FIELDS
 AUDITED_CALLS = frozenset({"reset", "restore", "set_writes", "end"})

@@ -11,7 +11,7 @@ writes finish, then the process exits 0.
 
 A ``--host`` other than loopback needs a token (``--token-file``, ``--token``, ``$T2MEM_TOKEN``)
 or an explicit ``--allow-unauthenticated``; otherwise the process exits 2 before loading anything.
-SIGHUP re-reads the token file (``server.auth``).
+SIGHUP re-reads the token file (``t2mem_server.auth``).
 """
 
 from __future__ import annotations
@@ -30,24 +30,24 @@ from pathlib import Path
 import torch
 from redis.exceptions import RedisError
 
-from server.audit import AuditLog
-from server.auth import Authenticator, BackoffConfig, TokenError, TokenSource, is_loopback
-from server.calls import CallTable
-from server.engine import Engine, EngineConfig
-from server.frontend import Limits, TlsFiles
-from server.grpc_service import start_grpc
-from server.http_app import build_app, start_http
-from server.metrics import ServerMetrics
-from server.openpi_presets import PRESET_NAMES, ObservationMap, PresetError, shapes_from_metadata
-from server.openpi_ws import start_openpi
-from server.profiling import TraceWindow
-from server.replication import Replication, ReplicationConfig
-from server.shared_store import SharedStore
-from sessions import SessionError, SessionStore, StoreConfig
-from sessions.budget import read_snapshot_key
 from t2mem.checkpoint import CheckpointError, load
 from t2mem.kernels.dispatch import ENV_MODE, parse_mode
 from t2mem.runtime import tune_allocator
+from t2mem_server.audit import AuditLog
+from t2mem_server.auth import Authenticator, BackoffConfig, TokenError, TokenSource, is_loopback
+from t2mem_server.calls import CallTable
+from t2mem_server.engine import Engine, EngineConfig
+from t2mem_server.frontend import Limits, TlsFiles
+from t2mem_server.grpc_service import start_grpc
+from t2mem_server.http_app import build_app, start_http
+from t2mem_server.metrics import ServerMetrics
+from t2mem_server.openpi_presets import PRESET_NAMES, ObservationMap, PresetError, shapes_from_metadata
+from t2mem_server.openpi_ws import start_openpi
+from t2mem_server.profiling import TraceWindow
+from t2mem_server.replication import Replication, ReplicationConfig
+from t2mem_server.shared_store import SharedStore
+from t2mem_sessions import SessionError, SessionStore, StoreConfig
+from t2mem_sessions.budget import read_snapshot_key
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-videounmask"
 TOKEN_ENV = "T2MEM_TOKEN"
@@ -147,7 +147,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument(
         "--store",
         help="a fleet replica: write every episode through to this shared store (redis://HOST:PORT/DB, "
-        "rediss://, unix://PATH) and restore episodes it does not hold from it (server.replication)",
+        "rediss://, unix://PATH) and restore episodes it does not hold from it (t2mem_server.replication)",
     )
     p.add_argument(
         "--store-every",

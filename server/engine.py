@@ -56,8 +56,12 @@ import numpy as np
 import torch
 from torch.profiler import record_function
 
-from protos import wire
-from protos.calls import (
+from t2mem.memory import FastState
+from t2mem.observation import Observation
+from t2mem.policy import PendingWrite, T2MemPolicy
+from t2mem.timing import StageTimer
+from t2mem_protos import wire
+from t2mem_protos.calls import (
     ActRequest,
     CallSpec,
     EndRequest,
@@ -68,17 +72,13 @@ from protos.calls import (
     SnapshotRequest,
     parse_request,
 )
-from protos.errors import ErrorCode, T2MemError, invalid, protocol_error
-from server.batching import BatchQueue, QueueClosed, QueueFull
-from server.errors import as_protocol_error, internal_error, log_internal
-from server.metrics import ServerMetrics
-from server.profiling import TraceWindow
-from server.replication import Replication
-from sessions import Session, SessionStore, StateBatch, StateSpec, StepKind
-from t2mem.memory import FastState
-from t2mem.observation import Observation
-from t2mem.policy import PendingWrite, T2MemPolicy
-from t2mem.timing import StageTimer
+from t2mem_protos.errors import ErrorCode, T2MemError, invalid, protocol_error
+from t2mem_server.batching import BatchQueue, QueueClosed, QueueFull
+from t2mem_server.errors import as_protocol_error, internal_error, log_internal
+from t2mem_server.metrics import ServerMetrics
+from t2mem_server.profiling import TraceWindow
+from t2mem_server.replication import Replication
+from t2mem_sessions import Session, SessionStore, StateBatch, StateSpec, StepKind
 
 log = logging.getLogger("t2mem.server")
 
@@ -226,7 +226,9 @@ class Engine:
         store.set_reply_check(self.check_cached_reply)  # a restored snapshot's reply must be ours
         self._generator = torch.Generator(device="cpu").manual_seed(int.from_bytes(os.urandom(8), "little"))
         self._thread = threading.Thread(target=self._worker, name="t2mem-engine", daemon=True)
-        self.replication: Replication | None = None  # a fleet replica's write-through (server.replication)
+        self.replication: Replication | None = (
+            None  # a fleet replica's write-through (t2mem_server.replication)
+        )
         caps = store.stats()["capacity"]
         self.info = ModelInfo(
             model_name=cfg.name,
@@ -299,7 +301,7 @@ class Engine:
     # Validation: the one check of a request, before it is submitted
 
     def parse(self, call: CallSpec, fields: Mapping[str, Any]) -> Any:
-        """The typed request of ``call`` (``protos.calls``) from its fields, or ``invalid_argument``."""
+        """The typed request of ``call`` (``t2mem_protos.calls``) from its fields, or ``invalid_argument``."""
         return parse_request(call, fields, self.check_observation)
 
     def check_observation(self, observation: object, field: str = "observation") -> CheckedObservation:

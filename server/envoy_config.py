@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-EPISODE_HEADER = "x-t2mem-episode-id"  # the same name as client.transports.EPISODE_HEADER
+EPISODE_HEADER = "x-t2mem-episode-id"  # the same name as t2mem_client.transports.EPISODE_HEADER
 _HCM = "type.googleapis.com/envoy.extensions.filters.network.http_connection_manager.v3.HttpConnectionManager"
 _ROUTER = "type.googleapis.com/envoy.extensions.filters.http.router.v3.Router"
 _UPSTREAM_HTTP = "type.googleapis.com/envoy.extensions.upstreams.http.v3.HttpProtocolOptions"

@@ -1,6 +1,6 @@
 """What the server reports when a call fails: anything raised while handling it, as a protocol error.
 
-The protocol's codes, exception classes and their gRPC / HTTP statuses live in ``protos.errors``;
+The protocol's codes, exception classes and their gRPC / HTTP statuses live in ``t2mem_protos.errors``;
 this module only maps the server's own failures onto them: the session store's typed errors, the
 model's observation errors, and anything unexpected (logged once per cause with its traceback,
 reported as ``internal`` without server details).
@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import logging
 
-from protos.errors import ErrorCode, T2MemError, protocol_error
-from sessions.errors import SessionError
 from t2mem.observation import ObservationError
+from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
+from t2mem_sessions.errors import SessionError
 
 log = logging.getLogger("t2mem.server")
 
-# The session store's error codes (sessions.errors) as protocol errors.
+# The session store's error codes (t2mem_sessions.errors) as protocol errors.
 SESSION_CODES: dict[str, ErrorCode] = {
     "invalid_argument": ErrorCode.INVALID_ARGUMENT,
     "snapshot_mismatch": ErrorCode.INVALID_ARGUMENT,

@@ -1,12 +1,12 @@
-"""What the gRPC and HTTP front-ends share besides the call table (``server.calls``): TLS files and
-request size limits (the token check is ``server.auth``)."""
+"""What the gRPC and HTTP front-ends share besides the call table (``t2mem_server.calls``): TLS files and
+request size limits (the token check is ``t2mem_server.auth``)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
-from protos.errors import ErrorCode, protocol_error
+from t2mem_protos.errors import ErrorCode, protocol_error
 
 _MIB = 1 << 20
 

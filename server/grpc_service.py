@@ -1,13 +1,13 @@
 """The gRPC front-end (``grpc.aio``): ``t2mem.v1.PolicyService``, the standard health service and
 reflection, bearer-token auth, TLS and message size limits.
 
-The service's methods are generated from the call table (``protos.calls``, ``server.calls``): each
+The service's methods are generated from the call table (``t2mem_protos.calls``, ``t2mem_server.calls``): each
 takes the raw request bytes, so the size limit and the byte budget apply before protobuf parses
-them. Errors abort the call with the status of ``protos.errors.ErrorCode`` and trailing metadata
+them. Errors abort the call with the status of ``t2mem_protos.errors.ErrorCode`` and trailing metadata
 ``t2mem-error-code`` (plus ``t2mem-error-field``, ``t2mem-expected-step``, ``retry-after``
 where they apply). The health service answers without a token (for probes); every other method,
 reflection included, needs ``authorization: Bearer <token>`` when the server has tokens
-(``server.auth``).
+(``t2mem_server.auth``).
 """
 
 from __future__ import annotations
@@ -22,14 +22,14 @@ from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from protos import t2mem_pb2 as pb
-from protos.calls import CALLS, CallSpec, fields_from_proto
-from protos.errors import T2MemError, invalid
-from protos.messages import reply_to_proto
-from server.auth import Authenticator
-from server.calls import CallContext, CallTable
-from server.frontend import TlsFiles
-from server.metrics import ServerMetrics
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.calls import CALLS, CallSpec, fields_from_proto
+from t2mem_protos.errors import T2MemError, invalid
+from t2mem_protos.messages import reply_to_proto
+from t2mem_server.auth import Authenticator
+from t2mem_server.calls import CallContext, CallTable
+from t2mem_server.frontend import TlsFiles
+from t2mem_server.metrics import ServerMetrics
 
 FRONTEND = "grpc"
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name

@@ -9,8 +9,8 @@ Bodies are msgpack (``application/msgpack``, arrays as the wire codec's array ob
 (``application/json``, array data and snapshot bytes as base64) with the field names of
 ``protos/t2mem.proto``. A reply uses the type the ``Accept`` header names, else the request's.
 Errors are JSON ``{"error": {"code", "message", "details"}}`` with the HTTP status of
-``server.errors.ErrorCode``. With tokens (``server.auth``), every path but ``/healthz``, ``/readyz``
-and the docs needs ``Authorization: Bearer <token>``.
+``t2mem_protos.errors.ErrorCode``. With tokens (``t2mem_server.auth``), every path but ``/healthz``,
+``/readyz`` and the docs needs ``Authorization: Bearer <token>``.
 """
 
 from __future__ import annotations
@@ -26,16 +26,16 @@ import uvicorn
 from fastapi import FastAPI, Request, Response
 from fastapi.openapi.utils import get_openapi
 
-from protos import wire
-from protos.calls import CALLS, CallSpec
-from protos.errors import ErrorCode, T2MemError, protocol_error
-from protos.messages import reply_to_mapping
-from server.auth import Authenticator
-from server.calls import CallContext, CallTable, unavailable
-from server.engine import server_version
-from server.frontend import TlsFiles
-from server.http_schema import component_schemas, request_body_doc
-from server.metrics import ServerMetrics
+from t2mem_protos import wire
+from t2mem_protos.calls import CALLS, CallSpec
+from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
+from t2mem_protos.messages import reply_to_mapping
+from t2mem_server.auth import Authenticator
+from t2mem_server.calls import CallContext, CallTable, unavailable
+from t2mem_server.engine import server_version
+from t2mem_server.frontend import TlsFiles
+from t2mem_server.http_schema import component_schemas, request_body_doc
+from t2mem_server.metrics import ServerMetrics
 
 FRONTEND = "http"
 HEALTH_GRACE_S = 1.0  # /readyz answers 503 this long before the server stops taking connections

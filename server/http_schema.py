@@ -1,4 +1,4 @@
-"""The OpenAPI schemas of the HTTP request bodies, generated from the call table (``protos.calls``).
+"""The OpenAPI schemas of the HTTP request bodies, generated from the call table (``t2mem_protos.calls``).
 
 Nothing here validates: a body's fields go through the same ``parse_request`` as a gRPC request.
 The schemas only document the bodies (``GET /openapi.json``, ``/docs``), one component per
@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from protos.calls import CALLS, MAX_EPISODE_ID_LENGTH, CallSpec, FieldSpec
+from t2mem_protos.calls import CALLS, MAX_EPISODE_ID_LENGTH, CallSpec, FieldSpec
 
 MSGPACK = "application/msgpack"
 JSON = "application/json"

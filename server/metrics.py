@@ -9,7 +9,7 @@ t2mem_write_path{min_batch, max_batch, path}   1 per batch-size range of the ser
                                                (max_batch "" for no limit; path fused|torch)
 t2mem_write_measured_ms{batch, path}           the start-up timings the write was chosen by
 t2mem_sessions_*                               the session store (episodes per tier, moves,
-                                               restores, refusals; see sessions.metrics)
+                                               restores, refusals; see t2mem_sessions.metrics)
 t2mem_auth_failures_total{frontend, reason}    refused calls (labels from fixed sets, so a scan
                                                of random tokens and paths adds no series)
 t2mem_auth_backoff_waiting                     refused calls waiting out their backoff now
@@ -29,9 +29,9 @@ from prometheus_client import (
 )
 from prometheus_client.exposition import CONTENT_TYPE_LATEST
 
-from server.auth import FAILURE_REASONS, FRONTENDS
-from sessions.metrics import prometheus_collector
-from sessions.store import SessionStore
+from t2mem_server.auth import FAILURE_REASONS, FRONTENDS
+from t2mem_sessions.metrics import prometheus_collector
+from t2mem_sessions.store import SessionStore
 
 LATENCY_BUCKETS_S = (
     0.0002, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0,

@@ -19,7 +19,7 @@ from typing import Any
 import msgpack
 import numpy as np
 
-from protos.errors import T2MemError, invalid
+from t2mem_protos.errors import T2MemError, invalid
 
 NDARRAY = b"__ndarray__"
 NPGENERIC = b"__npgeneric__"

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from protos.errors import invalid
+from t2mem_protos.errors import invalid
 
 Key = tuple[str, ...]  # a path into the request: ("observation/image",) or ("images", "cam_high")
 PROMPT = "prompt"

@@ -1,15 +1,15 @@
 """The openpi front-end: openpi's WebSocket policy protocol on its own port, an adapter on the call
-table (``server.calls``), so an unchanged ``openpi_client.WebsocketClientPolicy`` drives a T2Mem
+table (``t2mem_server.calls``), so an unchanged ``openpi_client.WebsocketClientPolicy`` drives a T2Mem
 episode with server-side memory.
 
 Protocol (as openpi's ``websocket_policy_server`` and ``openpi_client`` speak it):
 
 - on connect the server sends one binary msgpack frame: the policy metadata (t2mem's Metadata
   fields, plus ``t2mem/preset`` and ``t2mem/cameras``: checkpoint camera -> request key);
-- each request is one binary frame (the observation dict of the preset, ``server.openpi_presets``),
+- each request is one binary frame (the observation dict of the preset, ``t2mem_server.openpi_presets``),
   each reply one binary frame ``{"actions": float32 [prediction_horizon, action_dim],
   "server_timing": {"infer_ms", "prev_total_ms" (from the second request on)}, "t2mem/step",
-  "t2mem/wrote"}``; arrays in openpi's msgpack-numpy form (``server.openpi_codec``);
+  "t2mem/wrote"}``; arrays in openpi's msgpack-numpy form (``t2mem_server.openpi_codec``);
 - an error is a text frame ``t2mem <code>: <message>`` followed by close code 1011; the
   connection's episode is then left as on any close;
 - ``GET /healthz`` on the same port answers 200 ``OK`` without a token.
@@ -34,7 +34,7 @@ observation, batching with every other front-end's requests, sessions, metrics (
 
 Tokens. With ``--token`` / ``--token-file`` the WebSocket handshake needs ``Authorization:
 Api-Key <token>`` (what ``WebsocketClientPolicy(api_key=...)`` sends) or ``Bearer <token>``; a
-refused handshake is answered HTTP 401 after ``server.auth``'s backoff.
+refused handshake is answered HTTP 401 after ``t2mem_server.auth``'s backoff.
 """
 
 from __future__ import annotations
@@ -56,16 +56,16 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from protos.calls import CALLS, CallSpec
-from protos.errors import ErrorCode, T2MemError, invalid
-from protos.messages import reply_to_mapping
-from server.auth import Authenticator
-from server.calls import CallContext, CallTable
-from server.errors import as_protocol_error
-from server.frontend import TlsFiles
-from server.metrics import ServerMetrics
-from server.openpi_codec import error_text, pack_frame, unpack_frame
-from server.openpi_presets import ObservationMap
+from t2mem_protos.calls import CALLS, CallSpec
+from t2mem_protos.errors import ErrorCode, T2MemError, invalid
+from t2mem_protos.messages import reply_to_mapping
+from t2mem_server.auth import Authenticator
+from t2mem_server.calls import CallContext, CallTable
+from t2mem_server.errors import as_protocol_error
+from t2mem_server.frontend import TlsFiles
+from t2mem_server.metrics import ServerMetrics
+from t2mem_server.openpi_codec import error_text, pack_frame, unpack_frame
+from t2mem_server.openpi_presets import ObservationMap
 
 log = logging.getLogger("t2mem.openpi")
 

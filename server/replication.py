@@ -34,9 +34,9 @@ from dataclasses import dataclass
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from redis.exceptions import RedisError
 
-from protos.errors import ErrorCode, protocol_error
-from server.shared_store import LeaseLost, SharedStore
-from sessions import SessionStore
+from t2mem_protos.errors import ErrorCode, protocol_error
+from t2mem_server.shared_store import LeaseLost, SharedStore
+from t2mem_sessions import SessionStore
 
 log = logging.getLogger("t2mem.server.replication")
 

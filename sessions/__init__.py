@@ -3,9 +3,9 @@
 See ``sessions/README.md``. Entry point: ``SessionStore(spec, init, StoreConfig(...))``.
 """
 
-from sessions.batch import Batcher, StateBatch
-from sessions.budget import StoreConfig
-from sessions.errors import (
+from t2mem_sessions.batch import Batcher, StateBatch
+from t2mem_sessions.budget import StoreConfig
+from t2mem_sessions.errors import (
     Expired,
     InvalidArgument,
     InvalidSnapshot,
@@ -16,12 +16,12 @@ from sessions.errors import (
     StorageError,
     WrongStep,
 )
-from sessions.placement import Tier
-from sessions.pool import SlotPool, Staging, contiguous_range
-from sessions.session import Session, StepKind
-from sessions.snapshot import Snapshot, decode_snapshot, encode_snapshot
-from sessions.spec import StateSpec
-from sessions.store import SessionStore
+from t2mem_sessions.placement import Tier
+from t2mem_sessions.pool import SlotPool, Staging, contiguous_range
+from t2mem_sessions.session import Session, StepKind
+from t2mem_sessions.snapshot import Snapshot, decode_snapshot, encode_snapshot
+from t2mem_sessions.spec import StateSpec
+from t2mem_sessions.store import SessionStore
 
 __all__ = [
     "Batcher",

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from sessions.pool import SlotPool, Staging, contiguous_range
-from sessions.session import Session
 from t2mem.memory import FastState
+from t2mem_sessions.pool import SlotPool, Staging, contiguous_range
+from t2mem_sessions.session import Session
 
 
 class StateBatch:

@@ -5,10 +5,10 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 
-from sessions.errors import InvalidArgument
-from sessions.host import plan_chunks
-from sessions.snapshot import MIN_KEY_BYTES
-from sessions.spec import StateSpec
+from t2mem_sessions.errors import InvalidArgument
+from t2mem_sessions.host import plan_chunks
+from t2mem_sessions.snapshot import MIN_KEY_BYTES
+from t2mem_sessions.spec import StateSpec
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """The host tier's memory: reusable per-episode buffers carved from a few large chunks.
 
-A buffer is one flat ``[numel]`` tensor in the canonical layout (see ``sessions.spec``) plus its
+A buffer is one flat ``[numel]`` tensor in the canonical layout (see ``t2mem_sessions.spec``) plus its
 four field blocks ``[L,...]`` and a byte view for spill-file I/O. Buffers are allocated chunk by chunk on
 first need, never freed before ``close``, and reused (most recently released first), so a move
 to host memory does not pay for fresh page faults after warm-up.
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 
 import torch
 
-from sessions.errors import InvalidArgument
-from sessions.spec import StateSpec
 from t2mem.memory import FastState
+from t2mem_sessions.errors import InvalidArgument
+from t2mem_sessions.spec import StateSpec
 
 CHUNK_TARGET_BYTES = 1 << 30
 

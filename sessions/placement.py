@@ -20,7 +20,7 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
-from sessions.errors import ResourceExhausted
+from t2mem_sessions.errors import ResourceExhausted
 
 
 class Tier(enum.Enum):

@@ -22,9 +22,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from sessions.errors import InvalidArgument
-from sessions.spec import StateSpec
 from t2mem.memory import FastState
+from t2mem_sessions.errors import InvalidArgument
+from t2mem_sessions.spec import StateSpec
 
 
 class SlotPool:

@@ -20,9 +20,9 @@ from __future__ import annotations
 import enum
 from collections.abc import Sequence
 
-from sessions.errors import InvalidArgument, WrongStep
-from sessions.spec import StateSpec
 from t2mem.memory import FastState
+from t2mem_sessions.errors import InvalidArgument, WrongStep
+from t2mem_sessions.spec import StateSpec
 
 MAX_NEXT_STEP = 2**63 - 1
 

@@ -10,7 +10,7 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
 * Header JSON with sorted keys and no spaces; ``__metadata__`` (every value a string):
   ``format`` (``t2mem.sessions.snapshot``), ``format_version`` (``2``), ``fingerprint``,
   ``layers``, ``heads``, ``head_dim``, ``hidden``, ``dtype``, ``next_step`` (decimal,
-  0..``MAX_NEXT_STEP`` = 2**63 - 1, the bound of ``sessions.session``: it fits the protocol's uint64
+  0..``MAX_NEXT_STEP`` = 2**63 - 1, the bound of ``t2mem_sessions.session``: it fits the protocol's uint64
   step fields with room for the next step, and a signed 64-bit integer), ``writes_enabled``
   (``true``/``false``), ``integrity``.
 * ``integrity``: ``hmac-sha256:<hex>`` with the store's snapshot key, else ``sha256:<hex>``,
@@ -43,10 +43,10 @@ from typing import Any
 
 import torch
 
-from sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
-from sessions.session import MAX_NEXT_STEP
-from sessions.spec import FIELDS, StateSpec
 from t2mem.memory import FastState
+from t2mem_sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
+from t2mem_sessions.session import MAX_NEXT_STEP
+from t2mem_sessions.spec import FIELDS, StateSpec
 
 FORMAT = "t2mem.sessions.snapshot"
 FORMAT_VERSION = "2"

@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 
 import torch
 
-from sessions.errors import InvalidArgument
 from t2mem.memory import FastState, state_numel
+from t2mem_sessions.errors import InvalidArgument
 
 FIELDS: tuple[str, ...] = FastState._fields  # ("w1", "b1", "w2", "b2")
 

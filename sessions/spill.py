@@ -24,8 +24,8 @@ import tempfile
 import threading
 from pathlib import Path
 
-from sessions.errors import InvalidArgument, ResourceExhausted, StorageError
-from sessions.host import HostBuffer
+from t2mem_sessions.errors import InvalidArgument, ResourceExhausted, StorageError
+from t2mem_sessions.host import HostBuffer
 
 SPARE_FILES = 2
 WRITE = "spill write"

@@ -1,6 +1,6 @@
 """The session store: episode ID -> session, its fast state on one of three tiers, under budgets.
 
-Tiers and budget (see ``sessions.placement`` for the eviction rule): the device tier is a
+Tiers and budget (see ``t2mem_sessions.placement`` for the eviction rule): the device tier is a
 preallocated slot pool; when it is full, the least recently used idle episode moves to host
 memory, and from there to spill files on disk. ``store.use(episode_id)`` brings an episode back
 to the device tier, bit-exact. A busy episode is never moved. When no room can be made, a typed
@@ -45,18 +45,18 @@ from typing import Any
 
 import torch
 
-from sessions.batch import Batcher
-from sessions.budget import StoreConfig, capacities
-from sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted, StorageError
-from sessions.host import HostBuffer, HostPool
-from sessions.metrics import StoreMetrics
-from sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
-from sessions.pool import SlotPool
-from sessions.session import Session
-from sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
-from sessions.spec import StateSpec
-from sessions.spill import SpillDir
 from t2mem.memory import FastState
+from t2mem_sessions.batch import Batcher
+from t2mem_sessions.budget import StoreConfig, capacities
+from t2mem_sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted, StorageError
+from t2mem_sessions.host import HostBuffer, HostPool
+from t2mem_sessions.metrics import StoreMetrics
+from t2mem_sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
+from t2mem_sessions.pool import SlotPool
+from t2mem_sessions.session import Session
+from t2mem_sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
+from t2mem_sessions.spec import StateSpec
+from t2mem_sessions.spill import SpillDir
 
 
 class _Status(Enum):
@@ -205,7 +205,7 @@ class SessionStore:
 
         ``keep_step=False`` also takes the snapshot's next step, reply and flags (migration);
         ``keep_step=True`` replaces only the state (donor-memory intervention). The whole snapshot
-        is validated first (``sessions.snapshot.decode_snapshot``: structure, integrity tag with
+        is validated first (``t2mem_sessions.snapshot.decode_snapshot``: structure, integrity tag with
         ``config.snapshot_key``, finite values, bookkeeping, the reply through the check given to
         ``set_reply_check``): a refusal raises ``SnapshotMismatch`` before the episode is held, so
         its state, step, reply, flags, tier and idle time stay as they were.
@@ -293,7 +293,7 @@ class SessionStore:
 
     def batcher(self, capacity: int) -> Batcher:
         """Gathers the states of batches of up to ``capacity`` held sessions and commits them back
-        (preallocated staging; one per worker thread). See ``sessions.batch``."""
+        (preallocated staging; one per worker thread). See ``t2mem_sessions.batch``."""
         return Batcher(self._pool, capacity)
 
     def stats(self) -> dict[str, Any]:

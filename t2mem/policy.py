@@ -769,4 +769,3 @@ class T2MemPolicy(nn.Module):
         return JointOut(
             upcast(self.action_out(h)), out["pk"], out["pv"], out["ik"], out["iv"], out["mk"], out["mv"], e
         )
-

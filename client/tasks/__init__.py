@@ -23,13 +23,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from client.tasks.gl_backend import select_headless_backend
+from t2mem_client.tasks.gl_backend import select_headless_backend
 
 select_headless_backend()
 
 # The task modules import mujoco, which reads MUJOCO_GL on import: they come after the backend choice.
-from client.tasks.button_unmask import ButtonUnmask, ButtonUnmaskExpert  # noqa: E402
-from client.tasks.env import (  # noqa: E402
+from t2mem_client.tasks.button_unmask import ButtonUnmask, ButtonUnmaskExpert  # noqa: E402
+from t2mem_client.tasks.env import (  # noqa: E402
     ACTION_FIELDS,
     ACTION_HIGH,
     ACTION_LOW,
@@ -38,12 +38,12 @@ from client.tasks.env import (  # noqa: E402
     MemoryTaskEnv,
     Observation,
 )
-from client.tasks.expert import ScriptedExpert  # noqa: E402
-from client.tasks.move_cube import MoveCube, MoveCubeExpert  # noqa: E402
-from client.tasks.pick_highlight import PickHighlight, PickHighlightExpert  # noqa: E402
-from client.tasks.stop_cube import StopCube, StopCubeExpert  # noqa: E402
-from client.tasks.swing_xtimes import SwingXtimes, SwingXtimesExpert  # noqa: E402
-from client.tasks.video_unmask import VideoUnmask, VideoUnmaskExpert  # noqa: E402
+from t2mem_client.tasks.expert import ScriptedExpert  # noqa: E402
+from t2mem_client.tasks.move_cube import MoveCube, MoveCubeExpert  # noqa: E402
+from t2mem_client.tasks.pick_highlight import PickHighlight, PickHighlightExpert  # noqa: E402
+from t2mem_client.tasks.stop_cube import StopCube, StopCubeExpert  # noqa: E402
+from t2mem_client.tasks.swing_xtimes import SwingXtimes, SwingXtimesExpert  # noqa: E402
+from t2mem_client.tasks.video_unmask import VideoUnmask, VideoUnmaskExpert  # noqa: E402
 
 TASKS: dict[str, type[MemoryTaskEnv]] = {
     task.name: task for task in (VideoUnmask, ButtonUnmask, SwingXtimes, StopCube, PickHighlight, MoveCube)

@@ -13,11 +13,11 @@ from typing import Any
 
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.cups import CONTINUOUS, CupGameTask, LiftCupExpert
-from client.tasks.env import RUNNING, Outcome
-from client.tasks.expert import Action
-from client.tasks.scene import SceneSpec
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.cups import CONTINUOUS, CupGameTask, LiftCupExpert
+from t2mem_client.tasks.env import RUNNING, Outcome
+from t2mem_client.tasks.expert import Action
+from t2mem_client.tasks.scene import SceneSpec
 
 BUTTON_XY = (0.0, -0.14)
 CONTINUOUS_BUTTON_X = (-0.08, 0.08)  # continuous difficulties: button x (m), uniform

@@ -16,9 +16,17 @@ from typing import Any
 
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.env import DIFFICULTIES, LIFT_HEIGHT, RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
-from client.tasks.expert import KNOB_GRASP_HEIGHT, Action, ScriptedExpert
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.env import (
+    DIFFICULTIES,
+    LIFT_HEIGHT,
+    RUNNING,
+    MemoryTaskEnv,
+    Outcome,
+    failed,
+    succeeded,
+)
+from t2mem_client.tasks.expert import KNOB_GRASP_HEIGHT, Action, ScriptedExpert
 
 HOVER_HEIGHT = 0.32
 DESCEND_STEPS = 16

@@ -20,8 +20,8 @@ from typing import Any, ClassVar, TypedDict
 import mujoco
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.scene import SceneSpec
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.scene import SceneSpec
 
 DIFFICULTIES = ("easy", "medium", "hard")
 ACTION_FIELDS = ("x", "y", "z", "yaw", "gripper")
@@ -162,7 +162,7 @@ def _make_renderer(model: mujoco.MjModel, image_size: int) -> mujoco.Renderer:
         backend = os.environ.get("MUJOCO_GL")
         raise RuntimeError(
             f"offscreen rendering failed (MUJOCO_GL={backend!r}); headless machines need MUJOCO_GL=egl "
-            "(or osmesa) set before mujoco is first imported, e.g. by importing client.tasks first"
+            "(or osmesa) set before mujoco is first imported, e.g. by importing t2mem_client.tasks first"
         ) from err
 
 

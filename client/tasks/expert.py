@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.env import MemoryTaskEnv, Observation
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.env import MemoryTaskEnv, Observation
 
 OPEN = 1.0
 CLOSED = -1.0

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.env import (
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.env import (
     ON_TABLE_HEIGHT,
     RUNNING,
     MemoryTaskEnv,
@@ -19,8 +19,8 @@ from client.tasks.env import (
     succeeded,
     yaw_quat,
 )
-from client.tasks.expert import CUBE_GRASP_HEIGHT, SAFE_HEIGHT, Action, ScriptedExpert
-from client.tasks.scene import SceneSpec
+from t2mem_client.tasks.expert import CUBE_GRASP_HEIGHT, SAFE_HEIGHT, Action, ScriptedExpert
+from t2mem_client.tasks.scene import SceneSpec
 
 PUSH, PICK = "push", "pick"
 METHODS = (PUSH, PICK)

@@ -6,10 +6,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.env import PLACE_RADIUS, RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
-from client.tasks.expert import CONTROL_DT, Action, ScriptedExpert
-from client.tasks.scene import SceneSpec
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.env import PLACE_RADIUS, RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
+from t2mem_client.tasks.expert import CONTROL_DT, Action, ScriptedExpert
+from t2mem_client.tasks.scene import SceneSpec
 
 TARGET_XY = (0.0, 0.0)
 BUTTON_XY = (0.0, -0.14)

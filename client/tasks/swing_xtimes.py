@@ -6,10 +6,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from client.tasks import scene
-from client.tasks.env import RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
-from client.tasks.expert import CUBE_GRASP_HEIGHT, Action, ScriptedExpert
-from client.tasks.scene import SceneSpec
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.env import RUNNING, MemoryTaskEnv, Outcome, failed, succeeded
+from t2mem_client.tasks.expert import CUBE_GRASP_HEIGHT, Action, ScriptedExpert
+from t2mem_client.tasks.scene import SceneSpec
 
 RIGHT, LEFT = 0, 1
 TARGET_NAMES = ("right", "left")

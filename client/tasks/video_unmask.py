@@ -6,10 +6,10 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from client.tasks.cups import DESCEND_STEPS, SWAP_PAUSE_STEPS, SWAP_STEPS, CupGameTask, LiftCupExpert
-from client.tasks.env import Observation, Outcome
-from client.tasks.expert import Action
-from client.tasks.scene import SceneSpec
+from t2mem_client.tasks.cups import DESCEND_STEPS, SWAP_PAUSE_STEPS, SWAP_STEPS, CupGameTask, LiftCupExpert
+from t2mem_client.tasks.env import Observation, Outcome
+from t2mem_client.tasks.expert import Action
+from t2mem_client.tasks.scene import SceneSpec
 
 OCCLUSION_FRAME = 32
 HOVER_FRAMES = OCCLUSION_FRAME - DESCEND_STEPS

@@ -13,6 +13,6 @@ Modules (each one job; numpy, safetensors and torch only, never the simulator or
     trainer    the loop: phases, optimizers per group, logging, checkpoints, DistributedDataParallel
     cli        ``t2mem-train``
 
-Episodes are collected from the MuJoCo tasks by ``t2mem-collect`` (``evaluation.collect``, which
+Episodes are collected from the MuJoCo tasks by ``t2mem-collect`` (``t2mem_evaluation.collect``, which
 may import the simulator); this package only reads what it wrote.
 """

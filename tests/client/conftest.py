@@ -23,8 +23,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from client import T2MemClient, T2MemError
-from client.local_server import LocalServer
+from t2mem_client import T2MemClient, T2MemError
+from t2mem_client.local_server import LocalServer
 
 TOKEN = "test-token"
 

@@ -1,4 +1,4 @@
-"""``client.control``: the real-time clock on a fake time source (late ticks and by how much),
+"""``t2mem_client.control``: the real-time clock on a fake time source (late ticks and by how much),
 the tick log's summaries, and ``run_episode`` on the clock against the live server."""
 
 from __future__ import annotations
@@ -7,9 +7,9 @@ from typing import Any
 
 import pytest
 
-from client.control import ControlClock, TickLog, format_ticks
-from client.local_server import LocalServer
-from client.rollout import run_episode
+from t2mem_client.control import ControlClock, TickLog, format_ticks
+from t2mem_client.local_server import LocalServer
+from t2mem_client.rollout import run_episode
 
 
 class FakeTime:
@@ -74,7 +74,7 @@ def test_tick_log_summaries_and_merge() -> None:
 def test_run_episode_on_a_real_time_clock(
     live_server: LocalServer, make_client: Any, lead: str | None
 ) -> None:
-    from client.tasks import make
+    from t2mem_client.tasks import make
 
     env = make("VideoUnmask", image_size=64)
     try:

@@ -1,4 +1,4 @@
-"""``import client`` stays light: no torch (and no mujoco, pillow or server) in the SDK's imports."""
+"""``import t2mem_client`` stays light: no torch (and no mujoco, pillow or server) in the SDK's imports."""
 
 from __future__ import annotations
 
@@ -7,8 +7,10 @@ import sys
 
 CHECK = """
 import sys
-import client, client.rollout, client.local_server, client.transports, client.video
-heavy = sorted(m for m in ("torch", "mujoco", "PIL", "server", "sessions", "t2mem") if m in sys.modules)
+import t2mem_client, t2mem_client.rollout, t2mem_client.local_server, t2mem_client.transports
+import t2mem_client.video
+heavy = ("torch", "mujoco", "PIL", "t2mem_server", "t2mem_sessions", "t2mem")
+heavy = sorted(m for m in heavy if m in sys.modules)
 print(",".join(heavy))
 """
 

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load as load_safetensors
 
-from client import CallRecord, EpisodeNotFound, InvalidArgument, RetryPolicy, T2MemClient, WrongStep
+from t2mem_client import CallRecord, EpisodeNotFound, InvalidArgument, RetryPolicy, T2MemClient, WrongStep
 
 MakeClient = Callable[..., T2MemClient]
 PROMPT = "lift the cup hiding the red cube"

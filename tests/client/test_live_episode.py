@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from safetensors.numpy import load as load_safetensors
 
-from client import CallRecord, T2MemClient, WriteSchedule, run_episode
-from client.schedule import Horizons, plan_step
+from t2mem_client import CallRecord, T2MemClient, WriteSchedule, run_episode
+from t2mem_client.schedule import Horizons, plan_step
 
 MakeClient = Callable[..., T2MemClient]
 TRANSPORTS = ("grpc", "http")
@@ -19,7 +19,7 @@ TRANSPORTS = ("grpc", "http")
 
 @pytest.fixture(scope="module")
 def env() -> Iterator[Any]:
-    from client.tasks import make
+    from t2mem_client.tasks import make
 
     env = make("VideoUnmask", image_size=64)  # the tiny model's camera size
     yield env

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from client import (
+from t2mem_client import (
     DeadlineExceeded,
     EpisodeNotFound,
     InvalidArgument,
@@ -20,7 +20,7 @@ from client import (
     Unavailable,
     WrongStep,
 )
-from protos.wire import WireError
+from t2mem_protos.wire import WireError
 
 MakeClient = Callable[..., T2MemClient]
 pytestmark = pytest.mark.parametrize("transport", ["grpc", "http"])

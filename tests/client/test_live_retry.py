@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load as load_safetensors
 
-from client import CallRecord, RetryPolicy, T2MemClient
+from t2mem_client import CallRecord, RetryPolicy, T2MemClient
 
 MakeClient = Callable[..., T2MemClient]
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protos import t2mem_pb2 as pb
-from protos.messages import TIMING_FIELDS, ActReply, SessionBudget, reply_from_mapping, reply_from_proto
-from protos.wire import WireError, tensor_to_proto
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.messages import TIMING_FIELDS, ActReply, SessionBudget, reply_from_mapping, reply_from_proto
+from t2mem_protos.wire import WireError, tensor_to_proto
 
 ACTIONS = np.arange(64 * 5, dtype=np.float32).reshape(64, 5)
 

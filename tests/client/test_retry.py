@@ -6,8 +6,15 @@ import random
 
 import pytest
 
-from client.errors import DeadlineExceeded, InvalidArgument, Overloaded, T2MemError, Unavailable, WrongStep
-from client.retry import RetryPolicy, call_with_retries
+from t2mem_client.errors import (
+    DeadlineExceeded,
+    InvalidArgument,
+    Overloaded,
+    T2MemError,
+    Unavailable,
+    WrongStep,
+)
+from t2mem_client.retry import RetryPolicy, call_with_retries
 
 
 def test_delays_double_up_to_the_cap_without_jitter() -> None:

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from client.local_server import LocalServer, LocalServerError
-from client.rollout import main
-from client.video import DEMO_BORDER_RGB, tile, write_gif
+from t2mem_client.local_server import LocalServer, LocalServerError
+from t2mem_client.rollout import main
+from t2mem_client.video import DEMO_BORDER_RGB, tile, write_gif
 
 
 @pytest.mark.parametrize("transport", ["grpc", "http"])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from client.schedule import (
+from t2mem_client.schedule import (
     Horizons,
     WriteSchedule,
     auto_lead,

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from client import (
+from t2mem_client import (
     EpisodeExpired,
     EpisodeNotFound,
     InvalidArgument,
@@ -23,7 +23,7 @@ from client import (
     Unavailable,
     WrongStep,
 )
-from protos.messages import (
+from t2mem_protos.messages import (
     ActReply,
     CameraSpec,
     EndReply,

@@ -6,7 +6,7 @@ import grpc
 import httpx
 import pytest
 
-from client.errors import (
+from t2mem_client.errors import (
     ERRORS,
     EpisodeExpired,
     InternalError,
@@ -17,7 +17,7 @@ from client.errors import (
     WrongStep,
     error_for,
 )
-from client.transports import grpc_error, http_error, make_transport
+from t2mem_client.transports import grpc_error, http_error, make_transport
 
 
 class FailedCall(grpc.RpcError, grpc.Call):

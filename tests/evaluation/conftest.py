@@ -12,7 +12,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
-from client.local_server import LocalServer  # noqa: E402
+from t2mem_client.local_server import LocalServer  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -5,14 +5,14 @@ from __future__ import annotations
 
 import json
 
-from client.local_server import LocalServer
-from client.sdk import T2MemClient
-from client.tasks import make
-from evaluation.cli import task_facts
-from evaluation.conditions import conflicting_donors, run_condition
-from evaluation.runner import noise_seed
-from server.cli import DEFAULT_CKPT
 from t2mem.checkpoint import load
+from t2mem_client.local_server import LocalServer
+from t2mem_client.sdk import T2MemClient
+from t2mem_client.tasks import make
+from t2mem_evaluation.cli import task_facts
+from t2mem_evaluation.conditions import conflicting_donors, run_condition
+from t2mem_evaluation.runner import noise_seed
+from t2mem_server.cli import DEFAULT_CKPT
 
 SEEDS = [100_000, 100_001]  # held out: the training episodes are seeds 0..119
 

@@ -6,10 +6,10 @@ from pathlib import Path
 
 import pytest
 
-from client.tasks import TASKS
-from evaluation import cli as eval_cli
-from evaluation import collect
-from evaluation.conditions import default_conditions, task_conditions
+from t2mem_client.tasks import TASKS
+from t2mem_evaluation import cli as eval_cli
+from t2mem_evaluation import collect
+from t2mem_evaluation.conditions import default_conditions, task_conditions
 
 
 def _usage_error(fn, argv, capsys) -> str:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from evaluation.collect import collect
 from t2mem.train import data
+from t2mem_evaluation.collect import collect
 
 
 def test_collect_writes_resumes_and_repairs(tmp_path: Path, capsys):

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import safetensors.numpy
 
-from client.schedule import WriteSchedule
-from client.sdk import CallRecord, T2MemClient
-from client.tasks import make
-from evaluation.conditions import (
+from t2mem_client.schedule import WriteSchedule
+from t2mem_client.sdk import CallRecord, T2MemClient
+from t2mem_client.tasks import make
+from t2mem_evaluation.conditions import (
     CONDITIONS,
     VIDEO_UNMASK_DEFAULT,
     conflicting_donors,
@@ -146,7 +146,7 @@ def test_no_exec_writes_leaves_the_memory_as_the_prefix_made_it(task, server):
 
 
 def test_every_task_has_its_conditions():
-    from client.tasks import TASKS
+    from t2mem_client.tasks import TASKS
 
     assert default_conditions("VideoUnmask") == VIDEO_UNMASK_DEFAULT == CONDITIONS[:7]
     for name in TASKS:

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from client.local_server import LocalServer
-from client.tasks import TASKS
-from evaluation import cli as eval_cli
+from t2mem_client.local_server import LocalServer
+from t2mem_client.tasks import TASKS
+from t2mem_evaluation import cli as eval_cli
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from client.tasks import make
-from client.tasks.cups import CONTINUOUS, CupGameTask
-from evaluation.cli import DONOR_POOL, FIRST_EVAL_SEED, layout_vector, parse_args, shared_layouts
+from t2mem_client.tasks import make
+from t2mem_client.tasks.cups import CONTINUOUS, CupGameTask
+from t2mem_evaluation.cli import DONOR_POOL, FIRST_EVAL_SEED, layout_vector, parse_args, shared_layouts
 
 README = Path(__file__).parents[2] / "client" / "tasks" / "README.md"
 TARGETS = range(FIRST_EVAL_SEED, FIRST_EVAL_SEED + 150 + DONOR_POOL)
@@ -131,8 +131,8 @@ def test_continuous_difficulties_are_the_recipes():
 
 def test_eval_data_overlap_counts_targets_that_repeat_a_collected_layout(tmp_path):
     """``t2mem-eval --data``: the layouts t2mem-collect recorded, against the targets' resets."""
-    from evaluation.cli import overlap, task_facts
-    from evaluation.collect import collect
+    from t2mem_evaluation.cli import overlap, task_facts
+    from t2mem_evaluation.collect import collect
 
     collect("ButtonUnmask", "easy-continuous", 2, tmp_path, image_size=16, tail_steps=0)
     facts = task_facts("ButtonUnmask", "easy-continuous", [0, 1, FIRST_EVAL_SEED])

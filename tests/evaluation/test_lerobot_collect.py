@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from evaluation import collect
 from t2mem.train import data, lerobot
+from t2mem_evaluation import collect
 
 PIXEL_TOLERANCE = 2  # of 255, at crf 0 (RGB <-> YUV 4:4:4 rounding)
 

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from client.tasks import make
-from evaluation import report
-from evaluation.conditions import Outcome
-from evaluation.retention import retention
 from t2mem.testing import tiny_policy, torch_threads
+from t2mem_client.tasks import make
+from t2mem_evaluation import report
+from t2mem_evaluation.conditions import Outcome
+from t2mem_evaluation.retention import retention
 
 
 def outcome(cond: str, seed: int, k: int, success: bool, reason: str = "") -> Outcome:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from server import deploy
-from server.fleet import envoy_binary
+from t2mem_server import deploy
+from t2mem_server.fleet import envoy_binary
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 
@@ -39,7 +39,7 @@ def test_the_committed_files_are_the_rendered_ones() -> None:
     assert committed == sorted(rendered)
     for name, doc in rendered.items():
         assert (DEPLOY / name).read_text() == deploy.text(doc), (
-            f"deploy/{name}: run python -m server.deploy deploy"
+            f"deploy/{name}: run python -m t2mem_server.deploy deploy"
         )
 
 

@@ -1,4 +1,4 @@
-"""The fleet's Envoy config: rendered from ``server.envoy_config`` and validated by Envoy itself."""
+"""The fleet's Envoy config: rendered from ``t2mem_server.envoy_config`` and validated by Envoy itself."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from client.transports import EPISODE_HEADER
-from server.envoy_config import EnvoyConfig, Replica, render_envoy, write_envoy
-from server.fleet import envoy_binary
+from t2mem_client.transports import EPISODE_HEADER
+from t2mem_server.envoy_config import EnvoyConfig, Replica, render_envoy, write_envoy
+from t2mem_server.fleet import envoy_binary
 
 REPLICAS = [Replica("127.0.0.1", 50061 + i, 8061 + i) for i in range(3)]
 

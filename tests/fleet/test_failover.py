@@ -27,9 +27,9 @@ import numpy as np
 import pytest
 import redis
 
-from client import tasks
-from client.local_server import LocalServer
-from client.sdk import T2MemClient
+from t2mem_client import tasks
+from t2mem_client.local_server import LocalServer
+from t2mem_client.sdk import T2MemClient
 
 REPLICA_ARGS = ["--threads", "1", "--max-batch", "1"]  # batches of one: bit-identical to one server
 EPISODES = 4
@@ -41,7 +41,7 @@ class FleetProcess:
 
     def __init__(self, workdir: Path) -> None:
         self.ready = workdir / "fleet.json"
-        command = [sys.executable, "-m", "server.fleet", "--replicas", "3", "--grpc-port", "0"]
+        command = [sys.executable, "-m", "t2mem_server.fleet", "--replicas", "3", "--grpc-port", "0"]
         command += ["--http-port", "0", "--admin-port", "0", "--ready-file", str(self.ready), "--"]
         self.log = workdir / "fleet.log"
         with open(self.log, "wb") as out:

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from client.local_server import LocalServer
-from client.sdk import T2MemClient
-from server.shared_store import SharedStore, start_embedded
+from t2mem_client.local_server import LocalServer
+from t2mem_client.sdk import T2MemClient
+from t2mem_server.shared_store import SharedStore, start_embedded
 
 
 def test_drain_stores_the_unstored_steps(tmp_path: Path) -> None:
@@ -47,7 +47,10 @@ def test_drain_stores_the_unstored_steps(tmp_path: Path) -> None:
 
 def test_store_every_must_be_positive() -> None:
     result = subprocess.run(
-        [sys.executable, "-m", "server.cli", "--store-every", "0"], capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "t2mem_server.cli", "--store-every", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 2
     assert "--store-every: expected an integer >= 1, got 0" in result.stderr

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from server.shared_store import LeaseLost, SharedStore, start_embedded
+from t2mem_server.shared_store import LeaseLost, SharedStore, start_embedded
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import grpc
 import pytest
 
-from loadtest import bench_floor
+from t2mem_loadtest import bench_floor
 
 
 def test_echo_floor_times_round_trips_of_the_request():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from loadtest.bench_memory import floor_rows
+from t2mem_loadtest.bench_memory import floor_rows
 
 
 def test_floor_rows_state_the_write_as_a_multiple_of_the_floor():

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from loadtest import bench_policy
 from t2mem.testing import torch_threads
+from t2mem_loadtest import bench_policy
 
 
 def test_bench_prints_stages_and_skips_reference_without_memory(capsys, monkeypatch):

@@ -12,8 +12,8 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from loadtest import load
-from protos.messages import TIMING_FIELDS
+from t2mem_loadtest import load
+from t2mem_protos.messages import TIMING_FIELDS
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import matplotlib.image
 import pytest
 
-from loadtest.latency import Timed, ratios, results
+from t2mem_loadtest.latency import Timed, ratios, results
 
 ROOT = Path(__file__).resolve().parents[2]
 

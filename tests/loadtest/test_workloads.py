@@ -11,8 +11,6 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from loadtest.flops import analytic_workloads
-from loadtest.workloads import build_workloads, initialize
 from t2mem.baselines.backbone import backbone_act
 from t2mem.baselines.framesamp import FrameBank, FrameSampModul, framesamp_act
 from t2mem.baselines.memer import QwenVL
@@ -22,6 +20,8 @@ from t2mem.memory import FastState
 from t2mem.observation import Observation
 from t2mem.policy import T2MemPolicy
 from t2mem.testing import perturb, random_observation, torch_threads
+from t2mem_loadtest.flops import analytic_workloads
+from t2mem_loadtest.workloads import build_workloads, initialize
 
 
 def counted(fn: Callable[[], object]) -> int:
@@ -35,7 +35,7 @@ def counted(fn: Callable[[], object]) -> int:
 def test_analytic_flops_match_the_counted_flops():
     """The documented formulas (written for every scale) equal what the implementations execute,
     counted by torch at ``tiny``. A failure after a change to a model's code means
-    ``loadtest.flops`` no longer describes it."""
+    ``t2mem_loadtest.flops`` no longer describes it."""
     cfg = get_config("tiny")
     mcfg, ecfg = scaled_baselines(cfg)
     policy = T2MemPolicy(cfg).requires_grad_(False)

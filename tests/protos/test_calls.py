@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protos import t2mem_pb2 as pb
-from protos.calls import (
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.calls import (
     CALLS,
     MAX_EPISODE_ID_LENGTH,
     ActRequest,
@@ -16,9 +16,9 @@ from protos.calls import (
     parse_request,
     request_fields,
 )
-from protos.errors import InvalidArgument
-from protos.messages import REPLIES, ActReply, reply_from_proto, reply_to_mapping, reply_to_proto
-from protos.wire import WireError
+from t2mem_protos.errors import InvalidArgument
+from t2mem_protos.messages import REPLIES, ActReply, reply_from_proto, reply_to_mapping, reply_to_proto
+from t2mem_protos.wire import WireError
 
 
 def _obs(value: object, field: str) -> object:

@@ -9,8 +9,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from protos import t2mem_pb2 as pb
-from protos import wire
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos import wire
 
 SPEC = wire.ObservationSpec(cameras=("front", "wrist"), proprio_dim=5)
 ARRAYS = [
@@ -207,5 +207,7 @@ def test_spec_from_metadata():
 
 
 def test_importing_the_client_never_imports_torch():
-    code = "import sys, client, protos.wire; assert 'torch' not in sys.modules, 'torch was imported'"
+    code = (
+        "import sys, t2mem_client, t2mem_protos.wire; assert 'torch' not in sys.modules, 'torch was imported'"
+    )
     subprocess.run([sys.executable, "-c", code], check=True)

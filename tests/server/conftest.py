@@ -26,9 +26,9 @@ import httpx
 import numpy as np
 import pytest
 
-from protos import t2mem_pb2 as pb
-from protos import t2mem_pb2_grpc as pb_grpc
-from protos import wire
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos import t2mem_pb2_grpc as pb_grpc
+from t2mem_protos import wire
 
 SERVE = Path(sys.executable).with_name("t2mem-serve")
 START_TIMEOUT_S = 90.0

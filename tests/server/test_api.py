@@ -18,7 +18,7 @@ import torch
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from protos import wire
+from t2mem_protos import wire
 
 # Batched vs one-at-a-time on the same CPU: the same math in batches of different sizes (other
 # matmul blockings), so equal up to float32 rounding accumulated over a few calls.

@@ -1,4 +1,4 @@
-"""server.audit in process: which calls leave a line, what a line holds (never a token), and the
+"""t2mem_server.audit in process: which calls leave a line, what a line holds (never a token), and the
 bounded memory of who reset each episode."""
 
 from __future__ import annotations
@@ -9,9 +9,9 @@ import re
 
 import pytest
 
-from server.audit import AuditLog
-from server.auth import Authenticator, TokenSource, fingerprint
-from server.calls import CallContext
+from t2mem_server.audit import AuditLog
+from t2mem_server.auth import Authenticator, TokenSource, fingerprint
+from t2mem_server.calls import CallContext
 
 TOKEN_A = "token-a-0123456789abcdef"
 TOKEN_B = "token-b-fedcba9876543210"

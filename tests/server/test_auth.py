@@ -11,7 +11,7 @@ import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from server.cli import parse_args
+from t2mem_server.cli import parse_args
 
 TOKEN = "s3cret-token"
 

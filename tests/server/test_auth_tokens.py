@@ -1,4 +1,4 @@
-"""server.auth in process: token files, token sets and fingerprints, refusal accounting (bounded
+"""t2mem_server.auth in process: token files, token sets and fingerprints, refusal accounting (bounded
 table, rate-limited log lines, backoff of the failing call only), the loopback rule."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import logging
 
 import pytest
 
-from server.auth import (
+from t2mem_server.auth import (
     FAILURE_REASONS,
     Authenticator,
     BackoffConfig,

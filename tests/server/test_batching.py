@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from server.batching import BatchQueue, QueueClosed, QueueFull
+from t2mem_server.batching import BatchQueue, QueueClosed, QueueFull
 
 
 def _queue(limit: int = 100) -> BatchQueue[tuple[str, int]]:

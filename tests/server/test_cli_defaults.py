@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 
-from server import cli
+from t2mem_server import cli
 
 
 @pytest.mark.parametrize("cores, expected", [(1, 1), (2, 1), (16, 15)])

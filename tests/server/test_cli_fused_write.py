@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from server import cli
+from t2mem_server import cli
 
 
 def test_default_is_auto(monkeypatch):

@@ -19,10 +19,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protos import t2mem_pb2 as pb
-from protos import t2mem_pb2_grpc as pb_grpc
-from protos import wire
-from protos.calls import CALLS
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos import t2mem_pb2_grpc as pb_grpc
+from t2mem_protos import wire
+from t2mem_protos.calls import CALLS
 
 FUZZ_EPISODE = "fuzz"
 CONTROL = "control"

@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import socket
 
-from server.http_app import listening_socket
+from t2mem_server.http_app import listening_socket
 
 
 def test_accepted_connections_have_tcp_nodelay():

@@ -11,10 +11,10 @@ import asyncio
 
 import pytest
 
-from protos.calls import ResetRequest, SnapshotRequest
-from server.engine import Engine, EngineConfig
-from server.metrics import ServerMetrics
-from sessions import SessionStore, StoreConfig
+from t2mem_protos.calls import ResetRequest, SnapshotRequest
+from t2mem_server.engine import Engine, EngineConfig
+from t2mem_server.metrics import ServerMetrics
+from t2mem_sessions import SessionStore, StoreConfig
 
 TTL_S = 5.0
 

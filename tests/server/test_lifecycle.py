@@ -10,9 +10,9 @@ import grpc
 import numpy as np
 import pytest
 
-from protos import t2mem_pb2 as pb
-from protos import t2mem_pb2_grpc as pb_grpc
-from protos import wire
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos import t2mem_pb2_grpc as pb_grpc
+from t2mem_protos import wire
 
 MAX_SESSIONS = 4
 TTL_S = 2.5

@@ -1,5 +1,5 @@
-"""openpi's msgpack-numpy frames (server.openpi_codec) against the real ``openpi_client`` package,
-the request's control keys, the Api-Key header and the book of named episodes (server.openpi_ws)."""
+"""openpi's msgpack-numpy frames (t2mem_server.openpi_codec) against the real ``openpi_client`` package,
+the request's control keys, the Api-Key header and the book of named episodes (t2mem_server.openpi_ws)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from openpi_client import msgpack_numpy
 
-from protos.errors import InvalidArgument
-from server.openpi_codec import error_text, pack_frame, unpack_frame
-from server.openpi_ws import MAX_DETACHED, EpisodeBook, api_key_as_bearer, split_request
+from t2mem_protos.errors import InvalidArgument
+from t2mem_server.openpi_codec import error_text, pack_frame, unpack_frame
+from t2mem_server.openpi_ws import MAX_DETACHED, EpisodeBook, api_key_as_bearer, split_request
 
 
 def _raw_array(dtype: str, shape: list[int], data: bytes) -> dict:

@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from client.local_server import LocalServer
 from t2mem import checkpoint
 from t2mem.config import get_config
 from t2mem.openpi_layout import tiny_sentencepiece, write_openpi_checkpoint
+from t2mem_client.local_server import LocalServer
 
 IMPORT = [str(Path(sys.executable).with_name("t2mem-import"))]  # the installed console script
 ATOL = 1e-4

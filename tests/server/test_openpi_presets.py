@@ -1,4 +1,4 @@
-"""The openpi observation presets (server.openpi_presets): openpi's example requests (the keys of
+"""The openpi observation presets (t2mem_server.openpi_presets): openpi's example requests (the keys of
 its LIBERO, DROID and ALOHA clients) mapped to t2mem's observation, and the refusals."""
 
 from __future__ import annotations
@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from protos.errors import InvalidArgument
-from server.openpi_presets import CheckpointShapes, ObservationMap, PresetError
+from t2mem_protos.errors import InvalidArgument
+from t2mem_server.openpi_presets import CheckpointShapes, ObservationMap, PresetError
 
 SHAPES = CheckpointShapes("tiny", ("front", "wrist"), 64, 5)
 RNG = np.random.default_rng(0)

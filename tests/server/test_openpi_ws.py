@@ -39,10 +39,10 @@ from websockets.sync.client import connect as ws_connect
 
 os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco
 
-from client.rollout import run_episode  # noqa: E402
-from client.schedule import demo_frames  # noqa: E402
-from client.sdk import T2MemClient  # noqa: E402
-from evaluation.runner import noise_seed  # noqa: E402
+from t2mem_client.rollout import run_episode  # noqa: E402
+from t2mem_client.schedule import demo_frames  # noqa: E402
+from t2mem_client.sdk import T2MemClient  # noqa: E402
+from t2mem_evaluation.runner import noise_seed  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings(
     "ignore:connect\\(\\) must be used:DeprecationWarning"
@@ -450,7 +450,7 @@ def compare(
 
 
 def _make_env() -> Any:
-    from client.tasks import make
+    from t2mem_client.tasks import make
 
     return make("VideoUnmask", image_size=64)
 

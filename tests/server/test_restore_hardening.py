@@ -22,8 +22,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from protos import wire
-from sessions.snapshot import _integrity
+from t2mem_protos import wire
+from t2mem_sessions.snapshot import _integrity
 
 KEY = b"a-secret-snapshot-key-for-tests"
 MIB = 1 << 20
@@ -41,7 +41,7 @@ def server(serve):
 def keyed_server(serve, reference_policy, tmp_path_factory):
     """A server with a snapshot key and a small spill tier: one device slot, one host buffer (plus
     the transfer reserve), two spill files. Yields the server, the spill root and its spill dir."""
-    from server.engine import Engine
+    from t2mem_server.engine import Engine
 
     key_file = tmp_path_factory.mktemp("key") / "snapshot.key"
     key_file.write_bytes(KEY + b"\n")

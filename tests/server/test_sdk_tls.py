@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from client import T2MemClient
-from client.errors import Unavailable
+from t2mem_client import T2MemClient
+from t2mem_client.errors import Unavailable
 
 
 @pytest.fixture(scope="module")

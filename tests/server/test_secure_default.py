@@ -27,10 +27,10 @@ import httpx
 import pytest
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from protos import t2mem_pb2 as pb
-from protos import t2mem_pb2_grpc as pb_grpc
-from server import cli
-from server.auth import Authenticator, TokenSource, fingerprint
+from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos import t2mem_pb2_grpc as pb_grpc
+from t2mem_server import cli
+from t2mem_server.auth import Authenticator, TokenSource, fingerprint
 
 SERVE = Path(sys.executable).with_name("t2mem-serve")
 OLD = "old-" + "a1" * 16

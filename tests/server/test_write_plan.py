@@ -5,7 +5,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from client import T2MemClient
+from t2mem_client import T2MemClient
 
 
 @pytest.fixture(scope="module")

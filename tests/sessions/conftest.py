@@ -7,8 +7,8 @@ from collections.abc import Callable, Iterator
 import pytest
 import torch
 
-from sessions import SessionStore, StateSpec, StoreConfig
 from t2mem.memory import FastState, init_state
+from t2mem_sessions import SessionStore, StateSpec, StoreConfig
 
 LAYERS, HEADS, HEAD_DIM, HIDDEN = 2, 2, 4, 8
 FINGERPRINT = "cfg-test-1"

@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from sessions import InvalidArgument, NotFound, StepKind
 from t2mem.memory import FastState
+from t2mem_sessions import InvalidArgument, NotFound, StepKind
 
 EPISODES = 32
 THREADS = 6  # <= device slots, so a request always finds an idle episode to evict

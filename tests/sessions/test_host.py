@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sessions.host import CHUNK_TARGET_BYTES, HostPool, plan_chunks
+from t2mem_sessions.host import CHUNK_TARGET_BYTES, HostPool, plan_chunks
 
 REFERENCE_BYTES = 38_117_376
 GIB = 1 << 30

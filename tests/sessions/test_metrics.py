@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from prometheus_client import CollectorRegistry, generate_latest
 
-from sessions.metrics import LATENCY_BUCKETS_S, LatencyHistogram, prometheus_collector
+from t2mem_sessions.metrics import LATENCY_BUCKETS_S, LatencyHistogram, prometheus_collector
 
 
 def test_stats_count_episodes_bytes_and_moves(make_store, fill):

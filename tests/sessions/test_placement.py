@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from sessions import ResourceExhausted, Tier
-from sessions.placement import MovePlan, Occupancy, plan_promotion
+from t2mem_sessions import ResourceExhausted, Tier
+from t2mem_sessions.placement import MovePlan, Occupancy, plan_promotion
 
 
 def _occ(**overrides) -> Occupancy:

@@ -7,7 +7,7 @@ from contextlib import ExitStack
 import pytest
 import torch
 
-from sessions import InvalidArgument, SlotPool, Staging, contiguous_range
+from t2mem_sessions import InvalidArgument, SlotPool, Staging, contiguous_range
 
 
 def _numbered(pool: SlotPool) -> None:

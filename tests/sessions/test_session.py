@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sessions import InvalidArgument, StepKind, WrongStep
+from t2mem_sessions import InvalidArgument, StepKind, WrongStep
 
 
 def test_new_then_repeat_then_wrong(make_store):

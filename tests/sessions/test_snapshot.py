@@ -7,8 +7,8 @@ import json
 import pytest
 import torch
 
-from sessions import SessionStore, SnapshotMismatch, StateSpec, StoreConfig, decode_snapshot
-from sessions.snapshot import FORMAT, FORMAT_VERSION
+from t2mem_sessions import SessionStore, SnapshotMismatch, StateSpec, StoreConfig, decode_snapshot
+from t2mem_sessions.snapshot import FORMAT, FORMAT_VERSION
 
 
 def _randomize(store, episode_id, seed):

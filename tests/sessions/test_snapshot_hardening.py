@@ -16,9 +16,9 @@ import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sessions import InvalidArgument, InvalidSnapshot, SessionStore, SnapshotMismatch, StoreConfig, Tier
-from sessions.session import MAX_NEXT_STEP
-from sessions.snapshot import _integrity, decode_snapshot, encode_snapshot
+from t2mem_sessions import InvalidArgument, InvalidSnapshot, SessionStore, SnapshotMismatch, StoreConfig, Tier
+from t2mem_sessions.session import MAX_NEXT_STEP
+from t2mem_sessions.snapshot import _integrity, decode_snapshot, encode_snapshot
 
 KEY = b"0123456789abcdef-test-key"
 PROPERTY = settings(

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sessions import InvalidArgument, StateSpec
 from t2mem.memory import state_nbytes
+from t2mem_sessions import InvalidArgument, StateSpec
 
 
 def test_reference_size_matches_the_memory_module():

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from sessions import ResourceExhausted, StorageError
+from t2mem_sessions import ResourceExhausted, StorageError
 
 
 def _spill_dir(tmp_path: Path) -> Path:
@@ -153,7 +153,7 @@ def test_the_spill_directory_is_removed_with_the_store(make_store, fill, tmp_pat
 
 
 def test_an_unusable_spill_dir_at_start_is_a_typed_error(spec, init, tmp_path):
-    from sessions import InvalidArgument, SessionStore, StoreConfig
+    from t2mem_sessions import InvalidArgument, SessionStore, StoreConfig
 
     not_a_dir = tmp_path / "file"
     not_a_dir.write_bytes(b"")

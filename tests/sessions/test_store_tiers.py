@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from sessions import (
+from t2mem_sessions import (
     InvalidArgument,
     NotFound,
     ResourceExhausted,
@@ -14,7 +14,7 @@ from sessions import (
     StoreConfig,
     Tier,
 )
-from sessions.spill import SPARE_FILES
+from t2mem_sessions.spill import SPARE_FILES
 
 
 def _tiers(store: SessionStore, ids) -> dict[str, str]:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from sessions import Expired, NotFound, Tier
-from sessions.spill import SPARE_FILES
+from t2mem_sessions import Expired, NotFound, Tier
+from t2mem_sessions.spill import SPARE_FILES
 
 
 def _use(store, episode_id):

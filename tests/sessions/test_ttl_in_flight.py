@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import pytest
 
-from sessions import Expired, InvalidArgument, NotFound, SessionStore, StoreConfig, Tier
+from t2mem_sessions import Expired, InvalidArgument, NotFound, SessionStore, StoreConfig, Tier
 
 
 def _use(store, episode_id):

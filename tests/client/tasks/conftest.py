@@ -9,10 +9,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-# MuJoCo picks its OpenGL backend when first imported, so this must run before client.tasks is.
+# MuJoCo picks its OpenGL backend when first imported, so this must run before t2mem_client.tasks is.
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from client.tasks import MemoryTaskEnv, Observation, make, make_expert  # noqa: E402
+from t2mem_client.tasks import MemoryTaskEnv, Observation, make, make_expert  # noqa: E402
 
 EnvFactory = Callable[..., MemoryTaskEnv]
 Episode = tuple[dict[str, Any], list[np.ndarray], list[Observation]]

@@ -11,9 +11,9 @@ import mujoco
 import numpy as np
 import pytest
 
-from client.tasks import TASKS, make, make_expert, scene
-from client.tasks.button_unmask import READY_HOLD_STEPS, ButtonUnmask
-from client.tasks.cups import CONTINUOUS, CONTINUOUS_GAP, CupGameTask
+from t2mem_client.tasks import TASKS, make, make_expert, scene
+from t2mem_client.tasks.button_unmask import READY_HOLD_STEPS, ButtonUnmask
+from t2mem_client.tasks.cups import CONTINUOUS, CONTINUOUS_GAP, CupGameTask
 
 DIGESTS = Path(__file__).with_name("reset_digests.json")
 CONTINUOUS_TASKS = ("VideoUnmask", "ButtonUnmask")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from client.tasks import scene
-from client.tasks.cups import DESCEND_STEPS, CupGameTask, CupLayout, CupShuffle, cup_layout
+from t2mem_client.tasks import scene
+from t2mem_client.tasks.cups import DESCEND_STEPS, CupGameTask, CupLayout, CupShuffle, cup_layout
 
 
 def layout_for(seed: int, difficulty: str) -> CupLayout:

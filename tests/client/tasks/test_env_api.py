@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from client.tasks import ACTION_HIGH, ACTION_LOW, DIFFICULTIES, TASKS, make, make_expert
-from client.tasks.video_unmask import OCCLUSION_FRAME
+from t2mem_client.tasks import ACTION_HIGH, ACTION_LOW, DIFFICULTIES, TASKS, make, make_expert
+from t2mem_client.tasks.video_unmask import OCCLUSION_FRAME
 
 TASK_NAMES = ["VideoUnmask", "ButtonUnmask", "SwingXtimes", "StopCube", "PickHighlight", "MoveCube"]
 

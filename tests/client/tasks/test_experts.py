@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from client.tasks import DIFFICULTIES, TASKS
+from t2mem_client.tasks import DIFFICULTIES, TASKS
 
 SEEDS = range(20)
 REQUIRED_SUCCESSES = 19

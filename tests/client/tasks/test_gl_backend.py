@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from client.tasks.gl_backend import select_headless_backend
+from t2mem_client.tasks.gl_backend import select_headless_backend
 
 
 @pytest.fixture

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from client.tasks.move_cube import PICK, PUSH
+from t2mem_client.tasks.move_cube import PICK, PUSH
 
 SEEDS = range(3)
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from client.tasks import CAMERAS, TASKS, make_expert
-from client.tasks.pick_highlight import GLOW_STEPS
-from client.tasks.video_unmask import OCCLUSION_FRAME
+from t2mem_client.tasks import CAMERAS, TASKS, make_expert
+from t2mem_client.tasks.pick_highlight import GLOW_STEPS
+from t2mem_client.tasks.video_unmask import OCCLUSION_FRAME
 
 SIZE = 64
 CHANNELS = {"red": 0, "green": 1, "blue": 2}
