@@ -209,6 +209,9 @@ class T2MemPolicy(nn.Module):
         # Which path commits in-place (serving) writes, per batch size: the torch closed form
         # until ``plan_writes`` measures (t2mem.kernels.dispatch); ``write_kernel`` says which.
         self.write_plan: WritePlan = dispatch.unplanned()
+        # What runs ``act``'s Euler loop: None, this module's ``sample``; else an object with
+        # ``sample(ctx, noise)`` and ``max_batch`` (t2mem.graphs: padded buckets, CUDA graphs).
+        self.denoiser: Any = None
         if seed is not None and torch.device(device or "cpu").type != "meta":
             self.initialize(seed)
 
@@ -596,9 +599,8 @@ class T2MemPolicy(nn.Module):
                     f"noise: expected [{b}, {self.cfg.horizon}, {self.cfg.action_pad_dim}], "
                     f"got {list(noise.shape)}"
                 )
-            x0 = self.sample(
-                self.denoise_context(prefix, iface, obs.state), noise.to(self.device, torch.float32)
-            )
+            sample = self.sample if self.denoiser is None else self.denoiser.sample
+            x0 = sample(self.denoise_context(prefix, iface, obs.state), noise.to(self.device, torch.float32))
             actions = self.norm_stats.unnormalize_actions(x0[..., : self.cfg.action_dim])
         pending = PendingWrite(list(states), iface.mem_k, iface.mem_v, mask) if do_write else None
         return ActResult(actions, x0, pending, timer.ms)
