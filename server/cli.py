@@ -2,7 +2,7 @@
 
     t2mem-serve [--ckpt DIR] [--http-port 8000] [--grpc-port 50051] [--device auto|cpu|cuda]
                 [--max-sessions N] [--max-batch N] [--max-queue-delay-ms X] [--token-file F]
-                [--profile-dir D] ...        (``t2mem-serve --help`` lists every option)
+                [--profile-dir D] [--denoise-graphs auto|graph|eager|off] ...  (``--help`` lists all)
 
 Without ``--ckpt`` it serves the bundled default checkpoint. Port 0 picks a free port; the
 bound ports are printed (``grpc listening on HOST:PORT``, ``http listening on URL``), then
@@ -31,6 +31,8 @@ import torch
 from redis.exceptions import RedisError
 
 from t2mem.checkpoint import CheckpointError, load
+from t2mem.graphs import buckets_up_to
+from t2mem.graphs import install as install_denoiser
 from t2mem.kernels.dispatch import ENV_MODE, parse_mode
 from t2mem.runtime import tune_allocator
 from t2mem_server.audit import AuditLog
@@ -133,6 +135,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
         help="serving write: auto (measured at start-up: the faster of the fused CPU kernel and the "
         "torch closed form per batch size), on (fused kernel), off (torch); default $T2MEM_FUSED_WRITE "
         "(0|1|auto), else auto",
+    )
+    p.add_argument(
+        "--denoise-graphs",
+        choices=("auto", "graph", "eager", "off"),
+        default="auto",
+        help="the denoise loop: graph (one CUDA graph per batch bucket 1, 2, 4, ... --max-batch, captured "
+        "at start-up; CUDA only), eager (the same padded buckets, no graphs), off (unpadded); auto: graph "
+        "on CUDA, off elsewhere",
     )
     p.add_argument(
         "--max-inflight-mb",
@@ -259,6 +269,12 @@ def main(argv: list[str] | None = None) -> int:
     allocator = tune_allocator()
     torch.set_num_threads(args.threads or default_threads())
     device = _device(args.device)
+    if args.denoise_graphs == "graph" and device.type != "cuda":
+        print(
+            f"t2mem-serve: --denoise-graphs graph: CUDA graphs need --device cuda, got {device}",
+            file=sys.stderr,
+        )
+        return 2
     try:
         policy = load(args.ckpt, device=device)
     except CheckpointError as err:
@@ -317,6 +333,7 @@ def main(argv: list[str] | None = None) -> int:
         policy.plan_writes(args.fused_write, max_batch=args.max_batch)  # measured here, before ready
         print(f"t2mem-serve: memory writes: {policy.write_kernel()}", flush=True)
         metrics.set_write_plan(policy.write_plan.as_dict())
+        print(f"t2mem-serve: denoise loop: {_install_denoiser(policy, args)}", flush=True)
         ttl = f"{info.idle_ttl_s:g} s" if info.idle_ttl_s else "never"
         mib = info.state_bytes / _MIB
         print(
@@ -425,6 +442,20 @@ def _replication(args: argparse.Namespace, store: SessionStore, metrics: ServerM
     every = args.store_every
     print(f"t2mem-serve: replica {replica_id!r}: episodes stored in {args.store} every {every} steps")
     return Replication(shared, store, ReplicationConfig(every=args.store_every), registry=metrics.registry)
+
+
+def _install_denoiser(policy, args: argparse.Namespace) -> str:
+    """``--denoise-graphs``: set the policy's denoise loop and warm its buckets up (capturing
+    the CUDA graphs) before the server is ready; returns what the start-up prints."""
+    buckets = buckets_up_to(args.max_batch)
+    graphs = install_denoiser(policy, args.denoise_graphs, buckets)
+    if graphs is None:
+        why = " (CUDA graphs need a CUDA device; no warm-up)" if args.denoise_graphs == "auto" else ""
+        return f"eager, unpadded{why}"
+    warm = graphs.last_warm_up_ms
+    return f"{graphs.summary()}; warm-up ms per bucket: " + ", ".join(
+        f"{b}: {ms:.1f}" for b, ms in warm.items()
+    )
 
 
 def write_ready_file(path: Path, info: dict) -> None:

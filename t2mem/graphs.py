@@ -138,6 +138,7 @@ class DenoiseGraphs:
         self.buckets = check_buckets(buckets)
         self.mode = mode
         self._captured: dict[int, _Captured] = {}
+        self.last_warm_up_ms: dict[int, float] = {}
         self._pool = None
 
     @property
@@ -176,8 +177,9 @@ class DenoiseGraphs:
                 self.sample(pad_context(ctx, size), pad_rows(noise, size))
                 synchronize(self.policy.device)
                 out[size] = (time.perf_counter() - t0) * 1e3
-        log.info("denoise %s warm-up, ms per bucket: %s", self.mode, out)
-        return dict(sorted(out.items()))
+        self.last_warm_up_ms = dict(sorted(out.items()))
+        log.info("denoise %s warm-up, ms per bucket: %s", self.mode, self.last_warm_up_ms)
+        return self.last_warm_up_ms
 
     def summary(self) -> str:
         """One line: mode and buckets."""

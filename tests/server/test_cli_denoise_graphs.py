@@ -1,0 +1,67 @@
+"""``t2mem-serve --denoise-graphs``: the denoise loop's buckets, warmed up before ``ready``.
+
+On a CPU: ``auto`` leaves the unpadded loop (a log line says why, no warm-up), ``eager`` pads to
+the buckets and warms each up, ``graph`` is refused before the model loads. The CUDA capture
+itself needs a CUDA device (``loadtest/gpu_check.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from t2mem.testing import tiny_policy
+from t2mem_client.local_server import LocalServer
+from t2mem_client.sdk import T2MemClient
+from t2mem_server import cli
+
+
+def test_default_is_auto():
+    assert cli.parse_args([]).denoise_graphs == "auto"
+
+
+def test_eager_warms_every_bucket_up_to_max_batch():
+    policy = tiny_policy(0)
+    line = cli._install_denoiser(policy, argparse.Namespace(denoise_graphs="eager", max_batch=4))
+    assert policy.denoiser is not None and policy.denoiser.buckets == (1, 2, 4)
+    assert line.startswith("eager, padded to batch buckets (1, 2, 4); warm-up ms per bucket: 1: ")
+    assert list(policy.denoiser.last_warm_up_ms) == [1, 2, 4]
+
+
+def test_auto_on_a_cpu_keeps_the_unpadded_loop():
+    policy = tiny_policy(0)
+    line = cli._install_denoiser(policy, argparse.Namespace(denoise_graphs="auto", max_batch=16))
+    assert policy.denoiser is None
+    assert line == "eager, unpadded (CUDA graphs need a CUDA device; no warm-up)"
+
+
+def test_graph_on_a_cpu_is_refused_before_loading():
+    proc = subprocess.run(
+        [sys.executable, "-m", "t2mem_server.cli", "--device", "cpu", "--denoise-graphs", "graph"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert "--denoise-graphs graph: CUDA graphs need --device cuda, got cpu" in proc.stderr
+    assert "model" not in proc.stdout  # nothing was loaded
+
+
+@pytest.mark.slow
+def test_a_server_with_padded_buckets_serves_acts():
+    with LocalServer.start(None, ["--device", "cpu", "--denoise-graphs", "eager", "--max-batch", "4"]) as srv:
+        assert any("denoise loop: eager, padded to batch buckets (1, 2, 4)" in line for line in srv.output)
+        with T2MemClient(srv.address("grpc")) as client:
+            meta = client.metadata
+            client.reset(prompt="pick")
+            obs = {
+                "images": {c.name: np.zeros((c.height, c.width, 3), np.uint8) for c in meta.cameras},
+                "state": np.zeros(meta.proprio_dim, np.float32),
+                "prompt": "pick",
+            }
+            action = client.act(obs)
+    assert action.shape == (meta.action_dim,) and np.isfinite(action).all()
