@@ -22,6 +22,8 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
 Targets: gRPC overhead per Act <= 1.5x the bare echo floor at p50 and <= 2x at p99; HTTP within
 2x of its own floor; batching at 16 episodes >= 1.5x batching off.
 Figures depend on the machine's load: the script prints the load average beside them.
+``--device auto|cpu|cuda`` goes to every server (``cuda`` without a CUDA device fails first);
+``--scale reference`` serves a random checkpoint of that config (``t2mem_loadtest.scale``).
 """
 
 from __future__ import annotations
@@ -38,9 +40,11 @@ import grpc
 import httpx
 import numpy as np
 
+from t2mem.config import names
 from t2mem_client.local_server import LocalServer
 from t2mem_client.transports import GRPC_OPTIONS
 from t2mem_loadtest.bench_floor import echo_floor, http_echo_floor
+from t2mem_loadtest.scale import require_device, resolve_device, scale_checkpoint
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
 from t2mem_protos import wire
@@ -50,9 +54,14 @@ MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_
 CONCURRENCY = (1, 4, 16)
 
 
+# Flags every server of the run gets (``--device``), set by ``main`` from its options.
+SERVER_FLAGS: list[str] = []
+
+
 def serving(ckpt: Path | None, threads: int, *extra: str) -> LocalServer:
     """A local ``t2mem-serve`` on free ports (``t2mem_client.local_server``), stopped on exit."""
-    return LocalServer.start(ckpt, [*extra, *(["--threads", str(threads)] if threads else [])])
+    flags = [*SERVER_FLAGS, *extra, *(["--threads", str(threads)] if threads else [])]
+    return LocalServer.start(ckpt, flags, timeout_s=600.0)
 
 
 def observation(meta: pb.MetadataResponse, seed: int) -> dict:
@@ -307,7 +316,27 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--repeats", type=int, default=3, help="throughput runs per setting, alternating (median)")
     p.add_argument("--flood-budget-mb", type=float, default=64.0, help="in-flight budget of the flood run")
     p.add_argument("--no-flood", action="store_true", help="skip the memory-under-flood runs")
+    p.add_argument(
+        "--device", choices=("auto", "cpu", "cuda"), help="the servers' --device (default: theirs)"
+    )
+    p.add_argument(
+        "--scale", choices=names(), help="serve a random checkpoint of this config (t2mem_loadtest.scale)"
+    )
+    p.add_argument(
+        "--dtype", choices=("bfloat16", "float32"), default="bfloat16", help="weights of --scale's"
+    )
+    p.add_argument(
+        "--ckpt-root", type=Path, default=Path("out/ckpt"), help="where --scale's checkpoint is kept"
+    )
     args = p.parse_args(argv)
+    if args.scale is not None and args.ckpt is not None:
+        p.error("--scale and --ckpt: expected one of them, got both")
+    if (why := require_device(args.device)) is not None:
+        p.error(why)
+    SERVER_FLAGS[:] = ["--device", args.device] if args.device else []
+    if args.scale is not None:
+        device = resolve_device(args.device)
+        args.ckpt = scale_checkpoint(args.scale, args.ckpt_root, device=device, dtype=args.dtype)
 
     print(f"load average at start: {os.getloadavg()[0]:.2f} (machine: {os.cpu_count()} CPUs)")
     runs: dict[tuple[int, str], list[tuple[float, float]]] = {}

@@ -1,0 +1,68 @@
+"""What the serving benchmarks need to run at a named scale on a named device.
+
+    require_device(name)                 -> None, or the message saying why ``name`` cannot run here
+    scale_checkpoint(scale, root, ...)   -> a randomly initialized checkpoint directory of that scale
+
+``scale_checkpoint`` builds the policy directly on ``device`` (``t2mem.runtime.build_policy``: meta,
+then empty, then random init; fast on a GPU), and writes it once under ``root/<scale>-<dtype>``
+with ``t2mem.checkpoint.save``: weights in ``dtype`` (BF16 by default: 2 bytes per weight, about
+6.6 GB at reference scale), W0 and rho in FP32. A directory whose config.json already names that
+config and dtype is reused as it is. Random weights serve the timing benchmarks, which do not
+depend on the weights' values.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+
+from t2mem.checkpoint import CONFIG_FILE, WEIGHTS_FILE, save
+from t2mem.config import get_config
+from t2mem.runtime import build_policy
+
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+def require_device(name: str | None) -> str | None:
+    """None when ``name`` (None, "auto", "cpu", "cuda") can run here, else why not."""
+    if name == "cuda" and not torch.cuda.is_available():
+        return "--device cuda: no CUDA device is available (torch.cuda.is_available() is False)"
+    return None
+
+
+def resolve_device(name: str | None) -> torch.device:
+    """ "auto" / None: CUDA when available, else the CPU."""
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def scale_checkpoint(
+    scale: str,
+    root: Path,
+    *,
+    device: torch.device | str = "cpu",
+    dtype: str = "bfloat16",
+    seed: int = 0,
+) -> Path:
+    """``root/<scale>-<dtype>``: a random checkpoint of config ``scale`` (written once, then reused).
+
+    ``KeyError`` for an unknown scale, ``ValueError`` for a dtype other than float32 / bfloat16.
+    """
+    cfg = get_config(scale)
+    if dtype not in DTYPES:
+        raise ValueError(f"dtype: expected one of {sorted(DTYPES)}, got {dtype!r}")
+    out = Path(root) / f"{scale}-{dtype}"
+    config = out / CONFIG_FILE
+    if config.is_file() and (out / WEIGHTS_FILE).is_file():
+        doc = json.loads(config.read_text())
+        if doc.get("config") == json.loads(json.dumps(cfg.to_dict())) and doc.get("weights_dtype") == dtype:
+            return out
+    policy = build_policy(scale, torch.device(device), DTYPES[dtype], seed)
+    save(policy, out, weights_dtype=DTYPES[dtype])
+    del policy
+    if torch.device(device).type == "cuda":
+        torch.cuda.empty_cache()
+    return out
