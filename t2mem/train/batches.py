@@ -134,6 +134,7 @@ def sample_frames(
     with the episode's first execution chunk (see ``chunk_of``). The gripper rests at its start
     pose throughout the prefix, so this is the observation the robot would have at step 0 had
     the cups not yet covered the cubes: a privileged view of the binding for memory-free training.
+    A demo-view draw of an episode without a prefix keeps its execution frame.
     """
     sizes = np.array([ep.steps for ep in episodes])
     flat = rng.integers(int(sizes.sum()), size=count)
@@ -144,7 +145,8 @@ def sample_frames(
         view = rng.random(count) < demo_view
         eps = rng.integers(len(episodes), size=count)
         last = np.minimum(view_frames, np.array([episodes[int(i)].demo_frames - 1 for i in eps]))
-        idx = rng.integers(last + 1)
+        idx = rng.integers(np.maximum(last, 0) + 1)  # the same draws as integers(last + 1) where last >= 0
+        view &= last >= 0  # an episode without a prefix (ButtonUnmask): the row stays an execution frame
         frames = [Frame(int(eps[k]), int(idx[k]), True) if view[k] else f for k, f in enumerate(frames)]
     return frames
 

@@ -1,7 +1,8 @@
 """``t2mem-train``: train a T2Mem policy on collected episodes (``t2mem-collect``, native or LeRobot).
 
-    t2mem-train --config tiny --data DIR --out CKPT [--recipe tiny] [--set FIELD=VALUE ...]
-                [--resume] [--init CKPT] [--threads N] [--device auto|cpu|cuda]
+    t2mem-train --config tiny --data DIR[:WEIGHT] [--data DIR2[:WEIGHT] ...] --out CKPT
+                [--recipe tiny] [--set FIELD=VALUE ...] [--resume] [--init CKPT] [--threads N]
+                [--device auto|cpu|cuda]
 
     torchrun --nproc_per_node 2 -m t2mem.train.cli --config tiny --data DIR --out CKPT ...
 
@@ -14,7 +15,22 @@ the checkpoint's: an imported pi0.5 is trained this way); with both, ``--init`` 
 while there is nothing to resume. ``CKPT`` is a loadable checkpoint after every save.
 
 ``--data`` takes the native format or a LeRobotDataset v3.0 directory (``t2mem.train.lerobot``);
-``--lerobot-map`` says which of a LeRobot dataset's features are what (JSON, inline or a file).
+``--lerobot-map`` says which of a LeRobot dataset's features are what (JSON, inline or a file; it
+applies to every LeRobot dataset given).
+
+Several tasks, one checkpoint: ``--data`` may be repeated (``t2mem.train.mixture``). Each batch
+row draws its dataset with probability weight / sum of weights, then its frame or sequence within
+that dataset; ``DIR:WEIGHT`` gives a relative weight (a number > 0 after the last ``:``), for every
+``--data`` or for none; without weights each dataset weighs its number of usable episodes (Stage-2
+sequences uniform over all episodes). Every episode keeps its own prompt; the norm stats are those
+of the union of the datasets' execution states and actions (what the checkpoint's
+``norm_stats.json`` then holds and the server normalizes with). The datasets must share image
+size, cameras, state and action dims (else exit 2 naming the dataset and the field).
+``CKPT/training.json`` lists every dataset (``datasets``: root, task, difficulty, episodes, exact
+seeds as inclusive runs, weight, share); ``--resume`` refuses another list, order or weights.
+
+    t2mem-train --config tiny --data out/data/vu-easyc-64 --data out/data/bu-easyc-64 --out CKPT
+    t2mem-train --config tiny --data out/data/vu-easyc-64:1 --data out/data/bu-easyc-64:1 --out CKPT
 """
 
 from __future__ import annotations
@@ -31,7 +47,7 @@ import torch
 from t2mem import checkpoint
 from t2mem.config import PolicyConfig, get_config, names
 from t2mem.policy import T2MemPolicy
-from t2mem.train import batches, data, recipe, state
+from t2mem.train import batches, data, mixture, recipe, state
 from t2mem.train.trainer import Trainer, init_distributed
 
 
@@ -42,9 +58,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument(
         "--data",
-        type=Path,
+        action="append",
         required=True,
-        help="a dataset directory: t2mem-collect's native format or a LeRobotDataset v3.0 (meta/info.json)",
+        metavar="DIR[:WEIGHT]",
+        help="a dataset directory: t2mem-collect's native format or a LeRobotDataset v3.0 (meta/info.json); "
+        "repeat for several tasks, each optionally with a relative sampling weight (all or none; "
+        "default: each dataset's episode count)",
     )
     p.add_argument(
         "--lerobot-map",
@@ -104,6 +123,21 @@ def data_misfit(cfg: PolicyConfig, manifest: data.Manifest) -> str:
     )  # fmt: skip
 
 
+def is_lerobot(root: Path) -> bool:
+    return (Path(root) / "meta" / "info.json").is_file()
+
+
+def describe(mix: mixture.Mixture) -> str:
+    """ "120 episodes of VideoUnmask easy" (one dataset) or each dataset with its share."""
+
+    def one(p: data.Dataset) -> str:
+        return f"{len(p.episodes)} episodes of {p.manifest.task} {p.manifest.difficulty}"
+
+    if len(mix.parts) == 1:
+        return one(mix.parts[0])
+    return " + ".join(f"{one(p)} (share {s:.2f})" for p, s in zip(mix.parts, mix.probabilities))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     if args.threads:
@@ -119,12 +153,29 @@ def main(argv: Sequence[str] | None = None) -> int:
             from t2mem.train.lerobot import FeatureMap
 
             feature_map = FeatureMap.from_json(args.lerobot_map)
-        dataset = data.load_any(args.data, skip_bad=args.skip_bad, feature_map=feature_map)
+        sources = [mixture.parse_source(text) for text in args.data]
+        weighted = [s.weight is not None for s in sources]
+        if any(weighted) and not all(weighted):
+            raise mixture.SourceError(
+                "--data: give a weight (DIR:WEIGHT) to every dataset or to none; without: "
+                + ", ".join(str(s.root) for s, w in zip(sources, weighted) if not w)
+            )
+        lerobot_dirs = [is_lerobot(s.root) for s in sources]
+        parts = [
+            data.load_any(
+                s.root,
+                skip_bad=args.skip_bad,
+                feature_map=feature_map if (lr or not any(lerobot_dirs)) else None,
+            )
+            for s, lr in zip(sources, lerobot_dirs)
+        ]
+        weights = [s.weight for s in sources] if all(weighted) else None
     except (ValueError, KeyError) as err:
         print(f"t2mem-train: {err}", file=sys.stderr)
         return 2
-    for problem in dataset.skipped:
-        print(f"t2mem-train: skipped {problem}", file=sys.stderr)
+    for part in parts:
+        for problem in part.skipped:
+            print(f"t2mem-train: skipped {problem}", file=sys.stderr)
     source = None
     if args.init is not None:  # its config and tokenizer (an imported pi0.5 has its own)
         try:
@@ -149,33 +200,42 @@ def main(argv: Sequence[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    misfit = data_misfit(cfg, dataset.manifest)
-    if misfit:
-        print(f"t2mem-train: --data {args.data}: {misfit}", file=sys.stderr)
+    for part in parts:
+        misfit = data_misfit(cfg, part.manifest)
+        if misfit:
+            print(f"t2mem-train: --data {part.root}: {misfit}", file=sys.stderr)
+            return 2
+    try:
+        dataset = mixture.combine(parts, weights)
+    except data.DataError as err:
+        print(f"t2mem-train: --data {err}", file=sys.stderr)
         return 2
     tokenizer = source.tokenizer if source is not None else None
     policy = T2MemPolicy(cfg, device=device, norm_stats=dataset.norm_stats, seed=r.seed, tokenizer=tokenizer)
     if source is not None and not (args.resume and state.latest(args.out) is not None):
         policy.load_state_dict(source.state_dict())
     policy.train()
-    trainer = Trainer(
-        policy,
-        dataset,
-        r,
-        args.out,
-        resume=args.resume,
-        save_every=args.save_every,
-        log_every=args.log_every,
-        probe_every=args.probe_every,
-        progress=not args.no_progress,
-        prompt_fn=batches.privileged_prompt if args.privileged_prompt else batches.task_prompt,
-        dist_info=dist_info,
-    )
+    try:
+        trainer = Trainer(
+            policy,
+            dataset,
+            r,
+            args.out,
+            resume=args.resume,
+            save_every=args.save_every,
+            log_every=args.log_every,
+            probe_every=args.probe_every,
+            progress=not args.no_progress,
+            prompt_fn=batches.privileged_prompt if args.privileged_prompt else batches.task_prompt,
+            dist_info=dist_info,
+        )
+    except ValueError as err:  # resume with another recipe or data, batch sizes vs world size
+        print(f"t2mem-train: {err}", file=sys.stderr)
+        return 2
     if dist_info.main:
         n = sum(p.numel() for p in policy.parameters())
         print(
-            f"t2mem-train: {cfg.name} ({n:,} parameters) on {len(dataset.episodes)} episodes of "
-            f"{dataset.manifest.task} {dataset.manifest.difficulty}; recipe {r.name} ({r.mode}): "
+            f"t2mem-train: {cfg.name} ({n:,} parameters) on {describe(dataset)}; recipe {r.name} ({r.mode}): "
             + ", ".join(f"{p} {k}" for p, k in r.schedule())
             + f"; {dist_info.world} process(es) on {device}, from update {trainer.update}",
             flush=True,

@@ -44,6 +44,7 @@ from t2mem.policy import T2MemPolicy
 from t2mem.train import batches, groups, state
 from t2mem.train.batches import Frame, PromptFn, Schedule, Step, StepInputs
 from t2mem.train.data import Dataset, Episode
+from t2mem.train.mixture import Mixture, distinct_episodes  # noqa: F401 (distinct_episodes: re-exported)
 from t2mem.train.objective import Objective
 from t2mem.train.recipe import JOINT, MEMORY_PHASE, POLICY_PHASE, STAGE1, Recipe
 
@@ -52,15 +53,27 @@ TRAINING_INFO = "training.json"
 PROBE_ROWS = 24
 
 
-def distinct_episodes(episodes: list[Episode]) -> list[int]:
-    """Indices of the first episode of each distinct task configuration (manifest ``meta``),
-    then the rest: a probe covers every configuration before repeating one."""
-    seen: dict[str, int] = {}
-    for i, ep in enumerate(episodes):
-        seen.setdefault(json.dumps(ep.info.meta, sort_keys=True), i)
-    first = sorted(seen.values())
-    rest = [i for i in range(len(episodes)) if i not in set(first)]
-    return first + rest
+class DataMismatchError(ValueError):
+    """A resume with other data than the saved run's (another dataset list, order or weights, or
+    a dataset whose episodes changed); the message says what differs."""
+
+    def __init__(self, step_dir: Path, saved: dict[str, Any], given: dict[str, Any]):
+        self.saved, self.given = saved, given
+
+        def listed(d: dict[str, Any]) -> list[tuple[str, Any]]:
+            parts = d.get("datasets", [d])
+            return [(p.get("root"), p.get("weight")) for p in parts]
+
+        a, b = listed(saved), listed(given)
+        if [r for r, _ in a] != [r for r, _ in b]:
+            what = f"the run was saved with --data {[r for r, _ in a]}, given {[r for r, _ in b]}"
+        elif a != b:
+            what = f"the run was saved with weights {[w for _, w in a]}, given {[w for _, w in b]}"
+        else:
+            what = f"the datasets' contents changed: saved {saved}, given {given}"
+        super().__init__(
+            f"{step_dir}: {what}; resume needs the same datasets in the same order with the same weights"
+        )
 
 
 @dataclass(frozen=True)
@@ -114,7 +127,7 @@ class Trainer:
     def __init__(
         self,
         policy: T2MemPolicy,
-        dataset: Dataset,
+        dataset: Dataset | Mixture,
         recipe: Recipe,
         out: Path,
         *,
@@ -127,7 +140,7 @@ class Trainer:
         dist_info: Dist = Dist(),
     ):
         self.policy = policy
-        self.data = dataset
+        self.data = dataset if isinstance(dataset, Mixture) else Mixture([dataset])
         self.recipe = recipe
         self.out = Path(out)
         self.save_every = save_every
@@ -228,12 +241,10 @@ class Trainer:
         episodes = self.data.episodes
         if phase == STAGE1:
             r = self.recipe
-            frames = batches.sample_frames(
-                episodes, r.stage1_batch, rng, r.stage1_demo_view, r.demo_view_frames
-            )
+            frames = self.data.sample_frames(r.stage1_batch, rng, r.stage1_demo_view, r.demo_view_frames)
             plans = [[Step(f, write=False, loss=True)] for f in frames]
         else:
-            rows = rng.integers(len(episodes), size=self.recipe.sequence_batch)
+            rows = self.data.sample_episodes(self.recipe.sequence_batch, rng)
             plans = batches.pad_plans(
                 [batches.sequence_plan(episodes, int(e), self.schedule, rng) for e in rows]
             )
@@ -259,11 +270,10 @@ class Trainer:
                 loss_frames=0,
             )
             rng = np.random.default_rng([self.recipe.seed, 2**31])
-            rows = distinct_episodes(self.data.episodes)[:PROBE_ROWS]
-            plans = batches.pad_plans(
-                [batches.sequence_plan(self.data.episodes, e, sched, rng) for e in rows]
-            )
-            view = [[Step(Frame(e, sched.demo_offset, True), write=False, loss=True)] for e in rows]
+            rows = self.data.probe_rows(PROBE_ROWS)
+            eps = self.data.episodes
+            plans = batches.pad_plans([batches.sequence_plan(eps, e, sched, rng) for e in rows])
+            view = [[Step(view_frame(eps, e, sched.demo_offset), write=False, loss=True)] for e in rows]
             every = list(range(len(rows)))
             self._probe = (self._inputs(plans, 12345, every), self._inputs(view, 12345, every))
         sequences, view = self._probe
@@ -312,22 +322,14 @@ class Trainer:
                 "write_schedule": write_schedule(self.recipe, self.policy.cfg.horizon),
                 "data": self.data_summary(),
             }
+            info["datasets"] = self.data.records()
             (self.out / TRAINING_INFO).write_text(json.dumps(info, indent=2) + "\n")
         if self.dist.world > 1:
             dist.barrier()
 
     def data_summary(self) -> dict[str, Any]:
-        m = self.data.manifest
-        seeds = [e.info.seed for e in self.data.episodes]
-        return {
-            "root": str(self.data.root),
-            "task": m.task,
-            "difficulty": m.difficulty,
-            "image_size": m.image_size,
-            "episodes": len(seeds),
-            "seeds": [min(seeds), max(seeds)],
-            "steps": sum(e.steps for e in self.data.episodes),
-        }
+        """The data as the resume state records it (``Mixture.summary``)."""
+        return self.data.summary()
 
     # -- phases and optimizers ----------------------------------------------------------------
 
@@ -384,7 +386,7 @@ class Trainer:
                 f"{step_dir}: saved with another recipe; resume needs the same one (or more cycles)"
             )
         if got.data != self.data_summary():
-            raise ValueError(f"{step_dir}: saved with other data ({got.data}); resume needs the same data")
+            raise DataMismatchError(step_dir, got.data, self.data_summary())
         self.update = got.update
         self.optimizer_updates = got.optimizer_updates
         self._resume_dir = step_dir
@@ -417,6 +419,14 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         with open(self.out / METRICS_FILE, "a") as f:
             f.write(json.dumps(row) + "\n")
+
+
+def view_frame(episodes: list[Episode], e: int, demo_offset: int) -> Frame:
+    """The probe's memory-free frame with the cue in view: prefix frame ``demo_offset``, or for an
+    episode without a prefix (its cue is shown during execution: ButtonUnmask) execution frame 0."""
+    if episodes[e].demo_frames:
+        return Frame(e, demo_offset, True)
+    return Frame(e, 0, False)
 
 
 def write_schedule(recipe: Recipe, horizon: int) -> dict[str, Any]:
