@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load train-tiny bench-eval bench-train bench-fleet clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load gpu-check train-tiny train-multi bench-eval bench-train bench-fleet clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -62,8 +62,9 @@ bench-sessions: $(STAMP)
 bench-train: $(STAMP)
 	$(PYTHON) -m t2mem_loadtest.bench_train
 
+# ARGS passes options through, e.g. make bench-server ARGS="--device cuda --scale reference"
 bench-server: $(STAMP)
-	$(PYTHON) -m t2mem_loadtest.bench_server
+	$(PYTHON) -m t2mem_loadtest.bench_server $(ARGS)
 
 # A fleet (embedded Redis, 2 replicas, Envoy) vs one server direct: Act throughput and p50/p99,
 # the write-through cost per write beside the write, and the time from a replica's death to its
@@ -74,10 +75,15 @@ bench-fleet: $(STAMP)
 # The paper's latency comparison in process (small scale on a CPU), then a concurrency sweep
 # against a local tiny t2mem-serve; both write their tables and figures under out/.
 bench-profile: $(STAMP)
-	$(PYTHON) loadtest/profile.py
+	$(PYTHON) loadtest/profile.py $(ARGS)
 
 bench-load: $(STAMP)
-	$(PYTHON) loadtest/load.py
+	$(PYTHON) loadtest/load.py $(ARGS)
+
+# Every GPU measurement at reference scale in one run (loadtest/gpu_check.py; tables under
+# loadtest/results/<gpu>/); ARGS="--smoke" runs each step on the CPU at tiny scale instead.
+gpu-check: $(STAMP)
+	$(PYTHON) loadtest/gpu_check.py $(ARGS)
 
 # Regenerate protos/t2mem_pb2{,_grpc}.py and .pyi (commit them; tests/protos checks they are current).
 # protos/ is installed as t2mem_protos, so the proto is compiled under that virtual path: the
@@ -102,6 +108,31 @@ train-tiny: $(STAMP)
 	$(TRAIN_RUN) --data out/data/vu-easy-64-tail --out $(TRAIN_OUT)-tail --init $(TRAIN_OUT) --resume \
 		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
 		--probe-every 100 --save-every 100
+
+# One checkpoint for two tasks (t2mem/train/README.md, "Several datasets"): VideoUnmask and
+# ButtonUnmask easy-continuous, the seeds of client/tasks/README.md's recipe, trained as train-tiny
+# does but with one --data per task (each batch row draws its task by episode count; union norm
+# stats), then the tail step on both tail datasets. In memory, per process: about 2.4 MB per
+# VideoUnmask and 2.5 MB per ButtonUnmask episode at 64 px. A check at a tiny size:
+#   make train-multi MULTI_EPISODES=2 MULTI_RUN="$(BIN)/t2mem-train --config tiny --threads 1" \
+#       MULTI_SET="--recipe test --set policy_updates=1" MULTI_DATA=out/data/multi-check MULTI_OUT=out/runs/multi-check
+MULTI_EPISODES ?= 2000
+MULTI_DATA ?= out/data
+MULTI_OUT ?= out/runs/tiny-multi
+MULTI_RUN ?= $(TRAIN_RUN)
+MULTI_SET ?=
+MULTI_COLLECT := $(BIN)/t2mem-collect --difficulty easy-continuous --episodes $(MULTI_EPISODES)
+train-multi: $(STAMP)
+	$(MULTI_COLLECT) --task VideoUnmask --tail-steps 0 --out $(MULTI_DATA)/vu-easyc-64
+	$(MULTI_COLLECT) --task ButtonUnmask --tail-steps 0 --out $(MULTI_DATA)/bu-easyc-64
+	$(MULTI_RUN) --data $(MULTI_DATA)/vu-easyc-64 --data $(MULTI_DATA)/bu-easyc-64 --out $(MULTI_OUT) \
+		--probe-every 50 --save-every 200 --resume $(MULTI_SET)
+	$(MULTI_COLLECT) --task VideoUnmask --tail-steps 32 --out $(MULTI_DATA)/vu-easyc-64-tail
+	$(MULTI_COLLECT) --task ButtonUnmask --tail-steps 32 --out $(MULTI_DATA)/bu-easyc-64-tail
+	$(MULTI_RUN) --data $(MULTI_DATA)/vu-easyc-64-tail --data $(MULTI_DATA)/bu-easyc-64-tail \
+		--out $(MULTI_OUT)-tail --init $(MULTI_OUT) --resume \
+		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
+		--probe-every 100 --save-every 100 $(MULTI_SET)
 
 # The memory interventions on the bundled checkpoint: 50 held-out episodes x 3 sampling seeds,
 # through a local t2mem-serve and the SDK; tables and figure under out/eval/.

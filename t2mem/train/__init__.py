@@ -4,6 +4,7 @@ Modules (each one job; numpy, safetensors and torch only, never the simulator or
 
     data       the on-disk episode format (manifest, npz episodes, norm stats): write, verify, load
     lerobot    LeRobotDataset v3.0 in and out (pyarrow and PyAV, imported only when used)
+    mixture    several datasets (tasks) in one run: sampling by weight, union norm stats, the record
     batches    frames and sequences drawn from episodes -> model inputs (observations, chunks)
     groups     which parameters each stage trains (memory phi, policy theta, gates)
     recipe     stage budgets, learning rates, batch sizes, write schedules (named variants)

@@ -18,8 +18,10 @@ from safetensors.torch import load_file
 RECIPE = ["--recipe", "test", "--set", "stage1_batch=4", "--set", "demo_offset=2"]
 
 
-def train(data: Path, out: Path, procs: int) -> list[dict]:
-    cli = ["-m", "t2mem.train.cli", "--config", "tiny", "--data", str(data), "--out", str(out)]
+def train(data: Path | list[str], out: Path, procs: int) -> list[dict]:
+    sources = [str(data)] if isinstance(data, Path) else data
+    cli = ["-m", "t2mem.train.cli", "--config", "tiny", "--out", str(out)]
+    cli += [arg for source in sources for arg in ("--data", source)]
     cli += [*RECIPE, "--threads", "1", "--no-progress", "--log-every", "1"]
     if procs > 1:
         cmd = [
@@ -43,8 +45,19 @@ def train(data: Path, out: Path, procs: int) -> list[dict]:
 
 
 def test_two_gloo_processes_match_one(synthetic_data: Path, tmp_path: Path):
-    single = train(synthetic_data, tmp_path / "one", 1)
-    double = train(synthetic_data, tmp_path / "two", 2)
+    compare(synthetic_data, tmp_path)
+
+
+def test_two_gloo_processes_match_one_on_two_datasets(
+    synthetic_data: Path, synthetic_button_data: Path, tmp_path: Path
+):
+    """The rows' datasets are drawn for the global batch too (``t2mem.train.mixture``)."""
+    compare([f"{synthetic_data}:1", f"{synthetic_button_data}:1"], tmp_path)
+
+
+def compare(data: Path | list[str], tmp_path: Path) -> None:
+    single = train(data, tmp_path / "one", 1)
+    double = train(data, tmp_path / "two", 2)
     assert [r["phase"] for r in double] == ["stage1", "stage1", "memory", "policy"]
     for a, b in zip(single, double):
         assert abs(a["loss"] - b["loss"]) <= 1e-5 * max(1.0, abs(a["loss"])), (

@@ -272,6 +272,25 @@ def distinct_episodes(episodes: list[Episode]) -> list[int]:
     return first + [i for i in range(len(episodes)) if i not in taken]
 
 
+def trained_seeds(training_info: dict[str, Any]) -> dict[tuple[str, str], set[int]]:
+    """The seeds a checkpoint was trained on, per (task, difficulty), from its ``training.json``.
+
+    Exact from ``datasets[].seed_runs``; a record written before those existed (one dataset,
+    ``data.seeds`` = [min, max]) gives the whole range, a superset: still a proof that seeds
+    outside it were never trained on.
+    """
+    out: dict[tuple[str, str], set[int]] = {}
+    listed = training_info.get("datasets")
+    if listed is None:
+        d = training_info["data"]
+        listed = [{**d, "seed_runs": [d["seeds"]]}]
+    for d in listed:
+        seeds = out.setdefault((d["task"], d["difficulty"]), set())
+        for first, last in d["seed_runs"]:
+            seeds.update(range(first, last + 1))
+    return out
+
+
 def combine(parts: Sequence[Dataset], weights: Sequence[float] | None = None) -> Mixture:
     """A ``Mixture`` of datasets that fit together; ``IncompatibleDataError`` names the first
     dataset and field that differ from the first dataset's, ``DataError`` a directory given twice."""

@@ -201,6 +201,9 @@ def test_cli_trains_on_two_tasks_and_lists_both(synthetic_data, synthetic_button
     assert [d["seed_runs"] for d in listed] == [[[0, 5]], [[500, 502]]]
     assert [(d["episodes"], d["weight"], d["share"]) for d in listed] == [(6, 3.0, 0.75), (3, 1.0, 0.25)]
     assert info["data"]["episodes"] == 9
+    # the hold-out proof per task: which seeds each task was trained on
+    seeds = mixture.trained_seeds(info)
+    assert seeds == {("Synthetic", "easy"): set(range(6)), ("SyntheticButton", "easy"): {500, 501, 502}}
     # the checkpoint's norm stats are the union's (what the server will normalize with)
     saved = json.loads((out / "norm_stats.json").read_text())
     mix = mixture.combine([data.load(synthetic_data), data.load(synthetic_button_data)])
@@ -210,6 +213,18 @@ def test_cli_trains_on_two_tasks_and_lists_both(synthetic_data, synthetic_button
     assert again.returncode == 2 and "saved with --data" in again.stderr, again.stderr[-2000:]
     mixed = run_cli("--data", f"{synthetic_data}:3", "--data", str(synthetic_button_data), "--out", str(out))
     assert mixed.returncode == 2 and "to every dataset or to none" in mixed.stderr
+
+
+def test_trained_seeds_of_the_bundled_checkpoint():
+    """A record from before several datasets: the seed range of its one dataset."""
+    root = Path(__file__).parents[2] / "checkpoints" / "tiny-videounmask"
+    info = json.loads((root / TRAINING_INFO).read_text())
+    assert mixture.trained_seeds(info) == {("VideoUnmask", "easy"): set(range(120))}
+    gaps = {
+        "datasets": [{"task": "T", "difficulty": "d", "seed_runs": mixture.seed_runs([0, 1, 2, 7, 9, 8])}]
+    }
+    assert gaps["datasets"][0]["seed_runs"] == [[0, 2], [7, 9]]
+    assert mixture.trained_seeds(gaps) == {("T", "d"): {0, 1, 2, 7, 8, 9}}
 
 
 def test_cli_refuses_incompatible_datasets(synthetic_data, tmp_path, capsys):

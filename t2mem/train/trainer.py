@@ -16,10 +16,11 @@ seeded with (recipe.seed, u), for the global batch, and each rank takes rows ran
 batch (averaged by ``DistributedDataParallel``, gloo on CPU, NCCL on GPUs).
 
 Outputs under ``out``: the latest policy as a checkpoint (``t2mem.checkpoint``) with
-``training.json`` (recipe, write schedule, data), ``metrics.jsonl`` (loss, learning rates,
-gradient norm, beta / eta / gate / step multiplier per layer, and every ``probe_every``
-updates the memory probe: the replanning-frame loss of a fixed batch with and without writes)
-and ``training/`` (resume state).
+``training.json`` (recipe, write schedule, data, and under ``datasets`` every dataset trained on
+with its exact seeds: ``t2mem.train.mixture``), ``metrics.jsonl`` (loss, learning rates, gradient
+norm, beta / eta / gate / step multiplier per layer, and every ``probe_every`` updates the memory
+probe: the replanning-frame loss of a fixed batch with and without writes) and ``training/``
+(resume state). ``dataset`` may be one ``Dataset`` or a ``mixture.Mixture`` of several.
 """
 
 from __future__ import annotations
