@@ -1,7 +1,7 @@
 """The paper's latency comparison (Inference Efficiency, Appendix E), in process at batch 1.
 
-    python loadtest/profile.py [--scale small] [--device cpu|cuda] [--dtype float32|bfloat16]
-                               [--quick] [--out out/profile] [--threads 1]
+    python loadtest/profile.py [--scale small] [--device cpu|cuda] [--dtype auto|float32|bfloat16]
+                               [--quick] [--out out/profile] [--threads 1] [--denoise-graphs off]
 
 Three workloads at the same scale, precision and backbone sizes (``t2mem_loadtest.workloads``; shapes
 and their scaling in ``t2mem.baselines.scaling``), random weights:
@@ -37,6 +37,11 @@ Medians with p10-p90; ratios are baseline / T2Mem of the medians. Beside the mea
 prints the analytic FLOPs and bytes of each workload (``t2mem_loadtest.flops``) at reference scale
 (BF16 weights, as MemER ran in the paper; FP32 fast state) and at the run's scale and dtype.
 
+``--dtype auto`` (the default): BF16 weights on CUDA (the paper's reference setting; W0, rho and
+the fast state stay FP32), FP32 on a CPU. ``--denoise-graphs`` sets T²Mem's denoise loop
+(``t2mem.graphs``); the default, off, runs it as the baselines run theirs (no CUDA graphs), so
+that the comparison is like for like.
+
 Outputs in ``--out``: profile.md (the printed tables), profile.json, profile.png (memory-only
 and end-to-end, log scale). On a CPU ``--threads`` defaults to 1: on a shared machine a
 descheduled second OpenMP thread stalls every op at its barrier (see ``t2mem.testing``).
@@ -58,6 +63,7 @@ import torch
 from tqdm import tqdm
 
 from t2mem.config import get_config, names
+from t2mem.graphs import install as install_denoiser
 from t2mem.runtime import available_bytes, tune_allocator
 from t2mem.timing import synchronize
 from t2mem_loadtest.flops import A5000_BYTES_S, A5000_FLOPS, Analytic, analytic_workloads
@@ -276,6 +282,7 @@ def report(data: dict[str, Any]) -> str:
         f"# Latency comparison: scale `{data['scale']}`, {data['dtype']}, {env['device_name']}",
         "",
         f"torch {env['torch']}, {env['threads']} intra-op thread(s); {env['allocator']}; batch 1; "
+        f"T²Mem denoise loop: {data.get('denoise', {}).get('summary', 'eager, unpadded')}; "
         f"protocol {'quick' if data['quick'] else 'paper'} (warm-up, measurements): "
         + ", ".join(f"{k} {w}+{n}" for k, (w, n) in data["protocol"].items()),
         "",
@@ -349,7 +356,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="loadtest/profile.py", description=__doc__.split("\n")[0])
     p.add_argument("--scale", choices=names(), default="small")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    p.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32")
+    p.add_argument(
+        "--dtype",
+        choices=("auto", "float32", "bfloat16"),
+        default="auto",
+        help="weights (W0, rho and the fast state stay FP32); auto: bfloat16 on CUDA, float32 on a CPU",
+    )
+    p.add_argument(
+        "--denoise-graphs",
+        choices=("off", "eager", "graph"),
+        default="off",
+        help="T2Mem's denoise loop: off (as the baselines' loops, the paper's protocol), eager "
+        "(padded batch buckets), graph (one CUDA graph per bucket, captured before timing; CUDA only)",
+    )
     p.add_argument("--quick", action="store_true", help="1 warm-up call and 3 measurements per workload")
     p.add_argument("--out", type=Path, default=Path("out/profile"))
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
@@ -360,6 +379,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         p.error("--device cuda: no CUDA device is available")
     if args.threads < 1:
         p.error("--threads: expected >= 1")
+    if args.denoise_graphs == "graph" and args.device != "cuda":
+        p.error("--denoise-graphs graph: CUDA graphs need --device cuda")
+    if args.dtype == "auto":
+        args.dtype = "bfloat16" if args.device == "cuda" else "float32"
     return args
 
 
@@ -391,6 +414,8 @@ def main(argv: list[str] | None = None) -> int:
         flush=True,
     )
     w = build_workloads(args.scale, device, dtype, args.seed)
+    denoiser = install_denoiser(w.policy, args.denoise_graphs, (1,))
+    denoise_note = denoiser.summary() if denoiser is not None else "eager, unpadded"
     protocol = QUICK if args.quick else PROTOCOL
     calls = {
         "t2mem": w.t2mem,
@@ -410,6 +435,7 @@ def main(argv: list[str] | None = None) -> int:
         "scale": args.scale,
         "dtype": args.dtype,
         "quick": args.quick,
+        "denoise": {"mode": args.denoise_graphs, "summary": denoise_note},
         "protocol": protocol,
         "environment": {
             "device": str(device),

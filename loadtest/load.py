@@ -3,6 +3,7 @@
     python loadtest/load.py [--server 127.0.0.1:50051] [--transport grpc|http]
                             [--concurrency 1,2,4,8,16] [--duration-s 20] [--steps 2000]
                             [--control-hz 50] [--replan-lead K|auto] [--out out/load]
+                            [--device auto|cpu|cuda] [--scale reference|small|tiny]
 
 At each concurrency level N, N threads each drive their own ``client.T2MemClient`` through
 whole episodes of the real protocol: ``reset``, the demonstration prefix (``observe_demo``, at
@@ -33,7 +34,10 @@ load.json, load.png (latency and throughput against concurrency).
 
 Without ``--server`` a local ``t2mem-serve`` (``t2mem_client.local_server``; ``--ckpt``, default its
 bundled tiny checkpoint) runs on free loopback ports for the sweep and is stopped at the end.
-Addresses other than loopback are refused unless ``--allow-remote``.
+``--device auto|cpu|cuda`` is passed to it (``cuda`` without a CUDA device fails before anything
+starts); ``--scale reference|small|tiny`` serves a randomly initialized checkpoint of that config
+instead (``t2mem_loadtest.scale``: written once under ``--ckpt-root``, weights in ``--dtype``, BF16
+by default, W0 and rho FP32). Addresses other than loopback are refused unless ``--allow-remote``.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ from urllib.parse import urlsplit
 import numpy as np
 from tqdm import tqdm
 
+from t2mem.config import names
 from t2mem_client.control import ControlClock, TickLog
 from t2mem_client.errors import T2MemError
 from t2mem_client.local_server import LocalServer, LocalServerError
@@ -473,6 +478,14 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p.add_argument("--retries", type=int, default=0, help="client retries (0: every failure counts)")
     p.add_argument("--ckpt", type=Path, help="checkpoint of the local server (default: its bundled one)")
     p.add_argument("--server-args", default="", help='extra t2mem-serve flags, e.g. "--max-batch 8"')
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="the local server's --device")
+    p.add_argument("--scale", choices=names(), help="serve a random checkpoint of this config (local server)")
+    p.add_argument(
+        "--dtype", choices=("bfloat16", "float32"), default="bfloat16", help="weights of --scale's checkpoint"
+    )
+    p.add_argument(
+        "--ckpt-root", type=Path, default=Path("out/ckpt"), help="where --scale's checkpoint is kept"
+    )
     p.add_argument("--out", type=Path, default=Path("out/load"))
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (shown on a terminal)")
@@ -506,6 +519,16 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
             args.replan_lead = 0
         if args.replan_lead < 1:
             p.error("--replan-lead: expected 'auto' or control steps >= 1")
+    if args.server is not None and (args.device or args.scale or args.ckpt):
+        p.error("--device, --scale and --ckpt configure the local server: not with --server")
+    if args.scale is not None and args.ckpt is not None:
+        p.error("--scale and --ckpt: expected one of them, got both")
+    if args.device == "cuda":
+        from t2mem_loadtest.scale import require_device  # torch, only when a device is named
+
+        why = require_device(args.device)
+        if why is not None:
+            p.error(why)
     if args.server is not None:
         try:
             host = address_host(args.server)
@@ -601,14 +624,29 @@ def main(argv: Sequence[str] | None = None) -> int:
             server_args = [
                 "--max-sessions",
                 str(max(64, 2 * max(args.levels))),
+                *(["--device", args.device] if args.device else []),
                 *shlex.split(args.server_args),
             ]
+            ckpt = args.ckpt
+            if args.scale is not None:
+                from t2mem_loadtest.scale import resolve_device, scale_checkpoint  # torch
+
+                print(
+                    f"load: a random {args.scale} checkpoint ({args.dtype}) ...", file=sys.stderr, flush=True
+                )
+                device = resolve_device(args.device)
+                ckpt = scale_checkpoint(args.scale, args.ckpt_root, device=device, dtype=args.dtype)
             print(
                 "load: starting a local t2mem-serve on free loopback ports ...", file=sys.stderr, flush=True
             )
-            with LocalServer.start(args.ckpt, server_args) as server:
+            with LocalServer.start(ckpt, server_args, timeout_s=600.0) as server:
                 data = sweep(args, server.address(args.transport))
             print("load: local server stopped", file=sys.stderr, flush=True)
+            data["server"]["local"] = {
+                "device": args.device or "auto",
+                "checkpoint": str(ckpt) if ckpt is not None else "bundled",
+                "server_args": server_args,
+            }
     except (T2MemError, LocalServerError) as err:
         print(f"load: {type(err).__name__}: {err}", file=sys.stderr)
         return 1

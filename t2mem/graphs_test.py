@@ -185,3 +185,35 @@ def test_bf16_weights_keep_w0_rho_and_the_fast_state_in_fp32():
     assert all(t.dtype == torch.float32 for s in states for t in s)
     padded = DenoiseGraphs(policy).sample(ctx, noise)
     torch.testing.assert_close(padded, policy.sample(ctx, noise), atol=2e-2, rtol=2e-2)
+
+
+CUDA = torch.cuda.is_available()
+
+
+@pytest.mark.skipif(not CUDA, reason="CUDA graph capture needs a CUDA device")
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_cuda_graphs_agree_with_the_eager_loop_on_cuda(dtype):
+    """On the device: every bucket captured at warm-up; graph replays equal the unpadded eager
+    loop (FP32: 1e-4; BF16 weights: 5e-2 on unit-scale actions) at batches that pad (3, 5) and
+    that fill a bucket (16), and a second call with other inputs is not served stale buffers."""
+    policy = tiny_policy(0).to("cuda")
+    if dtype != torch.float32:
+        policy.cast_weights(dtype)
+    tol = 1e-4 if dtype == torch.float32 else 5e-2
+    cap = DenoiseGraphs(policy, mode="graph")
+    cap.warm_up()
+    assert cap.captured == (1, 2, 4, 8, 16)
+    for batch, seed in ((3, 0), (5, 1), (16, 2), (3, 3)):
+        _, _, ctx, noise = _context(policy, batch, 80 + seed)
+        ref = policy.sample(ctx, noise)
+        got = cap.sample(ctx, noise)
+        assert got.shape == ref.shape and got.dtype == torch.float32
+        torch.testing.assert_close(got, ref, atol=tol, rtol=tol)
+        assert not torch.allclose(got, noise, atol=1e-2)
+    policy.denoiser = cap
+    obs, states, _, noise = _context(policy, 2, 90)
+    try:
+        via_graph = policy.act(obs, states, noise=noise).normalized
+    finally:
+        policy.denoiser = None
+    torch.testing.assert_close(via_graph, policy.act(obs, states, noise=noise).normalized, atol=tol, rtol=tol)
