@@ -110,10 +110,11 @@ train-tiny: $(STAMP)
 		--probe-every 100 --save-every 100
 
 # One checkpoint for two tasks (t2mem/train/README.md, "Several datasets"): VideoUnmask and
-# ButtonUnmask easy-continuous, the seeds of client/tasks/README.md's recipe, trained as train-tiny
+# ButtonUnmask easy-continuous (client/tasks/README.md's recipe, seeds 0..), trained as train-tiny
 # does but with one --data per task (each batch row draws its task by episode count; union norm
-# stats), then the tail step on both tail datasets. In memory, per process: about 2.4 MB per
-# VideoUnmask and 2.5 MB per ButtonUnmask episode at 64 px. A check at a tiny size:
+# stats), then the tail step on both tail datasets. Every episode is held in memory by each
+# process: measured 2.26 MB per VideoUnmask and 2.47 MB per ButtonUnmask episode at 64 px, so
+# 2000 + 2000 episodes take about 9.5 GB per process (MULTI_EPISODES scales). A check at a tiny size:
 #   make train-multi MULTI_EPISODES=2 MULTI_RUN="$(BIN)/t2mem-train --config tiny --threads 1" \
 #       MULTI_SET="--recipe test --set policy_updates=1" MULTI_DATA=out/data/multi-check MULTI_OUT=out/runs/multi-check
 MULTI_EPISODES ?= 2000

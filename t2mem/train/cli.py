@@ -123,10 +123,6 @@ def data_misfit(cfg: PolicyConfig, manifest: data.Manifest) -> str:
     )  # fmt: skip
 
 
-def is_lerobot(root: Path) -> bool:
-    return (Path(root) / "meta" / "info.json").is_file()
-
-
 def describe(mix: mixture.Mixture) -> str:
     """ "120 episodes of VideoUnmask easy" (one dataset) or each dataset with its share."""
 
@@ -153,23 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             from t2mem.train.lerobot import FeatureMap
 
             feature_map = FeatureMap.from_json(args.lerobot_map)
-        sources = [mixture.parse_source(text) for text in args.data]
-        weighted = [s.weight is not None for s in sources]
-        if any(weighted) and not all(weighted):
-            raise mixture.SourceError(
-                "--data: give a weight (DIR:WEIGHT) to every dataset or to none; without: "
-                + ", ".join(str(s.root) for s, w in zip(sources, weighted) if not w)
-            )
-        lerobot_dirs = [is_lerobot(s.root) for s in sources]
-        parts = [
-            data.load_any(
-                s.root,
-                skip_bad=args.skip_bad,
-                feature_map=feature_map if (lr or not any(lerobot_dirs)) else None,
-            )
-            for s, lr in zip(sources, lerobot_dirs)
-        ]
-        weights = [s.weight for s in sources] if all(weighted) else None
+        parts, weights = mixture.load_sources(args.data, skip_bad=args.skip_bad, feature_map=feature_map)
     except (ValueError, KeyError) as err:
         print(f"t2mem-train: {err}", file=sys.stderr)
         return 2

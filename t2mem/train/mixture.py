@@ -44,7 +44,7 @@ import numpy as np
 from t2mem.normalize import NormStats
 from t2mem.train import batches
 from t2mem.train.batches import Frame
-from t2mem.train.data import DataError, Dataset, Episode, compute_norm_stats
+from t2mem.train.data import DataError, Dataset, Episode, compute_norm_stats, load_any
 
 
 class IncompatibleDataError(DataError):
@@ -91,6 +91,29 @@ def parse_source(text: str) -> Source:
     if not math.isfinite(weight) or weight <= 0:
         raise SourceError(f"--data {text!r}: weight {tail!r}: expected a finite number > 0")
     return Source(Path(head), weight)
+
+
+def load_sources(
+    texts: Sequence[str], *, skip_bad: bool = False, feature_map: Any = None
+) -> tuple[list[Dataset], list[float] | None]:
+    """The datasets of ``--data`` arguments (``load_any`` each) and their weights (None: none given).
+
+    ``feature_map`` applies to the LeRobot datasets among them; given for native ones only it is
+    ``load_any``'s error. Weights given to some arguments but not all: ``SourceError``.
+    """
+    sources = [parse_source(text) for text in texts]
+    weighted = [s.weight is not None for s in sources]
+    if any(weighted) and not all(weighted):
+        raise SourceError(
+            "--data: give a weight (DIR:WEIGHT) to every dataset or to none; without: "
+            + ", ".join(str(s.root) for s, w in zip(sources, weighted) if not w)
+        )
+    lerobot = [(s.root / "meta" / "info.json").is_file() for s in sources]
+    parts = [
+        load_any(s.root, skip_bad=skip_bad, feature_map=feature_map if lr or not any(lerobot) else None)
+        for s, lr in zip(sources, lerobot)
+    ]
+    return parts, ([float(s.weight) for s in sources] if all(weighted) else None)
 
 
 def _fields(ds: Dataset) -> dict[str, Any]:

@@ -53,6 +53,24 @@ def test_parse_source():
             mixture.parse_source(bad)
 
 
+def test_load_sources_mixes_native_and_lerobot(synthetic_data, synthetic_button_data, tmp_path):
+    from t2mem.train import lerobot
+
+    lerobot.convert(synthetic_button_data, tmp_path / "lr")
+    fmap = lerobot.FeatureMap.from_json("{}")  # the defaults: applies to the LeRobot one only
+    parts, weights = mixture.load_sources([str(synthetic_data), f"{tmp_path / 'lr'}"], feature_map=fmap)
+    assert weights is None and [p.manifest.task for p in parts] == ["Synthetic", "SyntheticButton"]
+    assert [len(p.episodes) for p in parts] == [6, 3] and parts[1].episodes[0].demo_frames == 0
+    mix = mixture.combine(parts)
+    assert mix.summary()["datasets"][1]["seed_runs"] == [[500, 502]]  # the seeds came through
+    parts, weights = mixture.load_sources([f"{synthetic_data}:1", f"{tmp_path / 'lr'}:3"])
+    assert weights == [1.0, 3.0]
+    with pytest.raises(data.DataError, match="feature map applies to LeRobot datasets only"):
+        mixture.load_sources([str(synthetic_data)], feature_map=fmap)
+    with pytest.raises(mixture.SourceError, match="without: " + str(synthetic_data)):
+        mixture.load_sources([str(synthetic_data), f"{tmp_path / 'lr'}:3"])
+
+
 def test_sampling_follows_the_weights(video, button):
     rng = np.random.default_rng(0)
     n = 6000
