@@ -27,7 +27,9 @@ of the union of the datasets' execution states and actions (what the checkpoint'
 ``norm_stats.json`` then holds and the server normalizes with). The datasets must share image
 size, cameras, state and action dims (else exit 2 naming the dataset and the field).
 ``CKPT/training.json`` lists every dataset (``datasets``: root, task, difficulty, episodes, exact
-seeds as inclusive runs, weight, share); ``--resume`` refuses another list, order or weights.
+seeds as inclusive runs, weight, share) and, after ``--init``, the initializing checkpoint's
+(``init``; ``mixture.trained_seeds`` reads both); ``--resume`` refuses another list, order or
+weights.
 
     t2mem-train --config tiny --data out/data/vu-easyc-64 --data out/data/bu-easyc-64 --out CKPT
     t2mem-train --config tiny --data out/data/vu-easyc-64:1 --data out/data/bu-easyc-64:1 --out CKPT
@@ -208,6 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=not args.no_progress,
             prompt_fn=batches.privileged_prompt if args.privileged_prompt else batches.task_prompt,
             dist_info=dist_info,
+            init=mixture.init_record(args.init) if args.init is not None else None,
         )
     except ValueError as err:  # resume with another recipe or data, batch sizes vs world size
         print(f"t2mem-train: {err}", file=sys.stderr)

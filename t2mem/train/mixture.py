@@ -26,8 +26,9 @@ and both values. A directory given twice is refused.
 
 The record. ``summary()`` is what the resume state stores and compares (one dataset: the
 single-dataset summary unchanged; several: each dataset's, in order, with its weight and share);
-``records()`` lists every dataset for ``training.json`` with its exact seeds (inclusive runs), so a
-hold-out check can prove that no evaluation seed of any task was trained on.
+``records()`` lists every dataset for ``training.json`` with its exact seeds (inclusive runs), and
+a run started from another checkpoint (``--init``) records that one's datasets too (``init``), so
+``trained_seeds`` of the final checkpoint proves, per task, that no evaluation seed was trained on.
 """
 
 from __future__ import annotations
@@ -296,22 +297,40 @@ def distinct_episodes(episodes: list[Episode]) -> list[int]:
 
 
 def trained_seeds(training_info: dict[str, Any]) -> dict[tuple[str, str], set[int]]:
-    """The seeds a checkpoint was trained on, per (task, difficulty), from its ``training.json``.
+    """The seeds a checkpoint was trained on, per (task, difficulty), from its ``training.json``,
+    including those of the checkpoint it started from (``init``, recursively).
 
     Exact from ``datasets[].seed_runs``; a record written before those existed (one dataset,
     ``data.seeds`` = [min, max]) gives the whole range, a superset: still a proof that seeds
     outside it were never trained on.
     """
     out: dict[tuple[str, str], set[int]] = {}
-    listed = training_info.get("datasets")
-    if listed is None:
-        d = training_info["data"]
-        listed = [{**d, "seed_runs": [d["seeds"]]}]
-    for d in listed:
-        seeds = out.setdefault((d["task"], d["difficulty"]), set())
-        for first, last in d["seed_runs"]:
-            seeds.update(range(first, last + 1))
+    record: dict[str, Any] | None = training_info
+    while record is not None:
+        listed = record.get("datasets")
+        if listed is None:
+            listed = [record["data"]]
+        for d in listed:
+            seeds = out.setdefault((d["task"], d["difficulty"]), set())
+            for first, last in d["seed_runs"] if "seed_runs" in d else [d["seeds"]]:
+                seeds.update(range(first, last + 1))
+        record = record.get("init")
     return out
+
+
+def init_record(checkpoint_dir: Path, training_file: str = "training.json") -> dict[str, Any]:
+    """What a run started with ``--init`` records of that checkpoint: its path and, from its
+    ``training.json`` where it has one, its datasets and its own ``init`` (``datasets`` is empty
+    for a checkpoint not trained here, e.g. an imported pi0.5)."""
+    path = Path(checkpoint_dir) / training_file
+    if not path.is_file():
+        return {"checkpoint": str(checkpoint_dir), "datasets": [], "init": None}
+    prior = json.loads(path.read_text())
+    return {
+        "checkpoint": str(checkpoint_dir),
+        "datasets": prior.get("datasets", [prior["data"]] if "data" in prior else []),
+        "init": prior.get("init"),
+    }
 
 
 def combine(parts: Sequence[Dataset], weights: Sequence[float] | None = None) -> Mixture:

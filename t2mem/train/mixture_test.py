@@ -231,6 +231,15 @@ def test_cli_trains_on_two_tasks_and_lists_both(synthetic_data, synthetic_button
     assert again.returncode == 2 and "saved with --data" in again.stderr, again.stderr[-2000:]
     mixed = run_cli("--data", f"{synthetic_data}:3", "--data", str(synthetic_button_data), "--out", str(out))
     assert mixed.returncode == 2 and "to every dataset or to none" in mixed.stderr
+    # a step started from this checkpoint (--init) on one task records the first step's datasets too
+    tail = tmp_path / "tail"
+    policy_only = ["--set", "stage1_updates=0", "--set", "memory_updates=0", "--set", "policy_updates=1"]
+    step = run_cli("--data", str(synthetic_button_data), "--out", str(tail), "--init", str(out), *policy_only)
+    assert step.returncode == 0, step.stderr[-2000:]
+    second = json.loads((tail / TRAINING_INFO).read_text())
+    assert [d["task"] for d in second["datasets"]] == ["SyntheticButton"]
+    assert second["init"]["checkpoint"] == str(out) and second["init"]["datasets"] == listed
+    assert mixture.trained_seeds(second) == seeds
 
 
 def test_trained_seeds_of_the_bundled_checkpoint():

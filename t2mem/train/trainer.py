@@ -122,7 +122,8 @@ class Trainer:
 
     ``resume``: continue from ``out/training`` if a state is there (the recipe and data must
     match). ``prompt_fn`` maps an episode to the prompt the model sees (the privileged sanity
-    check names the target instead).
+    check names the target instead). ``init``: what ``training.json`` records of the checkpoint
+    the weights came from (``mixture.init_record``).
     """
 
     def __init__(
@@ -139,8 +140,10 @@ class Trainer:
         progress: bool = True,
         prompt_fn: PromptFn = batches.task_prompt,
         dist_info: Dist = Dist(),
+        init: dict[str, Any] | None = None,
     ):
         self.policy = policy
+        self.init = init  # training.json's "init": the starting checkpoint's data (mixture.init_record)
         self.data = dataset if isinstance(dataset, Mixture) else Mixture([dataset])
         self.recipe = recipe
         self.out = Path(out)
@@ -324,6 +327,8 @@ class Trainer:
                 "data": self.data_summary(),
             }
             info["datasets"] = self.data.records()
+            if self.init is not None:
+                info["init"] = self.init
             (self.out / TRAINING_INFO).write_text(json.dumps(info, indent=2) + "\n")
         if self.dist.world > 1:
             dist.barrier()
