@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -51,10 +52,22 @@ def test_graph_on_a_cpu_is_refused_before_loading():
     assert "model" not in proc.stdout  # nothing was loaded
 
 
+def _output_through_ready(server: LocalServer, wait_s: float = 60.0) -> list[str]:
+    """The server's output up to its ``ready`` line: the ready file comes first, and the output
+    reaches ``server.output`` through a reader thread, so wait for the line (bounded)."""
+    deadline = time.monotonic() + wait_s
+    while not any(line.endswith("t2mem-serve: ready") for line in server.output):
+        if time.monotonic() > deadline:
+            raise AssertionError("no 'ready' line in the server's output: " + "\n".join(server.output))
+        time.sleep(0.05)
+    return list(server.output)
+
+
 @pytest.mark.slow
 def test_a_server_with_padded_buckets_serves_acts():
     with LocalServer.start(None, ["--device", "cpu", "--denoise-graphs", "eager", "--max-batch", "4"]) as srv:
-        assert any("denoise loop: eager, padded to batch buckets (1, 2, 4)" in line for line in srv.output)
+        lines = _output_through_ready(srv)
+        assert any("denoise loop: eager, padded to batch buckets (1, 2, 4)" in line for line in lines)
         with T2MemClient(srv.address("grpc")) as client:
             meta = client.metadata
             client.reset(prompt="pick")
