@@ -52,13 +52,8 @@ class IncompatibleDataError(DataError):
     """Datasets that cannot be trained together: ``dataset`` differs from ``reference`` in ``field``."""
 
     def __init__(self, dataset: Path, reference: Path, field: str, got: Any, expected: Any):
-        self.dataset, self.reference, self.field, self.got, self.expected = (
-            dataset,
-            reference,
-            field,
-            got,
-            expected,
-        )
+        self.dataset, self.reference, self.field = dataset, reference, field
+        self.got, self.expected = got, expected
         super().__init__(
             f"{dataset}: {field} {got!r} differs from {reference}'s {expected!r} (datasets trained "
             "together need the same image size, cameras, state and action dims)"
@@ -191,10 +186,6 @@ class Mixture:
     def skipped(self) -> list[str]:
         return [s for p in self.parts for s in p.skipped]
 
-    def part_of(self, episode: int) -> int:
-        """The dataset an index of ``episodes`` belongs to."""
-        return int(np.searchsorted(self.starts, episode, side="right") - 1)
-
     # -- sampling (pure functions of the generator's state) -----------------------------------
 
     def _draw_parts(self, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -258,7 +249,7 @@ class Mixture:
                     "share": float(s),
                 }
                 for p, w, s in zip(self.parts, self.weights, shares)
-            ],  # fmt: skip
+            ],
             "weights": "given" if self.weighted else "episodes",
             "episodes": len(self.episodes),
             "steps": sum(e.steps for e in self.episodes),
