@@ -20,12 +20,17 @@ so no fully masked row and no NaN) and calls ``policy.sample`` at the bucket's s
 
 "graph" (CUDA): per bucket, static input buffers of the bucket's size and a ``torch.cuda.CUDAGraph``
 of ``policy.sample`` on them, captured once (at ``warm_up``, or at a bucket's first use) after
-two eager runs on a side stream, every bucket in one shared memory pool, largest first. A call
+two eager runs on a side stream, each bucket in its own memory pool (intermediates of the 10
+steps: a few state-free activations; no pool shared across buckets, so replaying buckets in
+any order cannot overwrite another bucket's live buffers). A call
 copies its B rows into the first B rows of the static buffers, replays the graph and clones the
 first B output rows. Rows B.. keep what an earlier call (or the warm-up) left there: finite
 values of a real context, and never read. The weights must not be reassigned after capture
 (the graph holds their addresses; ``cast_weights`` after capture would be silently ignored):
-build a new ``DenoiseGraphs`` then.
+build a new ``DenoiseGraphs`` then. Static inputs hold 1 + 2 + 4 + 8 + 16 = 31 rows of context
+(at reference scale, BF16: about 15 MiB of prefix and interface KV per row, ~470 MiB in all).
+A capture while another thread uses the device fails (CUDA's global capture mode), so a server
+captures every bucket at start-up (``warm_up``), before it takes requests.
 
 The capture cannot run without a CUDA device: on a CPU only the eager path runs (and is
 tested: padded-bucket rows equal the unpadded rows). Graph and eager agree within BF16
@@ -139,7 +144,6 @@ class DenoiseGraphs:
         self.mode = mode
         self._captured: dict[int, _Captured] = {}
         self.last_warm_up_ms: dict[int, float] = {}
-        self._pool = None
 
     @property
     def max_batch(self) -> int:
@@ -193,8 +197,6 @@ class DenoiseGraphs:
         stream, then the capture of ``policy.sample`` on the buffers. CUDA only."""
         static_ctx = DenoiseContext(*[_static(x) for x in pad_context(ctx, size)])
         static_noise = pad_rows(noise, size).to(torch.float32).clone()  # [size,H,A]
-        if self._pool is None:
-            self._pool = torch.cuda.graph_pool_handle()
         side = torch.cuda.Stream(self.policy.device)
         side.wait_stream(torch.cuda.current_stream(self.policy.device))
         with torch.no_grad():
@@ -203,7 +205,7 @@ class DenoiseGraphs:
                     self.policy.sample(static_ctx, static_noise)
             torch.cuda.current_stream(self.policy.device).wait_stream(side)
             graph = torch.cuda.CUDAGraph()
-            with torch.cuda.graph(graph, pool=self._pool):
+            with torch.cuda.graph(graph):
                 out = self.policy.sample(static_ctx, static_noise)  # [size,H,A]
         cap = _Captured(graph, static_ctx, static_noise, out)
         self._captured[size] = cap
