@@ -7,36 +7,61 @@ options as the SDK and the same spacing. Its round trip is what any Python gRPC 
 this machine for that request (loopback, HTTP/2 framing of the payload, thread wake-ups), so it
 bounds from below what the server overhead can be here.
 
+With ``--compute-ms D`` the echo first waits for a worker thread that computes for D ms (numpy
+matrix products, the GIL released inside each, as the model's compute releases it inside torch),
+then answers; its reply's first 8 bytes carry the compute's measured ms, which the client
+subtracts. That is a server that computes as long as an Act and does nothing else: what waking
+from a compute costs (the handoff back to the event loop, caches the compute evicted), which the
+bare echo never pays and every server that computes does.
+
 The HTTP floor is the same for the HTTP front-end: a bare ASGI app on uvicorn (the server the
 front-end runs on, with the same options) that reads the whole msgpack body and answers a fixed
 body of an Act reply's size, timed with an ``httpx.Client`` as the SDK uses it.
 
-Run as ``python -m t2mem_loadtest.bench_floor [--http] --reply-bytes N``: serves on a free loopback
-port and prints ``port <n>`` once listening.
+Run as ``python -m t2mem_loadtest.bench_floor [--http] --reply-bytes N [--compute-ms D]``: serves
+on a free loopback port and prints ``port <n>`` once listening.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import concurrent.futures
 import statistics
+import struct
 import subprocess
 import sys
 import time
 
 import grpc
 import httpx
+import numpy as np
 
 from t2mem_client.transports import GRPC_OPTIONS
 
 METHOD = "/t2mem.bench.Echo/Echo"
 
 
-async def _serve(reply_bytes: int) -> None:
+def _compute(ms: float) -> float:
+    """Matrix products for ``ms`` milliseconds on this thread; returns the ms it took."""
+    a = np.full((192, 192), 1e-3, np.float32)  # [192,192]: ~0.1 ms a product, in L2
+    started = time.perf_counter()
+    end = started + ms / 1e3
+    while time.perf_counter() < end:
+        a = a @ a + 1e-3  # [192,192]
+    return (time.perf_counter() - started) * 1e3
+
+
+async def _serve(reply_bytes: int, compute_ms: float = 0.0) -> None:
     reply = b"\x00" * reply_bytes
+    loop = asyncio.get_running_loop()
+    worker = concurrent.futures.ThreadPoolExecutor(1)  # as the engine's one worker thread
 
     async def echo(request: bytes, context: grpc.aio.ServicerContext) -> bytes:
-        return reply
+        if compute_ms <= 0:
+            return reply
+        took = await loop.run_in_executor(worker, _compute, compute_ms)
+        return struct.pack("<d", took) + reply[8:]
 
     handler = grpc.method_handlers_generic_handler(
         "t2mem.bench.Echo", {"Echo": grpc.unary_unary_rpc_method_handler(echo)}
@@ -75,8 +100,9 @@ def _serve_http(reply_bytes: int) -> None:
     uvicorn.Server(config).run(sockets=[sock])
 
 
-def _start(reply_bytes: int, http: bool) -> tuple[subprocess.Popen, int]:
+def _start(reply_bytes: int, http: bool, compute_ms: float = 0.0) -> tuple[subprocess.Popen, int]:
     command = [sys.executable, "-m", "t2mem_loadtest.bench_floor", "--reply-bytes", str(reply_bytes)]
+    command += ["--compute-ms", f"{compute_ms:g}"] if compute_ms > 0 else []
     proc = subprocess.Popen([*command, *(["--http"] if http else [])], stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline() if proc.stdout else ""
     if not line.startswith("port "):
@@ -86,12 +112,13 @@ def _start(reply_bytes: int, http: bool) -> tuple[subprocess.Popen, int]:
 
 
 def _percentiles(send, requests: int, warmup: int, gap_s: float) -> dict[str, float]:
+    """p50 / p99 of ``send()``'s round trip (ms), less what it returns (the server's compute ms)."""
     times = []
     for i in range(warmup + requests):
         started = time.perf_counter()
-        send()
+        busy_ms = send() or 0.0
         if i >= warmup:
-            times.append((time.perf_counter() - started) * 1e3)
+            times.append((time.perf_counter() - started) * 1e3 - busy_ms)
         time.sleep(gap_s)
     ordered = sorted(times)
     return {
@@ -101,14 +128,21 @@ def _percentiles(send, requests: int, warmup: int, gap_s: float) -> dict[str, fl
 
 
 def echo_floor(
-    request: bytes, reply_bytes: int, requests: int, warmup: int, gap_s: float
+    request: bytes, reply_bytes: int, requests: int, warmup: int, gap_s: float, compute_ms: float = 0.0
 ) -> dict[str, float]:
-    """p50 and p99 round trip (ms) of ``request`` through a bare ``grpc.aio`` echo server."""
-    proc, port = _start(reply_bytes, http=False)
+    """p50 and p99 round trip (ms) of ``request`` through a bare ``grpc.aio`` echo server; with
+    ``compute_ms``, through one that computes that long on a worker thread first (the compute's
+    measured time is left out, as the overhead leaves out the model's)."""
+    proc, port = _start(max(reply_bytes, 8), http=False, compute_ms=compute_ms)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{port}", options=list(GRPC_OPTIONS)) as channel:
             call = channel.unary_unary(METHOD)
-            return _percentiles(lambda: call(request), requests, warmup, gap_s)
+
+            def send() -> float:
+                reply = call(request)
+                return struct.unpack_from("<d", reply)[0] if compute_ms > 0 else 0.0
+
+            return _percentiles(send, requests, warmup, gap_s)
     finally:
         proc.terminate()
         proc.wait(10)
@@ -140,12 +174,15 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--reply-bytes", type=int, default=1500)
     p.add_argument("--http", action="store_true", help="a bare uvicorn echo app instead of grpc.aio")
+    p.add_argument("--compute-ms", type=float, default=0.0, help="gRPC: compute this long before replying")
     args = p.parse_args(argv)
+    if args.compute_ms and args.http:
+        p.error("--compute-ms: only for the gRPC echo")
     try:
         if args.http:
             _serve_http(args.reply_bytes)
         else:
-            asyncio.run(_serve(args.reply_bytes))
+            asyncio.run(_serve(args.reply_bytes, args.compute_ms))
     except KeyboardInterrupt:
         pass
 

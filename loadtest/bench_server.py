@@ -11,7 +11,9 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   Beside it, two floors with the same spacing: the round trip of a Metadata call (no payload, no
   model), and that of the same Act request through a bare ``grpc.aio`` echo server with no
   t2mem code (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine.
-  And the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body.
+  And the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body. A third
+  gRPC floor is an echo that first computes as long as the Act's median compute on a worker
+  thread (``--compute-ms``): what waking from a compute costs any server, t2mem code or not.
 * Memory under a flood: 32 concurrent Acts of ~14 MiB each (two 1920x1216 images) against a
   fresh server with a 64 MiB in-flight byte budget and one with an unbounded budget: the servers'
   peak RSS (VmHWM) and how many requests were refused as overloaded.
@@ -217,11 +219,11 @@ def _overheads(
         http_figures = overhead(
             SyncHttpEpisode(http, "overhead-http", obs), args.requests, args.warmup, gap_s
         )
-    bare = {
-        "grpc": echo_floor(
-            episode.request.SerializeToString(), episode.reply_bytes, args.requests, args.warmup, gap_s
-        )
-    }
+    request = episode.request.SerializeToString()
+    bare = {"grpc": echo_floor(request, episode.reply_bytes, args.requests, args.warmup, gap_s)}
+    bare["grpc-compute"] = echo_floor(
+        request, episode.reply_bytes, args.requests, args.warmup, gap_s, compute_ms=grpc_figures["compute"]
+    )
     body = wire.packb({"episode_id": "floor", "step": 0, "observation": obs, "write": True})
     bare["http"] = http_echo_floor(body, http_figures["reply_bytes"], args.requests, args.warmup, gap_s)
     return {"grpc": grpc_figures, "http": http_figures}, bare
@@ -389,6 +391,13 @@ def main(argv: list[str] | None = None) -> None:
             f"p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms; overhead / echo: "
             f"p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
         )
+    b, o = bare["grpc-compute"], over["grpc"]
+    print(
+        f"grpc.aio echo that first computes {o['compute']:.0f} ms on a worker thread (the Act's median "
+        f"compute; no t2mem code): p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms beyond the compute "
+        f"({b['p50'] / bare['grpc']['p50']:.2f}x / {b['p99'] / bare['grpc']['p99']:.2f}x the bare echo); "
+        f"overhead / it: p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
+    )
     print()
     print(
         f"Throughput (Acts with their writes per second, gRPC; each episode sends back to back; "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import struct
+
 import grpc
 import pytest
 
@@ -45,3 +47,42 @@ def test_echo_server_that_cannot_start_is_reported(monkeypatch):
     monkeypatch.setattr(bench_floor.sys, "executable", "/bin/false")
     with pytest.raises(RuntimeError, match="echo server did not start"):
         bench_floor.echo_floor(b"", reply_bytes=1, requests=1, warmup=0, gap_s=0.0)
+
+
+def test_compute_echo_computes_first_and_reports_how_long(monkeypatch):
+    took = []
+    real = grpc.insecure_channel
+
+    def spy(target, options=None):
+        channel = real(target, options=options)
+        method = channel.unary_unary
+
+        def recording(name, *a, **kw):
+            fn = method(name, *a, **kw)
+
+            def call(req):
+                reply = fn(req)
+                took.append(struct.unpack_from("<d", reply)[0])
+                return reply
+
+            return call
+
+        channel.unary_unary = recording
+        return channel
+
+    monkeypatch.setattr(bench_floor.grpc, "insecure_channel", spy)
+    figures = bench_floor.echo_floor(
+        b"\x03" * 1_000, reply_bytes=64, requests=3, warmup=1, gap_s=0.0, compute_ms=25
+    )
+    assert len(took) == 4 and all(t >= 25.0 for t in took)  # the worker computed at least that long
+    assert set(figures) == {"p50", "p99"}
+
+
+def test_round_trips_leave_out_the_compute_the_server_reports():
+    figures = bench_floor._percentiles(lambda: 1_000.0, requests=5, warmup=1, gap_s=0.0)
+    assert figures["p99"] < -990.0  # each round trip (well under 10 ms here) less the reported 1000 ms
+
+
+def test_compute_is_refused_for_the_http_echo():
+    with pytest.raises(SystemExit):
+        bench_floor.main(["--http", "--compute-ms", "5"])
