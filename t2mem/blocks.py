@@ -10,7 +10,10 @@ D head dim, W width):
 
 Multi-query / grouped attention folds the G = H / K query heads of a kv head into the query
 axis (``fold_mask`` / ``mq_attention``) so that one SDPA call serves all heads without
-repeating keys or values. Norms compute in FP32 and return the input dtype.
+repeating keys or values. A denoised stream that attends to cached keys plus its own reads
+them from one ``kv_buffer`` [B,K,C+S,D] whose cached part is written once and whose last S
+slots ``with_stream`` overwrites in place at each call (no per-call copy of the cache).
+Norms compute in FP32 and return the input dtype.
 
 ``LoRALinear`` is a bias-free linear map that can carry a low-rank adapter (the VLM's LoRA);
 without one it is exactly ``nn.Linear`` with the same parameter name (``weight``).
@@ -19,6 +22,7 @@ without one it is exactly ``nn.Linear`` with the same parameter name (``weight``
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -157,6 +161,47 @@ def mq_attention(
     qf = q.reshape(b, s, kv, g, d).transpose(1, 2).reshape(b, kv, s * g, d)  # [B,K,S*G,D]
     o = F.scaled_dot_product_attention(qf, k, v, attn_mask=folded_mask)  # [B,K,S*G,D]
     return o.reshape(b, kv, s, g, d).transpose(1, 2).reshape(b, s, h * d)  # [B,S,H*D]
+
+
+def kv_buffer(cached: Sequence[torch.Tensor], stream_len: int) -> torch.Tensor:
+    """A KV buffer [B,K,C+S,D]: the cached tokens' keys (or values) [B,K,C_i,D] in order, C = sum
+    C_i, then ``stream_len`` = S zeroed slots for a stream whose keys ``with_stream`` writes
+    there. One copy of the cached part, made once; same dtype and device as the inputs."""
+    first = cached[0]
+    b, k, _, d = first.shape
+    return torch.cat([*cached, first.new_zeros(b, k, stream_len, d)], dim=2)  # [B,K,C+S,D]
+
+
+def with_stream(cache: torch.Tensor, stream: torch.Tensor, total: int) -> torch.Tensor:
+    """Keys (or values) [B,K,total,D] over [cached tokens | stream tokens].
+
+    Args: stream [B,K,S,D] (this call's stream keys); cache either [B,K,total-S,D] (the cached
+    tokens alone) or a ``kv_buffer`` [B,K,total,D] whose last S slots belong to the stream.
+
+    * A buffer, with autograd off (inference, a CUDA graph's capture): ``stream`` is written into
+      the buffer's tail in place and the buffer itself is returned, so the cached part is never
+      copied again (the same storage at every Euler step). The buffer must not be shared by two
+      concurrent calls.
+    * A buffer with autograd on (training), or an inference-mode buffer outside inference mode:
+      cat(cache[:, :, :total-S], stream), a new tensor; the buffer is left untouched, so one
+      context can serve several differentiable calls.
+    * Cached tokens alone: cat(cache, stream), a new tensor.
+
+    Every path gives the same values, laid out the same way (contiguous [B,K,total,D] when the
+    cache is contiguous), so attention over either returns identical results.
+    """
+    s = stream.shape[2]
+    t = cache.shape[2]
+    if t == total - s:
+        return torch.cat([cache, stream], dim=2)  # [B,K,total,D]
+    if t != total:
+        raise ValueError(
+            f"kv cache: expected {total - s} cached positions or a {total}-position buffer, got {t}"
+        )
+    if torch.is_grad_enabled() or (cache.is_inference() and not torch.is_inference_mode_enabled()):
+        return torch.cat([cache[:, :, : total - s], stream], dim=2)  # [B,K,total,D]
+    cache[:, :, total - s :].copy_(stream)  # the stream's slots [B,K,S,D], in place
+    return cache
 
 
 class LowRank(nn.Module):

@@ -12,12 +12,14 @@ from t2mem import flow, masks
 from t2mem.blocks import (
     AdaRMSNorm,
     fold_mask,
+    kv_buffer,
     mq_attention,
     rms_norm,
     rope_angles,
     rope_half,
     rope_half_tables,
     rope_interleaved,
+    with_stream,
 )
 from t2mem.config import get_config
 from t2mem.normalize import FieldStats, NormStats, NormStatsError
@@ -77,6 +79,56 @@ def test_mq_attention_equals_per_head_softmax_attention():
         scores = scores.masked_fill(~mask, float("-inf"))
         ref[:, :, head] = torch.einsum("bst,btd->bsd", scores.softmax(-1), v[:, g])
     torch.testing.assert_close(out, ref.reshape(b, s, h * d))
+
+
+def test_kv_buffer_holds_the_cache_then_zeroed_stream_slots():
+    a, b = torch.randn(2, 1, 5, 4), torch.randn(2, 1, 3, 4)
+    buf = kv_buffer([a, b], 2)  # [2,1,10,4]
+    assert buf.shape == (2, 1, 10, 4) and buf.is_contiguous()
+    assert torch.equal(buf[:, :, :5], a) and torch.equal(buf[:, :, 5:8], b) and not buf[:, :, 8:].any()
+
+
+def test_with_stream_writes_a_buffer_in_place_without_grad():
+    cache = torch.randn(2, 1, 6, 4)  # 6 cached positions
+    buf = kv_buffer([cache], 3)  # [2,1,9,4]
+    for _ in range(2):  # a second call overwrites the first call's stream
+        stream = torch.randn(2, 3, 1, 4).transpose(1, 2)  # [2,1,3,4], a strided view as qkv gives
+        with torch.no_grad():
+            got = with_stream(buf, stream, 9)
+        assert got is buf
+        assert torch.equal(got, torch.cat([cache, stream], dim=2)) and torch.equal(buf[:, :, :6], cache)
+    # the cached part alone: a concatenation, the input untouched
+    got = with_stream(cache, stream, 9)
+    assert got.shape == (2, 1, 9, 4) and torch.equal(got, buf) and got.data_ptr() != cache.data_ptr()
+    with pytest.raises(ValueError, match="kv cache: expected 6 cached positions or a 9-position buffer"):
+        with_stream(torch.randn(2, 1, 7, 4), stream, 9)
+
+
+def test_with_stream_under_autograd_concatenates_and_keeps_the_buffer():
+    """Grad on: a new tensor (the buffer unchanged, so two calls' backward both work) through
+    which gradients reach the cached keys and the stream; equal to the in-place result."""
+    cache = torch.randn(1, 2, 4, 3, requires_grad=True)
+    buf = kv_buffer([cache], 2)  # [1,2,6,3], part of the graph
+    s1, s2 = torch.randn(1, 2, 2, 3, requires_grad=True), torch.randn(1, 2, 2, 3, requires_grad=True)
+    o1, o2 = with_stream(buf, s1, 6), with_stream(buf, s2, 6)
+    assert o1 is not buf and not buf[:, :, 4:].any()
+    (o1.square().sum() + o2.sum()).backward()
+    torch.testing.assert_close(cache.grad, 2 * cache.detach() + 1)
+    torch.testing.assert_close(s1.grad, 2 * s1.detach())
+    torch.testing.assert_close(s2.grad, torch.ones_like(s2))
+    with torch.no_grad():
+        assert torch.equal(with_stream(buf, s1, 6), o1)
+
+
+def test_with_stream_on_an_inference_buffer_outside_inference_mode_concatenates():
+    with torch.inference_mode():
+        buf = kv_buffer([torch.randn(1, 1, 4, 2)], 2)
+    stream = torch.randn(1, 1, 2, 2)
+    with torch.no_grad():
+        got = with_stream(buf, stream, 6)  # an in-place write would raise here
+    assert got is not buf and torch.equal(got[:, :, 4:], stream) and not buf[:, :, 4:].any()
+    with torch.inference_mode():
+        assert with_stream(buf, stream, 6) is buf and torch.equal(buf[:, :, 4:], stream)
 
 
 def test_attention_rule_table():

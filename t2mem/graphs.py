@@ -10,10 +10,12 @@ row changes nothing in the real rows; what it costs is compute on rows nobody re
     graphs.warm_up()                        -> ms per bucket (captures every bucket in "graph")
     policy.denoiser = graphs                T2MemPolicy.act then denoises through it
 
-Inputs (``t2mem.policy.DenoiseContext``): per layer keys/values [B,K,P+N,D] (the prefix KV and
-the interface KV, computed once per observation and reused by every Euler step), the folded
-mask [B,1,S*G,P+N+S], RoPE tables [B,S,1,D], proprio tokens [B,n_proprio,W], all in the
-weights' dtype (BF16 at reference scale on CUDA), and noise [B,H,A] FP32. Output FP32.
+Inputs (``t2mem.policy.DenoiseContext``): per layer KV buffers [B,K,P+N+S,D] (the prefix KV and
+the interface KV, computed once per observation and reused by every Euler step, then S slots
+each step overwrites in place with the stream's keys/values: in "graph" the static buffers
+themselves, so no step copies the prefix), the folded mask [B,1,S*G,P+N+S], RoPE tables
+[B,S,1,D], proprio tokens [B,n_proprio,W], all in the weights' dtype (BF16 at reference scale on
+CUDA), and noise [B,H,A] FP32. Output FP32.
 
 "eager" pads by repeating the batch's last row (a real row: every padded query sees valid keys,
 so no fully masked row and no NaN) and calls ``policy.sample`` at the bucket's size.
@@ -112,7 +114,7 @@ def pad_rows(t: torch.Tensor, size: int) -> torch.Tensor:
 def pad_context(ctx: DenoiseContext, size: int) -> DenoiseContext:
     """Every tensor of ``ctx`` padded to ``size`` rows (``pad_rows``)."""
     return DenoiseContext(
-        [pad_rows(k, size) for k in ctx.k],  # per layer [size,K,P+N,D]
+        [pad_rows(k, size) for k in ctx.k],  # per layer [size,K,P+N+S,D]
         [pad_rows(v, size) for v in ctx.v],
         pad_rows(ctx.mask, size),  # [size,1,S*G,P+N+S]
         pad_rows(ctx.cos, size),  # [size,S,1,D]

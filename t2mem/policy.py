@@ -54,7 +54,16 @@ import torch.nn.functional as F
 from torch import nn
 
 from t2mem import flow, masks, memory
-from t2mem.blocks import AdaRMSNorm, DecoderLayer, fold_mask, mq_attention, rope_half_tables, upcast
+from t2mem.blocks import (
+    AdaRMSNorm,
+    DecoderLayer,
+    fold_mask,
+    kv_buffer,
+    mq_attention,
+    rope_half_tables,
+    upcast,
+    with_stream,
+)
 from t2mem.config import PolicyConfig
 from t2mem.initialization import initialize_module
 from t2mem.interface import Interface, interface_update
@@ -88,10 +97,15 @@ class InterfaceOut(NamedTuple):
 
 
 class DenoiseContext(NamedTuple):
-    """What every Euler step reuses: cached keys/values, the mask, positions, proprio tokens."""
+    """What every Euler step reuses: cached keys/values, the mask, positions, proprio tokens.
 
-    k: list[torch.Tensor]  # per layer [B,K,P+N,D] prefix then interface keys
-    v: list[torch.Tensor]  # per layer [B,K,P+N,D]
+    ``k``/``v`` per layer are either KV buffers [B,K,P+N+S,D] (``denoise_context``: prefix and
+    interface written once, the last S slots overwritten in place by each step's stream, see
+    ``t2mem.blocks.with_stream``) or the cached keys alone [B,K,P+N,D] (each step concatenates).
+    """
+
+    k: list[torch.Tensor]  # per layer [B,K,P+N+S,D] prefix, interface, stream slots (or [B,K,P+N,D])
+    v: list[torch.Tensor]  # per layer, as k
     mask: torch.Tensor  # [B,1,S*G,P+N+S] folded stream mask
     cos: torch.Tensor  # [B,S,1,D]
     sin: torch.Tensor  # [B,S,1,D]
@@ -443,7 +457,13 @@ class T2MemPolicy(nn.Module):
     def denoise_context(
         self, prefix: PrefixCache, iface: InterfaceOut, state: torch.Tensor
     ) -> DenoiseContext:
-        """Everything the Euler steps share (built once per observation)."""
+        """Everything the Euler steps share (built once per observation).
+
+        Keys and values per layer are KV buffers [B,K,P+N+S,D] (weights' dtype): the prefix and
+        interface KV copied in once, then S stream slots (zero here) that every ``velocity``
+        call overwrites in place under no-grad, so no step copies the prefix again. A context
+        serves one denoise loop at a time.
+        """
         c = self.cfg
         dev = prefix.valid.device
         b, p = prefix.valid.shape
@@ -456,23 +476,26 @@ class T2MemPolicy(nn.Module):
             masks.block_mask(self._stream_types(dev), k_types, k_valid), self._groups(), self.dtype
         )
         cos, sin = self._rope(prefix.length[:, None] + n + torch.arange(s, device=dev))  # [B,S,1,D]
-        k = [torch.cat([pk, ik], dim=2) for pk, ik in zip(prefix.k, iface.k)]  # [B,K,P+N,D]
-        v = [torch.cat([pv, iv], dim=2) for pv, iv in zip(prefix.v, iface.v)]
+        k = [kv_buffer([pk, ik], s) for pk, ik in zip(prefix.k, iface.k)]  # [B,K,P+N+S,D]
+        v = [kv_buffer([pv, iv], s) for pv, iv in zip(prefix.v, iface.v)]
         return DenoiseContext(k, v, mask, cos, sin, self.proprio_tokens(state))
 
     def velocity(self, ctx: DenoiseContext, x_t: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """Predicted velocity v(x_tau, tau) [B,H,A] FP32 for noisy actions x_t [B,H,A], tau [B].
 
         Cost per call: about 2 S (attention + GeGLU weights) multiply-adds per expert layer, plus
-        attention over P + N + S keys, S = n_proprio + H.
+        attention over P + N + S keys, S = n_proprio + H. With ``ctx``'s KV buffers and grad off,
+        the step's stream keys/values go into the buffers' tails in place (``with_stream``);
+        with grad on (training) they are concatenated to the cached part (autograd-safe).
         """
         cond = self.time_condition(tau)  # [B,W]
+        total = ctx.mask.shape[-1]  # P + N + S
         x = torch.cat([ctx.proprio, self.action_in(x_t.to(self.dtype))], dim=1)  # [B,S,W]
         for l, layer in enumerate(self.expert):
             h, gate = layer.attn_input(x, cond)
             q, k, v = layer.attn.qkv(h, ctx.cos, ctx.sin)
-            keys = torch.cat([ctx.k[l], k], dim=2)  # [B,K,P+N+S,D]
-            values = torch.cat([ctx.v[l], v], dim=2)
+            keys = with_stream(ctx.k[l], k, total)  # [B,K,P+N+S,D]
+            values = with_stream(ctx.v[l], v, total)
             x = layer.attn_residual(x, mq_attention(q, keys, values, ctx.mask), gate)
             x = layer.ffw_residual(x, cond)
         h, _ = self.final_norm(x[:, self.cfg.proprio_tokens :], cond)  # [B,H,W]

@@ -13,11 +13,12 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from t2mem import flow
 from t2mem.kernels import cpu_write
 from t2mem.memory import FastState
-from t2mem.policy import T2MemPolicy
+from t2mem.policy import DenoiseContext, T2MemPolicy
 from t2mem.testing import random_observation, sample_uncached, tiny_policy, torch_threads
 
 ATOL = 2e-5
@@ -186,6 +187,107 @@ def test_fixed_noise_gives_identical_actions(policy):
     assert torch.equal(a, b) and torch.equal(g1, g2)
     assert not torch.allclose(a, c, atol=1e-3)
     assert a.shape == (2, policy.cfg.horizon, policy.cfg.action_dim) and a.dtype == torch.float32
+
+
+# ---------------------------------------------------------------------------------------------
+# The denoise loop's KV buffers
+
+
+class _KVLog(TorchDispatchMode):
+    """Observes (does not change) the aten ops of a call: the 4-D inputs of every concatenation
+    and the key/value storages of every SDPA call."""
+
+    def __init__(self):
+        super().__init__()
+        self.cat_inputs: list[list[tuple[int, ...]]] = []
+        self.sdpa_kv: list[tuple[int, int]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        if func is torch.ops.aten.cat.default:
+            self.cat_inputs.append([tuple(t.shape) for t in args[0] if t.dim() == 4])
+        elif "scaled_dot_product" in func.__name__:
+            self.sdpa_kv.append((args[1].data_ptr(), args[2].data_ptr()))
+        return func(*args, **(kwargs or {}))
+
+    def cached_copies(self, cached: int) -> int:
+        """Concatenations that copy >= ``cached`` key positions (dim 2 of a [B,K,T,D] input)."""
+        return sum(any(s[2] >= cached for s in shapes) for shapes in self.cat_inputs)
+
+
+def _context(policy: T2MemPolicy, batch: int, seed: int):
+    obs = make_obs(policy, batch, seed)
+    states = written_states(policy, batch, seed)
+    prefix = policy.encode_prefix(obs)
+    return policy.denoise_context(prefix, policy.run_interface(prefix, states), obs.state)
+
+
+def _cached_only(ctx: DenoiseContext, cached: int) -> DenoiseContext:
+    """The same context with per-layer keys/values [B,K,P+N,D] (no stream slots): every step
+    then concatenates the cache with the stream's keys (the loop before KV buffers)."""
+    return ctx._replace(
+        k=[t[:, :, :cached].contiguous() for t in ctx.k], v=[t[:, :, :cached].contiguous() for t in ctx.v]
+    )
+
+
+@torch.no_grad()
+def test_euler_steps_reuse_the_kv_buffer_without_copying_the_prefix(policy):
+    """Under no-grad, no step concatenates (copies) the prefix + interface KV: every SDPA call of
+    layer l reads ctx.k[l] / ctx.v[l] themselves, whose stream tail the step overwrote in place,
+    and whose cached part stays bit-identical. Control: the same observer counts 2 copies per
+    layer per step on a cache-only context, so it does see a per-step copy when there is one."""
+    c = policy.cfg
+    ctx = _context(policy, 2, 35)
+    cached = ctx.k[0].shape[2] - c.stream_len  # P + N
+    assert all(t.shape[2] == ctx.mask.shape[-1] == cached + c.stream_len for t in [*ctx.k, *ctx.v])
+    before = [t[:, :, :cached].clone() for t in [*ctx.k, *ctx.v]]
+    ptrs = [t.data_ptr() for t in [*ctx.k, *ctx.v]]
+    noise = make_noise(policy, 2, 36)
+    with _KVLog() as log:
+        policy.sample(ctx, noise)
+    assert log.cached_copies(cached) == 0
+    calls = c.num_steps * c.depth
+    layer_kv = [(k.data_ptr(), v.data_ptr()) for k, v in zip(ctx.k, ctx.v)]
+    assert log.sdpa_kv == [layer_kv[i % c.depth] for i in range(calls)]
+    assert [t.data_ptr() for t in [*ctx.k, *ctx.v]] == ptrs
+    assert all(torch.equal(t[:, :, :cached], b) for t, b in zip([*ctx.k, *ctx.v], before))
+    assert all(t[:, :, cached:].abs().sum() > 0 for t in [*ctx.k, *ctx.v])  # the stream was written
+
+    with _KVLog() as control:
+        policy.sample(_cached_only(ctx, cached), noise)
+    assert control.cached_copies(cached) == 2 * calls
+
+
+@torch.no_grad()
+def test_buffered_loop_equals_the_concatenating_loop(policy):
+    """Bit for bit (CPU FP32): the KV-buffer loop, the per-step concatenation loop, and a second
+    run over the same (already written) buffers; and through ``act``."""
+    ctx = _context(policy, 3, 37)
+    cached = ctx.k[0].shape[2] - policy.cfg.stream_len
+    noise = make_noise(policy, 3, 38)
+    ref = policy.sample(_cached_only(ctx, cached), noise)
+    assert torch.equal(policy.sample(ctx, noise), ref)
+    assert torch.equal(policy.sample(ctx, noise), ref)  # stale stream slots are never read
+    assert not torch.allclose(ref, noise, atol=1e-2)
+
+
+def test_training_velocity_concatenates_and_leaves_the_buffer_untouched(policy):
+    """With grad on, ``velocity`` does not write the context's buffers (an in-place write would
+    break a second differentiable call's backward): two calls on one context backpropagate, into
+    the prefix's weights too, and equal the no-grad (in-place) velocity bit for bit."""
+    ctx = _context(policy, 2, 39)
+    cached = ctx.k[0].shape[2] - policy.cfg.stream_len
+    assert ctx.k[0].requires_grad  # built with grad on: the buffers are part of the graph
+    x, t1, t2 = make_noise(policy, 2, 40), torch.tensor([0.3, 0.7]), torch.tensor([0.9, 0.1])
+    policy.zero_grad()
+    v1, v2 = policy.velocity(ctx, x, t1), policy.velocity(ctx, x, t2)
+    assert all(not t[:, :, cached:].any() for t in [*ctx.k, *ctx.v])  # stream slots still zero
+    (v1.square().sum() + v2.square().sum()).backward()
+    g = policy.vlm[0].attn.k.weight.grad
+    assert g is not None and torch.isfinite(g).all() and g.abs().sum() > 0
+    with torch.no_grad():
+        assert torch.equal(policy.velocity(ctx, x, t1), v1.detach())
+        assert torch.equal(policy.velocity(ctx, x, t2), v2.detach())
+    policy.zero_grad()
 
 
 # ---------------------------------------------------------------------------------------------
