@@ -12,6 +12,10 @@ Which calls copy:
 * ``Staging.scatter(slots, states)``                           copies states into the slots (index_copy_).
 * ``copy_to_host``, ``copy_from_host``, ``load``, ``load_blocks``  one copy of one episode's state.
 
+``copy_to_host`` / ``copy_from_host`` copy on the current stream and wait for it (a plain,
+blocking move, e.g. for a benchmark); the store moves states through ``t2mem_sessions.transfer``
+instead, which on CUDA neither blocks the caller nor queues behind other episodes' compute.
+
 The pool does no locking: the store decides who may touch which slot.
 """
 
@@ -19,12 +23,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 
 from t2mem.memory import FastState
 from t2mem_sessions.errors import InvalidArgument
 from t2mem_sessions.spec import StateSpec
+from t2mem_sessions.transfer import copy_blocks
 
 
 class SlotPool:
@@ -75,16 +79,16 @@ class SlotPool:
 
     def load_blocks(self, slot: int, blocks: FastState) -> None:
         """Copy field blocks ``[L,...]`` (any device) into ``slot``, e.g. W0 for a reset."""
-        _copy_blocks(self.slot_blocks(slot), blocks, non_blocking=False)
+        copy_blocks(self.slot_blocks(slot), blocks, non_blocking=False)
 
     def copy_to_host(self, slot: int, host: FastState) -> None:
         """Copy ``slot`` into host field blocks ``[L,...]``; returns when the host copy is complete."""
-        _copy_blocks(host, self.slot_blocks(slot), non_blocking=self._cuda)
+        copy_blocks(host, self.slot_blocks(slot), non_blocking=self._cuda)
         self._wait()
 
     def copy_from_host(self, slot: int, host: FastState) -> None:
         """Copy host field blocks ``[L,...]`` into ``slot``; returns when the host buffer may be reused."""
-        _copy_blocks(self.slot_blocks(slot), host, non_blocking=self._cuda)
+        copy_blocks(self.slot_blocks(slot), host, non_blocking=self._cuda)
         self._wait()
 
     def _wait(self) -> None:
@@ -166,13 +170,3 @@ def _carve(backing: torch.Tensor, spec: StateSpec, count: int) -> FastState:
 def _layers(blocks: FastState) -> list[FastState]:
     """Per-layer ``FastState`` of contiguous ``[count, ...]`` fields from ``[L, count, ...]`` blocks."""
     return [FastState(*(block[layer] for block in blocks)) for layer in range(blocks.w1.shape[0])]
-
-
-def _copy_blocks(dst: FastState, src: FastState, *, non_blocking: bool) -> None:
-    """Copy four field blocks. CPU to CPU goes through NumPy: a plain single-threaded memcpy per row
-    that opens no OpenMP region, so it neither stalls on nor disturbs the threads running inference."""
-    for d, s in zip(dst, src):
-        if d.device.type == "cpu" and s.device.type == "cpu":
-            np.copyto(d.view(torch.uint8).numpy(), s.view(torch.uint8).numpy())
-        else:
-            d.copy_(s, non_blocking=non_blocking)

@@ -26,9 +26,11 @@ Concurrency:
   new or host-resident episodes that find a free slot, never take it.
 * Calls block: run them in worker threads, not on an event loop.
 
-On CUDA, tier moves copy on the calling thread's current stream and wait for their own
-completion; work that a request enqueued on another stream must be synchronized before its
-``use`` block exits.
+On CUDA, tier moves are enqueued on a dedicated copy stream and do not wait (see
+``t2mem_sessions.transfer``): ``use`` makes the calling thread's current stream wait for the copy
+that brought the state in, and a later move of a slot waits only for the work enqueued on the
+current stream up to the exit of that slot's last ``use``. Work that a request enqueued on
+another stream must be synchronized with the current stream before its ``use`` block exits.
 """
 
 from __future__ import annotations
@@ -57,6 +59,7 @@ from t2mem_sessions.session import Session
 from t2mem_sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
 from t2mem_sessions.spec import StateSpec
 from t2mem_sessions.spill import SpillDir
+from t2mem_sessions.transfer import Transfers, host_key, slot_key
 
 
 class _Status(Enum):
@@ -91,6 +94,8 @@ class SessionStore:
             on the device, and reset copies that into the episode's slot.
         config: tier budgets and the idle TTL.
         clock: seconds, monotonic (injectable for tests).
+        transfers: the tier-move engine (default: ``Transfers(spec.device)``: asynchronous on
+            CUDA, synchronous elsewhere).
     """
 
     def __init__(
@@ -100,6 +105,7 @@ class SessionStore:
         config: StoreConfig,
         *,
         clock: Callable[[], float] = time.monotonic,
+        transfers: Transfers | None = None,
     ) -> None:
         spec.check_states(init, batch=1, name="init")
         caps = capacities(spec, config)
@@ -109,6 +115,7 @@ class SessionStore:
         self._clock = clock
         self._init = _init_blocks(spec, init)
         self._pool = SlotPool(spec, caps.device_slots)
+        self._transfers = transfers if transfers is not None else Transfers(spec.device)
         # A min-heap: the lowest free slot goes first, so batches tend to be consecutive slots.
         self._free_slots = list(range(caps.device_slots))
         self._host = HostPool(spec, list(caps.host_chunks), pinned=spec.device.type == "cuda")
@@ -140,6 +147,7 @@ class SessionStore:
         entry = self._hold_active(episode_id, create=False)
         try:
             self._bring_to_device(entry)
+            self._transfers.ready_on_stream(slot_key(entry.slot))
             with self._lock:
                 entry.session.attach(entry.slot, self._pool.view(entry.slot))
                 self._lru[Tier.DEVICE].move_to_end(entry)
@@ -329,6 +337,7 @@ class SessionStore:
             self._entries.clear()
             for lru in self._lru.values():
                 lru.clear()
+            self._transfers.synchronize()  # no copy in flight into or out of a buffer freed here
             self._host.close()
         if self._disk is not None:
             self._disk.close()
@@ -388,6 +397,8 @@ class SessionStore:
 
     def _release(self, entry: _Entry) -> None:
         """Stop holding: note the last use and hand the episode to the next waiter, if any."""
+        if entry.tier is Tier.DEVICE and entry.slot is not None:  # stable while we hold it
+            self._transfers.used(slot_key(entry.slot))  # a later move of the slot waits for this
         with self._lock:
             entry.session.detach()
             entry.session.last_used_at = self._clock()
@@ -443,6 +454,7 @@ class SessionStore:
                     raise
                 # Its spill file cannot be read back, and the state is being replaced anyway.
                 self._bring_to_device(entry, keep_state=False)
+            self._transfers.ready_on_stream(slot_key(entry.slot))
             write_state(entry.slot)
             if created or not keep_step:
                 set_protocol(entry.session)
@@ -560,6 +572,7 @@ class SessionStore:
             staged = self._host.acquire()
         started = time.perf_counter()
         try:
+            self._transfers.ready_on_host(host_key(staged))  # a copy may still read or write it
             self._disk.read_into(entry.file, staged)
         except BaseException:
             with self._lock:
@@ -572,6 +585,7 @@ class SessionStore:
     def _move_host_to_disk(self, entry: _Entry) -> None:
         started = time.perf_counter()
         try:
+            self._transfers.ready_on_host(host_key(entry.host))  # its copy from the device
             path = self._disk.write(entry.host)
         except ResourceExhausted:  # the file system filled up before the disk budget did
             with self._lock:
@@ -589,7 +603,12 @@ class SessionStore:
             buffer = self._host.acquire()
         started = time.perf_counter()
         try:
-            self._pool.copy_to_host(entry.slot, buffer.blocks)
+            self._transfers.copy(
+                buffer.blocks,
+                self._pool.slot_blocks(entry.slot),
+                dst_key=host_key(buffer),
+                src_key=slot_key(entry.slot),
+            )
         except BaseException:
             with self._lock:
                 self._host.release(buffer)
@@ -603,7 +622,9 @@ class SessionStore:
 
     def _copy_host_to_slot(self, buffer: HostBuffer, slot: int) -> None:
         started = time.perf_counter()
-        self._pool.copy_from_host(slot, buffer.blocks)
+        self._transfers.copy(
+            self._pool.slot_blocks(slot), buffer.blocks, dst_key=slot_key(slot), src_key=host_key(buffer)
+        )
         with self._lock:
             self._metrics.record_move("host", "device", time.perf_counter() - started)
 
