@@ -83,6 +83,7 @@ from t2mem_sessions import Session, SessionStore, StateBatch, StateSpec, StepKin
 log = logging.getLogger("t2mem.server")
 
 IDLE_SWEEP_S = 1.0  # how often an idle worker expires episodes past the TTL
+HANDOFF_WAIT_S = 0.002  # an Act's write waits at most this long for the event loop to take its reply
 
 
 @cache  # a distribution lookup costs ~0.3 ms: not on every Metadata call
@@ -199,6 +200,7 @@ class _Work:
     timings: dict[str, float] = field(default_factory=dict)
     reply: bytes | None = None  # the encoded reply, cached at commit
     session: Session | None = None
+    picked: threading.Event = field(default_factory=threading.Event)  # set once the loop took the reply
 
 
 class Engine:
@@ -502,9 +504,12 @@ class Engine:
                     if not w.settled:
                         self._fail(w, exc)
         if pending is not None:
-            # Yield the GIL once: the event loop, woken by the settled futures, sends the replies
-            # now instead of waiting for the write's Python set-up.
-            time.sleep(0)
+            # Hand the GIL to the event loop until it has taken the replies (at most
+            # HANDOFF_WAIT_S): the write's Python set-up would otherwise hold it while the loop
+            # encodes and sends them.
+            deadline = time.perf_counter() + HANDOFF_WAIT_S
+            for w in act_rows:
+                w.picked.wait(max(0.0, deadline - time.perf_counter()))
             self._commit_act_writes(act_rows, pending, writes, batch)
 
     def _prepare(self, rows: list[_Work]) -> list[tuple[_Work, Observation]]:
@@ -598,20 +603,26 @@ class Engine:
         if self.replication is not None and w.call in (Call.OBSERVE, Call.ACT) and not out.replayed:
             self.replication.step_answered(w.episode_id, w.args.step)  # its next call waits for the store
         w.settled = True
-        w.loop.call_soon_threadsafe(_resolve, w.future, out, None)
+        w.loop.call_soon_threadsafe(_resolve, w.future, out, None, w.picked)
 
     def _fail(self, w: _Work, exc: BaseException) -> None:
         w.settled = True
-        w.loop.call_soon_threadsafe(_resolve, w.future, None, as_protocol_error(exc))
+        w.loop.call_soon_threadsafe(_resolve, w.future, None, as_protocol_error(exc), w.picked)
 
 
-def _resolve(future: asyncio.Future[Outcome], out: Outcome | None, err: T2MemError | None) -> None:
-    if future.done():  # the client went away
-        return
-    if err is not None:
-        future.set_exception(err)
-    else:
-        future.set_result(out)
+def _resolve(
+    future: asyncio.Future[Outcome],
+    out: Outcome | None,
+    err: T2MemError | None,
+    picked: threading.Event | None = None,
+) -> None:
+    if not future.done():  # done: the client went away
+        if err is not None:
+            future.set_exception(err)
+        else:
+            future.set_result(out)
+    if picked is not None:  # after the handler's next step (the reply encoded and handed to gRPC)
+        future.get_loop().call_soon(picked.set)
 
 
 def _rows(states: list[FastState], start: int, stop: int) -> list[FastState]:
