@@ -23,34 +23,9 @@ def test_http_echo_floor_times_round_trips_of_the_body():
     assert 0.0 < figures["p50"] <= figures["p99"] < 5_000.0  # each reply was checked for its size
 
 
-def test_echo_server_answers_the_fixed_reply_size(monkeypatch):
-    calls = []
-    real = grpc.insecure_channel
-
-    def spy(target, options=None):
-        channel = real(target, options=options)
-        method = channel.unary_unary
-
-        def recording(name, *a, **kw):
-            fn = method(name, *a, **kw)
-            return lambda req: calls.append(len(fn(req))) or b""
-
-        channel.unary_unary = recording
-        return channel
-
-    monkeypatch.setattr(bench_floor.grpc, "insecure_channel", spy)
-    bench_floor.echo_floor(b"\x02" * 1_000, reply_bytes=777, requests=3, warmup=1, gap_s=0.0)
-    assert calls == [777] * 4
-
-
-def test_echo_server_that_cannot_start_is_reported(monkeypatch):
-    monkeypatch.setattr(bench_floor.sys, "executable", "/bin/false")
-    with pytest.raises(RuntimeError, match="echo server did not start"):
-        bench_floor.echo_floor(b"", reply_bytes=1, requests=1, warmup=0, gap_s=0.0)
-
-
-def test_compute_echo_computes_first_and_reports_how_long(monkeypatch):
-    took = []
+def _record_replies(monkeypatch) -> list[bytes]:
+    """The echo's replies as the client receives them (the real channel, its calls wrapped)."""
+    replies: list[bytes] = []
     real = grpc.insecure_channel
 
     def spy(target, options=None):
@@ -61,9 +36,8 @@ def test_compute_echo_computes_first_and_reports_how_long(monkeypatch):
             fn = method(name, *a, **kw)
 
             def call(req):
-                reply = fn(req)
-                took.append(struct.unpack_from("<d", reply)[0])
-                return reply
+                replies.append(fn(req))
+                return replies[-1]
 
             return call
 
@@ -71,9 +45,27 @@ def test_compute_echo_computes_first_and_reports_how_long(monkeypatch):
         return channel
 
     monkeypatch.setattr(bench_floor.grpc, "insecure_channel", spy)
+    return replies
+
+
+def test_echo_server_answers_the_fixed_reply_size(monkeypatch):
+    replies = _record_replies(monkeypatch)
+    bench_floor.echo_floor(b"\x02" * 1_000, reply_bytes=777, requests=3, warmup=1, gap_s=0.0)
+    assert [len(r) for r in replies] == [777] * 4
+
+
+def test_echo_server_that_cannot_start_is_reported(monkeypatch):
+    monkeypatch.setattr(bench_floor.sys, "executable", "/bin/false")
+    with pytest.raises(RuntimeError, match="echo server did not start"):
+        bench_floor.echo_floor(b"", reply_bytes=1, requests=1, warmup=0, gap_s=0.0)
+
+
+def test_compute_echo_computes_first_and_reports_how_long(monkeypatch):
+    replies = _record_replies(monkeypatch)
     figures = bench_floor.echo_floor(
         b"\x03" * 1_000, reply_bytes=64, requests=3, warmup=1, gap_s=0.0, compute_ms=25
     )
+    took = [struct.unpack_from("<d", r)[0] for r in replies]
     assert len(took) == 4 and all(t >= 25.0 for t in took)  # the worker computed at least that long
     assert set(figures) == {"p50", "p99"}
 
