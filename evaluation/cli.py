@@ -17,6 +17,13 @@ where the training data records layouts, how many share a layout (every paramete
 frames that show the binding). ``--privileged-prompt`` (sanity check of a model trained with
 ``t2mem-train --privileged-prompt``; the cup tasks) replaces every prompt by one naming the
 target cup.
+
+Before anything runs, the target seeds (and, with ``conflict``, the donor pool) are checked
+against the seeds the checkpoint was trained on for this task and difficulty (every
+``training*.json`` of ``--ckpt``, the checkpoints it started from included:
+``t2mem.train.mixture.trained_seeds``); an evaluation that would replay a training episode is
+refused (exit 2) unless ``--allow-trained-seeds``. ``eval.json``'s ``meta.held_out`` records the
+check.
 """
 
 from __future__ import annotations
@@ -101,6 +108,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--retention-episodes", type=int, default=20, help="0: skip the adaptive-writing diagnostic"
     )
     p.add_argument("--data", type=Path, help="training data, to report configuration overlap")
+    p.add_argument(
+        "--allow-trained-seeds",
+        action="store_true",
+        help="evaluate even where target seeds were trained on (meta.held_out says so)",
+    )
     p.add_argument("--privileged-prompt", action="store_true")
     p.add_argument("--out", type=Path)
     p.add_argument("--no-progress", action="store_true")
@@ -194,10 +206,42 @@ def shared_layouts(
     return shared
 
 
+def held_out(ckpt: Path, task: str, difficulty: str, seeds: Sequence[int]) -> dict[str, Any]:
+    """Which of ``seeds`` the checkpoint at ``ckpt`` was trained on for ``task`` / ``difficulty``,
+    from its training records (``training*.json``; none: ``records`` is empty and nothing is
+    known). ``trained`` lists the seeds trained on (all difficulties of the task, for the record)."""
+    from t2mem.train.mixture import trained_seeds
+
+    records = sorted(Path(ckpt).glob("training*.json"))
+    trained: dict[tuple[str, str], set[int]] = {}
+    for path in records:
+        for key, got in trained_seeds(json.loads(path.read_text())).items():
+            trained.setdefault(key, set()).update(got)
+    same = trained.get((task, difficulty), set())
+    return {
+        "records": [path.name for path in records],
+        "checked_seeds": [min(seeds), max(seeds)] if seeds else [],
+        "trained_on": sorted(set(seeds) & same),
+        "trained": {d: [min(v), max(v), len(v)] for (t, d), v in sorted(trained.items()) if t == task and v},
+    }
+
+
+def checked_seeds(args: argparse.Namespace) -> list[int]:
+    """The environment seeds an evaluation plays: its targets, and the donor pool with ``conflict``."""
+    seeds = list(range(args.first_seed, args.first_seed + args.episodes))
+    if "conflict" in args.conditions:
+        seeds += donor_pool(seeds)
+    return seeds
+
+
+def donor_pool(seeds: list[int]) -> list[int]:
+    return list(range(seeds[-1] + 1, seeds[-1] + 1 + DONOR_POOL))
+
+
 def build_jobs(args: argparse.Namespace, seeds: list[int]) -> tuple[list[Job], dict[int, int]]:
     donors: dict[int, int] = {}
     if "conflict" in args.conditions:
-        pool = list(range(seeds[-1] + 1, seeds[-1] + 1 + DONOR_POOL))
+        pool = donor_pool(seeds)
         facts = task_facts(args.task, args.difficulty, seeds + pool)
         donors = conflicting_donors(seeds, lambda s: (facts[s]["colour"], facts[s]["cup"]), pool)
     jobs = [
@@ -269,6 +313,17 @@ def evaluate(args: argparse.Namespace, address: str) -> tuple[list[Outcome], dic
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
+    holdout = held_out(args.ckpt, args.task, args.difficulty, checked_seeds(args))
+    if holdout["trained_on"] and not args.allow_trained_seeds:
+        got = holdout["trained_on"]
+        print(
+            f"t2mem-eval: --first-seed {args.first_seed}: {len(got)} of the evaluation's seeds "
+            f"({got[0]}..{got[-1]}) were trained on ({args.task} {args.difficulty}, "
+            f"{', '.join(holdout['records'])} of {args.ckpt}); expected held-out seeds: pass a "
+            f"--first-seed after {max(got)}, or --allow-trained-seeds to evaluate on them anyway",
+            file=sys.stderr,
+        )
+        return 2
     out = args.out or Path("out/eval") / args.ckpt.resolve().name
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -300,6 +355,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "wall_s": round(time.perf_counter() - started, 1),
         "privileged_prompt": args.privileged_prompt,
         "conditions": list(args.conditions),
+        "held_out": holdout,
     }
     if args.retention_episodes > 0 and retention is None:
         meta["retention"] = (

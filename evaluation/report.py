@@ -68,6 +68,23 @@ def summarize(outcomes: Sequence[Outcome]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def _held_out_lines(held: dict[str, Any] | None) -> list[str]:
+    """One line on whether the evaluation's seeds were trained on (``t2mem_evaluation.cli.held_out``)."""
+    if held is None:
+        return []
+    lo, hi = held["checked_seeds"]
+    if not held["records"]:
+        return ["", f"Seeds {lo}..{hi}: the checkpoint has no training record; held out unknown."]
+    trained = "; ".join(f"{d} seeds {a}..{b} ({n})" for d, (a, b, n) in held["trained"].items())
+    n = len(held["trained_on"])
+    verdict = "none of them trained on (held out)" if n == 0 else f"{n} of them TRAINED ON"
+    return [
+        "",
+        f"Seeds {lo}..{hi}: {verdict}; trained on: {trained or 'nothing of this task'} "
+        f"({', '.join(held['records'])}).",
+    ]
+
+
 def markdown(
     summary: dict[str, dict[str, Any]], retention: dict[str, Any] | None, meta: dict[str, Any]
 ) -> str:
@@ -77,6 +94,7 @@ def markdown(
         f"checkpoint `{meta['ckpt']}`; {meta['episodes']} episodes (environment seeds {meta['seeds'][0]}.."
         f"{meta['seeds'][-1]}) x {meta['sample_seeds']} sampling seeds per condition; through "
         f"`t2mem-serve` and the SDK ({meta['transport']}); demo write stride {meta['write_stride']}.",
+        *_held_out_lines(meta.get("held_out")),
         "",
         "| condition | success | rate | 95% CI | per seed | outcomes |",
         "|---|---|---|---|---|---|",

@@ -37,6 +37,7 @@ def test_eval_refuses_missing_checkpoint_and_unknown_tasks(tmp_path: Path, capsy
     assert "--episodes" in err
 
 
+CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-videounmask"
 SERVER = ["--ckpt", "ckpt", "--server", "127.0.0.1:1"]
 
 
@@ -76,3 +77,50 @@ def test_collect_refuses_a_difficulty_the_task_does_not_have(tmp_path: Path, cap
     err = _usage_error(collect.main, argv, capsys)
     assert "--difficulty easy-continuous" in err and "StopCube has easy, medium, hard" in err
     assert not out.exists()
+
+
+def _trained_checkpoint(tmp_path: Path, first: int, last: int, difficulty: str = "easy") -> Path:
+    """A checkpoint folder whose training record lists VideoUnmask seeds ``first..last``."""
+    import json
+    import shutil
+
+    ckpt = tmp_path / "ckpt"
+    ckpt.mkdir()
+    shutil.copy(CHECKPOINT / "config.json", ckpt / "config.json")
+    record = {"data": {"task": "VideoUnmask", "difficulty": difficulty, "seeds": [first, last]}}
+    (ckpt / "training.json").write_text(json.dumps(record))
+    return ckpt
+
+
+def test_eval_refuses_seeds_the_checkpoint_was_trained_on(tmp_path: Path, capsys):
+    ckpt = _trained_checkpoint(tmp_path, 0, 100_002)
+    out = tmp_path / "eval"
+    code = eval_cli.main(["--ckpt", str(ckpt), "--episodes", "5", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "3 of the evaluation's seeds (100000..100002) were trained on" in err
+    assert "--first-seed after 100002" in err and "--allow-trained-seeds" in err
+    assert not out.exists()  # nothing ran
+
+
+def test_the_donor_pool_is_checked_with_conflict_only(tmp_path: Path):
+    ckpt = _trained_checkpoint(tmp_path, 100_010, 100_010)  # a donor of 5 targets, not a target
+    with_conflict = eval_cli.parse_args(["--ckpt", str(ckpt), "--episodes", "5"])
+    without = eval_cli.parse_args(["--ckpt", str(ckpt), "--episodes", "5", "--conditions", "normal"])
+    held = eval_cli.held_out(ckpt, "VideoUnmask", "easy", eval_cli.checked_seeds(with_conflict))
+    assert held["trained_on"] == [100_010]
+    held = eval_cli.held_out(ckpt, "VideoUnmask", "easy", eval_cli.checked_seeds(without))
+    assert held["trained_on"] == [] and held["checked_seeds"] == [100_000, 100_004]
+    (tmp_path / "o").mkdir()
+    other = _trained_checkpoint(tmp_path / "o", 100_000, 100_004, difficulty="medium")
+    held = eval_cli.held_out(other, "VideoUnmask", "easy", eval_cli.checked_seeds(without))
+    assert held["trained_on"] == [] and held["trained"] == {"medium": [100_000, 100_004, 5]}
+
+
+def test_held_out_seeds_of_the_bundled_checkpoint():
+    ckpt = CHECKPOINT
+    held = eval_cli.held_out(ckpt, "VideoUnmask", "easy", list(range(100_000, 100_210)))
+    assert held["trained_on"] == [] and held["trained"] == {"easy": [0, 119, 120]}
+    assert held["records"] == ["training-tail.json", "training.json"]
+    held = eval_cli.held_out(ckpt, "VideoUnmask", "easy", list(range(100, 130)))
+    assert held["trained_on"] == list(range(100, 120))
