@@ -22,8 +22,9 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# A local t2mem-serve on the bundled checkpoint (free ports): 6 held-out VideoUnmask episodes
-# (seeds 100000..; training used 0..119), then the same 6 with the memory's writes disabled.
+# A local t2mem-serve on the bundled checkpoint (free ports): 6 VideoUnmask episodes of seeds it
+# was not trained on (100000..; training used 0..119; easy has 18 layouts, all of them trained
+# on), then the same 6 with the memory's writes disabled.
 demo: $(STAMP)
 	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --video out/demo.gif
 	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --disable-writes
@@ -135,7 +136,7 @@ train-multi: $(STAMP)
 		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
 		--probe-every 100 --save-every 100 $(MULTI_SET)
 
-# The memory interventions on the bundled checkpoint: 50 held-out episodes x 3 sampling seeds,
+# The memory interventions on the bundled checkpoint: 50 episodes of untrained seeds x 3 sampling seeds,
 # through a local t2mem-serve and the SDK; tables and figure under out/eval/.
 EVAL_CKPT ?= checkpoints/tiny-videounmask
 bench-eval: $(STAMP)
