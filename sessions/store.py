@@ -278,6 +278,18 @@ class SessionStore:
             self._release_file(path)
         return expired
 
+    def mark_expired(self, episode_id: str) -> None:
+        """Answer ``Expired`` for ``episode_id`` as if it had expired here (it expired elsewhere:
+        a fleet replica learns it from the shared store). An episode held here is left alone; the
+        marker is kept and forgotten like this store's own (``reset`` / ``end`` clear it)."""
+        with self._lock:
+            if episode_id in self._entries:
+                return
+            self._expired.pop(episode_id, None)
+            self._expired[episode_id] = self._clock()
+            while len(self._expired) > self.config.max_expired_ids:
+                self._expired.popitem(last=False)
+
     def tier_of(self, episode_id: str) -> Tier | None:
         """Where the episode's state lives now (None while it is being created)."""
         with self._lock:

@@ -6,8 +6,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import redis
 
-from t2mem_server.shared_store import LeaseLost, SharedStore, start_embedded
+from t2mem_server.shared_store import KeyTTL, Lease, LeaseLost, SharedStore, start_embedded
 
 
 @pytest.fixture(scope="module")
@@ -40,3 +41,99 @@ def test_bad_store_settings_name_the_field(url: str) -> None:
         SharedStore("http://localhost:6379", "r")
     with pytest.raises(ValueError, match="replica_id"):
         SharedStore(url, "")
+
+
+TTL = KeyTTL(idle_ms=60_000, key_ms=90_000, marker_ms=600_000)
+
+
+def _pttl(url: str, store: SharedStore, episode_id: str) -> tuple[int, int, int]:
+    """The remaining TTL (ms) of the episode's lease, state and tombstone keys (-1: none; -2: no key)."""
+    raw = redis.Redis.from_url(url)
+    return tuple(raw.pttl(key) for key in store.keys(episode_id))
+
+
+def test_keys_live_the_idle_ttl_plus_a_margin_and_every_store_and_touch_refreshes_them(url: str) -> None:
+    a = SharedStore(url, "replica-a")
+    raw = redis.Redis.from_url(url)
+    lease = a.acquire("ep-ttl", read=False, ttl=TTL)
+    lease_ms, state_ms, marker_ms = _pttl(url, a, "ep-ttl")
+    assert 0 < lease_ms <= TTL.key_ms and state_ms == -2 and marker_ms == -2  # a new lease expires too
+    a.put("ep-ttl", lease.epoch, b"state-1", TTL)
+    assert all(0 < ms <= TTL.key_ms for ms in _pttl(url, a, "ep-ttl")[:2])
+    for key in a.keys("ep-ttl")[:2]:
+        raw.pexpire(key, 1000)  # as if the last store were long ago
+    a.put("ep-ttl", lease.epoch, b"state-2", TTL)
+    assert all(1000 < ms <= TTL.key_ms for ms in _pttl(url, a, "ep-ttl")[:2])
+    for key in a.keys("ep-ttl")[:2]:
+        raw.pexpire(key, 1000)
+    assert a.touch("ep-ttl", lease.epoch, TTL)  # a call's lease check refreshes them as well
+    assert all(1000 < ms <= TTL.key_ms for ms in _pttl(url, a, "ep-ttl")[:2])
+    b = SharedStore(url, "replica-b")
+    for key in a.keys("ep-ttl")[:2]:
+        raw.pexpire(key, 1000)
+    assert not b.touch("ep-ttl", lease.epoch + 1, TTL)  # not the current epoch: nothing refreshed
+    assert all(0 < ms <= 1000 for ms in _pttl(url, a, "ep-ttl")[:2])
+    a.put("ep-ttl", lease.epoch, b"state-3")  # no TTL (replicas that never expire): kept until End
+    assert _pttl(url, a, "ep-ttl")[:2] == (-1, -1)
+    a.delete("ep-ttl", lease.epoch)
+    assert _pttl(url, a, "ep-ttl") == (-2, -2, -2)
+
+
+def test_an_expired_episode_is_a_tombstone_that_fences_its_old_owner_until_reset(url: str) -> None:
+    a, b = SharedStore(url, "replica-a"), SharedStore(url, "replica-b")
+    first = a.acquire("ep-dead", ttl=TTL)
+    a.put("ep-dead", first.epoch, b"state-1", TTL)
+    assert a.expire("ep-dead", first.epoch, TTL)
+    assert a.stored("ep-dead") is None and a.is_expired("ep-dead")
+    lease_ms, state_ms, marker_ms = _pttl(url, a, "ep-dead")
+    assert state_ms == -2 and TTL.key_ms < marker_ms <= TTL.marker_ms and 0 < lease_ms <= TTL.marker_ms
+    taken = b.acquire("ep-dead", ttl=TTL)  # restore-on-miss elsewhere: expired, nothing to restore
+    assert taken == Lease(first.epoch + 1, None, expired=True)
+    with pytest.raises(LeaseLost):
+        a.put("ep-dead", first.epoch, b"late write")  # the old owner's pending write cannot revive it
+    assert not a.expire("ep-dead", first.epoch, TTL)
+    fresh = b.acquire("ep-dead", read=False, ttl=TTL)  # Reset: a fresh episode
+    b.put("ep-dead", fresh.epoch, b"fresh", TTL)
+    assert not b.is_expired("ep-dead") and b.stored("ep-dead") == b"fresh"
+    assert a.acquire("ep-dead", ttl=TTL).state == b"fresh"
+    again = b.acquire("ep-dead", ttl=TTL)
+    assert b.expire("ep-dead", again.epoch, TTL)
+    b.delete("ep-dead", again.epoch)  # End of an expired episode forgets every key
+    assert _pttl(url, b, "ep-dead") == (-2, -2, -2)
+
+
+def test_a_stored_state_idle_past_the_ttl_is_expired_by_the_restore_itself(url: str) -> None:
+    """The owner has not swept it yet (or died): the lease's remaining TTL says how long ago it was
+    last refreshed, and past the idle TTL the restore answers expired instead of restoring."""
+    a, b = SharedStore(url, "replica-a"), SharedStore(url, "replica-b")
+    raw = redis.Redis.from_url(url)
+    lease = a.acquire("ep-idle", ttl=TTL)
+    a.put("ep-idle", lease.epoch, b"state-1", TTL)
+    raw.pexpire(a.keys("ep-idle")[0], TTL.key_ms - TTL.idle_ms + 1000)  # refreshed idle_ms - 1 s ago
+    within = b.acquire("ep-idle", ttl=TTL)
+    assert within.state == b"state-1" and not within.expired
+    b.put("ep-idle", within.epoch, b"state-2", TTL)
+    raw.pexpire(a.keys("ep-idle")[0], TTL.key_ms - TTL.idle_ms - 1000)  # refreshed idle_ms + 1 s ago
+    past = a.acquire("ep-idle", ttl=TTL)
+    assert past.expired and past.state is None
+    assert b.stored("ep-idle") is None and b.is_expired("ep-idle")
+
+
+def test_keys_gone_from_the_store_are_an_unknown_episode(url: str) -> None:
+    a = SharedStore(url, "replica-a")
+    lease = a.acquire("ep-gone", ttl=TTL)
+    a.put("ep-gone", lease.epoch, b"state-1", TTL)
+    redis.Redis.from_url(url).delete(*a.keys("ep-gone"))  # what Redis does once they expire
+    assert not a.touch("ep-gone", lease.epoch, TTL)  # the old owner's copy is no longer current
+    again = a.acquire("ep-gone", ttl=TTL)
+    assert again.state is None and not again.expired  # the replica answers not_found
+    assert 0 < _pttl(url, a, "ep-gone")[0] <= TTL.key_ms  # the lease it left behind expires
+
+
+def test_key_ttl_settings_name_the_field() -> None:
+    ttl = KeyTTL.of(2.0, 30.0, 10.0)
+    assert ttl == KeyTTL(idle_ms=2000, key_ms=32_000, marker_ms=20_000)
+    with pytest.raises(ValueError, match="key margin"):
+        KeyTTL.of(2.0, 0.0, 10.0)
+    with pytest.raises(ValueError, match="idle_ms < key_ms"):
+        KeyTTL(idle_ms=2000, key_ms=2000, marker_ms=1)
