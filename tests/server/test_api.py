@@ -400,10 +400,15 @@ def test_http_bodies(server, make_obs, snapshot_content):
     http.close()
 
 
-def test_health_metrics_docs_reflection(server):
+def test_health_metrics_docs_reflection(server, make_obs):
     http = httpx.Client(base_url=server.http_url)
     assert http.get("/healthz").json() == {"status": "ok"}
     assert http.get("/readyz").json() == {"status": "ready"}
+    # one Act of its own, so the stage and batch histograms have samples whatever ran before
+    assert http.post("/v1/reset", json={"episode_id": "metrics-ep"}).status_code == 200
+    body = wire.packb({"episode_id": "metrics-ep", "step": 0, "observation": make_obs(61), "write": True})
+    assert http.post("/v1/act", content=body, headers={"content-type": "application/msgpack"}).is_success
+    assert http.post("/v1/end", json={"episode_id": "metrics-ep"}).status_code == 200
     text = http.get("/metrics").text
     for name in (
         "t2mem_requests_total",
