@@ -43,10 +43,11 @@ import httpx
 import numpy as np
 
 from t2mem.config import names
+from t2mem.runtime import require_device, resolve_device
 from t2mem_client.local_server import LocalServer
 from t2mem_client.transports import GRPC_OPTIONS
 from t2mem_loadtest.bench_floor import echo_floor, http_echo_floor
-from t2mem_loadtest.scale import require_device, resolve_device, scale_checkpoint
+from t2mem_loadtest.scale import scale_checkpoint
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
 from t2mem_protos import wire

@@ -64,7 +64,7 @@ from tqdm import tqdm
 
 from t2mem.config import get_config, names
 from t2mem.graphs import install as install_denoiser
-from t2mem.runtime import available_bytes, tune_allocator
+from t2mem.runtime import available_bytes, require_device, tune_allocator
 from t2mem.timing import synchronize
 from t2mem_loadtest.flops import A5000_BYTES_S, A5000_FLOPS, Analytic, analytic_workloads
 from t2mem_loadtest.stats import format_load, load_average, pairwise_sums, summary
@@ -375,8 +375,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-progress", action="store_true", help="no progress bar (shown on a terminal)")
     args = p.parse_args(argv)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        p.error("--device cuda: no CUDA device is available")
+    if (why := require_device(args.device)) is not None:
+        p.error(why)
     if args.threads < 1:
         p.error("--threads: expected >= 1")
     if args.denoise_graphs == "graph" and args.device != "cuda":

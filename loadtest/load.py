@@ -524,7 +524,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     if args.scale is not None and args.ckpt is not None:
         p.error("--scale and --ckpt: expected one of them, got both")
     if args.device == "cuda":
-        from t2mem_loadtest.scale import require_device  # torch, only when a device is named
+        from t2mem.runtime import require_device  # torch, only when a device is named
 
         why = require_device(args.device)
         if why is not None:
@@ -629,7 +629,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             ]
             ckpt = args.ckpt
             if args.scale is not None:
-                from t2mem_loadtest.scale import resolve_device, scale_checkpoint  # torch
+                from t2mem.runtime import resolve_device  # torch
+                from t2mem_loadtest.scale import scale_checkpoint
 
                 print(
                     f"load: a random {args.scale} checkpoint ({args.dtype}) ...", file=sys.stderr, flush=True

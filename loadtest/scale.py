@@ -1,7 +1,8 @@
 """What the serving benchmarks need to run at a named scale on a named device.
 
-    require_device(name)                 -> None, or the message saying why ``name`` cannot run here
     scale_checkpoint(scale, root, ...)   -> a randomly initialized checkpoint directory of that scale
+
+(The ``--device`` rule, ``require_device`` / ``resolve_device``, is ``t2mem.runtime``'s.)
 
 ``scale_checkpoint`` builds the policy directly on ``device`` (``t2mem.runtime.build_policy``: meta,
 then empty, then random init; fast on a GPU), and writes it once under ``root/<scale>-<dtype>``
@@ -18,25 +19,11 @@ from pathlib import Path
 
 import torch
 
-from t2mem.checkpoint import CONFIG_FILE, WEIGHTS_FILE, save
+from t2mem.checkpoint import CONFIG_FILE, WEIGHT_DTYPES, WEIGHTS_FILE, save
 from t2mem.config import get_config
 from t2mem.runtime import build_policy
 
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-
-
-def require_device(name: str | None) -> str | None:
-    """None when ``name`` (None, "auto", "cpu", "cuda") can run here, else why not."""
-    if name == "cuda" and not torch.cuda.is_available():
-        return "--device cuda: no CUDA device is available (torch.cuda.is_available() is False)"
-    return None
-
-
-def resolve_device(name: str | None) -> torch.device:
-    """ "auto" / None: CUDA when available, else the CPU."""
-    if name in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
+DTYPES = WEIGHT_DTYPES  # the weight dtypes a checkpoint stores
 
 
 def scale_checkpoint(

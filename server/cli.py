@@ -34,7 +34,7 @@ from t2mem.checkpoint import CheckpointError, load
 from t2mem.graphs import buckets_up_to
 from t2mem.graphs import install as install_denoiser
 from t2mem.kernels.dispatch import ENV_MODE, parse_mode
-from t2mem.runtime import tune_allocator
+from t2mem.runtime import require_device, resolve_device, tune_allocator
 from t2mem_server.audit import AuditLog
 from t2mem_server.auth import Authenticator, BackoffConfig, TokenError, TokenSource, is_loopback
 from t2mem_server.calls import CallTable
@@ -245,11 +245,9 @@ def _log_security_events() -> None:
 
 
 def _device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("t2mem-serve: --device cuda: no CUDA device is available")
-    return torch.device(name)
+    if (why := require_device(name)) is not None:
+        raise SystemExit(f"t2mem-serve: {why}")
+    return resolve_device(name)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -71,3 +71,18 @@ def available_bytes(device: torch.device) -> int:
     except OSError:
         pass
     return 0
+
+
+def require_device(name: str | None) -> str | None:
+    """None when the ``--device`` value ``name`` (None, "auto", "cpu", "cuda") can run here, else
+    the message saying why not."""
+    if name == "cuda" and not torch.cuda.is_available():
+        return "--device cuda: no CUDA device is available (torch.cuda.is_available() is False)"
+    return None
+
+
+def resolve_device(name: str | None) -> torch.device:
+    """The device a ``--device`` value names: "auto" / None is CUDA when available, else the CPU."""
+    if name in (None, "auto"):
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)

@@ -7,9 +7,10 @@ import pytest
 import torch
 
 from t2mem.checkpoint import load
+from t2mem.runtime import require_device
 from t2mem_loadtest import bench_server, latency
 from t2mem_loadtest import load as load_cli
-from t2mem_loadtest.scale import require_device, scale_checkpoint
+from t2mem_loadtest.scale import scale_checkpoint
 
 NO_CUDA = not torch.cuda.is_available()
 
