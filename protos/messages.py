@@ -274,10 +274,36 @@ def _plain(value: Any) -> Any:
 
 
 def reply_to_proto(method: str, reply: Any) -> Any:
-    """A reply as its gRPC response message (``<method>Response``)."""
-    msg = getattr(pb, f"{method}Response")()
-    _fill(msg, reply)
-    return msg
+    """A reply as its gRPC response message (``<method>Response``).
+
+    A flat reply (scalars, bytes, one array, the timings dict: every reply but Metadata) is built
+    by one constructor call; one with nested messages is filled field by field."""
+    cls = _RESPONSES.get(method) or getattr(pb, f"{method}Response")
+    values: dict[str, Any] = {}
+    for name in _field_names(type(reply)):
+        item = getattr(reply, name)
+        if item is None or (name == "timings" and not item):  # no timings: no submessage
+            continue
+        if isinstance(item, np.ndarray):
+            values[name] = tensor_to_proto(item, name)
+        elif isinstance(item, tuple) or dataclasses.is_dataclass(item):
+            msg = cls()
+            _fill(msg, reply)
+            return msg
+        else:
+            values[name] = item  # the timings dict initializes its submessage
+    return cls(**values)
+
+
+_RESPONSES: dict[str, type] = {m: getattr(pb, f"{m}Response") for m in REPLIES}
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    names = _FIELD_NAMES.get(cls)
+    if names is None:
+        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
 
 
 def _fill(msg: Any, value: Any) -> None:

@@ -64,6 +64,21 @@ def _short(value: object, limit: int = 120) -> str:
 
 def wire_dtype(dtype: object, field: str) -> np.dtype:
     """The little-endian numpy dtype for ``dtype`` (a dtype or its name); refuses the others."""
+    if type(dtype) is str or isinstance(dtype, np.dtype):  # every array of every request: cached
+        known = _WIRE_DTYPES.get(dtype)
+        if known is not None:
+            return known
+        dt = _wire_dtype(dtype, field)
+        if len(_WIRE_DTYPES) < 64:  # bounded: a client sends any names it likes
+            _WIRE_DTYPES[dtype] = dt
+        return dt
+    return _wire_dtype(dtype, field)
+
+
+_WIRE_DTYPES: dict[object, np.dtype] = {}
+
+
+def _wire_dtype(dtype: object, field: str) -> np.dtype:
     try:
         dt = np.dtype(dtype)
     except TypeError:

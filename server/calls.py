@@ -15,6 +15,7 @@ gets back. ``run`` does the rest, the same for every front-end:
 
 from __future__ import annotations
 
+import asyncio
 import os
 import time
 from collections.abc import Awaitable, Callable, Mapping
@@ -264,14 +265,20 @@ class CallTable:
             raise err from None
         finally:
             self.budget.release(held)
-        timings = {key: out.timings.get(key, 0.0) for key in TIMING_KEYS}
+        got = out.timings
+        timings = {key: got.get(key, 0.0) for key in TIMING_KEYS}
         timings["decode_ms"] = decode_ms
         timings["total_ms"] = (time.perf_counter() - started) * 1e3
-        self.metrics.count(ctx.frontend, label, "ok")
-        self.metrics.observe_timings(label, timings)
         if self.audit is not None and label in AUDITED_CALLS:
             self.audit(label, request.episode_id, ctx)
+        # The success's metrics are recorded on the loop's next turn: after the front-end has
+        # encoded the reply and handed it to its transport, before the loop reads anything new.
+        asyncio.get_running_loop().call_soon(self._record_ok, ctx.frontend, label, timings)
         return call.reply(**fields, timings=timings)
+
+    def _record_ok(self, frontend: str, label: str, timings: dict[str, float]) -> None:
+        self.metrics.count(frontend, label, "ok")
+        self.metrics.observe_timings(label, timings)
 
 
 def unavailable(message: str) -> T2MemError:

@@ -46,7 +46,7 @@ import os
 import threading
 import time
 from collections.abc import Mapping
-from contextlib import ExitStack
+from contextlib import AbstractContextManager, ExitStack, nullcontext
 from dataclasses import dataclass, field
 from functools import cache
 from importlib.metadata import PackageNotFoundError, version
@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.profiler import record_function
+from torch.autograd.profiler import record_function
 
 from t2mem.memory import FastState
 from t2mem.observation import Observation
@@ -427,7 +427,7 @@ class Engine:
     def _control(self, w: _Work) -> None:
         store, ep = self.store, w.episode_id
         try:
-            with record_function("t2mem.control"):
+            with _region("t2mem.control"):
                 if self.replication is not None:
                     self.replication.before_call(w.call.value, ep)
                 out = Outcome(timings=w.timings)
@@ -516,7 +516,7 @@ class Engine:
         """Model inputs per row; a row that fails is settled with its error and left out."""
         timer = StageTimer(self._sync, self.policy.device)
         kept = []
-        with record_function("t2mem.prepare"), timer.stage("prepare"):
+        with _region("t2mem.prepare"), timer.stage("prepare"):
             for w in rows:
                 obs = w.args.observation
                 try:
@@ -540,7 +540,7 @@ class Engine:
                 seeded_noise(w.args.noise_seed, cfg.horizon, cfg.action_pad_dim, out=noise[i])
         writes = [w.args.write and w.session.writes_enabled for w in rows]
         mask = torch.tensor(writes, dtype=torch.bool)
-        with record_function("t2mem.act"):
+        with _region("t2mem.act"):
             res = self.policy.act(
                 obs, states, noise=noise, write=mask if any(writes) else False, sync=self._sync
             )
@@ -558,7 +558,7 @@ class Engine:
     def _observe(self, rows: list[_Work], obs: Observation, batch: StateBatch, start: int) -> None:
         """Read-then-write of rows ``start:`` of ``batch``; steps committed, replies sent."""
         writes = [w.session.writes_enabled for w in rows]
-        with record_function("t2mem.observe"):
+        with _region("t2mem.observe"):
             res = self.policy.observe(
                 obs,
                 batch.rows(start, start + len(rows)),
@@ -576,7 +576,7 @@ class Engine:
     def _commit_act_writes(
         self, rows: list[_Work], pending: PendingWrite, writes: list[bool], batch: StateBatch
     ) -> None:
-        with record_function("t2mem.write"):
+        with _region("t2mem.write"):
             res = self.policy.commit_write(pending, in_place=True, sync=self._sync)
             batch.commit([i for i, wrote in enumerate(writes) if wrote])
         self.metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
@@ -625,5 +625,10 @@ def _resolve(
         future.get_loop().call_soon(picked.set)
 
 
-def _rows(states: list[FastState], start: int, stop: int) -> list[FastState]:
-    return [s.map(lambda t: t[start:stop]) for s in states]
+def _region(name: str) -> AbstractContextManager[Any]:
+    """A ``record_function`` region while a torch profiler records (``--profile-dir`` or one
+    around the process), else nothing: entering one costs a dozen Python calls per region."""
+    return record_function(name) if torch.autograd.profiler._is_profiler_enabled else _NO_REGION
+
+
+_NO_REGION = nullcontext()

@@ -70,6 +70,10 @@ class ServerMetrics:
             "t2mem_auth_backoff_waiting", "Refused calls waiting out their backoff", registry=self.registry
         )
         self.registry.register(prometheus_collector(store))
+        # Children by label values, looked up once: a prometheus ``labels()`` call is a dozen
+        # Python calls, and every Act records one count and up to a dozen stages.
+        self._request_children: dict[tuple[str, str, str], Counter] = {}
+        self._stage_children: dict[tuple[str, str], Histogram] = {}
 
     def set_write_plan(self, plan: Mapping[str, object]) -> None:
         """The serving write's plan (``t2mem.kernels.dispatch.WritePlan.as_dict()``): which path
@@ -96,7 +100,18 @@ class ServerMetrics:
                     measured.labels(str(m["batch"]), name).set(m[f"{name}_ms"])
 
     def count(self, frontend: str, call: str, code: str) -> None:
-        self._requests.labels(frontend, call, code).inc()
+        key = (frontend, call, code)
+        child = self._request_children.get(key)
+        if child is None:
+            child = self._request_children[key] = self._requests.labels(frontend, call, code)
+        child.inc()
+
+    def _stage(self, call: str, stage: str) -> Histogram:
+        key = (call, stage)
+        child = self._stage_children.get(key)
+        if child is None:
+            child = self._stage_children[key] = self._stages.labels(call, stage)
+        return child
 
     def count_auth_failure(self, frontend: str, reason: str) -> None:
         """One refused call; a front-end or reason outside the fixed sets counts as "other"."""
@@ -111,10 +126,10 @@ class ServerMetrics:
         """Record the non-zero stages of a reply's timings (keys ``<stage>_ms``)."""
         for key, ms in timings_ms.items():
             if ms > 0:
-                self._stages.labels(call, key.removesuffix("_ms")).observe(ms / 1e3)
+                self._stage(call, key.removesuffix("_ms")).observe(ms / 1e3)
 
     def observe_stage(self, call: str, stage: str, seconds: float) -> None:
-        self._stages.labels(call, stage).observe(seconds)
+        self._stage(call, stage).observe(seconds)
 
     def set_queue_depth(self, depth: int) -> None:
         self._queue.set(depth)
