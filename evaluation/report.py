@@ -142,8 +142,9 @@ def figure(
     conds = list(summary)
     x = np.arange(len(conds))
     rates = [100 * summary[c]["rate"] for c in conds]
-    lo = [rates[i] - 100 * summary[c]["ci95"][0] for i, c in enumerate(conds)]
-    hi = [100 * summary[c]["ci95"][1] - rates[i] for i, c in enumerate(conds)]
+    # clipped: at 0/n (or n/n) the interval's end equals the rate up to rounding, either side
+    lo = [max(0.0, rates[i] - 100 * summary[c]["ci95"][0]) for i, c in enumerate(conds)]
+    hi = [max(0.0, 100 * summary[c]["ci95"][1] - rates[i]) for i, c in enumerate(conds)]
     ax.bar(x, rates, yerr=[lo, hi], color="#4c72b0", alpha=0.85, capsize=4)
     for i, c in enumerate(conds):
         ax.scatter(

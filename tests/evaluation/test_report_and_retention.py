@@ -51,6 +51,17 @@ def test_summary_pools_seeds_and_counts_outcome_kinds(tmp_path: Path):
     assert (tmp_path / "f.png").stat().st_size > 1000
 
 
+def test_figure_of_conditions_that_never_or_always_succeed(tmp_path: Path):
+    """0/450 and 450/450: the interval's end equals the rate up to rounding (it once came out
+    below it, and matplotlib refused the negative error bar after the whole evaluation ran)."""
+    rows = [outcome("normal", s, k, False, "step limit reached") for s in range(150) for k in range(3)]
+    rows += [outcome("no_writes", s, k, True) for s in range(150) for k in range(3)]
+    summary = report.summarize(rows)
+    assert summary["normal"]["rate"] == 0.0 and summary["no_writes"]["rate"] == 1.0
+    report.figure(summary, None, tmp_path / "f.png", "t")
+    assert (tmp_path / "f.png").stat().st_size > 1000
+
+
 def test_wilson_interval():
     assert report.wilson(0, 10)[0] == 0.0 and report.wilson(10, 10)[1] == 1.0
     lo, hi = report.wilson(35, 50)
