@@ -22,12 +22,16 @@ $(STAMP): pyproject.toml
 
 setup: $(STAMP)
 
-# A local t2mem-serve on the bundled checkpoint (free ports): 6 VideoUnmask episodes of seeds it
-# was not trained on (100000..; training used 0..119; easy has 18 layouts, all of them trained
-# on), then the same 6 with the memory's writes disabled.
+# A local t2mem-serve on the bundled checkpoint (free ports) per line: 6 episodes of each memory
+# task on layouts never trained on (easy-continuous, seeds 100000..; training used seeds 0..1499 of
+# easy-continuous and 0..119 of easy, which has other layouts), with memory and then with every
+# memory write disabled, each writing its first episode as a GIF under out/.
+DEMO_ROLLOUT := $(BIN)/t2mem-rollout --difficulty easy-continuous --episodes 6 --seed 100000
 demo: $(STAMP)
-	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --video out/demo.gif
-	$(BIN)/t2mem-rollout --task VideoUnmask --difficulty easy --episodes 6 --seed 100000 --disable-writes
+	$(DEMO_ROLLOUT) --task VideoUnmask --video out/demo-videounmask.gif
+	$(DEMO_ROLLOUT) --task VideoUnmask --disable-writes --video out/demo-videounmask-no-writes.gif
+	$(DEMO_ROLLOUT) --task ButtonUnmask --video out/demo-buttonunmask.gif
+	$(DEMO_ROLLOUT) --task ButtonUnmask --disable-writes --video out/demo-buttonunmask-no-writes.gif
 
 # Tests run torch single-threaded: results do not depend on it, and a shared machine's other
 # processes cannot stall a two-thread barrier. Two test workers share the two cores (conftest.py:
@@ -96,12 +100,19 @@ protos: $(STAMP)
 	cp build/protos/t2mem_protos/t2mem_pb2.py build/protos/t2mem_protos/t2mem_pb2_grpc.py \
 		build/protos/t2mem_protos/t2mem_pb2.pyi protos/
 
-# The bundled checkpoint's two steps (checkpoints/tiny-videounmask/README.md), 2 processes
-# (DistributedDataParallel, gloo), each resumable: the tiny recipe (t2mem/train/recipe.py) on
-# VideoUnmask easy episodes recorded without a tail, then 400 policy (2B) updates on the same
-# episodes with the expert's plan recorded 32 steps past the success (t2mem/train/data.py).
+# The bundled checkpoint (checkpoints/tiny-unmask/README.md): three steps on 2 processes
+# (DistributedDataParallel, gloo), each resumable, about 2.5 h on a 2-core CPU in all.
+# 1. The tiny recipe (t2mem/train/recipe.py) on VideoUnmask easy episodes recorded without a tail.
+# 2. 400 policy (2B) updates on the same episodes with the expert's plan recorded 32 steps past the
+#    success (t2mem/train/data.py). Steps 1 and 2 are the earlier VideoUnmask-only checkpoint.
+# 3. From step 2's weights: Stage 1 again and 5 alternating cycles on VideoUnmask and ButtonUnmask
+#    easy-continuous (TINY_EPISODES each, seeds 0..; continuous layouts, so t2mem-eval's seeds
+#    100000.. never share one; tail 32), rows drawn half from each task, union norm stats.
 TRAIN_OUT ?= out/runs/tiny-videounmask
+TINY_OUT ?= out/runs/tiny-unmask
+TINY_EPISODES ?= 1500
 TRAIN_RUN := $(BIN)/torchrun --standalone --nproc_per_node 2 -m t2mem.train.cli --config tiny --threads 1
+TINY_COLLECT := $(BIN)/t2mem-collect --difficulty easy-continuous --episodes $(TINY_EPISODES) --tail-steps 32
 train-tiny: $(STAMP)
 	$(BIN)/t2mem-collect --task VideoUnmask --difficulty easy --episodes 120 --tail-steps 0 --out out/data/vu-easy-64
 	$(TRAIN_RUN) --data out/data/vu-easy-64 --out $(TRAIN_OUT) --probe-every 50 --save-every 200 --resume
@@ -109,6 +120,10 @@ train-tiny: $(STAMP)
 	$(TRAIN_RUN) --data out/data/vu-easy-64-tail --out $(TRAIN_OUT)-tail --init $(TRAIN_OUT) --resume \
 		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
 		--probe-every 100 --save-every 100
+	$(TINY_COLLECT) --task VideoUnmask --out out/data/vu-easyc-64-tail
+	$(TINY_COLLECT) --task ButtonUnmask --out out/data/bu-easyc-64-tail
+	$(TRAIN_RUN) --data out/data/vu-easyc-64-tail:1 --data out/data/bu-easyc-64-tail:1 --out $(TINY_OUT) \
+		--init $(TRAIN_OUT)-tail --resume --set stage1_updates=800 --set cycles=5 --probe-every 200 --save-every 200
 
 # One checkpoint for two tasks (t2mem/train/README.md, "Several datasets"): VideoUnmask and
 # ButtonUnmask easy-continuous (client/tasks/README.md's recipe, seeds 0..), trained as train-tiny
@@ -136,11 +151,21 @@ train-multi: $(STAMP)
 		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
 		--probe-every 100 --save-every 100 $(MULTI_SET)
 
-# The memory interventions on the bundled checkpoint: 50 episodes of untrained seeds x 3 sampling seeds,
-# through a local t2mem-serve and the SDK; tables and figure under out/eval/.
-EVAL_CKPT ?= checkpoints/tiny-videounmask
+# The bundled checkpoint's model card (checkpoints/tiny-unmask/README.md): the memory interventions,
+# 150 episodes of layouts never trained on x 3 sampling seeds per condition, through a local
+# t2mem-serve and the SDK (tables and figures under out/eval/), then the first-chunk localization
+# diagnostic on trained and untrained seeds. About 40 min on 2 cores.
+EVAL_CKPT ?= checkpoints/tiny-unmask
+EVAL_RUN := $(BIN)/t2mem-eval --ckpt $(EVAL_CKPT) --episodes 150 --seeds 3
 bench-eval: $(STAMP)
-	$(BIN)/t2mem-eval --ckpt $(EVAL_CKPT) --task VideoUnmask --episodes 50 --seeds 3
+	$(EVAL_RUN) --task VideoUnmask --difficulty easy-continuous \
+		--conditions normal no_writes conflict empty no_exec_writes --out out/eval/vu-easyc
+	$(EVAL_RUN) --task VideoUnmask --difficulty medium-continuous \
+		--conditions normal no_writes conflict --retention-episodes 0 --out out/eval/vu-mediumc
+	$(EVAL_RUN) --task ButtonUnmask --difficulty easy-continuous \
+		--conditions normal no_writes no_exec_writes --out out/eval/bu-easyc
+	$(PYTHON) -m t2mem_evaluation.localization --ckpt $(EVAL_CKPT) --task ButtonUnmask --seeds 0:50 --seeds 100000:50
+	$(PYTHON) -m t2mem_evaluation.localization --ckpt $(EVAL_CKPT) --task VideoUnmask --seeds 0:50 --seeds 100000:50
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -51,7 +51,7 @@ from t2mem_server.shared_store import SharedStore
 from t2mem_sessions import SessionError, SessionStore, StoreConfig
 from t2mem_sessions.budget import read_snapshot_key
 
-DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-videounmask"
+DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"
 TOKEN_ENV = "T2MEM_TOKEN"
 TOKEN_FILE_ENV = "T2MEM_TOKEN_FILE"
 _MIB = 1 << 20

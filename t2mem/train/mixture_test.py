@@ -243,10 +243,17 @@ def test_cli_trains_on_two_tasks_and_lists_both(synthetic_data, synthetic_button
 
 
 def test_trained_seeds_of_the_bundled_checkpoint():
-    """A record from before several datasets: the seed range of its one dataset."""
-    root = Path(__file__).parents[2] / "checkpoints" / "tiny-videounmask"
+    """Its last step's record lists both datasets and, through ``init``, the first steps' one
+    dataset (a record from before several datasets: the seed range of that dataset)."""
+    root = Path(__file__).parents[2] / "checkpoints" / "tiny-unmask"
     info = json.loads((root / TRAINING_INFO).read_text())
-    assert mixture.trained_seeds(info) == {("VideoUnmask", "easy"): set(range(120))}
+    assert mixture.trained_seeds(info) == {
+        ("VideoUnmask", "easy"): set(range(120)),
+        ("VideoUnmask", "easy-continuous"): set(range(1500)),
+        ("ButtonUnmask", "easy-continuous"): set(range(1500)),
+    }
+    first = json.loads((root / "training-1-videounmask.json").read_text())
+    assert mixture.trained_seeds(first) == {("VideoUnmask", "easy"): set(range(120))}
     gaps = {
         "datasets": [{"task": "T", "difficulty": "d", "seed_runs": mixture.seed_runs([0, 1, 2, 7, 9, 8])}]
     }

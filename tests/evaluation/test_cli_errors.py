@@ -37,7 +37,7 @@ def test_eval_refuses_missing_checkpoint_and_unknown_tasks(tmp_path: Path, capsy
     assert "--episodes" in err
 
 
-CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-videounmask"
+CHECKPOINT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
 SERVER = ["--ckpt", "ckpt", "--server", "127.0.0.1:1"]
 
 
@@ -118,9 +118,21 @@ def test_the_donor_pool_is_checked_with_conflict_only(tmp_path: Path):
 
 
 def test_held_out_seeds_of_the_bundled_checkpoint():
+    """Its three training steps' records: VideoUnmask easy 0..119 (steps 1, 2) and easy-continuous
+    0..1499 (step 3), ButtonUnmask easy-continuous 0..1499 (step 3)."""
     ckpt = CHECKPOINT
-    held = eval_cli.held_out(ckpt, "VideoUnmask", "easy", list(range(100_000, 100_210)))
-    assert held["trained_on"] == [] and held["trained"] == {"easy": [0, 119, 120]}
-    assert held["records"] == ["training-tail.json", "training.json"]
+    targets = list(range(100_000, 100_210))
+    held = eval_cli.held_out(ckpt, "VideoUnmask", "easy-continuous", targets)
+    assert held["trained_on"] == []
+    assert held["trained"] == {"easy": [0, 119, 120], "easy-continuous": [0, 1499, 1500]}
+    assert held["records"] == [
+        "training-1-videounmask.json",
+        "training-2-videounmask-tail.json",
+        "training.json",
+    ]
+    held = eval_cli.held_out(ckpt, "ButtonUnmask", "easy-continuous", targets)
+    assert held["trained_on"] == [] and held["trained"] == {"easy-continuous": [0, 1499, 1500]}
     held = eval_cli.held_out(ckpt, "VideoUnmask", "easy", list(range(100, 130)))
     assert held["trained_on"] == list(range(100, 120))
+    held = eval_cli.held_out(ckpt, "ButtonUnmask", "easy-continuous", list(range(1490, 1510)))
+    assert held["trained_on"] == list(range(1490, 1500))

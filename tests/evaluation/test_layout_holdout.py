@@ -10,6 +10,7 @@ the nearest training layout of a few targets. The original easy difficulty fails
 
 from __future__ import annotations
 
+import json
 import shlex
 from pathlib import Path
 from typing import Any
@@ -53,7 +54,6 @@ def test_the_recipe_collects_continuous_layouts_from_seed_zero():
     steps = recipe()
     assert {(r["task"], r["difficulty"]) for r in steps} == {
         ("VideoUnmask", "easy-continuous"),
-        ("VideoUnmask", "medium-continuous"),
         ("ButtonUnmask", "easy-continuous"),
     }
     assert all(r["seeds"].start == 0 and r["seeds"].stop <= FIRST_EVAL_SEED for r in steps)
@@ -89,6 +89,47 @@ def test_no_target_shares_a_training_layout(task, difficulty):
     target_pos = np.array([layout_vector(v)[1] for v in targets.values()])  # [targets, positions]
     nearest = np.abs(target_pos[:, None, :] - train_pos[None, :, :]).max(axis=2).min(axis=1)  # [targets]
     assert nearest.min() > 1e-3
+
+
+# What the bundled checkpoint's model card evaluates (its figures' t2mem-eval commands).
+CARD_EVALS = [
+    ("VideoUnmask", "easy-continuous"),
+    ("VideoUnmask", "medium-continuous"),
+    ("ButtonUnmask", "easy-continuous"),
+]
+
+
+def bundled_trained_seeds() -> dict[tuple[str, str], set[int]]:
+    """Every (task, difficulty) -> seeds the bundled checkpoint was trained on, over all its
+    training steps (each ``training*.json``, ``--init`` records followed)."""
+    from t2mem.train.mixture import trained_seeds
+    from t2mem_server.cli import DEFAULT_CKPT
+
+    out: dict[tuple[str, str], set[int]] = {}
+    for path in sorted(DEFAULT_CKPT.glob("training*.json")):
+        for key, seeds in trained_seeds(json.loads(path.read_text())).items():
+            out.setdefault(key, set()).update(seeds)
+    return out
+
+
+def test_the_bundled_checkpoint_trained_on_the_recipe():
+    trained = bundled_trained_seeds()
+    for r in recipe():
+        assert set(r["seeds"]) <= trained[(r["task"], r["difficulty"])], r
+    assert all(max(seeds) < FIRST_EVAL_SEED for seeds in trained.values()), trained
+
+
+@pytest.mark.parametrize("task, difficulty", CARD_EVALS)
+def test_the_bundled_checkpoint_never_saw_an_evaluated_layout(task, difficulty):
+    """Against every layout of every difficulty of the task the checkpoint trained on."""
+    targets = layouts(task, difficulty, TARGETS)
+    for (trained_task, trained_difficulty), seeds in bundled_trained_seeds().items():
+        if trained_task != task:
+            continue
+        if trained_difficulty == difficulty:
+            assert not set(TARGETS) & seeds
+        train = layouts(task, trained_difficulty, range(min(seeds), max(seeds) + 1))
+        assert shared_layouts(targets, list(train.values())) == [], (trained_difficulty, difficulty)
 
 
 def test_the_original_easy_repeats_training_layouts():

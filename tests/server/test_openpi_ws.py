@@ -1,4 +1,4 @@
-"""The openpi front-end of a real ``t2mem-serve`` process (the bundled checkpoint, the LIBERO
+"""The openpi front-end of a real ``t2mem-serve`` process (``checkpoints/tiny-videounmask``, the LIBERO
 preset, a token): openpi's protocol as ``openpi_client`` (unmodified, from PyPI) and a raw
 WebSocket see it, the episode keys checked against the server's state through the gRPC Snapshot
 call, and VideoUnmask episodes through openpi's client side by side with t2mem's SDK.
@@ -47,6 +47,8 @@ from t2mem_evaluation.runner import noise_seed  # noqa: E402
 pytestmark = pytest.mark.filterwarnings(
     "ignore:connect\\(\\) must be used:DeprecationWarning"
 )  # openpi_client's
+# The VideoUnmask-only checkpoint: its memory reliably succeeds on VideoUnmask easy, so the two
+# loops' outcomes are compared on successes as well as failures.
 BUNDLED = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-videounmask"
 TOKEN = "openpi-test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Api-Key {TOKEN}"}
