@@ -22,6 +22,7 @@ import base64
 import binascii
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -127,6 +128,11 @@ class CallSpec:
     def label(self) -> str:
         """The call's name in metrics, limits and logs (the HTTP path)."""
         return self.path
+
+    @cached_property
+    def field_names(self) -> frozenset[str]:
+        """The request's field names, computed once per call (every request checks them)."""
+        return frozenset(f.name for f in self.fields)
 
     @property
     def grpc_request(self) -> type:
@@ -252,7 +258,7 @@ def parse_request(call: CallSpec, fields: Mapping[str, Any], check_observation: 
     """
     if not isinstance(fields, Mapping):
         raise invalid("body", f"an object with the fields of {call.name}Request", type(fields).__name__)
-    known = _field_names(call)
+    known = call.field_names
     unknown = [k for k in fields if k not in known]
     if unknown:
         names = sorted(str(k)[:40] for k in unknown)[:5]
@@ -266,16 +272,6 @@ def parse_request(call: CallSpec, fields: Mapping[str, Any], check_observation: 
             continue
         values[spec.name] = _check_field(spec, fields[spec.name], check_observation)
     return call.request(**values)
-
-
-_FIELD_NAMES: dict[str, frozenset[str]] = {n: frozenset(f.name for f in c.fields) for n, c in CALLS.items()}
-
-
-def _field_names(call: CallSpec) -> frozenset[str]:
-    names = _FIELD_NAMES.get(call.name)
-    if names is None or CALLS.get(call.name) is not call:  # a call spec outside the table
-        return frozenset(f.name for f in call.fields)
-    return names
 
 
 def _check_field(spec: FieldSpec, value: object, check_observation: ObservationCheck) -> Any:

@@ -10,6 +10,7 @@ server's side) and one ``reply_from_proto`` / ``reply_from_mapping`` pair decode
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -296,14 +297,11 @@ def reply_to_proto(method: str, reply: Any) -> Any:
 
 
 _RESPONSES: dict[str, type] = {m: getattr(pb, f"{m}Response") for m in REPLIES}
-_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
 
 
+@functools.cache
 def _field_names(cls: type) -> tuple[str, ...]:
-    names = _FIELD_NAMES.get(cls)
-    if names is None:
-        names = _FIELD_NAMES[cls] = tuple(f.name for f in dataclasses.fields(cls))
-    return names
+    return tuple(f.name for f in dataclasses.fields(cls))
 
 
 def _fill(msg: Any, value: Any) -> None:
