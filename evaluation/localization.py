@@ -13,7 +13,11 @@ group (the groups are labelled trained / not trained from the checkpoint's train
 * ``end_cm``: the same at the last executed step (where the expert has reached its first goal:
   ButtonUnmask's button, VideoUnmask's cup);
 * ``mean_cm`` / ``mean_end_cm``: a predictor that ignores the image, the group's mean expert
-  trajectory: the error of knowing the task but not where things are.
+  trajectory: the error of knowing the task but not where things are;
+* ``end_follow``: how far the chunk's last executed xy follows the expert's from seed to seed,
+  the least-squares slope of one on the other about their group means (x and y pooled): 1 when
+  the chunk moves with the goal, 0 when it goes to the same place (or a random one) wherever the
+  goal is.
 
 A policy that localizes has ``end_cm`` well below ``mean_end_cm``; one that regresses to the
 average layout is near it, on trained and untrained seeds alike. The sampling noise is fixed
@@ -71,7 +75,7 @@ def first_chunk(env: Any, client: T2MemClient, seed: int, difficulty: str, noise
     try:
         if info["demo"]:
             client.observe_demo(info["demo"])
-        return client.infer(obs)
+        return client.infer(obs, noise_seed=noise_seed)  # the noise ``act`` would use at step 0
     finally:
         client.end()
 
@@ -86,7 +90,17 @@ def xy_errors(chunks: np.ndarray, experts: np.ndarray) -> dict[str, float]:
         "end_cm": float(policy[:, -1].mean() * 100),
         "mean_cm": float(mean.mean() * 100),
         "mean_end_cm": float(mean[:, -1].mean() * 100),
+        "end_follow": follow(chunks[:, -1, :2], experts[:, -1, :2]),
     }
+
+
+def follow(policy: np.ndarray, expert: np.ndarray) -> float:
+    """Slope of ``policy`` on ``expert`` ([seeds, 2] xy each) about their means, x and y pooled:
+    sum((p - mean p) . (e - mean e)) / sum(|e - mean e|^2). 0 when every expert xy is the same."""
+    e = expert - expert.mean(axis=0)  # [seeds, 2]
+    p = policy - policy.mean(axis=0)  # [seeds, 2]
+    spread = float((e * e).sum())
+    return float((p * e).sum() / spread) if spread > 0 else 0.0
 
 
 def measure(
@@ -144,7 +158,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                     f"{args.task} {args.difficulty} seeds {seeds.start}..{seeds.stop - 1} ({label}): "
                     f"first chunk xy error {row['policy_cm']:.1f} cm mean, {row['end_cm']:.1f} cm at its "
                     f"last executed step; image-blind mean plan {row['mean_cm']:.1f} / "
-                    f"{row['mean_end_cm']:.1f} cm"
+                    f"{row['mean_end_cm']:.1f} cm; follows the expert's end point by {row['end_follow']:.2f} "
+                    f"(1: moves with it, 0: ignores it)"
                 )
     finally:
         if server is not None:

@@ -7,8 +7,16 @@ import argparse
 import numpy as np
 import pytest
 
+from t2mem_client.sdk import T2MemClient
 from t2mem_client.tasks import make
-from t2mem_evaluation.localization import expert_actions, parse_args, seed_range, xy_errors
+from t2mem_evaluation.localization import (
+    expert_actions,
+    first_chunk,
+    follow,
+    parse_args,
+    seed_range,
+    xy_errors,
+)
 
 
 def test_errors_are_xy_distances_in_cm_against_the_mean_plan():
@@ -27,6 +35,21 @@ def test_errors_are_xy_distances_in_cm_against_the_mean_plan():
     # identical layouts: the mean plan is exact
     same = np.repeat(experts[:1], 6, axis=0)
     assert xy_errors(same, same)["mean_cm"] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_follow_is_the_slope_of_the_chunks_end_on_the_experts():
+    rng = np.random.default_rng(1)
+    expert = rng.uniform(-0.1, 0.1, size=(40, 2))  # [seeds, xy]
+    assert follow(expert, expert) == pytest.approx(1.0)
+    assert follow(expert + 0.05, expert) == pytest.approx(1.0)  # a constant offset still follows
+    assert follow(0.5 * expert, expert) == pytest.approx(0.5)  # half way towards each goal
+    fixed = np.repeat(expert.mean(axis=0, keepdims=True), 40, axis=0)  # the same place every time
+    assert follow(fixed, expert) == pytest.approx(0.0, abs=1e-12)
+    independent = rng.uniform(-0.1, 0.1, size=(40, 2))  # a random place, wherever the goal is
+    assert abs(follow(independent, expert)) < 0.4
+    assert follow(expert, np.zeros((40, 2))) == 0.0  # every goal the same: nothing to follow
+    experts = np.stack([expert] * 3, axis=1)  # [seeds, steps, 2]: xy_errors reports the last step's
+    assert xy_errors(experts, experts)["end_follow"] == pytest.approx(1.0)
 
 
 def test_expert_actions_are_the_experts_first_steps():
@@ -54,3 +77,17 @@ def test_seed_ranges_and_bad_arguments(capsys):
     with pytest.raises(SystemExit):
         parse_args(["--ckpt", "x", "--seeds", "0"])
     assert "FIRST:COUNT" in capsys.readouterr().err
+
+
+def test_first_chunks_use_the_fixed_noise(server):
+    """A rerun gives the same chunk for the same noise seed, and another seed another chunk."""
+    env = make("ButtonUnmask", image_size=64)  # the tiny config's cameras
+    try:
+        with T2MemClient(server.address("grpc"), "grpc") as client:
+            a = first_chunk(env, client, 5, "easy-continuous", noise_seed=3)
+            b = first_chunk(env, client, 5, "easy-continuous", noise_seed=3)
+            c = first_chunk(env, client, 5, "easy-continuous", noise_seed=4)
+    finally:
+        env.close()
+    assert a.shape == b.shape and np.array_equal(a, b)
+    assert not np.allclose(a, c)
