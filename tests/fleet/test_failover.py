@@ -83,14 +83,26 @@ class FleetProcess:
         return total
 
     def wait_replaced(self, name: str, old_pid: int, timeout_s: float = 240) -> None:
+        """Until the launcher has started ``name`` again and Envoy routes to it: its health checks
+        passed on both clusters (what a rolling restart waits for before the next replica)."""
         deadline = time.monotonic() + timeout_s
         while True:
             member = next(m for m in self.info()["replicas"] if m["name"] == name)
-            if member["pid"] != old_pid:
+            if member["pid"] != old_pid and self._routed(member):
                 return
             assert self.process.poll() is None, self.log.read_text()
             assert time.monotonic() < deadline, self.log.read_text()
             time.sleep(0.2)
+
+    def _routed(self, member: dict[str, Any]) -> bool:
+        admin = self.info()["admin"]
+        with urllib.request.urlopen(f"http://{admin['host']}:{admin['port']}/clusters", timeout=5) as r:
+            lines = r.read().decode().splitlines()
+        wanted = {
+            f"replicas_grpc::127.0.0.1:{member['grpc_port']}::health_flags::healthy",
+            f"replicas_http::127.0.0.1:{member['http_port']}::health_flags::healthy",
+        }
+        return wanted <= set(lines)
 
 
 @pytest.fixture(scope="module")
