@@ -32,6 +32,8 @@ import struct
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 
 import grpc
 import httpx
@@ -111,28 +113,40 @@ def _start(reply_bytes: int, http: bool, compute_ms: float = 0.0) -> tuple[subpr
     return proc, int(line.split()[1])
 
 
-def _percentiles(send, requests: int, warmup: int, gap_s: float) -> dict[str, float]:
-    """p50 / p99 of ``send()``'s round trip (ms), less what it returns (the server's compute ms)."""
-    times = []
-    for i in range(warmup + requests):
-        started = time.perf_counter()
-        busy_ms = send() or 0.0
-        if i >= warmup:
-            times.append((time.perf_counter() - started) * 1e3 - busy_ms)
-        time.sleep(gap_s)
+Sender = Callable[[], float]  # one request's round trip: returns the ms the server reports busy
+
+
+def percentiles(times: Sequence[float]) -> dict[str, float]:
+    """p50 (the median) and p99 (the nearest rank) of ``times``."""
     ordered = sorted(times)
     return {
-        "p50": statistics.median(times),
+        "p50": statistics.median(ordered),
         "p99": ordered[min(len(ordered) - 1, round(0.99 * (len(ordered) - 1)))],
     }
 
 
-def echo_floor(
-    request: bytes, reply_bytes: int, requests: int, warmup: int, gap_s: float, compute_ms: float = 0.0
-) -> dict[str, float]:
-    """p50 and p99 round trip (ms) of ``request`` through a bare ``grpc.aio`` echo server; with
-    ``compute_ms``, through one that computes that long on a worker thread first (the compute's
-    measured time is left out, as the overhead leaves out the model's)."""
+def round_trip(send: Sender) -> float:
+    """One ``send()``'s round trip (ms), less the compute ms it returns (0 for a bare echo)."""
+    started = time.perf_counter()
+    busy_ms = send() or 0.0
+    return (time.perf_counter() - started) * 1e3 - busy_ms
+
+
+def _percentiles(send: Sender, requests: int, warmup: int, gap_s: float) -> dict[str, float]:
+    """p50 / p99 of ``send()``'s round trip (ms), less what it returns (the server's compute ms)."""
+    times = []
+    for i in range(warmup + requests):
+        took = round_trip(send)
+        if i >= warmup:
+            times.append(took)
+        time.sleep(gap_s)
+    return percentiles(times)
+
+
+@contextmanager
+def grpc_echo(request: bytes, reply_bytes: int, compute_ms: float = 0.0) -> Iterator[Sender]:
+    """A bare ``grpc.aio`` echo process (with ``compute_ms``: one that computes that long on a
+    worker thread first) and a sender of ``request`` to it, returning the compute's measured ms."""
     proc, port = _start(max(reply_bytes, 8), http=False, compute_ms=compute_ms)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{port}", options=list(GRPC_OPTIONS)) as channel:
@@ -142,30 +156,48 @@ def echo_floor(
                 reply = call(request)
                 return struct.unpack_from("<d", reply)[0] if compute_ms > 0 else 0.0
 
-            return _percentiles(send, requests, warmup, gap_s)
+            yield send
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+@contextmanager
+def http_echo(body: bytes, reply_bytes: int) -> Iterator[Sender]:
+    """A bare uvicorn echo process and a sender POSTing ``body`` to it (each reply's size checked)."""
+    proc, port = _start(reply_bytes, http=True)
+    try:
+        headers = {"content-type": "application/msgpack", "accept": "application/msgpack"}
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers=headers) as http:
+
+            def send() -> float:
+                r = http.post("/v1/act", content=body)
+                if len(r.content) != reply_bytes:
+                    raise RuntimeError(f"echo reply: expected {reply_bytes} bytes, got {len(r.content)}")
+                return 0.0
+
+            yield send
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
+def echo_floor(
+    request: bytes, reply_bytes: int, requests: int, warmup: int, gap_s: float, compute_ms: float = 0.0
+) -> dict[str, float]:
+    """p50 and p99 round trip (ms) of ``request`` through a bare ``grpc.aio`` echo server; with
+    ``compute_ms``, through one that computes that long on a worker thread first (the compute's
+    measured time is left out, as the overhead leaves out the model's)."""
+    with grpc_echo(request, reply_bytes, compute_ms) as send:
+        return _percentiles(send, requests, warmup, gap_s)
 
 
 def http_echo_floor(
     body: bytes, reply_bytes: int, requests: int, warmup: int, gap_s: float
 ) -> dict[str, float]:
     """p50 and p99 round trip (ms) of POSTing ``body`` to a bare uvicorn echo app."""
-    proc, port = _start(reply_bytes, http=True)
-    try:
-        headers = {"content-type": "application/msgpack", "accept": "application/msgpack"}
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers=headers) as http:
-
-            def send() -> None:
-                r = http.post("/v1/act", content=body)
-                if len(r.content) != reply_bytes:
-                    raise RuntimeError(f"echo reply: expected {reply_bytes} bytes, got {len(r.content)}")
-
-            return _percentiles(send, requests, warmup, gap_s)
-    finally:
-        proc.terminate()
-        proc.wait(10)
+    with http_echo(body, reply_bytes) as send:
+        return _percentiles(send, requests, warmup, gap_s)
 
 
 def main(argv: list[str] | None = None) -> None:

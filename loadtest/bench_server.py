@@ -8,12 +8,15 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   like a robot executing its chunk so each write lands before the next call): the client's
   round-trip time minus the model compute the reply reports (prepare + prefix + interface +
   denoise). p50 and p99, with the median of each part.
-  Beside it, two floors with the same spacing: the round trip of a Metadata call (no payload, no
-  model), and that of the same Act request through a bare ``grpc.aio`` echo server with no
-  t2mem code (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine.
-  And the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body. A third
+  Beside it, floors: the round trip of a Metadata call (no payload, no model), and that of the
+  same Act request through a bare ``grpc.aio`` echo server with no t2mem code
+  (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine. And
+  the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body. A third
   gRPC floor is an echo that first computes as long as the Act's median compute on a worker
   thread (``--compute-ms``): what waking from a compute costs any server, t2mem code or not.
+  The echoes' requests alternate with the front-end's in blocks (``interleaved``: the same spacing
+  within a block, its first calls left out as warm-up), so a ratio compares round trips taken
+  under the same load.
 * Memory under a flood: 32 concurrent Acts of ~14 MiB each (two 1920x1216 images) against a
   fresh server with a 64 MiB in-flight byte budget and one with an unbounded budget: the servers'
   peak RSS (VmHWM) and how many requests were refused as overloaded.
@@ -36,7 +39,9 @@ import os
 import re
 import statistics
 import time
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import grpc
 import httpx
@@ -46,7 +51,7 @@ from t2mem.config import names
 from t2mem.runtime import require_device, resolve_device
 from t2mem_client.local_server import LocalServer
 from t2mem_client.transports import GRPC_OPTIONS
-from t2mem_loadtest.bench_floor import echo_floor, http_echo_floor
+from t2mem_loadtest.bench_floor import grpc_echo, http_echo, percentiles, round_trip
 from t2mem_loadtest.scale import scale_checkpoint
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
@@ -55,6 +60,7 @@ from t2mem_protos import wire
 IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
 CONCURRENCY = (1, 4, 16)
+BLOCKS = 5  # the overhead's requests and its floors' alternate in this many blocks each
 
 
 # Flags every server of the run gets (``--device``), set by ``main`` from its options.
@@ -134,37 +140,46 @@ class GrpcEpisode:
         return {f.name: getattr(reply.timings, f.name) for f in pb.Timings.DESCRIPTOR.fields}
 
 
-def _pct(values: list[float], q: float) -> float:
-    ordered = sorted(values)
-    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+def act_row(episode: SyncGrpcEpisode | SyncHttpEpisode) -> dict[str, float]:
+    """One Act's round trip, less the model compute its reply reports, and the reply's parts (ms)."""
+    started = time.perf_counter()
+    t = episode.act()
+    rtt = (time.perf_counter() - started) * 1e3
+    compute = sum(t[k] for k in MODEL_STAGES)
+    return {
+        "overhead": rtt - compute,
+        "compute": compute,
+        "prepare": t["prepare_ms"],
+        "queue": t["queue_ms"],
+        "decode": t["decode_ms"],
+        "in_server": t["total_ms"] - compute - t["queue_ms"] - t["decode_ms"],
+        "outside": rtt - t["total_ms"],
+        "rtt": rtt,
+    }
 
 
-def overhead(episode: SyncGrpcEpisode | SyncHttpEpisode, requests: int, warmup: int, gap_s: float) -> dict:
-    episode.reset()
-    rows = []
-    for i in range(warmup + requests):
-        started = time.perf_counter()
-        t = episode.act()
-        rtt = (time.perf_counter() - started) * 1e3
-        if i >= warmup:
-            compute = sum(t[k] for k in MODEL_STAGES)
-            rows.append(
-                {
-                    "overhead": rtt - compute,
-                    "compute": compute,
-                    "prepare": t["prepare_ms"],
-                    "queue": t["queue_ms"],
-                    "decode": t["decode_ms"],
-                    "in_server": t["total_ms"] - compute - t["queue_ms"] - t["decode_ms"],
-                    "outside": rtt - t["total_ms"],
-                    "rtt": rtt,
-                }
-            )
-        time.sleep(gap_s)
+def overhead_figures(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Medians of every part, and the overhead's p50 / p99."""
     out = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
-    out["reply_bytes"] = getattr(episode, "reply_bytes", 0)
-    out["p50"] = _pct([r["overhead"] for r in rows], 0.50)
-    out["p99"] = _pct([r["overhead"] for r in rows], 0.99)
+    return {**out, **percentiles([r["overhead"] for r in rows])}
+
+
+def interleaved(
+    samplers: Mapping[str, Callable[[], Any]], requests: int, warmup: int, gap_s: float, blocks: int = BLOCKS
+) -> dict[str, list[Any]]:
+    """``requests`` results of each sampler, taken in ``blocks`` alternating blocks: each block calls
+    one sampler ``warmup`` times (left out: the first calls after the others' block) and then its
+    share of ``requests``, ``gap_s`` after each call. A server keeps its spacing, and every figure
+    comes from the same minutes of the machine's load."""
+    out: dict[str, list[Any]] = {name: [] for name in samplers}
+    for block in range(blocks):
+        share = requests // blocks + (1 if block < requests % blocks else 0)
+        for name, sample in samplers.items():
+            for i in range(warmup + share):
+                value = sample()
+                if i >= warmup:
+                    out[name].append(value)
+                time.sleep(gap_s)
     return out
 
 
@@ -210,24 +225,50 @@ async def _metadata(server: LocalServer) -> pb.MetadataResponse:
 def _overheads(
     server: LocalServer, meta: pb.MetadataResponse, args: argparse.Namespace
 ) -> tuple[dict[str, dict], dict[str, dict[str, float]]]:
-    """Overhead figures per front-end, and the bare echo floors (gRPC, HTTP) for the same request."""
+    """Overhead figures per front-end, and the bare echo floors (gRPC, HTTP) for the same request,
+    each front-end's requests in blocks alternating with its floors' (``interleaved``)."""
     obs = observation(meta, 0)
     gap_s = args.gap_ms / 1e3
+    block_warmup = max(1, args.warmup // BLOCKS)  # the warm-up calls of each block
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
         episode = SyncGrpcEpisode(pb_grpc.PolicyServiceStub(channel), "overhead-grpc", obs)
-        grpc_figures = overhead(episode, args.requests, args.warmup, gap_s)
+        episode.reset()
+        compute_ms = statistics.median(act_row(episode)["compute"] for _ in range(max(args.warmup, 3)))
+        episode.reset()
+        request = episode.request.SerializeToString()
+        reply_bytes = episode.reply_bytes
+        with (
+            grpc_echo(request, reply_bytes) as bare_echo,
+            grpc_echo(request, reply_bytes, compute_ms=compute_ms) as compute_echo,
+        ):
+            got = interleaved(
+                {
+                    "grpc": lambda: act_row(episode),
+                    "bare": lambda: round_trip(bare_echo),
+                    "compute": lambda: round_trip(compute_echo),
+                },
+                args.requests,
+                block_warmup,
+                gap_s,
+            )
+    over = {"grpc": overhead_figures(got["grpc"])}
+    bare = {"grpc": percentiles(got["bare"]), "grpc-compute": percentiles(got["compute"])}
     with httpx.Client(base_url=server.http_address) as http:
-        http_figures = overhead(
-            SyncHttpEpisode(http, "overhead-http", obs), args.requests, args.warmup, gap_s
-        )
-    request = episode.request.SerializeToString()
-    bare = {"grpc": echo_floor(request, episode.reply_bytes, args.requests, args.warmup, gap_s)}
-    bare["grpc-compute"] = echo_floor(
-        request, episode.reply_bytes, args.requests, args.warmup, gap_s, compute_ms=grpc_figures["compute"]
-    )
-    body = wire.packb({"episode_id": "floor", "step": 0, "observation": obs, "write": True})
-    bare["http"] = http_echo_floor(body, http_figures["reply_bytes"], args.requests, args.warmup, gap_s)
-    return {"grpc": grpc_figures, "http": http_figures}, bare
+        episode = SyncHttpEpisode(http, "overhead-http", obs)
+        episode.reset()
+        act_row(episode)  # the reply's size, for the echo's
+        episode.reset()
+        body = wire.packb({"episode_id": "floor", "step": 0, "observation": obs, "write": True})
+        with http_echo(body, episode.reply_bytes) as echo:
+            got = interleaved(
+                {"http": lambda: act_row(episode), "bare": lambda: round_trip(echo)},
+                args.requests,
+                block_warmup,
+                gap_s,
+            )
+    over["http"] = overhead_figures(got["http"])
+    bare["http"] = percentiles(got["bare"])
+    return over, bare
 
 
 FLOOD_REQUESTS = 32
@@ -311,7 +352,7 @@ def main(argv: list[str] | None = None) -> None:
         "--threads", type=int, default=1, help="torch threads of the servers (0: the server's default)"
     )
     p.add_argument("--requests", type=int, default=150, help="timed sequential requests per front-end")
-    p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--warmup", type=int, default=10, help="warm-up requests, spread over the blocks")
     p.add_argument("--gap-ms", type=float, default=20.0, help="pause between sequential requests")
     p.add_argument(
         "--acts-each", type=int, default=6, help="Acts per episode in a throughput run (>= 24 in all)"
@@ -388,7 +429,7 @@ def main(argv: list[str] | None = None) -> None:
         b, o = bare[name], over[name]
         print(
             f"bare {what} echo of the same Act request "
-            "(t2mem_loadtest.bench_floor: no t2mem code, same spacing): "
+            "(t2mem_loadtest.bench_floor: no t2mem code, blocks alternating with the Acts'): "
             f"p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms; overhead / echo: "
             f"p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
         )

@@ -78,3 +78,15 @@ def test_round_trips_leave_out_the_compute_the_server_reports():
 def test_compute_is_refused_for_the_http_echo():
     with pytest.raises(SystemExit):
         bench_floor.main(["--http", "--compute-ms", "5"])
+
+
+def test_echo_senders_stay_up_for_interleaved_requests():
+    with bench_floor.grpc_echo(b"\x04" * 10_000, reply_bytes=300) as grpc_send:
+        with bench_floor.http_echo(b"\x05" * 10_000, reply_bytes=321) as http_send:
+            times = [bench_floor.round_trip(s) for _ in range(3) for s in (grpc_send, http_send)]
+    assert len(times) == 6 and all(0.0 < t < 5_000.0 for t in times)
+
+
+def test_percentiles_are_the_median_and_the_nearest_rank():
+    got = bench_floor.percentiles([float(v) for v in range(101, 0, -1)])  # 1..101, unordered
+    assert got == {"p50": 51.0, "p99": 100.0}
