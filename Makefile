@@ -101,11 +101,11 @@ protos: $(STAMP)
 		build/protos/t2mem_protos/t2mem_pb2.pyi protos/
 
 # The bundled checkpoint (checkpoints/tiny-unmask/README.md): three steps on 2 processes
-# (DistributedDataParallel, gloo), each resumable, about 2.5 h on a 2-core CPU in all.
+# (DistributedDataParallel, gloo), each resumable, about 2 h 55 min on a 2-core CPU in all.
 # 1. The tiny recipe (t2mem/train/recipe.py) on VideoUnmask easy episodes recorded without a tail.
 # 2. 400 policy (2B) updates on the same episodes with the expert's plan recorded 32 steps past the
 #    success (t2mem/train/data.py). Steps 1 and 2 are the earlier VideoUnmask-only checkpoint.
-# 3. From step 2's weights: Stage 1 again and 5 alternating cycles on VideoUnmask and ButtonUnmask
+# 3. From step 2's weights: Stage 1 again and 8 alternating cycles on VideoUnmask and ButtonUnmask
 #    easy-continuous (TINY_EPISODES each, seeds 0..; continuous layouts, so t2mem-eval's seeds
 #    100000.. never share one; tail 32), rows drawn half from each task, union norm stats.
 TRAIN_OUT ?= out/runs/tiny-videounmask
@@ -123,7 +123,7 @@ train-tiny: $(STAMP)
 	$(TINY_COLLECT) --task VideoUnmask --out out/data/vu-easyc-64-tail
 	$(TINY_COLLECT) --task ButtonUnmask --out out/data/bu-easyc-64-tail
 	$(TRAIN_RUN) --data out/data/vu-easyc-64-tail:1 --data out/data/bu-easyc-64-tail:1 --out $(TINY_OUT) \
-		--init $(TRAIN_OUT)-tail --resume --set stage1_updates=800 --set cycles=5 --probe-every 200 --save-every 200
+		--init $(TRAIN_OUT)-tail --resume --set stage1_updates=800 --set cycles=8 --probe-every 200 --save-every 200
 
 # One checkpoint for two tasks (t2mem/train/README.md, "Several datasets"): VideoUnmask and
 # ButtonUnmask easy-continuous (client/tasks/README.md's recipe, seeds 0..), trained as train-tiny
@@ -154,7 +154,7 @@ train-multi: $(STAMP)
 # The bundled checkpoint's model card (checkpoints/tiny-unmask/README.md): the memory interventions,
 # 150 episodes of layouts never trained on x 3 sampling seeds per condition, through a local
 # t2mem-serve and the SDK (tables and figures under out/eval/), then the first-chunk localization
-# diagnostic on trained and untrained seeds. About 40 min on 2 cores.
+# diagnostic on trained and untrained seeds. About 32 min on 2 cores.
 EVAL_CKPT ?= checkpoints/tiny-unmask
 EVAL_RUN := $(BIN)/t2mem-eval --ckpt $(EVAL_CKPT) --episodes 150 --seeds 3
 bench-eval: $(STAMP)
