@@ -210,13 +210,9 @@ def held_out(ckpt: Path, task: str, difficulty: str, seeds: Sequence[int]) -> di
     """Which of ``seeds`` the checkpoint at ``ckpt`` was trained on for ``task`` / ``difficulty``,
     from its training records (``training*.json``; none: ``records`` is empty and nothing is
     known). ``trained`` lists the seeds trained on (all difficulties of the task, for the record)."""
-    from t2mem.train.mixture import trained_seeds
+    from t2mem.train.mixture import checkpoint_trained_seeds
 
-    records = sorted(Path(ckpt).glob("training*.json"))
-    trained: dict[tuple[str, str], set[int]] = {}
-    for path in records:
-        for key, got in trained_seeds(json.loads(path.read_text())).items():
-            trained.setdefault(key, set()).update(got)
+    records, trained = checkpoint_trained_seeds(Path(ckpt))
     same = trained.get((task, difficulty), set())
     return {
         "records": [path.name for path in records],

@@ -14,7 +14,7 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body. A third
   gRPC floor is an echo that first computes as long as the Act's median compute on a worker
   thread (``--compute-ms``): what waking from a compute costs any server, t2mem code or not.
-  The echoes' requests alternate with the front-end's in blocks (``interleaved``: the same spacing
+  The echoes' requests alternate with the front-end's in blocks (``alternating_blocks``: the same spacing
   within a block, its first calls left out as warm-up), so a ratio compares round trips taken
   under the same load.
 * Memory under a flood: 32 concurrent Acts of ~14 MiB each (two 1920x1216 images) against a
@@ -164,7 +164,7 @@ def overhead_figures(rows: list[dict[str, float]]) -> dict[str, float]:
     return {**out, **percentiles([r["overhead"] for r in rows])}
 
 
-def interleaved(
+def alternating_blocks(
     samplers: Mapping[str, Callable[[], Any]], requests: int, warmup: int, gap_s: float, blocks: int = BLOCKS
 ) -> dict[str, list[Any]]:
     """``requests`` results of each sampler, taken in ``blocks`` alternating blocks: each block calls
@@ -226,7 +226,7 @@ def _overheads(
     server: LocalServer, meta: pb.MetadataResponse, args: argparse.Namespace
 ) -> tuple[dict[str, dict], dict[str, dict[str, float]]]:
     """Overhead figures per front-end, and the bare echo floors (gRPC, HTTP) for the same request,
-    each front-end's requests in blocks alternating with its floors' (``interleaved``)."""
+    each front-end's requests in blocks alternating with its floors' (``alternating_blocks``)."""
     obs = observation(meta, 0)
     gap_s = args.gap_ms / 1e3
     block_warmup = max(1, args.warmup // BLOCKS)  # the warm-up calls of each block
@@ -241,7 +241,7 @@ def _overheads(
             grpc_echo(request, reply_bytes) as bare_echo,
             grpc_echo(request, reply_bytes, compute_ms=compute_ms) as compute_echo,
         ):
-            got = interleaved(
+            got = alternating_blocks(
                 {
                     "grpc": lambda: act_row(episode),
                     "bare": lambda: round_trip(bare_echo),
@@ -260,7 +260,7 @@ def _overheads(
         episode.reset()
         body = wire.packb({"episode_id": "floor", "step": 0, "observation": obs, "write": True})
         with http_echo(body, episode.reply_bytes) as echo:
-            got = interleaved(
+            got = alternating_blocks(
                 {"http": lambda: act_row(episode), "bare": lambda: round_trip(echo)},
                 args.requests,
                 block_warmup,

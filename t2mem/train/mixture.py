@@ -309,6 +309,17 @@ def trained_seeds(training_info: dict[str, Any]) -> dict[tuple[str, str], set[in
     return out
 
 
+def checkpoint_trained_seeds(checkpoint_dir: Path) -> tuple[list[Path], dict[tuple[str, str], set[int]]]:
+    """A checkpoint directory's training records (``training*.json``, sorted: one per training
+    step) and the union of their ``trained_seeds``."""
+    records = sorted(Path(checkpoint_dir).glob("training*.json"))
+    out: dict[tuple[str, str], set[int]] = {}
+    for path in records:
+        for key, seeds in trained_seeds(json.loads(path.read_text())).items():
+            out.setdefault(key, set()).update(seeds)
+    return records, out
+
+
 def init_record(checkpoint_dir: Path, training_file: str = "training.json") -> dict[str, Any]:
     """What a run started with ``--init`` records of that checkpoint: its path and, from its
     ``training.json`` where it has one, its datasets and its own ``init`` (``datasets`` is empty

@@ -10,7 +10,6 @@ the nearest training layout of a few targets. The original easy difficulty fails
 
 from __future__ import annotations
 
-import json
 import shlex
 from pathlib import Path
 from typing import Any
@@ -102,14 +101,10 @@ CARD_EVALS = [
 def bundled_trained_seeds() -> dict[tuple[str, str], set[int]]:
     """Every (task, difficulty) -> seeds the bundled checkpoint was trained on, over all its
     training steps (each ``training*.json``, ``--init`` records followed)."""
-    from t2mem.train.mixture import trained_seeds
+    from t2mem.train.mixture import checkpoint_trained_seeds
     from t2mem_server.cli import DEFAULT_CKPT
 
-    out: dict[tuple[str, str], set[int]] = {}
-    for path in sorted(DEFAULT_CKPT.glob("training*.json")):
-        for key, seeds in trained_seeds(json.loads(path.read_text())).items():
-            out.setdefault(key, set()).update(seeds)
-    return out
+    return checkpoint_trained_seeds(DEFAULT_CKPT)[1]
 
 
 def test_the_bundled_checkpoint_trained_on_the_recipe():

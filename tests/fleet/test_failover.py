@@ -62,9 +62,10 @@ class FleetProcess:
             return T2MemClient(f"{info['grpc']['host']}:{info['grpc']['port']}")
         return T2MemClient(f"http://{info['http']['host']}:{info['http']['port']}", transport="http")
 
-    def envoy_stats(self) -> str:
+    def envoy_admin(self, path: str) -> str:
+        """The text of Envoy's admin ``path`` (``/stats``, ``/clusters``)."""
         admin = self.info()["admin"]
-        with urllib.request.urlopen(f"http://{admin['host']}:{admin['port']}/stats", timeout=5) as r:
+        with urllib.request.urlopen(f"http://{admin['host']}:{admin['port']}{path}", timeout=5) as r:
             return r.read().decode()
 
     def replica_metric(self, name: str) -> float:
@@ -95,9 +96,7 @@ class FleetProcess:
             time.sleep(0.2)
 
     def _routed(self, member: dict[str, Any]) -> bool:
-        admin = self.info()["admin"]
-        with urllib.request.urlopen(f"http://{admin['host']}:{admin['port']}/clusters", timeout=5) as r:
-            lines = r.read().decode().splitlines()
+        lines = self.envoy_admin("/clusters").splitlines()
         wanted = {
             f"replicas_grpc::127.0.0.1:{member['grpc_port']}::health_flags::healthy",
             f"replicas_http::127.0.0.1:{member['http_port']}::health_flags::healthy",
@@ -217,7 +216,7 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
         t.join(180)
     assert not errors, errors
     assert fleet.replica_metric("t2mem_fleet_restores_total") >= 1
-    stats = fleet.envoy_stats()  # Envoy's own stats stay reachable; both clusters carried calls
+    stats = fleet.envoy_admin("/stats")  # Envoy's own stats stay reachable; both clusters carried calls
     for cluster in ("replicas_grpc", "replicas_http"):
         (line,) = [x for x in stats.splitlines() if x.startswith(f"cluster.{cluster}.upstream_rq_total:")]
         assert int(line.split(":")[1]) > 0

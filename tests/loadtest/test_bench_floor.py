@@ -80,7 +80,7 @@ def test_compute_is_refused_for_the_http_echo():
         bench_floor.main(["--http", "--compute-ms", "5"])
 
 
-def test_echo_senders_stay_up_for_interleaved_requests():
+def test_echo_senders_stay_up_for_alternating_requests():
     with bench_floor.grpc_echo(b"\x04" * 10_000, reply_bytes=300) as grpc_send:
         with bench_floor.http_echo(b"\x05" * 10_000, reply_bytes=321) as http_send:
             times = [bench_floor.round_trip(s) for _ in range(3) for s in (grpc_send, http_send)]

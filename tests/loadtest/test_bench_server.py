@@ -5,7 +5,7 @@ from __future__ import annotations
 from t2mem_loadtest import bench_server
 
 
-def test_interleaved_blocks_alternate_and_drop_each_blocks_warmup():
+def test_alternating_blocks_alternate_and_drop_each_blocks_warmup():
     calls: list[str] = []
 
     def sampler(name: str):
@@ -15,7 +15,7 @@ def test_interleaved_blocks_alternate_and_drop_each_blocks_warmup():
 
         return sample
 
-    got = bench_server.interleaved(
+    got = bench_server.alternating_blocks(
         {"a": sampler("a"), "b": sampler("b")}, requests=5, warmup=1, gap_s=0.0, blocks=2
     )
     # block 1: a a a a, b b b b (1 warm-up + 3 each); block 2: a a a, b b b (1 + 2)

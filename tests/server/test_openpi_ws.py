@@ -49,7 +49,7 @@ pytestmark = pytest.mark.filterwarnings(
 )  # openpi_client's
 # The VideoUnmask-only checkpoint: its memory reliably succeeds on VideoUnmask easy, so the two
 # loops' outcomes are compared on successes as well as failures.
-BUNDLED = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-videounmask"
+VIDEOUNMASK_CKPT = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-videounmask"
 TOKEN = "openpi-test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Api-Key {TOKEN}"}
 FIRST_SEED = 100_000  # held-out VideoUnmask seeds (training used 0..119)
@@ -82,8 +82,10 @@ class Served:
 
 
 def start_server(ready: Path, args: list[str]) -> Served:
-    """``t2mem-serve`` of the bundled checkpoint with an openpi port (LIBERO preset) and ``args``."""
-    cmd = [str(Path(sys.executable).with_name("t2mem-serve")), "--ckpt", str(BUNDLED), "--threads", "1"]
+    """``t2mem-serve`` of the VideoUnmask-only checkpoint with an openpi port (LIBERO preset) and
+    ``args``."""
+    cmd = [str(Path(sys.executable).with_name("t2mem-serve")), "--ckpt", str(VIDEOUNMASK_CKPT)]
+    cmd += ["--threads", "1"]
     cmd += ["--grpc-port", "0", "--http-port", "0", "--openpi-port", "0", "--openpi-preset", "libero"]
     cmd += ["--ready-file", str(ready), *args]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
