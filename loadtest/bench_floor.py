@@ -7,19 +7,21 @@ options as the SDK and the same spacing. Its round trip is what any Python gRPC 
 this machine for that request (loopback, HTTP/2 framing of the payload, thread wake-ups), so it
 bounds from below what the server overhead can be here.
 
-With ``--compute-ms D`` the echo first waits for a worker thread that computes for D ms (numpy
-matrix products, the GIL released inside each, as the model's compute releases it inside torch),
-then answers; its reply's first 8 bytes carry the compute's measured ms, which the client
-subtracts. That is a server that computes as long as an Act and does nothing else: what waking
-from a compute costs (the handoff back to the event loop, caches the compute evicted), which the
-bare echo never pays and every server that computes does.
+With ``--compute-ms D`` the echo first waits for a worker thread that computes for D ms (torch
+matrix products on ``--threads`` intra-op threads, the server's count: the same library and
+thread pool as the model's compute, the GIL released inside each product), then answers; its
+reply's first 8 bytes carry the compute's measured ms, which the client subtracts. That is a
+server that computes as long as an Act and does nothing else: what waking from a compute costs
+(the handoff back to the event loop, caches the compute evicted), which the bare echo never pays
+and every server that computes does.
 
 The HTTP floor is the same for the HTTP front-end: a bare ASGI app on uvicorn (the server the
 front-end runs on, with the same options) that reads the whole msgpack body and answers a fixed
 body of an Act reply's size, timed with an ``httpx.Client`` as the SDK uses it.
 
-Run as ``python -m t2mem_loadtest.bench_floor [--http] --reply-bytes N [--compute-ms D]``: serves
-on a free loopback port and prints ``port <n>`` once listening.
+Run as ``python -m t2mem_loadtest.bench_floor [--http] --reply-bytes N [--compute-ms D --threads
+T]``: serves on a free loopback port and prints ``port <n>`` once listening (with ``--compute-ms``:
+``port <n> threads <t>``, the compute's torch threads).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from contextlib import contextmanager
 
 import grpc
 import httpx
-import numpy as np
+import torch
 
 from t2mem_client.transports import GRPC_OPTIONS
 
@@ -46,7 +48,7 @@ METHOD = "/t2mem.bench.Echo/Echo"
 
 def _compute(ms: float) -> float:
     """Matrix products for ``ms`` milliseconds on this thread; returns the ms it took."""
-    a = np.full((192, 192), 1e-3, np.float32)  # [192,192]: ~0.1 ms a product, in L2
+    a = torch.full((192, 192), 1e-3)  # [192,192] float32: ~0.1 ms a product, in L2
     started = time.perf_counter()
     end = started + ms / 1e3
     while time.perf_counter() < end:
@@ -54,8 +56,10 @@ def _compute(ms: float) -> float:
     return (time.perf_counter() - started) * 1e3
 
 
-async def _serve(reply_bytes: int, compute_ms: float = 0.0) -> None:
+async def _serve(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> None:
     reply = b"\x00" * reply_bytes
+    if compute_ms > 0:
+        torch.set_num_threads(threads)  # as the server's --threads
     loop = asyncio.get_running_loop()
     worker = concurrent.futures.ThreadPoolExecutor(1)  # as the engine's one worker thread
 
@@ -72,7 +76,8 @@ async def _serve(reply_bytes: int, compute_ms: float = 0.0) -> None:
     server.add_generic_rpc_handlers((handler,))
     port = server.add_insecure_port("127.0.0.1:0")
     await server.start()
-    print(f"port {port}", flush=True)
+    threads_note = f" threads {torch.get_num_threads()}" if compute_ms > 0 else ""  # the compute's
+    print(f"port {port}{threads_note}", flush=True)
     await server.wait_for_termination()
 
 
@@ -102,9 +107,11 @@ def _serve_http(reply_bytes: int) -> None:
     uvicorn.Server(config).run(sockets=[sock])
 
 
-def _start(reply_bytes: int, http: bool, compute_ms: float = 0.0) -> tuple[subprocess.Popen, int]:
+def _start(
+    reply_bytes: int, http: bool, compute_ms: float = 0.0, threads: int = 1
+) -> tuple[subprocess.Popen, int]:
     command = [sys.executable, "-m", "t2mem_loadtest.bench_floor", "--reply-bytes", str(reply_bytes)]
-    command += ["--compute-ms", f"{compute_ms:g}"] if compute_ms > 0 else []
+    command += ["--compute-ms", f"{compute_ms:g}", "--threads", str(threads)] if compute_ms > 0 else []
     proc = subprocess.Popen([*command, *(["--http"] if http else [])], stdout=subprocess.PIPE, text=True)
     line = proc.stdout.readline() if proc.stdout else ""
     if not line.startswith("port "):
@@ -144,10 +151,13 @@ def _percentiles(send: Sender, requests: int, warmup: int, gap_s: float) -> dict
 
 
 @contextmanager
-def grpc_echo(request: bytes, reply_bytes: int, compute_ms: float = 0.0) -> Iterator[Sender]:
+def grpc_echo(
+    request: bytes, reply_bytes: int, compute_ms: float = 0.0, threads: int = 1
+) -> Iterator[Sender]:
     """A bare ``grpc.aio`` echo process (with ``compute_ms``: one that computes that long on a
-    worker thread first) and a sender of ``request`` to it, returning the compute's measured ms."""
-    proc, port = _start(max(reply_bytes, 8), http=False, compute_ms=compute_ms)
+    worker thread first, on ``threads`` torch threads) and a sender of ``request`` to it, returning
+    the compute's measured ms."""
+    proc, port = _start(max(reply_bytes, 8), http=False, compute_ms=compute_ms, threads=threads)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{port}", options=list(GRPC_OPTIONS)) as channel:
             call = channel.unary_unary(METHOD)
@@ -183,12 +193,18 @@ def http_echo(body: bytes, reply_bytes: int) -> Iterator[Sender]:
 
 
 def echo_floor(
-    request: bytes, reply_bytes: int, requests: int, warmup: int, gap_s: float, compute_ms: float = 0.0
+    request: bytes,
+    reply_bytes: int,
+    requests: int,
+    warmup: int,
+    gap_s: float,
+    compute_ms: float = 0.0,
+    threads: int = 1,
 ) -> dict[str, float]:
     """p50 and p99 round trip (ms) of ``request`` through a bare ``grpc.aio`` echo server; with
     ``compute_ms``, through one that computes that long on a worker thread first (the compute's
-    measured time is left out, as the overhead leaves out the model's)."""
-    with grpc_echo(request, reply_bytes, compute_ms) as send:
+    measured time is left out, as the overhead leaves out the model's) on ``threads`` torch threads."""
+    with grpc_echo(request, reply_bytes, compute_ms, threads) as send:
         return _percentiles(send, requests, warmup, gap_s)
 
 
@@ -207,14 +223,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--reply-bytes", type=int, default=1500)
     p.add_argument("--http", action="store_true", help="a bare uvicorn echo app instead of grpc.aio")
     p.add_argument("--compute-ms", type=float, default=0.0, help="gRPC: compute this long before replying")
+    p.add_argument("--threads", type=int, default=1, help="torch threads of --compute-ms's compute")
     args = p.parse_args(argv)
     if args.compute_ms and args.http:
         p.error("--compute-ms: only for the gRPC echo")
+    if args.threads < 1:
+        p.error(f"--threads: expected >= 1, got {args.threads}")
     try:
         if args.http:
             _serve_http(args.reply_bytes)
         else:
-            asyncio.run(_serve(args.reply_bytes, args.compute_ms))
+            asyncio.run(_serve(args.reply_bytes, args.compute_ms, args.threads))
     except KeyboardInterrupt:
         pass
 

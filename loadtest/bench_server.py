@@ -13,7 +13,8 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine. And
   the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body. A third
   gRPC floor is an echo that first computes as long as the Act's median compute on a worker
-  thread (``--compute-ms``): what waking from a compute costs any server, t2mem code or not.
+  thread, with the servers' torch threads (``--compute-ms``, ``--threads``): what waking from a
+  compute costs any server, t2mem code or not.
   The echoes' requests alternate with the front-end's in blocks (``alternating_blocks``: the same spacing
   within a block, its first calls left out as warm-up), so a ratio compares round trips taken
   under the same load.
@@ -56,6 +57,7 @@ from t2mem_loadtest.scale import scale_checkpoint
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
 from t2mem_protos import wire
+from t2mem_server.cli import default_threads
 
 IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
@@ -228,6 +230,7 @@ def _overheads(
     """Overhead figures per front-end, and the bare echo floors (gRPC, HTTP) for the same request,
     each front-end's requests in blocks alternating with its floors' (``alternating_blocks``)."""
     obs = observation(meta, 0)
+    threads = args.threads or default_threads()  # the server's torch threads, for the compute echo
     gap_s = args.gap_ms / 1e3
     block_warmup = max(1, args.warmup // BLOCKS)  # the warm-up calls of each block
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
@@ -239,7 +242,7 @@ def _overheads(
         reply_bytes = episode.reply_bytes
         with (
             grpc_echo(request, reply_bytes) as bare_echo,
-            grpc_echo(request, reply_bytes, compute_ms=compute_ms) as compute_echo,
+            grpc_echo(request, reply_bytes, compute_ms=compute_ms, threads=threads) as compute_echo,
         ):
             got = alternating_blocks(
                 {

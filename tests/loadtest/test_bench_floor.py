@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import struct
+import subprocess
+import sys
 
 import grpc
 import pytest
@@ -90,3 +92,22 @@ def test_echo_senders_stay_up_for_alternating_requests():
 def test_percentiles_are_the_median_and_the_nearest_rank():
     got = bench_floor.percentiles([float(v) for v in range(101, 0, -1)])  # 1..101, unordered
     assert got == {"p50": 51.0, "p99": 100.0}
+
+
+def test_compute_echo_computes_on_the_threads_it_is_given():
+    command = [sys.executable, "-m", "t2mem_loadtest.bench_floor", "--reply-bytes", "64"]
+    for threads in (1, 2):
+        proc = subprocess.Popen(
+            [*command, "--compute-ms", "5", "--threads", str(threads)], stdout=subprocess.PIPE, text=True
+        )
+        try:
+            line = proc.stdout.readline().split()
+        finally:
+            proc.terminate()
+            proc.wait(10)
+        assert line[0] == "port" and line[2:] == ["threads", str(threads)]  # torch's own count
+
+
+def test_compute_echo_refuses_no_threads():
+    with pytest.raises(SystemExit):
+        bench_floor.main(["--compute-ms", "5", "--threads", "0"])
