@@ -18,10 +18,11 @@ an episode executes in arrival order. A batch runs:
    reply, a wrong step fails, the rest run;
 2. prepare observations; gather the states (``store.batcher``: zero-copy when the slots are
    consecutive);
-3. Act rows: actions with W held fixed; the replies are sent now;
+3. Act rows: actions with W held fixed; the replies are sent now, nothing else done first;
 4. Observe rows: read-then-write, steps committed, replies sent;
-5. the Act rows' scheduled writes: committed, steps committed; only then are the episodes
-   released.
+5. once the loop has taken the Act replies: each cached (the steps of rows without a write
+   committed), the scheduled writes committed, their steps committed; only then are the
+   episodes released.
 
 Writes are committed in place (no state-sized allocation) into the batch's states, which the
 store's ``StateBatch.commit`` stores back (nothing to do when they are the slots themselves).
@@ -492,9 +493,8 @@ class Engine:
         batch = self._batcher.gather([w.session for w, _ in ordered])
         na = len(acts)
         act_rows = [w for w, _ in acts]
-        pending, writes = None, []
         if act_rows:
-            pending, writes = self._act(act_rows, obs.rows(slice(0, na)), batch.rows(0, na))
+            pending, writes, actions = self._act(act_rows, obs.rows(slice(0, na)), batch.rows(0, na))
         if observes:
             observe_rows = [w for w, _ in observes]
             try:
@@ -503,14 +503,16 @@ class Engine:
                 for w in observe_rows:
                     if not w.settled:
                         self._fail(w, exc)
-        if pending is not None:
+        if act_rows:
             # Hand the GIL to the event loop until it has taken the replies (at most
-            # HANDOFF_WAIT_S): the write's Python set-up would otherwise hold it while the loop
-            # encodes and sends them.
+            # HANDOFF_WAIT_S): caching the replies and the write's Python set-up would otherwise
+            # hold it while the loop encodes and sends them.
             deadline = time.perf_counter() + HANDOFF_WAIT_S
             for w in act_rows:
                 w.picked.wait(max(0.0, deadline - time.perf_counter()))
-            self._commit_act_writes(act_rows, pending, writes, batch)
+            self._cache_act_replies(act_rows, writes, actions)
+            if pending is not None:
+                self._commit_act_writes(act_rows, pending, writes, batch)
 
     def _prepare(self, rows: list[_Work]) -> list[tuple[_Work, Observation]]:
         """Model inputs per row; a row that fails is settled with its error and left out."""
@@ -529,8 +531,9 @@ class Engine:
 
     def _act(
         self, rows: list[_Work], obs: Observation, states: list[FastState]
-    ) -> tuple[PendingWrite | None, list[bool]]:
-        """Actions for the rows; replies sent at once. Returns the pending write and who writes."""
+    ) -> tuple[PendingWrite | None, list[bool], np.ndarray]:
+        """Actions for the rows; replies sent at once (nothing else is done between the model and
+        them). Returns the pending write, who writes, and the actions ``[B,H,action_dim]``."""
         cfg = self.policy.cfg
         noise = torch.empty(len(rows), cfg.horizon, cfg.action_pad_dim)
         for i, w in enumerate(rows):
@@ -548,12 +551,16 @@ class Engine:
         for i, w in enumerate(rows):
             w.timings.update({f"{k}_ms": v for k, v in res.timings.items()})
             w.timings["write_ms"] = 0.0  # the write lands after the reply
-            out = Outcome(wrote=writes[i], actions=actions[i].copy(), timings=w.timings)
-            self._settle(w, out)
-            w.reply = wire.packb({"call": "act", "actions": out.actions, "wrote": out.wrote})
+            self._settle(w, Outcome(wrote=writes[i], actions=actions[i].copy(), timings=w.timings))
+        return res.pending, writes, actions
+
+    def _cache_act_replies(self, rows: list[_Work], writes: list[bool], actions: np.ndarray) -> None:
+        """Each Act row's reply as its session caches it (msgpack); the steps of rows that do not
+        write are committed now, those that write once their write is stored."""
+        for i, w in enumerate(rows):
+            w.reply = wire.packb({"call": "act", "actions": actions[i], "wrote": writes[i]})
             if not writes[i]:
                 w.session.commit(w.args.step, w.reply)
-        return res.pending, writes
 
     def _observe(self, rows: list[_Work], obs: Observation, batch: StateBatch, start: int) -> None:
         """Read-then-write of rows ``start:`` of ``batch``; steps committed, replies sent."""

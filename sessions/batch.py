@@ -22,7 +22,10 @@ class StateBatch:
         self.slots = [s.slot for s in sessions]
         span = contiguous_range(self.slots)
         self.in_pool = span is not None  # views of the slots: writes land in place
-        self.states: list[FastState] = pool.range_view(*span) if span else staging.gather(self.slots)
+        if span is None:
+            self.states: list[FastState] = staging.gather(self.slots)
+        else:  # one slot: its cached views
+            self.states = pool.view(span[0]) if len(self.slots) == 1 else pool.range_view(*span)
         self._staging = staging
 
     def __len__(self) -> int:
@@ -30,6 +33,8 @@ class StateBatch:
 
     def rows(self, start: int, stop: int) -> list[FastState]:
         """Views of rows ``start:stop`` of every layer (a write into them is a write into the batch)."""
+        if (start, stop) == (0, len(self.slots)):
+            return self.states
         return [s.map(lambda t: t[start:stop]) for s in self.states]
 
     def commit(self, rows: Sequence[int]) -> None:

@@ -51,10 +51,14 @@ class Observation:
         """A sub-batch (``obs.rows([0, 2])``, ``obs.rows(slice(1, 2))``)."""
         if not isinstance(index, slice):
             index = torch.as_tensor(index, dtype=torch.int64, device=self.tokens.device)
+        elif index.indices(self.batch) == (0, self.batch, 1):
+            return self  # every row: the batch itself (its tensors are not copied by a slice either)
         return Observation(*(t[index] for t in self._fields()))
 
     @staticmethod
     def cat(items: Sequence[Observation]) -> Observation:
+        if len(items) == 1:
+            return items[0]  # nothing to concatenate (a lone robot's batch)
         return Observation(*(torch.cat(ts, 0) for ts in zip(*(o._fields() for o in items))))
 
     def _fields(self) -> tuple[torch.Tensor, ...]:

@@ -123,3 +123,20 @@ def test_a_batched_request_through_the_store(make_store, fill, read_state):
         assert all(bool((t == expected).all()) for layer in read_state(store, episode) for t in layer), (
             episode
         )
+
+
+def test_a_lone_episodes_batch_is_its_slot_and_a_write_lands_there(make_store, fill, read_state):
+    """One episode (a lone robot): the batch is its slot's own views, rows of the whole batch are
+    those views, and a write into them is the slot's new state with nothing to commit."""
+    store = make_store(device=4, host=2, disk=4)
+    fill(store, "solo", 3.0)
+    batcher = store.batcher(capacity=4)
+    with store.use("solo") as session:
+        batch = batcher.gather([session])
+        assert batch.in_pool and batch.rows(0, 1) is batch.states
+        for layer in batch.rows(0, 1):
+            for t in layer:
+                t.mul_(2)  # in place, as the engine's writes are
+        batch.commit([0])
+        session.commit(session.next_step, b"done")
+    assert all(bool((t == 6.0).all()) for layer in read_state(store, "solo") for t in layer)
