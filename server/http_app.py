@@ -34,7 +34,7 @@ from t2mem_server.auth import Authenticator
 from t2mem_server.calls import CallContext, CallTable, unavailable
 from t2mem_server.engine import server_version
 from t2mem_server.frontend import TlsFiles
-from t2mem_server.http_schema import component_schemas, request_body_doc
+from t2mem_server.http_schema import component_schemas, path_items
 from t2mem_server.metrics import ServerMetrics
 
 FRONTEND = "http"
@@ -92,15 +92,11 @@ def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | No
         version=server_version(),
         description="T2Mem policy server. The protocol reference is protos/README.md.",
     )
-    for call in CALLS.values():
-        route = _call_route(table, call)
-        path = f"/v1/{call.path}"
-        if call.http_method == "GET":
-            app.add_api_route(path, route, methods=["GET"], summary=call.summary)
-        else:
-            app.add_api_route(
-                path, route, methods=["POST"], summary=call.summary, openapi_extra=request_body_doc(call)
-            )
+    for call in CALLS.values():  # plain routes: FastAPI's per-request dependency solving is not
+        # needed for a handler of the raw request (its OpenAPI items come from http_schema)
+        app.router.add_route(
+            f"/v1/{call.path}", _call_route(table, call), methods=[call.http_method], include_in_schema=False
+        )
 
     @app.get("/healthz", summary="Liveness: 200 while the process serves HTTP")
     async def healthz() -> Response:
@@ -122,6 +118,7 @@ def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | No
             schema = get_openapi(
                 title=app.title, version=app.version, description=app.description, routes=app.routes
             )
+            schema.setdefault("paths", {}).update(path_items())
             schema.setdefault("components", {}).setdefault("schemas", {}).update(component_schemas())
             app.openapi_schema = schema
         return app.openapi_schema

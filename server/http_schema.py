@@ -1,8 +1,9 @@
-"""The OpenAPI schemas of the HTTP request bodies, generated from the call table (``t2mem_protos.calls``).
+"""The OpenAPI document of the HTTP calls, generated from the call table (``t2mem_protos.calls``).
 
 Nothing here validates: a body's fields go through the same ``parse_request`` as a gRPC request.
-The schemas only document the bodies (``GET /openapi.json``, ``/docs``), one component per
-request message (``ActBody``, ``ResetBody``, ...) plus the shared ``Observation`` and ``NDArray``.
+The schemas only document the calls (``GET /openapi.json``, ``/docs``): one path item per call
+(``path_items``) and one component per request message (``ActBody``, ``ResetBody``, ...) plus the
+shared ``Observation``, ``NDArray`` and ``Error``.
 """
 
 from __future__ import annotations
@@ -40,6 +41,22 @@ OBSERVATION_SCHEMA: dict[str, Any] = {
     "required": ["images", "state"],
     "additionalProperties": False,
 }
+ERROR_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "description": "Every error reply (protos/README.md lists the codes and their HTTP statuses).",
+    "properties": {
+        "error": {
+            "type": "object",
+            "properties": {
+                "code": {"type": "string", "examples": ["invalid_argument", "wrong_step"]},
+                "message": {"type": "string"},
+                "details": {"type": "object", "description": "field, expected step, limits (by code)"},
+            },
+            "required": ["code", "message", "details"],
+        }
+    },
+    "required": ["error"],
+}
 _KINDS: dict[str, dict[str, Any]] = {
     "episode_id": {"type": "string", "minLength": 1, "maxLength": MAX_EPISODE_ID_LENGTH},
     "step": {"type": "integer", "minimum": 0, "maximum": 2**64 - 1},
@@ -74,8 +91,9 @@ def body_schema(call: CallSpec) -> dict[str, Any]:
 
 
 def component_schemas() -> dict[str, Any]:
-    """Every request body's schema, by component name."""
+    """Every request body's schema and the shared ones, by component name."""
     out: dict[str, Any] = {"NDArray": NDARRAY_SCHEMA, "Observation": OBSERVATION_SCHEMA}
+    out["Error"] = ERROR_SCHEMA
     out.update({body_name(c): body_schema(c) for c in CALLS.values() if c.fields})
     return out
 
@@ -84,3 +102,26 @@ def request_body_doc(call: CallSpec) -> dict[str, Any]:
     """The route's ``requestBody`` (``openapi_extra``): the body schema in both media types."""
     ref = {"schema": {"$ref": _REF.format(body_name(call))}}
     return {"requestBody": {"required": True, "content": {MSGPACK: ref, JSON: ref}}}
+
+
+def path_items() -> dict[str, Any]:
+    """Every call's OpenAPI path item (``/v1/<path>``): its summary, request body (POST) and
+    replies: the reply message in either media type, or an ``Error``."""
+    items: dict[str, Any] = {}
+    for call in CALLS.values():
+        reply = {"schema": {"type": "object", "description": f"the fields of {call.name}Response"}}
+        operation: dict[str, Any] = {
+            "summary": call.summary,
+            "operationId": call.label,
+            "responses": {
+                "200": {"description": f"{call.name}Response", "content": {MSGPACK: reply, JSON: reply}},
+                "default": {
+                    "description": "an error, with the HTTP status of its code",
+                    "content": {JSON: {"schema": {"$ref": _REF.format("Error")}}},
+                },
+            },
+        }
+        if call.http_method != "GET":
+            operation.update(request_body_doc(call))
+        items[f"/v1/{call.path}"] = {call.http_method.lower(): operation}
+    return items

@@ -19,6 +19,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from t2mem_protos import wire
+from t2mem_protos.calls import CALLS
 
 # Batched vs one-at-a-time on the same CPU: the same math in batches of different sizes (other
 # matmul blockings), so equal up to float32 rounding accumulated over a few calls.
@@ -425,6 +426,8 @@ def test_health_metrics_docs_reflection(server, make_obs):
         "application/msgpack",
         "application/json",
     }
+    assert {f"/v1/{c.path}" for c in CALLS.values()} <= set(spec["paths"])
+    assert set(spec["paths"]["/v1/act"]["post"]["responses"]) == {"200", "default"}  # errors: Error
     http.close()
 
     with grpc.insecure_channel(server.grpc_target) as channel:
