@@ -354,7 +354,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--threads", type=int, default=1, help="torch threads of the servers (0: the server's default)"
     )
-    p.add_argument("--requests", type=int, default=150, help="timed sequential requests per front-end")
+    p.add_argument(
+        "--requests",
+        type=int,
+        default=500,
+        help="timed sequential requests per front-end (p99: the 6th-slowest of 500; of 150, the 2nd)",
+    )
     p.add_argument("--warmup", type=int, default=10, help="warm-up requests, spread over the blocks")
     p.add_argument("--gap-ms", type=float, default=20.0, help="pause between sequential requests")
     p.add_argument(
