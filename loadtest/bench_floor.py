@@ -15,9 +15,10 @@ server that computes as long as an Act and does nothing else: what waking from a
 (the handoff back to the event loop, caches the compute evicted), which the bare echo never pays
 and every server that computes does.
 
-The HTTP floor is the same for the HTTP front-end: a bare ASGI app on uvicorn (the server the
+The HTTP floors are the same for the HTTP front-end: a bare ASGI app on uvicorn (the server the
 front-end runs on, with the same options) that reads the whole msgpack body and answers a fixed
-body of an Act reply's size, timed with an ``httpx.Client`` as the SDK uses it.
+body of an Act reply's size, timed with an ``httpx.Client`` as the SDK uses it; with
+``--compute-ms``, it computes first as the gRPC echo does.
 
 Run as ``python -m t2mem_loadtest.bench_floor [--http] --reply-bytes N [--compute-ms D --threads
 T]``: serves on a free loopback port and prints ``port <n>`` once listening (with ``--compute-ms``:
@@ -76,17 +77,25 @@ async def _serve(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) ->
     server.add_generic_rpc_handlers((handler,))
     port = server.add_insecure_port("127.0.0.1:0")
     await server.start()
-    threads_note = f" threads {torch.get_num_threads()}" if compute_ms > 0 else ""  # the compute's
-    print(f"port {port}{threads_note}", flush=True)
+    _announce(port, compute_ms)
     await server.wait_for_termination()
 
 
-def _serve_http(reply_bytes: int) -> None:
+def _announce(port: int, compute_ms: float) -> None:
+    """The line starters wait for: ``port <n>`` (computing: ``port <n> threads <t>``, torch's count)."""
+    threads_note = f" threads {torch.get_num_threads()}" if compute_ms > 0 else ""
+    print(f"port {port}{threads_note}", flush=True)
+
+
+def _serve_http(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> None:
     import socket
 
     import uvicorn
 
     reply = b"\x00" * reply_bytes
+    if compute_ms > 0:
+        torch.set_num_threads(threads)  # as the server's --threads
+    worker = concurrent.futures.ThreadPoolExecutor(1)  # as the engine's one worker thread
 
     async def app(scope: dict, receive, send) -> None:
         if scope["type"] != "http":
@@ -95,14 +104,18 @@ def _serve_http(reply_bytes: int) -> None:
         while more:  # the whole body, as the front-end reads it
             message = await receive()
             more = message.get("more_body", False)
-        headers = [(b"content-type", b"application/msgpack"), (b"content-length", str(len(reply)).encode())]
+        body = reply
+        if compute_ms > 0:
+            took = await asyncio.get_running_loop().run_in_executor(worker, _compute, compute_ms)
+            body = struct.pack("<d", took) + reply[8:]
+        headers = [(b"content-type", b"application/msgpack"), (b"content-length", str(len(body)).encode())]
         await send({"type": "http.response.start", "status": 200, "headers": headers})
-        await send({"type": "http.response.body", "body": reply})
+        await send({"type": "http.response.body", "body": body})
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM, socket.IPPROTO_TCP)  # as the front-end
     sock.bind(("127.0.0.1", 0))
     sock.listen(128)  # connections queue from now on, before uvicorn takes the socket
-    print(f"port {sock.getsockname()[1]}", flush=True)
+    _announce(sock.getsockname()[1], compute_ms)
     config = uvicorn.Config(app, log_config=None, log_level="warning", access_log=False, lifespan="off")
     uvicorn.Server(config).run(sockets=[sock])
 
@@ -173,9 +186,12 @@ def grpc_echo(
 
 
 @contextmanager
-def http_echo(body: bytes, reply_bytes: int) -> Iterator[Sender]:
-    """A bare uvicorn echo process and a sender POSTing ``body`` to it (each reply's size checked)."""
-    proc, port = _start(reply_bytes, http=True)
+def http_echo(body: bytes, reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> Iterator[Sender]:
+    """A bare uvicorn echo process (with ``compute_ms``: one that computes that long on a worker
+    thread first, on ``threads`` torch threads) and a sender POSTing ``body`` to it (each reply's
+    size checked), returning the compute's measured ms."""
+    reply_bytes = max(reply_bytes, 8) if compute_ms > 0 else reply_bytes
+    proc, port = _start(reply_bytes, http=True, compute_ms=compute_ms, threads=threads)
     try:
         headers = {"content-type": "application/msgpack", "accept": "application/msgpack"}
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers=headers) as http:
@@ -184,7 +200,7 @@ def http_echo(body: bytes, reply_bytes: int) -> Iterator[Sender]:
                 r = http.post("/v1/act", content=body)
                 if len(r.content) != reply_bytes:
                     raise RuntimeError(f"echo reply: expected {reply_bytes} bytes, got {len(r.content)}")
-                return 0.0
+                return struct.unpack_from("<d", r.content)[0] if compute_ms > 0 else 0.0
 
             yield send
     finally:
@@ -222,16 +238,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     p.add_argument("--reply-bytes", type=int, default=1500)
     p.add_argument("--http", action="store_true", help="a bare uvicorn echo app instead of grpc.aio")
-    p.add_argument("--compute-ms", type=float, default=0.0, help="gRPC: compute this long before replying")
+    p.add_argument("--compute-ms", type=float, default=0.0, help="compute this long before replying")
     p.add_argument("--threads", type=int, default=1, help="torch threads of --compute-ms's compute")
     args = p.parse_args(argv)
-    if args.compute_ms and args.http:
-        p.error("--compute-ms: only for the gRPC echo")
     if args.threads < 1:
         p.error(f"--threads: expected >= 1, got {args.threads}")
     try:
         if args.http:
-            _serve_http(args.reply_bytes)
+            _serve_http(args.reply_bytes, args.compute_ms, args.threads)
         else:
             asyncio.run(_serve(args.reply_bytes, args.compute_ms, args.threads))
     except KeyboardInterrupt:

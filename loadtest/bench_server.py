@@ -12,9 +12,9 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   same Act request through a bare ``grpc.aio`` echo server with no t2mem code
   (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine. And
   the same floors for HTTP: a bare uvicorn echo app receiving the same msgpack body. A third
-  gRPC floor is an echo that first computes as long as the Act's median compute on a worker
-  thread, with the servers' torch threads (``--compute-ms``, ``--threads``): what waking from a
-  compute costs any server, t2mem code or not.
+  floor of each front-end is an echo that first computes as long as the Act's median compute on
+  a worker thread, with the servers' torch threads (``--compute-ms``, ``--threads``): what
+  waking from a compute costs any server, t2mem code or not.
   The echoes' requests alternate with the front-end's in blocks (``alternating_blocks``: the same spacing
   within a block, its first calls left out as warm-up), so a ratio compares round trips taken
   under the same load.
@@ -262,15 +262,23 @@ def _overheads(
         act_row(episode)  # the reply's size, for the echo's
         episode.reset()
         body = wire.packb({"episode_id": "floor", "step": 0, "observation": obs, "write": True})
-        with http_echo(body, episode.reply_bytes) as echo:
+        with (
+            http_echo(body, episode.reply_bytes) as echo,
+            http_echo(body, episode.reply_bytes, compute_ms=compute_ms, threads=threads) as compute_echo,
+        ):
             got = alternating_blocks(
-                {"http": lambda: act_row(episode), "bare": lambda: round_trip(echo)},
+                {
+                    "http": lambda: act_row(episode),
+                    "bare": lambda: round_trip(echo),
+                    "compute": lambda: round_trip(compute_echo),
+                },
                 args.requests,
                 block_warmup,
                 gap_s,
             )
     over["http"] = overhead_figures(got["http"])
     bare["http"] = percentiles(got["bare"])
+    bare["http-compute"] = percentiles(got["compute"])
     return over, bare
 
 
@@ -441,13 +449,14 @@ def main(argv: list[str] | None = None) -> None:
             f"p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms; overhead / echo: "
             f"p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
         )
-    b, o = bare["grpc-compute"], over["grpc"]
-    print(
-        f"grpc.aio echo that first computes {o['compute']:.0f} ms on a worker thread (the Act's median "
-        f"compute; no t2mem code): p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms beyond the compute "
-        f"({b['p50'] / bare['grpc']['p50']:.2f}x / {b['p99'] / bare['grpc']['p99']:.2f}x the bare echo); "
-        f"overhead / it: p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
-    )
+    for name, what in (("grpc", "grpc.aio"), ("http", "uvicorn")):
+        b, o, e = bare[f"{name}-compute"], over[name], bare[name]
+        print(
+            f"{what} echo that first computes {o['compute']:.0f} ms on a worker thread (the Act's median "
+            f"compute; no t2mem code): p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms beyond the compute "
+            f"({b['p50'] / e['p50']:.2f}x / {b['p99'] / e['p99']:.2f}x the bare echo); "
+            f"overhead / it: p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
+        )
     print()
     print(
         f"Throughput (Acts with their writes per second, gRPC; each episode sends back to back; "

@@ -77,9 +77,12 @@ def test_round_trips_leave_out_the_compute_the_server_reports():
     assert figures["p99"] < -990.0  # each round trip (well under 10 ms here) less the reported 1000 ms
 
 
-def test_compute_is_refused_for_the_http_echo():
-    with pytest.raises(SystemExit):
-        bench_floor.main(["--http", "--compute-ms", "5"])
+def test_http_compute_echo_computes_first_and_reports_how_long():
+    with bench_floor.http_echo(b"\x06" * 1_000, reply_bytes=64, compute_ms=25) as send:
+        took = [send() for _ in range(3)]  # each reply's size is checked by the sender
+        figures = bench_floor._percentiles(send, requests=3, warmup=1, gap_s=0.0)
+    assert all(t >= 25.0 for t in took)  # the worker computed at least that long
+    assert figures["p99"] < 25.0  # the round trips leave the compute out
 
 
 def test_echo_senders_stay_up_for_alternating_requests():
