@@ -35,7 +35,7 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Awaitable, Callable, Iterator, Sequence
 from contextlib import contextmanager
 
 import grpc
@@ -57,18 +57,33 @@ def _compute(ms: float) -> float:
     return (time.perf_counter() - started) * 1e3
 
 
-async def _serve(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> None:
+def _replier(reply_bytes: int, compute_ms: float, threads: int) -> Callable[[], Awaitable[bytes]]:
+    """Both echoes' reply: fixed bytes; computing, the compute's ms (first 8 bytes) after
+    ``compute_ms`` of it on one worker thread (as the engine's) with ``threads`` torch threads."""
     reply = b"\x00" * reply_bytes
     if compute_ms > 0:
         torch.set_num_threads(threads)  # as the server's --threads
-    loop = asyncio.get_running_loop()
-    worker = concurrent.futures.ThreadPoolExecutor(1)  # as the engine's one worker thread
+    worker = concurrent.futures.ThreadPoolExecutor(1)
 
-    async def echo(request: bytes, context: grpc.aio.ServicerContext) -> bytes:
+    async def answer() -> bytes:
         if compute_ms <= 0:
             return reply
-        took = await loop.run_in_executor(worker, _compute, compute_ms)
+        took = await asyncio.get_running_loop().run_in_executor(worker, _compute, compute_ms)
         return struct.pack("<d", took) + reply[8:]
+
+    return answer
+
+
+def _busy_ms(reply: bytes, compute_ms: float) -> float:
+    """The compute's ms an echo's reply reports (0 for a bare echo)."""
+    return struct.unpack_from("<d", reply)[0] if compute_ms > 0 else 0.0
+
+
+async def _serve(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> None:
+    answer = _replier(reply_bytes, compute_ms, threads)
+
+    async def echo(request: bytes, context: grpc.aio.ServicerContext) -> bytes:
+        return await answer()
 
     handler = grpc.method_handlers_generic_handler(
         "t2mem.bench.Echo", {"Echo": grpc.unary_unary_rpc_method_handler(echo)}
@@ -92,10 +107,7 @@ def _serve_http(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> 
 
     import uvicorn
 
-    reply = b"\x00" * reply_bytes
-    if compute_ms > 0:
-        torch.set_num_threads(threads)  # as the server's --threads
-    worker = concurrent.futures.ThreadPoolExecutor(1)  # as the engine's one worker thread
+    answer = _replier(reply_bytes, compute_ms, threads)
 
     async def app(scope: dict, receive, send) -> None:
         if scope["type"] != "http":
@@ -104,10 +116,7 @@ def _serve_http(reply_bytes: int, compute_ms: float = 0.0, threads: int = 1) -> 
         while more:  # the whole body, as the front-end reads it
             message = await receive()
             more = message.get("more_body", False)
-        body = reply
-        if compute_ms > 0:
-            took = await asyncio.get_running_loop().run_in_executor(worker, _compute, compute_ms)
-            body = struct.pack("<d", took) + reply[8:]
+        body = await answer()
         headers = [(b"content-type", b"application/msgpack"), (b"content-length", str(len(body)).encode())]
         await send({"type": "http.response.start", "status": 200, "headers": headers})
         await send({"type": "http.response.body", "body": body})
@@ -176,8 +185,7 @@ def grpc_echo(
             call = channel.unary_unary(METHOD)
 
             def send() -> float:
-                reply = call(request)
-                return struct.unpack_from("<d", reply)[0] if compute_ms > 0 else 0.0
+                return _busy_ms(call(request), compute_ms)
 
             yield send
     finally:
@@ -200,7 +208,7 @@ def http_echo(body: bytes, reply_bytes: int, compute_ms: float = 0.0, threads: i
                 r = http.post("/v1/act", content=body)
                 if len(r.content) != reply_bytes:
                     raise RuntimeError(f"echo reply: expected {reply_bytes} bytes, got {len(r.content)}")
-                return struct.unpack_from("<d", r.content)[0] if compute_ms > 0 else 0.0
+                return _busy_ms(r.content, compute_ms)
 
             yield send
     finally:

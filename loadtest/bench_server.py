@@ -255,7 +255,11 @@ def _overheads(
                 gap_s,
             )
     over = {"grpc": overhead_figures(got["grpc"])}
-    bare = {"grpc": percentiles(got["bare"]), "grpc-compute": percentiles(got["compute"])}
+    # each compute echo's figures with the compute it ran (the gRPC warm-up's median, for both)
+    bare = {
+        "grpc": percentiles(got["bare"]),
+        "grpc-compute": {**percentiles(got["compute"]), "compute_ms": compute_ms},
+    }
     with httpx.Client(base_url=server.http_address) as http:
         episode = SyncHttpEpisode(http, "overhead-http", obs)
         episode.reset()
@@ -278,7 +282,7 @@ def _overheads(
             )
     over["http"] = overhead_figures(got["http"])
     bare["http"] = percentiles(got["bare"])
-    bare["http-compute"] = percentiles(got["compute"])
+    bare["http-compute"] = {**percentiles(got["compute"]), "compute_ms": compute_ms}
     return over, bare
 
 
@@ -452,7 +456,7 @@ def main(argv: list[str] | None = None) -> None:
     for name, what in (("grpc", "grpc.aio"), ("http", "uvicorn")):
         b, o, e = bare[f"{name}-compute"], over[name], bare[name]
         print(
-            f"{what} echo that first computes {o['compute']:.0f} ms on a worker thread (the Act's median "
+            f"{what} echo that first computes {b['compute_ms']:.0f} ms on a worker thread (the Act's median "
             f"compute; no t2mem code): p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms beyond the compute "
             f"({b['p50'] / e['p50']:.2f}x / {b['p99'] / e['p99']:.2f}x the bare echo); "
             f"overhead / it: p50 {o['p50'] / b['p50']:.2f}x, p99 {o['p99'] / b['p99']:.2f}x"
