@@ -7,7 +7,9 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
 * Server overhead, gRPC and HTTP (batching-on server, one episode, sequential requests spaced
   like a robot executing its chunk so each write lands before the next call): the client's
   round-trip time minus the model compute the reply reports (prepare + prefix + interface +
-  denoise). p50 and p99, with the median of each part.
+  denoise). p50 and p99, with the median of each part. The round trip is the encoded request's,
+  bytes in and bytes out, as the echoes' are: the client encodes the request before it and
+  decodes the reply after it.
   Beside it, floors: the round trip of a Metadata call (no payload, no model), and that of the
   same Act request through a bare ``grpc.aio`` echo server with no t2mem code
   (``t2mem_loadtest.bench_floor``): what any Python gRPC server pays for it on the machine. And
@@ -62,6 +64,7 @@ from t2mem_server.cli import default_threads
 IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
 CONCURRENCY = (1, 4, 16)
+ACT_METHOD = f"/{pb.DESCRIPTOR.services_by_name['PolicyService'].full_name}/Act"
 BLOCKS = 5  # the overhead's requests and its floors' alternate in this many blocks each
 
 
@@ -87,10 +90,12 @@ def observation(meta: pb.MetadataResponse, seed: int) -> dict:
 
 
 class SyncGrpcEpisode:
-    """A robot-style client: blocking calls from one thread."""
+    """A robot-style client: blocking calls from one thread. ``encode`` / ``send`` / ``decode``
+    split an Act so that only ``send``, encoded bytes in and bytes out, is timed, as the echoes'."""
 
-    def __init__(self, stub: pb_grpc.PolicyServiceStub, episode_id: str, obs: dict) -> None:
-        self.stub, self.episode_id, self.step = stub, episode_id, 0
+    def __init__(self, channel: grpc.Channel, episode_id: str, obs: dict) -> None:
+        self.stub, self.episode_id, self.step = pb_grpc.PolicyServiceStub(channel), episode_id, 0
+        self._act = channel.unary_unary(ACT_METHOD)  # bytes in, bytes out
         self.request = pb.ActRequest(episode_id=episode_id, write=True)
         wire.observation_to_proto(obs, self.request.observation)
 
@@ -98,15 +103,24 @@ class SyncGrpcEpisode:
         self.stub.Reset(pb.ResetRequest(episode_id=self.episode_id))
         self.step = 0
 
-    def act(self) -> dict[str, float]:
+    def encode(self) -> bytes:
         self.request.step = self.step
-        reply = self.stub.Act(self.request)
+        return self.request.SerializeToString()
+
+    def send(self, request: bytes) -> bytes:
+        return self._act(request)
+
+    def decode(self, reply: bytes) -> dict[str, float]:
+        """The reply's timings (ms); the episode moves to its next step."""
         self.step += 1
-        self.reply_bytes = reply.ByteSize()
-        return {f.name: getattr(reply.timings, f.name) for f in pb.Timings.DESCRIPTOR.fields}
+        self.reply_bytes = len(reply)
+        timings = pb.ActResponse.FromString(reply).timings
+        return {f.name: getattr(timings, f.name) for f in pb.Timings.DESCRIPTOR.fields}
 
 
 class SyncHttpEpisode:
+    """The HTTP client's Act in the same three parts: msgpack body, POST, reply's timings."""
+
     def __init__(self, http: httpx.Client, episode_id: str, obs: dict) -> None:
         self.http, self.episode_id, self.step, self.obs = http, episode_id, 0, obs
 
@@ -114,15 +128,20 @@ class SyncHttpEpisode:
         self.http.post("/v1/reset", json={"episode_id": self.episode_id}).raise_for_status()
         self.step = 0
 
-    def act(self) -> dict[str, float]:
-        body = wire.packb(
+    def encode(self) -> bytes:
+        return wire.packb(
             {"episode_id": self.episode_id, "step": self.step, "observation": self.obs, "write": True}
         )
-        r = self.http.post("/v1/act", content=body, headers={"content-type": "application/msgpack"})
+
+    def send(self, request: bytes) -> bytes:
+        r = self.http.post("/v1/act", content=request, headers={"content-type": "application/msgpack"})
         r.raise_for_status()
+        return r.content
+
+    def decode(self, reply: bytes) -> dict[str, float]:
         self.step += 1
-        self.reply_bytes = len(r.content)
-        return wire.unpackb(r.content)["timings"]
+        self.reply_bytes = len(reply)
+        return wire.unpackb(reply)["timings"]
 
 
 class GrpcEpisode:
@@ -143,10 +162,15 @@ class GrpcEpisode:
 
 
 def act_row(episode: SyncGrpcEpisode | SyncHttpEpisode) -> dict[str, float]:
-    """One Act's round trip, less the model compute its reply reports, and the reply's parts (ms)."""
+    """One Act's round trip, less the model compute its reply reports, and the reply's parts (ms).
+
+    The round trip is the encoded request's, bytes in and bytes out, as the echoes' is: encoding the
+    request and decoding the reply are the client's, outside it."""
+    request = episode.encode()
     started = time.perf_counter()
-    t = episode.act()
+    reply = episode.send(request)
     rtt = (time.perf_counter() - started) * 1e3
+    t = episode.decode(reply)
     compute = sum(t[k] for k in MODEL_STAGES)
     return {
         "overhead": rtt - compute,
@@ -234,11 +258,11 @@ def _overheads(
     gap_s = args.gap_ms / 1e3
     block_warmup = max(1, args.warmup // BLOCKS)  # the warm-up calls of each block
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
-        episode = SyncGrpcEpisode(pb_grpc.PolicyServiceStub(channel), "overhead-grpc", obs)
+        episode = SyncGrpcEpisode(channel, "overhead-grpc", obs)
         episode.reset()
         compute_ms = statistics.median(act_row(episode)["compute"] for _ in range(max(args.warmup, 3)))
         episode.reset()
-        request = episode.request.SerializeToString()
+        request = episode.encode()
         reply_bytes = episode.reply_bytes
         with (
             grpc_echo(request, reply_bytes) as bare_echo,
@@ -429,7 +453,8 @@ def main(argv: list[str] | None = None) -> None:
     }
 
     print(
-        f"Server overhead per Act = round trip - model compute (prepare+prefix+interface+denoise); "
+        f"Server overhead per Act = round trip (encoded request to reply bytes) - model compute "
+        f"(prepare+prefix+interface+denoise); "
         f"{args.requests} sequential requests, {args.gap_ms:g} ms apart; medians of the parts:"
     )
     header = (

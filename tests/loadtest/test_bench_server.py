@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from t2mem_loadtest import bench_server
 
 
@@ -28,3 +30,40 @@ def test_overhead_figures_are_medians_with_the_overheads_percentiles():
     got = bench_server.overhead_figures(rows)
     assert got["overhead"] == 3.0 and got["rtt"] == 13.0
     assert got["p50"] == 3.0 and got["p99"] == 5.0
+
+
+class _ClockedEpisode:
+    """An episode whose parts each advance a fake clock by a known number of ms."""
+
+    ENCODE_MS, SEND_MS, DECODE_MS = 5.0, 2.0, 7.0
+
+    def __init__(self, clock: list[float]) -> None:
+        self.clock, self.sent = clock, []
+
+    def encode(self) -> bytes:
+        self.clock[0] += self.ENCODE_MS / 1e3
+        return b"request"
+
+    def send(self, request: bytes) -> bytes:
+        self.sent.append(request)
+        self.clock[0] += self.SEND_MS / 1e3
+        return b"reply"
+
+    def decode(self, reply: bytes) -> dict[str, float]:
+        assert reply == b"reply"
+        self.clock[0] += self.DECODE_MS / 1e3
+        stages = {k: 0.0 for k in bench_server.MODEL_STAGES}
+        return {**stages, "denoise_ms": 0.5, "queue_ms": 0.25, "decode_ms": 0.125, "total_ms": 1.5}
+
+
+def test_an_acts_round_trip_is_the_encoded_requests_only(monkeypatch):
+    """As the echoes' round trips: the client's encode and decode are outside the timed send."""
+    clock = [100.0]
+    monkeypatch.setattr(bench_server.time, "perf_counter", lambda: clock[0])
+    episode = _ClockedEpisode(clock)
+    row = bench_server.act_row(episode)
+    assert episode.sent == [b"request"]
+    assert row["rtt"] == pytest.approx(_ClockedEpisode.SEND_MS)
+    assert row["overhead"] == pytest.approx(_ClockedEpisode.SEND_MS - 0.5)
+    assert row["in_server"] == pytest.approx(1.5 - 0.5 - 0.25 - 0.125)
+    assert row["outside"] == pytest.approx(_ClockedEpisode.SEND_MS - 1.5)
