@@ -184,6 +184,15 @@ def act_row(episode: SyncGrpcEpisode | SyncHttpEpisode) -> dict[str, float]:
     }
 
 
+def _spaced_compute(episode: SyncGrpcEpisode, acts: int, gap_s: float) -> list[float]:
+    """The model compute (ms) of ``acts`` Acts, ``gap_s`` after each."""
+    out = []
+    for _ in range(acts):
+        out.append(act_row(episode)["compute"])
+        time.sleep(gap_s)
+    return out
+
+
 def overhead_figures(rows: list[dict[str, float]]) -> dict[str, float]:
     """Medians of every part, and the overhead's p50 / p99."""
     out = {k: statistics.median(r[k] for r in rows) for k in rows[0]}
@@ -260,7 +269,9 @@ def _overheads(
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
         episode = SyncGrpcEpisode(channel, "overhead-grpc", obs)
         episode.reset()
-        compute_ms = statistics.median(act_row(episode)["compute"] for _ in range(max(args.warmup, 3)))
+        # the compute echoes' compute: the median of warm-up Acts spaced as the timed ones are (back
+        # to back, each Act also waits out its predecessor's write and runs slower)
+        compute_ms = statistics.median(_spaced_compute(episode, max(args.warmup, 3), gap_s))
         episode.reset()
         request = episode.encode()
         reply_bytes = episode.reply_bytes

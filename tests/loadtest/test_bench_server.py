@@ -67,3 +67,13 @@ def test_an_acts_round_trip_is_the_encoded_requests_only(monkeypatch):
     assert row["overhead"] == pytest.approx(_ClockedEpisode.SEND_MS - 0.5)
     assert row["in_server"] == pytest.approx(1.5 - 0.5 - 0.25 - 0.125)
     assert row["outside"] == pytest.approx(_ClockedEpisode.SEND_MS - 1.5)
+
+
+def test_the_compute_echoes_compute_comes_from_acts_spaced_as_the_timed_ones(monkeypatch):
+    clock, slept = [0.0], []
+    monkeypatch.setattr(bench_server.time, "perf_counter", lambda: clock[0])
+    monkeypatch.setattr(bench_server.time, "sleep", slept.append)
+    episode = _ClockedEpisode(clock)
+    got = bench_server._spaced_compute(episode, acts=3, gap_s=0.02)
+    assert got == [0.5, 0.5, 0.5]  # each Act's reported model compute
+    assert slept == [0.02] * 3
