@@ -34,6 +34,8 @@ from t2mem_client.sdk import T2MemClient
 REPLICA_ARGS = ["--threads", "1", "--max-batch", "1"]  # batches of one: bit-identical to one server
 EPISODES = 4
 SEED = 100000
+CALL_GAP_S = 0.1  # the rolling restart's episodes pause this long between calls, as a robot's loop
+# does: calls stay in flight through every drain, and the steps the reference replays stay few
 
 
 class FleetProcess:
@@ -239,6 +241,7 @@ def test_rolling_restart_under_load_loses_nothing(fleet: FleetProcess, single: L
                     if (a := step(client, frames[i], i, n)) is not None:
                         actions.append(a)
                     n += 1
+                    time.sleep(CALL_GAP_S)
                 counts[i] = n
                 results[i] = {"actions": actions, "snapshot": client.snapshot().data}
                 client.end()
