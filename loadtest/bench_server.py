@@ -269,8 +269,8 @@ def _overheads(
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
         episode = SyncGrpcEpisode(channel, "overhead-grpc", obs)
         episode.reset()
-        # the compute echoes' compute: the median of warm-up Acts spaced as the timed ones are (back
-        # to back, each Act also waits out its predecessor's write and runs slower)
+        # the compute echoes' compute: the median of warm-up Acts spaced as the timed ones are (sent
+        # back to back, warm-up Acts computed far longer than the timed ones: 140 against 94 ms)
         compute_ms = statistics.median(_spaced_compute(episode, max(args.warmup, 3), gap_s))
         episode.reset()
         request = episode.encode()
