@@ -124,6 +124,7 @@ train-tiny: $(STAMP)
 	$(TINY_COLLECT) --task ButtonUnmask --out out/data/bu-easyc-64-tail
 	$(TRAIN_RUN) --data out/data/vu-easyc-64-tail:1 --data out/data/bu-easyc-64-tail:1 --out $(TINY_OUT) \
 		--init $(TRAIN_OUT)-tail --resume --set stage1_updates=800 --set cycles=8 --probe-every 200 --save-every 200
+	$(PYTHON) -m t2mem_evaluation.report --run $(TINY_OUT)
 
 # One checkpoint for two tasks (t2mem/train/README.md, "Several datasets"): VideoUnmask and
 # ButtonUnmask easy-continuous (client/tasks/README.md's recipe, seeds 0..), trained as train-tiny

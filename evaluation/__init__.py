@@ -7,6 +7,7 @@ imports it. Modules:
     conditions     the paper's memory interventions as episode protocols over the SDK
     runner         episodes of many conditions against one ``t2mem-serve`` (worker threads)
     retention      the adaptive-writing diagnostic (NMSE of early bindings, beta vs beta = 1)
-    report         tables (markdown, JSON) and the figure
+    report         tables (markdown, JSON) and the figure; ``python -m t2mem_evaluation.report --run
+                   RUN`` draws a training run's curves (``RUN/training.png``)
     cli            ``t2mem-eval``
 """

@@ -17,6 +17,7 @@ import numpy as np
 
 from t2mem_evaluation.conditions import CONDITIONS, SANITY, Outcome
 
+NO_SUCCESS_NOTE = "no success evaluated during this run\n(python -m t2mem_evaluation.watch --run RUN)"
 LABELS = {
     "normal": "normal (demo memory)",
     "no_writes": "writes disabled from reset",
@@ -174,14 +175,28 @@ def figure(
 
 
 def training_figure(metrics: Path, path: Path, success: Path | None = None) -> None:
-    """A run's curves from ``metrics.jsonl`` (and ``success.jsonl`` if given): loss per phase,
-    the memory probe, success during training, fusion gates, beta and eta per layer."""
+    """A run's curves from ``metrics.jsonl`` (and ``success.jsonl`` if given), drawn to ``path``:
+    loss per phase, the memory probe, success during training, fusion gates, beta and eta per layer."""
+    import matplotlib.pyplot as plt
+
+    srows = _jsonl(success) if success is not None and success.exists() else []
+    fig = training_curves(_jsonl(metrics), srows)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _jsonl(path: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def training_curves(rows: list[dict[str, Any]], srows: list[dict[str, Any]]) -> Any:
+    """The figure of ``training_figure`` from the rows of ``metrics.jsonl`` and ``success.jsonl``
+    (``t2mem_evaluation.watch``); with no success rows, that panel says so."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
     fig, axes = plt.subplots(2, 3, figsize=(15, 7.5))
     colors = {"stage1": "#555555", "memory": "#c44e52", "policy": "#4c72b0", "joint": "#8172b2"}
     ax = axes[0, 0]
@@ -208,14 +223,17 @@ def training_figure(metrics: Path, path: Path, success: Path | None = None) -> N
         ax.legend(fontsize=8)
     ax.set(xlabel="update", ylabel="first-chunk loss (fixed batch)", title="memory probe")
     ax = axes[0, 2]
-    if success is not None and success.exists():
-        srows = [json.loads(line) for line in success.read_text().splitlines() if line.strip()]
-        for cond in ("normal", "no_writes"):
-            pts = [(r["update"], 100 * r[cond]) for r in srows if cond in r]
-            if pts:
-                ax.plot(*zip(*pts), "o-", label=LABELS.get(cond, cond))
+    drawn = False
+    for cond in ("normal", "no_writes"):
+        pts = [(r["update"], 100 * r[cond]) for r in srows if cond in r]
+        if pts:
+            ax.plot(*zip(*pts), "o-", label=LABELS.get(cond, cond))
+            drawn = True
+    if drawn:
         ax.axhline(100 / 3, color="grey", ls="--", lw=1)
         ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, NO_SUCCESS_NOTE, ha="center", va="center", transform=ax.transAxes, fontsize=9)
     ax.set(xlabel="update", ylabel="success (%)", title="success during training", ylim=(0, 105))
     upd = [r["update"] for r in rows]
     gates = np.array([r["gate"] for r in rows])
@@ -235,5 +253,26 @@ def training_figure(metrics: Path, path: Path, success: Path | None = None) -> N
     axes[1, 1].set(xlabel="update", ylabel="mean beta of the writes", title="adaptive scale beta")
     axes[1, 2].set(xlabel="update", ylabel="mean eta of the writes", title="calibrated step eta")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m t2mem_evaluation.report --run RUN``: RUN's training figure (``metrics.jsonl``,
+    and ``success.jsonl`` where ``t2mem_evaluation.watch`` wrote one) to ``RUN/training.png``."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m t2mem_evaluation.report", description=main.__doc__)
+    p.add_argument("--run", type=Path, required=True, help="the --out directory of t2mem-train")
+    p.add_argument("--out", type=Path, help="the figure's path (default RUN/training.png)")
+    args = p.parse_args(argv)
+    metrics = args.run / "metrics.jsonl"
+    if not metrics.is_file():
+        p.error(f"--run: expected a t2mem-train output directory with metrics.jsonl, got {args.run}")
+    out = args.out or args.run / "training.png"
+    training_figure(metrics, out, args.run / "success.jsonl")
+    print(out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from t2mem.train import data, lerobot
-from t2mem_evaluation import collect
+from t2mem_evaluation import collect, report
 
 PIXEL_TOLERANCE = 2  # of 255, at crf 0 (RGB <-> YUV 4:4:4 rounding)
 
@@ -91,3 +91,6 @@ def test_train_a_few_updates_on_the_collected_lerobot_dataset(collected: Path, t
     assert training["updates"] == 4 and training["data"]["root"] == str(collected)
     losses = [json.loads(line)["loss"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert losses and all(np.isfinite(losses))
+    # the run's training figure, from the rows the trainer wrote
+    assert report.main(["--run", str(out)]) == 0
+    assert (out / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

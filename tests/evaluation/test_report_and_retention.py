@@ -83,3 +83,47 @@ def test_retention_starts_from_one_state_and_only_beta_differs():
     doc = r.to_dict()
     json.dumps(doc)
     assert doc["episodes"] == 1 and len(doc["adaptive_wins"]) == 3
+
+
+def _metrics_rows(updates: int, layers: int = 2) -> list[dict]:
+    """``metrics.jsonl`` rows as the trainer writes them: loss and gates on every row, the probe
+    and the write's beta and eta where they were logged."""
+    rows = []
+    for u in range(1, updates + 1):
+        phase = "stage1" if u <= 2 else "memory"
+        row = {"update": u, "phase": phase, "loss": 1.0 / u, "gate": [0.01] * layers}
+        if u > 2:
+            row |= {"beta": [0.5] * layers, "eta": [4.0] * layers}
+        if u % 2 == 0:
+            row |= {"probe_memory": 0.1, "probe_no_writes": 0.3, "probe_view": 0.2}
+        rows.append(row)
+    return rows
+
+
+def test_training_curves_say_when_no_success_was_evaluated():
+    fig = report.training_curves(_metrics_rows(4), [])
+    panel = fig.axes[2]  # the success panel (top right)
+    assert panel.get_title() == "success during training"
+    assert [t.get_text() for t in panel.texts] == [report.NO_SUCCESS_NOTE] and not panel.lines
+
+    srows = [
+        {"update": 2, "normal": 0.5, "no_writes": 0.25},
+        {"update": 4, "normal": 0.75, "no_writes": 0.25},
+    ]
+    fig = report.training_curves(_metrics_rows(4), srows)
+    panel = fig.axes[2]
+    assert not panel.texts
+    curves = [line for line in panel.lines if line.get_label() in report.LABELS.values()]
+    assert [list(c.get_ydata()) for c in curves] == [[50.0, 75.0], [25.0, 25.0]]
+
+
+def test_report_cli_draws_a_runs_training_figure_and_names_a_wrong_run(tmp_path: Path, capsys):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in _metrics_rows(6)))
+    assert report.main(["--run", str(run)]) == 0
+    assert (run / "training.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(SystemExit) as err:
+        report.main(["--run", str(tmp_path / "missing")])
+    assert err.value.code == 2
+    assert "--run: expected a t2mem-train output directory with metrics.jsonl" in capsys.readouterr().err
