@@ -41,10 +41,11 @@ test: $(STAMP)
 	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile -m "not serial"
 	OMP_NUM_THREADS=1 $(BIN)/pytest -q -m serial
 
-# The fast tier: no server processes, episodes or training runs (conftest.py marks those slow).
+# The fast tier: no server processes, episodes, training runs or Python processes of the tests'
+# own (conftest.py marks those slow), on two workers.
 test-fast: $(STAMP)
 	$(BIN)/ruff check .
-	OMP_NUM_THREADS=1 $(BIN)/pytest -q -m "not slow"
+	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n 2 -m "not slow"
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

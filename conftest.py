@@ -1,9 +1,10 @@
-"""Test tiers: ``make test-fast`` runs ``pytest -m "not slow"`` (under a minute); ``make test``
-runs everything, the tests not marked ``serial`` on two workers (pytest-xdist, one file per
-worker at a time), then the ``serial`` ones alone.
+"""Test tiers: ``make test-fast`` runs ``pytest -m "not slow"`` on two workers (under a minute);
+``make test`` runs everything, the tests not marked ``serial`` on two workers (pytest-xdist, one
+file per worker at a time), then the ``serial`` ones alone.
 
-A test is slow when it starts a server process (it uses one of ``SLOW_FIXTURES``) or sits in one
-of ``SLOW_PATHS`` (MuJoCo episodes, training runs, benchmarks, live servers). A test is serial
+A test is slow when it starts a server process (it uses one of ``SLOW_FIXTURES``), sits in one
+of ``SLOW_PATHS`` (MuJoCo episodes, training runs, benchmarks, live servers), or is marked
+``slow`` itself (it starts a Python process of its own: a kernel build, a CLI). A test is serial
 when it sits in one of ``SERIAL_PATHS``: a fleet of processes restarted under load, which must
 not share the two cores with another worker's tests.
 """

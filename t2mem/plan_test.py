@@ -5,6 +5,8 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
+
 from t2mem import params
 from t2mem.config import get_config
 from t2mem.plan import OPTIMIZER_BYTES, main, plan
@@ -54,6 +56,7 @@ def test_cli_prints_one_stage(capsys):
     assert "67,898,386" in out  # the parameter table comes first
 
 
+@pytest.mark.slow  # a Python process
 def test_python_m_t2mem_config_and_no_model_import():
     done = subprocess.run(
         [sys.executable, "-m", "t2mem.config", "reference", "--stage", "2A"], capture_output=True, text=True

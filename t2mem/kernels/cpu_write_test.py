@@ -295,6 +295,7 @@ def _probe_availability(env: dict[str, str]) -> str:
     return out.stdout.strip()
 
 
+@pytest.mark.slow  # Python processes that build the kernel
 def test_missing_or_broken_compiler_falls_back(tmp_path):
     missing = _probe_availability({"CC": "no-such-compiler", "T2MEM_KERNEL_CACHE": str(tmp_path)})
     assert missing.startswith("False no C compiler")
@@ -302,6 +303,7 @@ def test_missing_or_broken_compiler_falls_back(tmp_path):
     assert broken.startswith("False") and "failed to build" in broken
 
 
+@pytest.mark.slow  # Python processes that build the kernel
 def test_build_is_cached_per_source(tmp_path):
     env = {"T2MEM_KERNEL_CACHE": str(tmp_path)}
     assert _probe_availability(env) == "True None"
@@ -312,6 +314,7 @@ def test_build_is_cached_per_source(tmp_path):
     assert [p.stat().st_mtime_ns for p in tmp_path.glob("cpu_write-*.so")] == [stamp]
 
 
+@pytest.mark.slow  # Python processes that build the kernel
 def test_unwritable_cache_falls_back_to_the_temp_folder(tmp_path):
     env = {"T2MEM_KERNEL_CACHE": "/proc/t2mem-no-such-folder/cache", "TMPDIR": str(tmp_path)}
     assert _probe_availability(env) == "True None"

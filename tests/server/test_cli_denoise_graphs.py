@@ -40,6 +40,7 @@ def test_auto_on_a_cpu_keeps_the_unpadded_loop():
     assert line == "eager, unpadded (CUDA graphs need a CUDA device; no warm-up)"
 
 
+@pytest.mark.slow  # a t2mem-serve process
 def test_graph_on_a_cpu_is_refused_before_loading():
     proc = subprocess.run(
         [sys.executable, "-m", "t2mem_server.cli", "--device", "cpu", "--denoise-graphs", "graph"],
