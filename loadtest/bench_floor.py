@@ -60,18 +60,26 @@ def _compute(ms: float) -> float:
 def _replier(reply_bytes: int, compute_ms: float, threads: int) -> Callable[[], Awaitable[bytes]]:
     """Both echoes' reply: fixed bytes; computing, the compute's ms (first 8 bytes) after
     ``compute_ms`` of it on one worker thread (as the engine's) with ``threads`` torch threads."""
-    reply = b"\x00" * reply_bytes
-    if compute_ms > 0:
-        torch.set_num_threads(threads)  # as the server's --threads
+    reply = b"\x00" * _reply_size(reply_bytes, compute_ms)
+    if compute_ms <= 0:
+
+        async def bare() -> bytes:
+            return reply
+
+        return bare
+    torch.set_num_threads(threads)  # as the server's --threads
     worker = concurrent.futures.ThreadPoolExecutor(1)
 
     async def answer() -> bytes:
-        if compute_ms <= 0:
-            return reply
         took = await asyncio.get_running_loop().run_in_executor(worker, _compute, compute_ms)
         return struct.pack("<d", took) + reply[8:]
 
     return answer
+
+
+def _reply_size(reply_bytes: int, compute_ms: float) -> int:
+    """An echo's reply size: ``reply_bytes``, at least 8 when computing (the compute's ms)."""
+    return max(reply_bytes, 8) if compute_ms > 0 else reply_bytes
 
 
 def _busy_ms(reply: bytes, compute_ms: float) -> float:
@@ -179,7 +187,7 @@ def grpc_echo(
     """A bare ``grpc.aio`` echo process (with ``compute_ms``: one that computes that long on a
     worker thread first, on ``threads`` torch threads) and a sender of ``request`` to it, returning
     the compute's measured ms."""
-    proc, port = _start(max(reply_bytes, 8), http=False, compute_ms=compute_ms, threads=threads)
+    proc, port = _start(reply_bytes, http=False, compute_ms=compute_ms, threads=threads)
     try:
         with grpc.insecure_channel(f"127.0.0.1:{port}", options=list(GRPC_OPTIONS)) as channel:
             call = channel.unary_unary(METHOD)
@@ -198,7 +206,7 @@ def http_echo(body: bytes, reply_bytes: int, compute_ms: float = 0.0, threads: i
     """A bare uvicorn echo process (with ``compute_ms``: one that computes that long on a worker
     thread first, on ``threads`` torch threads) and a sender POSTing ``body`` to it (each reply's
     size checked), returning the compute's measured ms."""
-    reply_bytes = max(reply_bytes, 8) if compute_ms > 0 else reply_bytes
+    reply_bytes = _reply_size(reply_bytes, compute_ms)
     proc, port = _start(reply_bytes, http=True, compute_ms=compute_ms, threads=threads)
     try:
         headers = {"content-type": "application/msgpack", "accept": "application/msgpack"}

@@ -99,7 +99,7 @@ def component_schemas() -> dict[str, Any]:
 
 
 def request_body_doc(call: CallSpec) -> dict[str, Any]:
-    """The route's ``requestBody`` (``openapi_extra``): the body schema in both media types."""
+    """A POST call's ``requestBody`` (in its ``path_items`` entry): the body schema in both media types."""
     ref = {"schema": {"$ref": _REF.format(body_name(call))}}
     return {"requestBody": {"required": True, "content": {MSGPACK: ref, JSON: ref}}}
 
