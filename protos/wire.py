@@ -257,17 +257,20 @@ class ObservationSpec:
 
 
 def check_observation(obs: object, spec: ObservationSpec, field: str = "observation") -> dict[str, Any]:
-    """Validate one observation; returns ``{"images", "state", "prompt"}`` with numpy arrays.
+    """Validate one observation; returns ``{"images", "state", "prompt"}`` with numpy arrays, and
+    ``"image_mask"`` where the observation has one.
 
+    ``image_mask`` (optional) maps cameras to booleans: False marks a padding camera (openpi's
+    image mask), whose image is still sent and checked but masked out of the model's prefix.
     Raises ``WireError`` for: a non-mapping, unknown keys, an unknown or missing camera, an image
     that is not uint8 [H,W,3] with H, W >= 1, a state that is not finite float32
-    [proprio_dim], a prompt that is not a string.
+    [proprio_dim], a prompt that is not a string, an image mask that is not camera -> bool.
     """
     if not isinstance(obs, Mapping):
         raise WireError(field, "an object with images, state, prompt", type(obs).__name__)
-    unknown = sorted(set(obs) - {"images", "state", "prompt"})
+    unknown = sorted(set(obs) - {"images", "state", "prompt", "image_mask"})
     if unknown:
-        raise WireError(field, "only the keys images, state, prompt", unknown)
+        raise WireError(field, "only the keys images, state, prompt, image_mask", unknown)
     images = obs.get("images")
     if not isinstance(images, Mapping):
         raise WireError(f"{field}.images", "a mapping camera -> uint8 [H,W,3]", type(images).__name__)
@@ -298,7 +301,23 @@ def check_observation(obs: object, spec: ObservationSpec, field: str = "observat
     prompt = obs.get("prompt", "")
     if not isinstance(prompt, str):
         raise WireError(f"{field}.prompt", "a string", type(prompt).__name__)
-    return {"images": out_images, "state": state, "prompt": prompt}
+    out = {"images": out_images, "state": state, "prompt": prompt}
+    if "image_mask" in obs:
+        out["image_mask"] = _image_mask(obs["image_mask"], spec.cameras, f"{field}.image_mask")
+    return out
+
+
+def _image_mask(mask: object, cameras: Sequence[str], where: str) -> dict[str, bool]:
+    """An observation's image mask: camera -> bool, cameras among ``cameras``."""
+    if not isinstance(mask, Mapping):
+        raise WireError(where, "a mapping camera -> bool", type(mask).__name__)
+    extra = sorted(str(k) for k in set(mask) - set(cameras))
+    if extra:
+        raise WireError(where, f"cameras {list(cameras)}", f"unknown camera(s) {extra}")
+    for name, value in mask.items():
+        if not isinstance(value, (bool, np.bool_)):
+            raise WireError(f"{where}.{name}", "a bool", type(value).__name__)
+    return {str(k): bool(v) for k, v in mask.items()}
 
 
 def observation_to_proto(obs: Mapping[str, Any], out: pb.Observation | None = None) -> pb.Observation:

@@ -81,6 +81,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument(
+        "--memory",
+        choices=("on", "off"),
+        default="on",
+        help="on: T2Mem; off: pi0.5 from the same checkpoint (no memory interface; writes change nothing)",
+    )
+    p.add_argument(
         "--threads",
         type=int,
         help="torch intra-op threads (default: every usable core but one, at least 1)",
@@ -274,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         return 2
     try:
-        policy = load(args.ckpt, device=device)
+        policy = load(args.ckpt, device=device, memory=args.memory)
     except CheckpointError as err:
         print(f"t2mem-serve: {err}", file=sys.stderr)
         return 2
@@ -323,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
         n = sum(p.numel() for p in policy.parameters())
         info = engine.info
         print(
-            f"t2mem-serve: model {info.model_name!r} from {args.ckpt} ({n:,} parameters, "
+            f"t2mem-serve: model {info.model_name!r} from {args.ckpt}, memory {args.memory} "
+            f"({n:,} parameters, "
             f"{str(policy.dtype).removeprefix('torch.')}, {device}, {torch.get_num_threads()} threads; "
             f"{allocator})",
             flush=True,

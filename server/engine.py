@@ -96,8 +96,11 @@ def server_version() -> str:
 
 
 def config_fingerprint(policy: T2MemPolicy) -> str:
-    """Hash of the model config: snapshots carry it and refuse to load into another model."""
+    """Hash of the model config (and of the memory mode when it is off: pi0.5 is another model
+    of the same weights): snapshots carry it and refuse to load into another model."""
     text = json.dumps(policy.cfg.to_dict(), sort_keys=True)
+    if not policy.memory_on:
+        text += "|memory=off"
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -181,6 +184,7 @@ class CheckedObservation:
     state: np.ndarray  # float32 [proprio_dim], finite
     prompt: str
     token_ids: list[int]
+    image_mask: dict[str, bool] | None = None  # camera -> shown (False: a padding camera)
 
     def __getitem__(self, key: str) -> Any:  # the observation-dict view the policy reads
         return getattr(self, key)
@@ -311,11 +315,13 @@ class Engine:
         """Validate one observation (cameras, shapes, dtypes, finite state) and tokenize its prompt
         (at most ``max_prompt_tokens`` tokens); the policy uses these tokens as they are."""
         obs = wire.check_observation(observation, self._spec, field)
-        token_ids = self.policy.tokenizer.encode(obs["prompt"])
+        token_ids = self.policy.prompt_tokens(obs)
         limit = self.policy.cfg.max_prompt_tokens
         if len(token_ids) > limit:
             raise invalid(f"{field}.prompt", f"at most {limit} tokens", f"{len(token_ids)} tokens")
-        return CheckedObservation(obs["images"], obs["state"], obs["prompt"], token_ids)
+        return CheckedObservation(
+            obs["images"], obs["state"], obs["prompt"], token_ids, obs.get("image_mask")
+        )
 
     # -----------------------------------------------------------------------------------------
     # Calls (requests from ``parse``)

@@ -7,19 +7,38 @@ observation ``{"images": {camera: uint8 [H,W,3]}, "state": float32 [proprio_dim]
     aloha    images.{cam_high, cam_left_wrist, cam_right_wrist, cam_low} (a nested map), state, prompt
     native   t2mem's own observation dict (images, state, prompt)
 
-The checkpoint's cameras take the preset's camera slots in order. The slots follow openpi's own
-input transforms for pi0 / pi0.5 (base, left wrist, right wrist): LIBERO and DROID send two
-images and their third slot is a black image of the first one's size (openpi pads the right
-wrist with zeros); ALOHA's are cam_high, cam_left_wrist, cam_right_wrist, then cam_low. So a
-three-camera pi0.5 checkpoint served with ``libero`` sees image, wrist image, black; the bundled
-two-camera one sees image and wrist image; with ``aloha`` it reads cam_high and cam_left_wrist
-(the other keys are accepted and unused). A checkpoint with more cameras than the preset has
-slots is refused when the server starts. Images may be
-channel-last or channel-first (``[3,H,W]``, as ALOHA sends them), uint8 or float in [0, 1]; any
-size (the engine resizes with padding). The state may be any integer or floating dtype (openpi
-clients send float64): it is cast to float32. A state of the wrong length is refused naming the
-preset and the checkpoint's shapes. Everything else (dtypes, finiteness, the prompt's tokens) is
-the call table's one validation of the mapped observation.
+The checkpoint's cameras take the preset's camera slots in order. The slots and what fills them
+are those of openpi's input transforms for pi0 / pi0.5 (``LiberoInputs``, ``DroidInputs``,
+``AlohaInputs``: base, left wrist, right wrist):
+
+* LIBERO and DROID send two images; their third slot is openpi's padding camera: a zero image
+  of the first one's size sent with its image mask False (``image_mask``), so the model masks
+  its tokens out of the prefix, as openpi's pi0 / pi0.5 do (not a black image taken as seen).
+* ALOHA's slots are cam_high, cam_left_wrist, cam_right_wrist, then cam_low (openpi's pi0.5
+  reads the first three; a fourth checkpoint camera reads cam_low). cam_high is required; a
+  wrist camera left out of the request is a padding camera (zero image, mask False), as
+  ``AlohaInputs`` does. ALOHA images are channel-first ``[3,H,W]`` (openpi always transposes
+  them); others may be ``[H,W,3]`` or, when their first dim is 3, ``[3,H,W]``.
+* Float images are taken as [0, 1] and become uint8 as openpi's ``(255 * x).astype(uint8)``
+  (truncation), clipped to [0, 1] first. Any size: the engine resizes with padding to the
+  model's image size, as openpi's ``ResizeImages`` does.
+* The state: LIBERO's as sent; DROID's joint positions then the gripper position (a scalar
+  gripper is one value); ALOHA's 14 values in openpi's "pi" space (``adapt_to_pi``: joints 1,
+  2, 8, 9 flipped, the two grippers from Aloha's linear position to pi0's normalized angle),
+  for a checkpoint whose state has 14 values (other sizes: the state as sent).
+* The actions (``ObservationMap.actions``): LIBERO's first 7, DROID's first 8; ALOHA's first 14,
+  back from pi space to Aloha's as ``AlohaOutputs`` with the absolute joint targets of
+  openpi's ALOHA data config (``AbsoluteActions``: the joints are deltas added to the state's,
+  the grippers absolute), for a 14-value state and action.
+
+So a three-camera pi0.5 checkpoint served with ``libero`` sees image, wrist image and a masked
+third camera; the bundled two-camera one sees image and wrist image; with ``aloha`` it reads
+cam_high and cam_left_wrist (the other keys are accepted and unused). A checkpoint with more
+cameras than the preset has slots is refused when the server starts. The state may be any
+integer or floating dtype (openpi clients send float64): it is cast to float32 after the
+preset's conversion (in float64). A state of the wrong length is refused naming the preset and
+the checkpoint's shapes. Everything else (dtypes, finiteness, the prompt's tokens) is the call
+table's one validation of the mapped observation.
 """
 
 from __future__ import annotations
@@ -40,24 +59,32 @@ def key_name(key: Key) -> str:
     return ".".join(key)
 
 
+PADDING = "(padding camera, masked)"
+
+
 def _slot_name(key: Key | None) -> str:
-    return "(black image)" if key is None else key_name(key)
+    return PADDING if key is None else key_name(key)
 
 
 @dataclass(frozen=True)
 class Preset:
     """The request keys of one openpi robot stack: camera slots in order (``cameras``, then
-    ``black_slots`` black images), state parts concatenated."""
+    ``padding_slots`` padding cameras), state parts concatenated; ``optional_cameras`` may be
+    left out of a request (then padding cameras too); ``channel_first`` images are always
+    ``[3,H,W]``; ``action_dims`` is how many action values openpi's output transform returns."""
 
     name: str
     cameras: tuple[Key, ...]
     state: tuple[Key, ...]
-    black_slots: int = 0
+    padding_slots: int = 0
+    optional_cameras: frozenset[Key] = frozenset()
+    channel_first: bool = False
+    action_dims: int = 0
 
     @property
     def slots(self) -> tuple[Key | None, ...]:
-        """Camera slots: a request key, or None for a black image."""
-        return (*self.cameras, *([None] * self.black_slots))
+        """Camera slots: a request key, or None for a padding camera."""
+        return (*self.cameras, *([None] * self.padding_slots))
 
 
 PRESETS: dict[str, Preset] = {
@@ -65,20 +92,60 @@ PRESETS: dict[str, Preset] = {
         "libero",
         (("observation/image",), ("observation/wrist_image",)),
         (("observation/state",),),
-        black_slots=1,
+        padding_slots=1,
+        action_dims=7,
     ),
     "droid": Preset(
         "droid",
         (("observation/exterior_image_1_left",), ("observation/wrist_image_left",)),
         (("observation/joint_position",), ("observation/gripper_position",)),
-        black_slots=1,
+        padding_slots=1,
+        action_dims=8,
     ),
     "aloha": Preset(
         "aloha",
         tuple(("images", c) for c in ("cam_high", "cam_left_wrist", "cam_right_wrist", "cam_low")),
         (("state",),),
+        optional_cameras=frozenset(("images", c) for c in ("cam_left_wrist", "cam_right_wrist", "cam_low")),
+        channel_first=True,
+        action_dims=14,
     ),
 }
+ALOHA_DIMS = 14  # [left arm 6 joints, left gripper, right arm 6 joints, right gripper]
+ALOHA_FLIP = np.array([1, -1, -1, 1, 1, 1, 1, 1, -1, -1, 1, 1, 1, 1], dtype=np.float64)
+ALOHA_GRIPPERS = [6, 13]
+ALOHA_DELTA_JOINTS = np.array([True] * 6 + [False] + [True] * 6 + [False])
+
+
+def _rescale(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """(x - lo) / (hi - lo): [lo, hi] -> [0, 1]."""
+    return (x - lo) / (hi - lo)
+
+
+def aloha_state_to_pi(state: np.ndarray) -> np.ndarray:
+    """ALOHA's 14-value state in pi0's space (openpi's ``adapt_to_pi``), float64: joints 1, 2, 8,
+    9 flipped; each gripper from Aloha's normalized linear opening (0.01844 .. 0.05800 m) through
+    the Interbotix horn geometry (arm 0.036 m, horn 0.022 m) to an angle, normalized over pi0's
+    range 0.5476 .. 1.6296 rad."""
+    out = ALOHA_FLIP * np.asarray(state, dtype=np.float64)
+    linear = out[ALOHA_GRIPPERS] * (0.05800 - 0.01844) + 0.01844
+    arm, horn = 0.036, 0.022
+    angle = np.arcsin(np.clip((horn**2 + linear**2 - arm**2) / (2 * horn * linear), -1.0, 1.0))
+    out[ALOHA_GRIPPERS] = _rescale(angle, 0.5476, 1.6296)
+    return out
+
+
+def aloha_actions_from_pi(actions: np.ndarray, pi_state: np.ndarray) -> np.ndarray:
+    """pi0-space actions [H,14] -> ALOHA's, float64: the joints are deltas added to the (pi-space)
+    state's (openpi's ALOHA data config), then flipped back; each gripper shifted by 0.5476 rad
+    and normalized over Aloha's joint range -0.6213 .. 1.4910."""
+    out = np.array(actions, dtype=np.float64)
+    out[:, ALOHA_DELTA_JOINTS] += pi_state[ALOHA_DELTA_JOINTS]
+    out = ALOHA_FLIP * out
+    out[:, ALOHA_GRIPPERS] = _rescale(out[:, ALOHA_GRIPPERS] + 0.5476, -0.6213, 1.4910)
+    return out
+
+
 PRESET_NAMES: tuple[str, ...] = (*PRESETS, "native")
 
 
@@ -103,16 +170,20 @@ class CheckpointShapes:
         )
 
 
-def _image(value: object, where: str) -> Any:
-    """``value`` as channel-last; float images in [0, 1] as uint8 (other dtypes left to the table's
-    check). ``[3,H,W]`` -> ``[H,W,3]`` is a view; the float conversion costs one pass."""
+def _image(value: object, where: str, channel_first: bool = False) -> Any:
+    """``value`` as channel-last, as openpi's input transforms parse images: ``[3,H,W]`` ->
+    ``[H,W,3]`` when the first dim is 3 (always, for ``channel_first``: ALOHA's); float images
+    in [0, 1] as uint8 by truncation of 255 x (other dtypes left to the table's check). The
+    transpose is a view; the float conversion costs one pass."""
     if not isinstance(value, np.ndarray):
         raise invalid(where, "an image array [H,W,3] or [3,H,W]", type(value).__name__)
     img = value
-    if img.ndim == 3 and img.shape[0] == 3 and img.shape[2] != 3:
+    if channel_first and (img.ndim != 3 or img.shape[0] != 3):
+        raise invalid(where, "a channel-first image [3,H,W] (ALOHA's)", f"shape {list(img.shape)}")
+    if img.ndim == 3 and img.shape[0] == 3:
         img = img.transpose(1, 2, 0)  # [3,H,W] -> [H,W,3]
     if img.dtype.kind == "f":
-        img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        img = (255.0 * np.clip(img, 0.0, 1.0)).astype(np.uint8)
     return np.ascontiguousarray(img)
 
 
@@ -184,14 +255,18 @@ class ObservationMap:
         images = {}
         slots = preset.slots[: len(shapes.cameras)]
         for camera, key in zip(shapes.cameras, slots):
-            if key is not None:
-                images[camera] = _image(self._lookup(request, key, "a camera image"), key_name(key))
+            if key is None:
+                continue
+            what = None if key in preset.optional_cameras else "a camera image"
+            value = self._lookup(request, key, what)
+            if value is not None:
+                images[camera] = _image(value, key_name(key), preset.channel_first)
         for key in preset.cameras[len(slots) :]:  # accepted and unused (an unknown key is refused)
             self._lookup(request, key, None)
         first = images[shapes.cameras[0]]
-        for camera, key in zip(shapes.cameras, slots):
-            if key is None:
-                images[camera] = np.zeros_like(first)  # openpi's padding camera: black, the first's size
+        padding = [c for c in shapes.cameras if c not in images]
+        for camera in padding:  # openpi's padding camera: a zero image of the first's size, masked
+            images[camera] = np.zeros_like(first)
         images = {c: images[c] for c in shapes.cameras}  # the checkpoint's order
         parts = [_state_part(self._lookup(request, k, "a state array"), key_name(k)) for k in preset.state]
         state = np.concatenate(parts) if len(parts) > 1 else parts[0]
@@ -202,7 +277,24 @@ class ObservationMap:
                 f"{shapes.proprio_dim} values for openpi preset {self.name} ({shapes.describe()})",
                 f"{state.shape[0]} values",
             )
-        return {"images": images, "state": state.astype(np.float32), "prompt": request.get(PROMPT, "")}
+        if self.name == "aloha" and state.shape[0] == ALOHA_DIMS:
+            state = aloha_state_to_pi(state)
+        out = {"images": images, "state": state.astype(np.float32), "prompt": request.get(PROMPT, "")}
+        if padding:
+            out["image_mask"] = {c: c not in padding for c in shapes.cameras}
+        return out
+
+    def actions(self, actions: np.ndarray, observation: Mapping[str, Any]) -> np.ndarray:
+        """The reply's actions [H,A] float32 as openpi's output transform returns them: the first
+        ``action_dims`` values, and ALOHA's back in Aloha's space (``aloha_actions_from_pi``, with
+        the mapped ``observation``'s pi-space state) when state and actions have 14 values."""
+        if self.preset is None:
+            return actions
+        out = actions[..., : self.preset.action_dims]
+        state = np.asarray(observation["state"], dtype=np.float64)
+        if self.name == "aloha" and out.shape[-1] == ALOHA_DIMS and state.shape[0] == ALOHA_DIMS:
+            out = aloha_actions_from_pi(out, state)
+        return np.ascontiguousarray(out, dtype=np.float32)
 
     def _lookup(self, request: Mapping[str, Any], key: Key, what: str | None) -> Any:
         """The value at ``key``; a missing one is refused (``what`` given) or None."""

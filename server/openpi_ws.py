@@ -376,12 +376,14 @@ class Connection:
         episode = self.episode
         assert episode is not None
         mapping = self.server.mapping
+        mapped: dict[str, Any] = {}
 
         async def decode() -> dict[str, Any]:
+            mapped.update(mapping.observation(keys))
             values: dict[str, Any] = {
                 "episode_id": episode.episode_id,
                 "step": episode.next_step,
-                "observation": mapping.observation(keys),
+                "observation": mapped,
             }
             if not controls.observe:
                 values["write"] = True if controls.write is None else controls.write
@@ -394,7 +396,7 @@ class Connection:
         episode.used = True
         out: dict[str, Any] = {}
         if not controls.observe:
-            out["actions"] = np.ascontiguousarray(reply.actions, dtype=np.float32)
+            out["actions"] = mapping.actions(np.asarray(reply.actions, dtype=np.float32), mapped)
         out["t2mem/step"] = reply.step
         out["t2mem/wrote"] = reply.wrote
         return out

@@ -35,7 +35,7 @@ from safetensors.torch import save_file
 
 from t2mem.config import PolicyConfig, get_config, names
 from t2mem.normalize import NormStats, NormStatsError
-from t2mem.policy import T2MemPolicy
+from t2mem.policy import MEMORY_MODES, T2MemPolicy
 from t2mem.tokenizer import FILE_TOKENIZERS, TOKENIZER_FILE, TokenizerError, load_tokenizer
 
 CONFIG_FILE = "config.json"
@@ -158,12 +158,17 @@ def load(
     *,
     device: torch.device | str = "cpu",
     dtype: torch.dtype | None = None,
+    memory: str = "on",
 ) -> T2MemPolicy:
     """Load a checkpoint into a new policy in eval mode.
 
     ``dtype`` None keeps the stored weights dtype; float32 / bfloat16 casts the weights
-    (W0 and rho stay FP32). Raises ``CheckpointError`` on any mismatch.
+    (W0 and rho stay FP32). ``memory`` "on" serves T2Mem, "off" pi0.5 from the same weights
+    (``t2mem.policy.MEMORY_MODES``: no interface, no proprio token). Raises ``CheckpointError``
+    on any mismatch.
     """
+    if memory not in MEMORY_MODES:
+        raise CheckpointError(directory, "memory", f"one of {list(MEMORY_MODES)}", repr(memory))
     root = Path(directory)
     if not root.is_dir():
         raise CheckpointError(root, "directory", "an existing checkpoint directory", "missing")
@@ -185,7 +190,7 @@ def load(
             f">= {tokenizer.vocab_size} (the tokenizer's)",
             str(cfg.vocab_size),
         )
-    model = T2MemPolicy(cfg, device="meta", norm_stats=norm, tokenizer=tokenizer)
+    model = T2MemPolicy(cfg, device="meta", norm_stats=norm, tokenizer=tokenizer, memory=memory)
     keep = model.fp32_names()
     expected = {n: tuple(p.shape) for n, p in model.named_parameters()}
     state: dict[str, torch.Tensor] = {}

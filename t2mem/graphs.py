@@ -248,7 +248,7 @@ def synthetic_context(policy: T2MemPolicy, seed: int = 0) -> tuple[DenoiseContex
     with torch.no_grad():
         obs = policy.prepare([raw])
         prefix = policy.encode_prefix(obs)
-        iface = policy.run_interface(prefix, policy.new_state(1))
+        iface = policy.interface_pass(prefix, policy.new_state(1))
         ctx = policy.denoise_context(prefix, iface, obs.state)
     noise = policy.make_noise(1, torch.Generator(device="cpu").manual_seed(seed))
     return ctx, noise

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 EPS = 1e-6
@@ -98,6 +99,16 @@ class NormStats:
         lo, hi = torch.tensor(f.q01, **kw), torch.tensor(f.q99, **kw)
         spread = (hi - lo + EPS) / 2
         return lo + spread, spread
+
+    def normalize_state_f64(self, x: Any) -> np.ndarray:
+        """The state [D] normalized in float64 with the mode's formula as written above (what
+        openpi's transform computes before discretizing it into the prompt)."""
+        x = np.asarray(x, dtype=np.float64)
+        f = self.state
+        if self.mode == "mean_std":
+            return (x - np.asarray(f.mean)) / (np.asarray(f.std) + EPS)
+        lo, hi = np.asarray(f.q01, dtype=np.float64), np.asarray(f.q99, dtype=np.float64)
+        return (x - lo) / (hi - lo + EPS) * 2.0 - 1.0
 
     def normalize_state(self, x: torch.Tensor) -> torch.Tensor:
         center, spread = self._affine(self.state, x)

@@ -2,12 +2,16 @@
 
 Input per episode (what the client and the MuJoCo tasks produce)::
 
-    {"images": {camera_name: uint8 [H,W,3]}, "state": float32 [proprio_dim], "prompt": str}
+    {"images": {camera_name: uint8 [H,W,3]}, "state": float32 [proprio_dim], "prompt": str,
+     "image_mask": {camera_name: bool}}                                  (image_mask optional)
 
-Cameras are those of the config; a camera absent from ``images`` is masked out of the prefix
-(its tokens are padding). Images of another size are resized to ``image_size`` with their aspect
-ratio kept and black padding (bilinear, antialiased). The state is normalized with the policy's
-norm stats and zero-padded to ``state_pad_dim``; the prompt is tokenized and padded to
+Cameras are those of the config; a camera absent from ``images``, or whose ``image_mask`` is
+False (openpi's padding camera: an image is sent and marked absent), is masked out of the prefix
+(its tokens are padding and take no positions). Images of another size are resized to
+``image_size`` with their aspect ratio kept and black padding (bilinear, antialiased). The state
+is normalized with the policy's norm stats and zero-padded to ``state_pad_dim``; the prompt is
+tokenized (with the discretized normalized state when the config has ``state_in_prompt``,
+``t2mem.tokenizer.prompt_tokens``) and padded to
 ``max_prompt_tokens``, so every batch of a config has the same shapes.
 """
 
@@ -23,7 +27,7 @@ import torch.nn.functional as F
 
 from t2mem.config import PolicyConfig
 from t2mem.normalize import NormStats
-from t2mem.tokenizer import Tokenizer
+from t2mem.tokenizer import Tokenizer, prompt_tokens
 
 
 class ObservationError(ValueError):
@@ -101,7 +105,7 @@ def prepare(
         raise ObservationError("observations: expected at least one")
     for i, obs in enumerate(observations):
         _check(obs, cfg, f"observations[{i}]")
-    token_ids = [tokenizer.encode(obs.get("prompt", "")) for obs in observations]
+    token_ids = [observation_tokens(obs, cfg, tokenizer, norm) for obs in observations]
     return _stack(
         observations, token_tensor(token_ids, cfg.max_prompt_tokens, tokenizer.pad_id), cfg, norm, device
     )
@@ -119,6 +123,14 @@ def prepare_checked(
     request validation: every camera, uint8 [H,W,3] images, a finite float32 state) and whose
     prompts it has already tokenized (``token_ids``, at most ``max_prompt_tokens`` each)."""
     return _stack(observations, token_tensor(token_ids, cfg.max_prompt_tokens, pad_id), cfg, norm, device)
+
+
+def observation_tokens(
+    obs: Mapping[str, Any], cfg: PolicyConfig, tokenizer: Tokenizer, norm: NormStats
+) -> list[int]:
+    """The prompt's token ids of one (valid) observation, as the config formats prompts."""
+    state = norm.normalize_state_f64(obs["state"]) if cfg.state_in_prompt else None
+    return prompt_tokens(tokenizer, obs.get("prompt", ""), state)
 
 
 def token_tensor(
@@ -152,6 +164,22 @@ def _check(obs: Mapping[str, Any], cfg: PolicyConfig, where: str) -> None:
     prompt = obs.get("prompt", "")
     if not isinstance(prompt, str):
         raise ObservationError(f"{where}.prompt: expected str, got {type(prompt).__name__}")
+    check_image_mask(obs.get("image_mask"), cfg.cameras, f"{where}.image_mask")
+
+
+def check_image_mask(mask: Any, cameras: Sequence[str], where: str) -> None:
+    """An observation's optional ``image_mask``: None, or a mapping of the config's cameras to
+    booleans. Raises ``ObservationError`` naming the camera otherwise."""
+    if mask is None:
+        return
+    if not isinstance(mask, Mapping):
+        raise ObservationError(f"{where}: expected a mapping camera -> bool, got {type(mask).__name__}")
+    unknown = sorted(str(k) for k in set(mask) - set(cameras))
+    if unknown:
+        raise ObservationError(f"{where}: unknown camera(s) {unknown}; expected {list(cameras)}")
+    for name, value in mask.items():
+        if not isinstance(value, (bool, np.bool_)):
+            raise ObservationError(f"{where}.{name}: expected a bool, got {type(value).__name__}")
 
 
 def _stack(
@@ -170,9 +198,10 @@ def _stack(
     states = torch.zeros(b, cfg.proprio_dim, dtype=torch.float32)
     for i, obs in enumerate(observations):
         imgs = obs["images"]
+        shown = obs.get("image_mask") or {}
         for c, name in enumerate(cams):
-            if name not in imgs:
-                continue
+            if name not in imgs or not shown.get(name, True):
+                continue  # masked: zero pixels, tokens padding
             img = imgs[name]
             img = img.numpy() if isinstance(img, torch.Tensor) else np.asarray(img)
             if img.shape[:2] == (size, size):

@@ -1,6 +1,7 @@
 """Import openpi's PyTorch pi0.5 weights (``model.safetensors``) into a T2Mem checkpoint.
 
-``t2mem-import --openpi DIR --config reference --out CKPT [--tokenizer FILE] [--asset-id ID]``
+``t2mem-import --openpi DIR --config reference --out CKPT [--openpi-config NAME] [--tokenizer FILE]
+[--asset-id ID]``
 
 openpi's ``PI0Pytorch`` (pi05=True) stores, under ``paligemma_with_expert.``, a transformers
 ``PaliGemmaForConditionalGeneration`` (SigLIP vision tower, linear projector, Gemma language
@@ -9,7 +10,22 @@ of the flow-time condition), plus ``action_in_proj``, ``action_out_proj``, ``tim
 ``time_mlp_out`` at the top level. Every T2Mem tensor of the base model is mapped by name and
 shape (``rules``); the memory interface and the proprio projection (T2Mem's additions; pi0.5
 puts the state in the prompt) are initialized fresh by their own rules, so the gates start at
-tanh(alpha) = 0.01 and the policy starts as pi0.5 plus a near-silent memory.
+tanh(alpha) = 0.01. Loaded with ``memory="off"`` the checkpoint computes pi0.5 itself; with the
+memory on, the interface's keys and the proprio token join the action expert's attention, which
+moves the actions away from pi0.5's (measured: ``python -m t2mem.pi05_deviation``).
+
+openpi's model config. Besides the weights, the import reads what openpi's ``Pi0Config`` says
+about the computation (``read_openpi_config``): ``action_horizon`` (the config's horizon: the
+action tokens attend to each other, so the count matters), ``action_dim`` (the padded action
+dim), ``max_token_len`` (the prompt budget) and ``discrete_state_input`` (the normalized state
+discretized into the prompt, ``t2mem.tokenizer.state_prompt``), and ``pi05`` (a pi0 config is
+refused). openpi's converter writes ``DIR/config.json`` with the first two (and the Gemma
+variants, checked against the sizes); the others come from ``--openpi-config NAME`` (the
+training config the weights were made with: ``OPENPI_TRAIN_CONFIGS``) or from
+``--max-token-len`` / ``--discrete-state-input``; a field that is missing everywhere, unknown,
+or given two different values is refused by name. The flow-time sin/cos is computed in float64
+and the Euler steps' flow times summed in float32, as openpi does (config
+``time_embedding_dtype``, ``euler_taus``).
 
 Where the two structures differ, the importer converts (nothing in the blocks was changed to
 match):
@@ -24,8 +40,10 @@ Tensors openpi stores that T2Mem has no use for are named in ``UNUSED`` and skip
 final norm (the prefix yields keys and values only), both ``lm_head`` matrices (the VLM's is
 tied to the token embedding: if the file dedups the pair to ``lm_head`` it is the embedding).
 Any other unknown tensor, any missing one and any shape mismatch is refused, all of them listed
-by name, before anything is written (``OpenpiImportError``). A pi0 checkpoint (state_proj,
-action_time_mlp, non-adaptive expert norms) is refused as such.
+by name, before the model is allocated or anything is written (``OpenpiImportError``; the CLI
+exits 2). A pi0 checkpoint (state_proj, action_time_mlp, non-adaptive expert norms, or
+``"pi05": false`` in its config) is refused as such: T2Mem's expert conditions its norms on flow
+time, pi0 does not.
 
 Normalization stats: openpi's ``assets/<asset_id>/norm_stats.json`` (``{"norm_stats": {"state":
 {mean, std, q01, q99}, "actions": {...}}}``) become T2Mem's ``norm_stats.json``, in quantile mode
@@ -55,6 +73,25 @@ from t2mem.policy import T2MemPolicy
 from t2mem.tokenizer import TOKENIZER_FILE, SentencePieceTokenizer, TokenizerError
 
 WEIGHTS_FILE = "model.safetensors"
+CONFIG_FILE = "config.json"
+# openpi's pi0.5 training configs and what their Pi0Config sets beyond the converter's config.json
+OPENPI_TRAIN_CONFIGS: dict[str, dict[str, int | bool]] = {
+    "pi05_base": {"action_horizon": 50, "max_token_len": 200, "discrete_state_input": True},
+    "pi05_libero": {"action_horizon": 10, "max_token_len": 200, "discrete_state_input": False},
+    "pi05_droid": {"action_horizon": 15, "max_token_len": 200, "discrete_state_input": True},
+    "pi05_aloha": {"action_horizon": 50, "max_token_len": 200, "discrete_state_input": True},
+}
+# Gemma variants openpi names: (width, depth, mlp_dim, num_heads, num_kv_heads, head_dim)
+GEMMA_VARIANTS: dict[str, tuple[int, ...]] = {
+    "dummy": (64, 4, 128, 8, 1, 16),
+    "gemma_300m": (1024, 18, 4096, 8, 1, 256),
+    "gemma_300m_lora": (1024, 18, 4096, 8, 1, 256),
+    "gemma_2b": (2048, 18, 16_384, 8, 1, 256),
+    "gemma_2b_lora": (2048, 18, 16_384, 8, 1, 256),
+}
+MAPPED_FIELDS = ("action_dim", "action_horizon", "max_token_len", "discrete_state_input")
+CHECKED_FIELDS = ("pi05", "paligemma_variant", "action_expert_variant", "precision")
+IGNORED_FIELDS = ("dtype", "pytorch_compile_mode")  # training / compilation settings
 PREFIX = "paligemma_with_expert."
 VISION = PREFIX + "paligemma.model.vision_tower.vision_model."
 PROJECTOR = PREFIX + "paligemma.model.multi_modal_projector.linear."
@@ -238,6 +275,145 @@ class _NoTokenizer:
     def encode(self, text: str) -> list[int]:  # pragma: no cover - never called
         raise TokenizerError("no tokenizer: a shape-only model")
 
+    encode_text = encode
+
+
+@dataclass(frozen=True)
+class OpenpiConfig:
+    """What of openpi's model config the import maps, and where each value came from."""
+
+    action_dim: int
+    action_horizon: int
+    max_token_len: int
+    discrete_state_input: bool
+    sources: tuple[tuple[str, str], ...] = ()  # (field, "DIR/config.json" | "--openpi-config X" | flag)
+
+    def describe(self) -> str:
+        where = dict(self.sources)
+        return ", ".join(f"{f} {getattr(self, f)} ({where.get(f, '?')})" for f in MAPPED_FIELDS)
+
+
+def _variant_sizes(t) -> tuple[int, ...]:
+    return (t.width, t.depth, t.mlp_dim, t.num_heads, t.num_kv_heads, t.head_dim)
+
+
+def read_openpi_config(
+    directory: Path | str,
+    cfg: PolicyConfig,
+    *,
+    train_config: str | None = None,
+    overrides: Mapping[str, int | bool] | None = None,
+) -> OpenpiConfig:
+    """openpi's model config of the checkpoint in ``directory``: ``config.json`` (openpi's
+    converter writes it), completed by ``train_config`` (a name in ``OPENPI_TRAIN_CONFIGS``) and
+    ``overrides`` (the CLI's flags). Checks ``pi05`` and the Gemma variants against ``cfg``.
+
+    Raises ``OpenpiImportError`` naming the field: a missing or malformed config.json, an unknown
+    field, a value of the wrong type, a pi0 config, a variant whose sizes are not ``cfg``'s, two
+    sources that disagree, a mapped field that no source gives. Reads JSON only.
+    """
+    path = Path(directory) / CONFIG_FILE
+    if not path.is_file():
+        raise OpenpiImportError(
+            path, problem="expected openpi's config.json (its converter writes it), got none"
+        )
+    try:
+        doc = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise OpenpiImportError(path, problem=f"expected JSON, got a parse error ({err})") from None
+    if not isinstance(doc, dict):
+        raise OpenpiImportError(path, problem=f"expected a JSON object, got {type(doc).__name__}")
+    if doc.get("format") == checkpoint.FORMAT:
+        raise OpenpiImportError(
+            path, problem="a T2Mem checkpoint, not openpi's: load it with t2mem.checkpoint"
+        )
+    known = set(MAPPED_FIELDS + CHECKED_FIELDS + IGNORED_FIELDS)
+    unknown = sorted(str(k) for k in set(doc) - known)
+    if unknown:
+        raise OpenpiImportError(
+            path, problem=f"field {unknown[0]!r}: expected one of openpi's Pi0Config fields {sorted(known)}"
+        )
+    kinds = {"action_dim": int, "action_horizon": int, "max_token_len": int, "discrete_state_input": bool}
+    for name, kind in (*kinds.items(), ("pi05", bool)):
+        value = doc.get(name)
+        if value is not None and (not isinstance(value, kind) or (kind is int and isinstance(value, bool))):
+            raise OpenpiImportError(path, problem=f"field {name!r}: expected {kind.__name__}, got {value!r}")
+    if doc.get("pi05") is False:
+        raise OpenpiImportError(
+            path, problem="field 'pi05': expected true, got false (a pi0 checkpoint: T2Mem imports pi0.5)"
+        )
+    for name, stack in (("paligemma_variant", cfg.vlm), ("action_expert_variant", cfg.expert)):
+        variant = doc.get(name)
+        if variant is None:
+            continue
+        if variant not in GEMMA_VARIANTS:
+            raise OpenpiImportError(
+                path, problem=f"field {name!r}: expected one of {sorted(GEMMA_VARIANTS)}, got {variant!r}"
+            )
+        if GEMMA_VARIANTS[variant] != _variant_sizes(stack):
+            raise OpenpiImportError(
+                path,
+                problem=f"field {name!r}: {variant} has (width, depth, mlp, heads, kv heads, head dim) "
+                f"{GEMMA_VARIANTS[variant]}; expected config {cfg.name!r}'s {_variant_sizes(stack)}",
+            )
+    layers: list[tuple[str, Mapping[str, object]]] = [(str(path), doc)]
+    if train_config is not None:
+        if train_config not in OPENPI_TRAIN_CONFIGS:
+            raise OpenpiImportError(
+                path,
+                problem=f"--openpi-config: expected one of {sorted(OPENPI_TRAIN_CONFIGS)}, "
+                f"got {train_config!r}",
+            )
+        layers.append((f"--openpi-config {train_config}", OPENPI_TRAIN_CONFIGS[train_config]))
+    if overrides:
+        layers.append(("flag", overrides))
+    values: dict[str, object] = {}
+    sources: dict[str, str] = {}
+    for where, layer in layers:
+        for name in MAPPED_FIELDS:
+            value = layer.get(name)
+            if value is None:
+                continue
+            if name in values and values[name] != value:
+                raise OpenpiImportError(
+                    path,
+                    problem=f"field {name!r}: {sources[name]} says {values[name]!r}, {where} says {value!r}",
+                )
+            values[name], sources[name] = value, where
+    for name in MAPPED_FIELDS:
+        if name not in values:
+            names = ", ".join(sorted(OPENPI_TRAIN_CONFIGS))
+            raise OpenpiImportError(
+                path,
+                problem=f"field {name!r}: not in config.json; name the training config with "
+                f"--openpi-config ({names}) or pass --{name.replace('_', '-')}",
+            )
+    for name in ("action_dim", "action_horizon", "max_token_len"):
+        if int(values[name]) < 1:
+            raise OpenpiImportError(path, problem=f"field {name!r}: expected >= 1, got {values[name]!r}")
+    return OpenpiConfig(
+        int(values["action_dim"]),
+        int(values["action_horizon"]),
+        int(values["max_token_len"]),
+        bool(values["discrete_state_input"]),
+        tuple(sources.items()),
+    )
+
+
+def apply_openpi_config(cfg: PolicyConfig, oc: OpenpiConfig) -> PolicyConfig:
+    """``cfg`` with openpi's horizon, padded action dim, prompt budget and state format, the
+    float64 flow-time embedding and the float32-summed Euler times openpi computes."""
+    return replace(
+        cfg,
+        horizon=oc.action_horizon,
+        action_pad_dim=oc.action_dim,
+        action_dim=min(cfg.action_dim, oc.action_dim),
+        max_prompt_tokens=oc.max_token_len,
+        state_in_prompt=oc.discrete_state_input,
+        time_embedding_dtype="float64",
+        euler_taus="float32_sum",
+    )
+
 
 def read_layout(path: Path) -> dict[str, tuple[int, ...]]:
     """Tensor names and shapes of a safetensors file (header only)."""
@@ -293,6 +469,7 @@ class Imported:
     plan: ImportPlan
     norm_stats_from: Path | None
     norm_mode: str | None
+    openpi_config: OpenpiConfig
 
 
 def import_openpi(
@@ -303,16 +480,27 @@ def import_openpi(
     asset_id: str | None = None,
     norm_mode: str | None = None,
     seed: int = 0,
+    train_config: str | None = None,
+    overrides: Mapping[str, int | bool] | None = None,
+    memory: str = "on",
 ) -> Imported:
     """Build a T2Mem policy (FP32, CPU, eval mode) from an openpi pi0.5 PyTorch checkpoint.
 
-    Checks every name and shape first (``plan_import``); then copies the mapped tensors and
-    initializes the memory interface and proprio projection fresh from ``seed``. Memory: one FP32
-    copy of the model plus one source tensor at a time.
+    Reads openpi's config (``read_openpi_config``: ``train_config`` and ``overrides`` complete
+    it) and checks every name and shape (``plan_import``) first; then copies the mapped tensors
+    and initializes the memory interface and proprio projection fresh from ``seed``. Memory: one
+    FP32 copy of the model plus one source tensor at a time. ``memory`` is the returned policy's
+    mode ("off": pi0.5).
     """
     root = Path(directory)
     if not root.is_dir():
         raise OpenpiImportError(root, problem="expected an openpi checkpoint directory, got none")
+    if not (root / WEIGHTS_FILE).is_file():
+        raise OpenpiImportError(
+            root / WEIGHTS_FILE, problem=f"expected openpi's {WEIGHTS_FILE}, got no such file"
+        )
+    oc = read_openpi_config(root, cfg, train_config=train_config, overrides=overrides)
+    cfg = apply_openpi_config(cfg, oc)
     tok_path = Path(tokenizer) if tokenizer is not None else root / TOKENIZER_FILE
     try:
         tok = SentencePieceTokenizer.from_file(tok_path)
@@ -324,10 +512,19 @@ def import_openpi(
     stats, mode = (None, None)
     if stats_path is not None:
         stats, mode = convert_norm_stats(json.loads(stats_path.read_text()), stats_path, norm_mode)
+        proprio_dim = len(stats.state.mean or stats.state.q01)
+        action_dim = len(stats.actions.mean or stats.actions.q01)
+        if action_dim > cfg.action_pad_dim:
+            raise OpenpiImportError(
+                stats_path,
+                problem=f"norm stats: {action_dim} action values, more than the model's action_dim "
+                f"{cfg.action_pad_dim} (config.json)",
+            )
         cfg = replace(
             cfg,
-            proprio_dim=len(stats.state.mean or stats.state.q01),
-            action_dim=len(stats.actions.mean or stats.actions.q01),
+            proprio_dim=proprio_dim,
+            state_pad_dim=max(cfg.state_pad_dim, proprio_dim),
+            action_dim=action_dim,
         )
     cfg = replace(cfg, tokenizer="gemma")
     if tok.vocab_size > cfg.vocab_size:
@@ -336,7 +533,8 @@ def import_openpi(
         )
     path = root / WEIGHTS_FILE
     plan = plan_import(read_layout(path), cfg, path)
-    policy = T2MemPolicy(cfg, device="meta", norm_stats=stats, tokenizer=tok).to_empty(device="cpu")
+    policy = T2MemPolicy(cfg, device="meta", norm_stats=stats, tokenizer=tok, memory=memory)
+    policy = policy.to_empty(device="cpu")
     params = dict(policy.named_parameters())
     with torch.no_grad(), safe_open(str(path), framework="pt", device="cpu") as f:
         for r in plan.rules:
@@ -345,7 +543,7 @@ def import_openpi(
     gen = torch.Generator().manual_seed(seed)
     initialize_module(policy.interface, gen)
     initialize_module(policy.state_proj, gen)
-    return Imported(policy.eval(), plan, stats_path, mode)
+    return Imported(policy.eval(), plan, stats_path, mode, oc)
 
 
 def _config_arg(value: str) -> PolicyConfig:
@@ -368,6 +566,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--norm-mode", choices=("quantile", "mean_std"), help="default quantile when q01/q99 exist"
     )
+    parser.add_argument(
+        "--openpi-config",
+        choices=sorted(OPENPI_TRAIN_CONFIGS),
+        help="openpi training config the weights come from (horizon, prompt budget, state format)",
+    )
+    parser.add_argument("--max-token-len", type=int, help="openpi's max_token_len (the prompt budget)")
+    parser.add_argument(
+        "--discrete-state-input",
+        choices=("true", "false"),
+        help="openpi's discrete_state_input: the discretized state in the prompt",
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed of the fresh memory interface")
     parser.add_argument("--bf16", action="store_true", help="store weights in bfloat16 (W0, rho stay FP32)")
     parser.add_argument("--force", action="store_true", help="overwrite an existing checkpoint")
@@ -375,6 +584,11 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     if (out / checkpoint.WEIGHTS_FILE).exists() and not args.force:
         parser.error(f"{out} already holds a checkpoint (use --force to overwrite)")
+    overrides: dict[str, int | bool] = {}
+    if args.max_token_len is not None:
+        overrides["max_token_len"] = args.max_token_len
+    if args.discrete_state_input is not None:
+        overrides["discrete_state_input"] = args.discrete_state_input == "true"
     try:
         got = import_openpi(
             args.openpi,
@@ -383,6 +597,8 @@ def main(argv: list[str] | None = None) -> int:
             asset_id=args.asset_id,
             norm_mode=args.norm_mode,
             seed=args.seed,
+            train_config=args.openpi_config,
+            overrides=overrides,
         )
     except OpenpiImportError as err:
         print(f"t2mem-import: {err}", file=sys.stderr)
@@ -393,6 +609,7 @@ def main(argv: list[str] | None = None) -> int:
         f"wrote {out} (config {got.policy.cfg.name!r}): {len(got.plan.rules)} tensors mapped, "
         f"{fresh:,} fresh parameters (memory interface, proprio projection)"
     )
+    print(f"  openpi config: {got.openpi_config.describe()}")
     if got.plan.skipped:
         print(f"  skipped (unused by T2Mem): {', '.join(got.plan.skipped)}")
     if got.norm_stats_from is not None:

@@ -35,6 +35,8 @@ STATS = {
     "state": {"mean": [0.1] * 4, "std": [2.0] * 4, "q01": [-1.0] * 4, "q99": [3.0] * 4},
     "actions": {"mean": [0.0] * 6, "std": [1.0] * 6, "q01": [-2.0] * 6, "q99": [2.0] * 6},
 }
+# what openpi's converter leaves out of config.json (its training config sets them)
+PROMPT = {"max_token_len": 48, "discrete_state_input": False}
 VISION = P + "paligemma.model.vision_tower.vision_model.encoder.layers."
 LM = P + "paligemma.model.language_model.layers."
 EXPERT = P + "gemma_expert.model.layers."
@@ -54,7 +56,9 @@ def spm() -> bytes:
 @pytest.fixture(scope="module")
 def openpi_dir(tmp_path_factory, spm):
     d = tmp_path_factory.mktemp("pi05")
-    tensors = write_openpi_checkpoint(d, get_config("tiny"), seed=3, norm_stats=STATS, tokenizer_model=spm)
+    tensors = write_openpi_checkpoint(
+        d, get_config("tiny"), seed=3, norm_stats=STATS, tokenizer_model=spm, config_extra=PROMPT
+    )
     return d, tensors
 
 
@@ -141,7 +145,7 @@ def test_norm_stats_and_tokenizer_come_along(openpi_dir, tmp_path, spm):
 
 @pytest.mark.parametrize("tied", ["embed_tokens", "both"])
 def test_either_name_of_the_tied_embedding(tmp_path, spm, tied):
-    write_openpi_checkpoint(tmp_path, get_config("tiny"), tied=tied, tokenizer_model=spm)
+    write_openpi_checkpoint(tmp_path, get_config("tiny"), tied=tied, tokenizer_model=spm, config_extra=PROMPT)
     got = import_openpi(tmp_path, get_config("tiny"))
     assert EMBED in {s for r in got.plan.rules for s in r.sources}
     assert (LM_HEAD in got.plan.skipped) == (tied == "both")
@@ -197,7 +201,7 @@ def test_file_errors_change_nothing(tmp_path, spm):
     with pytest.raises(OpenpiImportError, match="readable safetensors"):
         read_layout(tmp_path / "model.safetensors")
     d = tmp_path / "x"
-    write_openpi_checkpoint(d, get_config("tiny"), norm_stats=STATS)
+    write_openpi_checkpoint(d, get_config("tiny"), norm_stats=STATS, config_extra=PROMPT)
     with pytest.raises(OpenpiImportError, match="tokenizer: .*--tokenizer"):
         import_openpi(d, get_config("tiny"))
     (d / "tokenizer.model").write_bytes(spm)
@@ -306,7 +310,10 @@ def test_cli_import_then_load_and_act(openpi_dir, tmp_path, capsys):
         main(["--openpi", str(d), "--config", "tiny", "--out", str(out)])
     bad = tmp_path / "bad"
     write_openpi_checkpoint(
-        bad, get_config("tiny", vocab_size=300), tokenizer_model=(d / "tokenizer.model").read_bytes()
+        bad,
+        get_config("tiny", vocab_size=300),
+        tokenizer_model=(d / "tokenizer.model").read_bytes(),
+        config_extra=PROMPT,
     )
     assert main(["--openpi", str(bad), "--config", "tiny", "--out", str(tmp_path / "never")]) == 2
     assert (

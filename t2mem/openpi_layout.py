@@ -129,6 +129,26 @@ def random_tensors(shapes: dict[str, tuple[int, ...]], seed: int = 0) -> dict[st
     return out
 
 
+_VARIANTS = {  # openpi's Gemma variants: (width, depth, mlp_dim, num_heads, num_kv_heads, head_dim)
+    (2048, 18, 16_384, 8, 1, 256): "gemma_2b",
+    (1024, 18, 4096, 8, 1, 256): "gemma_300m",
+    (64, 4, 128, 8, 1, 16): "dummy",
+}
+
+
+def openpi_config_doc(cfg: PolicyConfig, dtype: torch.dtype = torch.float32) -> dict:
+    """``config.json`` as openpi's converter writes it for a model of ``cfg``'s sizes: the action
+    dim and horizon, the precision, and the Gemma variant names where the sizes are a variant's
+    (scaled-down sizes have none, and the field is left out)."""
+    doc: dict = {"action_dim": cfg.action_pad_dim, "action_horizon": cfg.horizon}
+    for name, t in (("paligemma_variant", cfg.vlm), ("action_expert_variant", cfg.expert)):
+        variant = _VARIANTS.get((t.width, t.depth, t.mlp_dim, t.num_heads, t.num_kv_heads, t.head_dim))
+        if variant is not None:
+            doc[name] = variant
+    doc["precision"] = "float32" if dtype == torch.float32 else "bfloat16"
+    return doc
+
+
 def write_openpi_checkpoint(
     directory: str | Path,
     cfg: PolicyConfig,
@@ -139,27 +159,20 @@ def write_openpi_checkpoint(
     norm_stats: dict | None = None,
     asset_id: str = "robot",
     tokenizer_model: bytes | None = None,
+    config_extra: dict | None = None,
 ) -> dict[str, torch.Tensor]:
     """Write ``model.safetensors`` (random, openpi layout), ``config.json`` as openpi's converter
-    writes it, and optionally ``assets/<asset_id>/norm_stats.json`` (``{"norm_stats": ...}``)
-    and ``tokenizer.model``. Returns the tensors written."""
+    writes it (``openpi_config_doc``, plus ``config_extra``'s fields), and optionally
+    ``assets/<asset_id>/norm_stats.json`` (``{"norm_stats": ...}``) and ``tokenizer.model``.
+    Returns the tensors written."""
     root = Path(directory)
     root.mkdir(parents=True, exist_ok=True)
     tensors = {
         n: t.to(dtype).contiguous() for n, t in random_tensors(openpi_shapes(cfg, tied=tied), seed).items()
     }
     save_file(tensors, str(root / "model.safetensors"))
-    (root / "config.json").write_text(
-        json.dumps(
-            {
-                "action_dim": cfg.action_pad_dim,
-                "action_horizon": cfg.horizon,
-                "paligemma_variant": "gemma_2b",
-                "action_expert_variant": "gemma_300m",
-                "precision": "float32" if dtype == torch.float32 else "bfloat16",
-            }
-        )
-    )
+    doc = {**openpi_config_doc(cfg, dtype), **(config_extra or {})}
+    (root / "config.json").write_text(json.dumps(doc, indent=2))
     if norm_stats is not None:
         d = root / "assets" / asset_id
         d.mkdir(parents=True, exist_ok=True)
@@ -180,9 +193,10 @@ _CORPUS = (
 )
 
 
-def tiny_sentencepiece(vocab_size: int = 200) -> bytes:
+def tiny_sentencepiece(vocab_size: int = 200, normalization: str = "nmt_nfkc") -> bytes:
     """A small SentencePiece model trained here from a few robot prompts (seconds, no download),
-    with Gemma's special ids: pad 0, eos 1, bos 2, unk 3. Returns the serialized model."""
+    with Gemma's special ids: pad 0, eos 1, bos 2, unk 3. ``normalization`` "identity" leaves out
+    the Unicode normalization table (about 240 KB of the file). Returns the serialized model."""
     import io
 
     import sentencepiece
@@ -199,6 +213,7 @@ def tiny_sentencepiece(vocab_size: int = 200) -> bytes:
         unk_id=3,
         hard_vocab_limit=False,
         character_coverage=1.0,
+        normalization_rule_name=normalization,
         minloglevel=2,
     )
     return buf.getvalue()

@@ -28,6 +28,16 @@ the serving path that commits writes into the caller's slots):
 ``act`` never writes: with ``write=True`` (or a [B] bool mask) it returns a ``PendingWrite``
 holding that observation's bindings, so a server can send the actions first and commit later.
 
+Memory modes (``memory=``, ``MEMORY_MODES``), one checkpoint for both:
+
+    on   the paper's T2Mem: the interface's keys and the proprio token(s) join the action
+         expert's attention, the suffix positions are [interface | proprio | actions]
+    off  pi0.5 itself (the paper's no-memory baseline): no interface pass, no proprio token;
+         the H action tokens attend to the valid prefix and to each other, at positions
+         length(prefix) + 0..H-1, as openpi's ``PI0Pytorch(pi05=True)`` computes them. Writes
+         are accepted and change nothing (``commit_write`` / ``observe`` return the states as
+         they came, with no stats); the fast state is never read.
+
 Choices the paper leaves open, made here:
   * Interface tokens run through the expert layers' weights (+ adapters on q/k/v) with the
     adaptive norms evaluated without a condition, i.e. parameter-free RMSNorm and ungated
@@ -71,7 +81,7 @@ from t2mem.kernels import dispatch
 from t2mem.kernels.dispatch import WritePlan
 from t2mem.memory import FastState, WriteStats
 from t2mem.normalize import NormStats
-from t2mem.observation import Observation, prepare, prepare_checked
+from t2mem.observation import Observation, observation_tokens, prepare, prepare_checked
 from t2mem.timing import StageTimer
 from t2mem.tokenizer import Tokenizer, get_tokenizer
 from t2mem.vit import VisionTransformer
@@ -102,6 +112,8 @@ class DenoiseContext(NamedTuple):
     ``k``/``v`` per layer are either KV buffers [B,K,P+N+S,D] (``denoise_context``: prefix and
     interface written once, the last S slots overwritten in place by each step's stream, see
     ``t2mem.blocks.with_stream``) or the cached keys alone [B,K,P+N,D] (each step concatenates).
+    With memory off (pi0.5) N = 0 and the stream is the H action tokens alone (S = H,
+    ``proprio`` [B,0,W]).
     """
 
     k: list[torch.Tensor]  # per layer [B,K,P+N+S,D] prefix, interface, stream slots (or [B,K,P+N,D])
@@ -162,6 +174,7 @@ class JointOut(NamedTuple):
 
 
 WriteArg = bool | torch.Tensor
+MEMORY_MODES = ("on", "off")
 
 
 class T2MemPolicy(nn.Module):
@@ -170,7 +183,8 @@ class T2MemPolicy(nn.Module):
     Parameters are created on ``device`` in ``dtype`` and initialized with ``seed``
     (``initialize``); ``device="meta"`` allocates and initializes nothing (parameter counts,
     checkpoint loading), nor does ``seed=None``. ``norm_stats`` maps robot units to the
-    model's (identity by default).
+    model's (identity by default). ``memory`` "on" is T2Mem, "off" pi0.5 from the same weights
+    (see the module docstring).
     """
 
     def __init__(
@@ -182,11 +196,19 @@ class T2MemPolicy(nn.Module):
         norm_stats: NormStats | None = None,
         seed: int | None = 0,
         tokenizer: Tokenizer | None = None,
+        memory: str = "on",
     ):
         super().__init__()
+        if memory not in MEMORY_MODES:
+            raise ValueError(f"memory: expected one of {list(MEMORY_MODES)}, got {memory!r}")
         self.cfg = cfg
+        self.memory_mode = memory
         # A config naming a file-backed tokenizer ("gemma") takes the loaded one (t2mem.checkpoint).
         self.tokenizer = tokenizer if tokenizer is not None else get_tokenizer(cfg.tokenizer)
+        if cfg.state_in_prompt and not hasattr(self.tokenizer, "encode_text"):
+            raise ValueError(
+                f"state_in_prompt: expected a tokenizer with encode_text (tokenizer {cfg.tokenizer!r})"
+            )
         if self.tokenizer.vocab_size > cfg.vocab_size:
             raise ValueError(
                 f"vocab_size: expected >= {self.tokenizer.vocab_size} (tokenizer {cfg.tokenizer!r})"
@@ -257,6 +279,11 @@ class T2MemPolicy(nn.Module):
         return self
 
     @property
+    def memory_on(self) -> bool:
+        """Whether the memory interface takes part (``memory="on"``, T2Mem) or not (pi0.5)."""
+        return self.memory_mode == "on"
+
+    @property
     def dtype(self) -> torch.dtype:
         """Compute dtype of the transformer stacks (FP32, or BF16 after ``cast_weights``)."""
         return self.embed.weight.dtype
@@ -319,6 +346,11 @@ class T2MemPolicy(nn.Module):
         return prepare_checked(
             observations, token_ids, self.tokenizer.pad_id, self.cfg, self.norm_stats, self.device
         )
+
+    def prompt_tokens(self, observation: Mapping[str, Any]) -> list[int]:
+        """The token ids of a (valid) observation's prompt as this config formats it: the
+        plain prompt, or with its normalized, discretized state (``state_in_prompt``)."""
+        return observation_tokens(observation, self.cfg, self.tokenizer, self.norm_stats)
 
     def _as_obs(self, obs: Observation | Sequence[Mapping[str, Any]] | Mapping[str, Any]) -> Observation:
         return obs if isinstance(obs, Observation) else self.prepare(obs)
@@ -431,13 +463,19 @@ class T2MemPolicy(nn.Module):
             mvs.append(mv)
         return InterfaceOut(ks, vs, mks, mvs, e)
 
+    def interface_pass(self, prefix: PrefixCache, states: Sequence[FastState]) -> InterfaceOut | None:
+        """``run_interface`` with memory on; None with memory off (pi0.5 has no interface)."""
+        return self.run_interface(prefix, states) if self.memory_on else None
+
     # -----------------------------------------------------------------------------------------
     # Stage 3: denoising
 
     def time_condition(self, tau: torch.Tensor) -> torch.Tensor:
         """Flow time [B] -> adaptive-norm condition [B,W]: swish(out(swish(in(sincos(tau)))))."""
         c = self.cfg
-        emb = flow.time_embedding(tau, c.expert.width, c.time_min_period, c.time_max_period).to(self.dtype)
+        emb = flow.time_embedding(
+            tau, c.expert.width, c.time_min_period, c.time_max_period, getattr(torch, c.time_embedding_dtype)
+        ).to(self.dtype)
         return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb))))
 
     def proprio_tokens(self, state: torch.Tensor) -> torch.Tensor:
@@ -445,40 +483,47 @@ class T2MemPolicy(nn.Module):
         b = state.shape[0]
         return self.state_proj(state.to(self.dtype)).view(b, self.cfg.proprio_tokens, self.cfg.expert.width)
 
-    def _stream_types(self, device: torch.device) -> torch.Tensor:
+    def _stream_types(self, device: torch.device, proprio: bool = True) -> torch.Tensor:
+        """Token types of the denoised stream: [proprio | actions], or the actions alone."""
         c = self.cfg
         return torch.cat(
             [
-                masks.types(c.proprio_tokens, masks.PROPRIO, device),
+                masks.types(c.proprio_tokens if proprio else 0, masks.PROPRIO, device),
                 masks.types(c.horizon, masks.ACTION, device),
             ]
         )
 
     def denoise_context(
-        self, prefix: PrefixCache, iface: InterfaceOut, state: torch.Tensor
+        self, prefix: PrefixCache, iface: InterfaceOut | None, state: torch.Tensor
     ) -> DenoiseContext:
         """Everything the Euler steps share (built once per observation).
 
         Keys and values per layer are KV buffers [B,K,P+N+S,D] (weights' dtype): the prefix and
         interface KV copied in once, then S stream slots (zero here) that every ``velocity``
         call overwrites in place under no-grad, so no step copies the prefix again. A context
-        serves one denoise loop at a time.
+        serves one denoise loop at a time. ``iface`` None (memory off): pi0.5's context, the
+        prefix KV alone and a stream of the H action tokens at positions length + 0..H-1.
         """
         c = self.cfg
         dev = prefix.valid.device
         b, p = prefix.valid.shape
-        n, s = c.memory.num_tokens, c.stream_len
-        k_types = torch.cat(
-            [masks.types(p, masks.PREFIX, dev), masks.types(n, masks.INTERFACE, dev), self._stream_types(dev)]
-        )
+        on = iface is not None
+        n = c.memory.num_tokens if on else 0
+        stream = self._stream_types(dev, proprio=on)
+        s = stream.shape[0]
+        k_types = torch.cat([masks.types(p, masks.PREFIX, dev), masks.types(n, masks.INTERFACE, dev), stream])
         k_valid = torch.cat([prefix.valid, prefix.valid.new_ones(b, n + s)], dim=1)  # [B,P+N+S]
-        mask = fold_mask(
-            masks.block_mask(self._stream_types(dev), k_types, k_valid), self._groups(), self.dtype
-        )
+        mask = fold_mask(masks.block_mask(stream, k_types, k_valid), self._groups(), self.dtype)
         cos, sin = self._rope(prefix.length[:, None] + n + torch.arange(s, device=dev))  # [B,S,1,D]
-        k = [kv_buffer([pk, ik], s) for pk, ik in zip(prefix.k, iface.k)]  # [B,K,P+N+S,D]
-        v = [kv_buffer([pv, iv], s) for pv, iv in zip(prefix.v, iface.v)]
-        return DenoiseContext(k, v, mask, cos, sin, self.proprio_tokens(state))
+        if on:
+            k = [kv_buffer([pk, ik], s) for pk, ik in zip(prefix.k, iface.k)]  # [B,K,P+N+S,D]
+            v = [kv_buffer([pv, iv], s) for pv, iv in zip(prefix.v, iface.v)]
+            proprio = self.proprio_tokens(state)  # [B,n_proprio,W]
+        else:
+            k = [kv_buffer([pk], s) for pk in prefix.k]  # [B,K,P+H,D]
+            v = [kv_buffer([pv], s) for pv in prefix.v]
+            proprio = prefix.k[0].new_zeros(b, 0, c.expert.width)  # [B,0,W]
+        return DenoiseContext(k, v, mask, cos, sin, proprio)
 
     def velocity(self, ctx: DenoiseContext, x_t: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
         """Predicted velocity v(x_tau, tau) [B,H,A] FP32 for noisy actions x_t [B,H,A], tau [B].
@@ -498,12 +543,14 @@ class T2MemPolicy(nn.Module):
             values = with_stream(ctx.v[l], v, total)
             x = layer.attn_residual(x, mq_attention(q, keys, values, ctx.mask), gate)
             x = layer.ffw_residual(x, cond)
-        h, _ = self.final_norm(x[:, self.cfg.proprio_tokens :], cond)  # [B,H,W]
+        h, _ = self.final_norm(x[:, ctx.proprio.shape[1] :], cond)  # [B,H,W]
         return upcast(self.action_out(h))
 
     def sample(self, ctx: DenoiseContext, noise: torch.Tensor) -> torch.Tensor:
         """Euler integration from noise [B,H,A] at tau = 1 to actions at tau = 0 (normalized)."""
-        return flow.euler_sample(lambda x, tau: self.velocity(ctx, x, tau), noise, self.cfg.num_steps)
+        return flow.euler_sample(
+            lambda x, tau: self.velocity(ctx, x, tau), noise, self.cfg.num_steps, self.cfg.euler_taus
+        )
 
     def make_noise(self, batch: int, generator: torch.Generator | None = None) -> torch.Tensor:
         """Standard normal eps [B,H,action_pad_dim] FP32 on the model's device (drawn on the
@@ -613,7 +660,7 @@ class T2MemPolicy(nn.Module):
         with timer.stage("prefix"):
             prefix = self.encode_prefix(obs)
         with timer.stage("interface"):
-            iface = self.run_interface(prefix, states)
+            iface = self.interface_pass(prefix, states)
         with timer.stage("denoise"):
             if noise is None:
                 noise = self.make_noise(b, generator)
@@ -625,7 +672,10 @@ class T2MemPolicy(nn.Module):
             sample = self.sample if self.denoiser is None else self.denoiser.sample
             x0 = sample(self.denoise_context(prefix, iface, obs.state), noise.to(self.device, torch.float32))
             actions = self.norm_stats.unnormalize_actions(x0[..., : self.cfg.action_dim])
-        pending = PendingWrite(list(states), iface.mem_k, iface.mem_v, mask) if do_write else None
+        pending = None
+        if do_write:
+            keys, values = (iface.mem_k, iface.mem_v) if iface is not None else ([], [])
+            pending = PendingWrite(list(states), keys, values, mask)
         return ActResult(actions, x0, pending, timer.ms)
 
     @torch.no_grad()
@@ -641,9 +691,12 @@ class T2MemPolicy(nn.Module):
 
         ``states`` defaults to the states the actions were computed with. Returns new states
         (the inputs are not modified; with ``in_place`` the inputs themselves, written) and
-        per-layer ``WriteStats``; timings: write (ms).
+        per-layer ``WriteStats``; timings: write (ms). With memory off: the states as they
+        came, no stats (nothing is written).
         """
         states = list(pending.states if states is None else states)
+        if not self.memory_on:
+            return StateResult(states, [], {"write": 0.0})
         self._check_states(states, pending.keys[0].shape[0])
         timer = StageTimer(sync, self.device)
         with timer.stage("write"):
@@ -666,11 +719,13 @@ class T2MemPolicy(nn.Module):
 
         ``mask`` [B] bool selects the episodes that write (all if None); ``in_place`` commits
         into ``states`` (batch B) instead of returning new ones. Timings: prefix, interface,
-        write (ms).
+        write (ms). With memory off nothing is computed: the states as they came, no stats.
         """
         obs = self._as_obs(obs)
         b = obs.batch
         self._check_states(states, b)
+        if not self.memory_on:
+            return StateResult(list(states), [], {"prefix": 0.0, "interface": 0.0, "write": 0.0})
         _, mask = self._write_mask(mask if mask is not None else True, b, self.device)
         timer = StageTimer(sync, self.device)
         with timer.stage("prefix"):
@@ -711,12 +766,12 @@ class T2MemPolicy(nn.Module):
             noise, tau: fixed eps [B,H,A] and flow time [B]; sampled otherwise
                 (tau ~ Beta(1.5, 1) * 0.999 + 0.001).
         Returns: per-chunk loss [B] (masked MSE of v - (eps - A), normalized by valid elements)
-        and the post-write states.
+        and the post-write states. With memory off: pi0.5's loss, nothing written.
         """
         b = obs.batch
         self._check_states(states, b)
         prefix = self.encode_prefix(obs)
-        iface = self.run_interface(prefix, states)
+        iface = self.interface_pass(prefix, states)
         loss = None
         if actions is not None:
             a = actions.to(self.device, torch.float32)
@@ -730,7 +785,7 @@ class T2MemPolicy(nn.Module):
             v = self.velocity(ctx, flow.noisy_actions(a, eps, t), t)
             loss = flow.masked_chunk_mse(v, flow.velocity_target(a, eps), self.loss_mask(valid, b))
         do_write, mask = self._write_mask(write, b, self.device)
-        if do_write:
+        if do_write and iface is not None:
             new, stats = self.apply_write(states, iface.mem_k, iface.mem_v, mask)
         else:
             new, stats = list(states), None
@@ -746,8 +801,10 @@ class T2MemPolicy(nn.Module):
 
         Every token type goes through its own weights, all queries attend jointly under the
         full mask of ``t2mem.masks``, and the memory is read inside the pass. Nothing is cached
-        or reused: this is the reference the cached stages must equal.
+        or reused: this is the reference the cached stages must equal (memory on only).
         """
+        if not self.memory_on:
+            raise ValueError("joint_forward: the T2Mem reference pass (memory on); got memory 'off'")
         c = self.cfg
         b = obs.batch
         xp, valid = self.embed_prefix(obs)  # [B,P,Wv]

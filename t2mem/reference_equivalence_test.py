@@ -13,6 +13,7 @@ modules without the ``vision_model.`` level that openpi's pinned 4.53 has; the e
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -26,7 +27,7 @@ from transformers.models.paligemma.modeling_paligemma import PaliGemmaForConditi
 from t2mem.blocks import fold_mask, mq_attention
 from t2mem.config import MemoryConfig, PolicyConfig, TransformerConfig, VisionConfig
 from t2mem.openpi_import import import_openpi
-from t2mem.openpi_layout import P, openpi_shapes, random_tensors, tiny_sentencepiece
+from t2mem.openpi_layout import P, openpi_config_doc, openpi_shapes, random_tensors, tiny_sentencepiece
 from t2mem.testing import torch_threads
 
 TOL = dict(rtol=1e-5, atol=1e-5)
@@ -106,6 +107,8 @@ def export_openpi(model: PaliGemmaForConditionalGeneration, cfg: PolicyConfig, d
     tensors.update(random_tensors(rest, seed=1))
     save_file(tensors, str(directory / "model.safetensors"))
     (directory / "tokenizer.model").write_bytes(spm)
+    doc = {**openpi_config_doc(cfg), "max_token_len": cfg.max_prompt_tokens, "discrete_state_input": False}
+    (directory / "config.json").write_text(json.dumps(doc))
 
 
 @pytest.fixture(scope="module")

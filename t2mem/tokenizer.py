@@ -10,11 +10,18 @@ Prompts are encoded as openpi does for pi0-style inputs (the state is not in the
 feeds it through its proprio projection): ``sp.encode(cleaned, add_bos=True) + sp.encode("\\n")``
 with ``cleaned = prompt.strip()`` and "_" and newlines replaced by spaces.
 
+With the config's ``state_in_prompt`` (openpi's discrete state input, pi0.5's default and
+``pi05_droid``'s), the prompt carries the normalized state: ``prompt_tokens`` encodes
+``"Task: {cleaned}, State: {b_1} ... {b_D};\nAction: "`` (``state_prompt``) with a bos and no
+separate "\n", where b_i is the bin of state value i among 256 equal bins of [-1, 1]
+(``discretize_state``: -1 below the range, 255 from its last edge up).
+
 A real tokenizer plugs in by registering a factory under a new name::
 
     register("my-spm", lambda: MySentencePieceTokenizer(path))
 
-Any object with ``vocab_size``, ``pad_id`` and ``encode(text) -> list[int]`` will do.
+Any object with ``vocab_size``, ``pad_id`` and ``encode(text) -> list[int]`` will do (and
+``encode_text(text)``, bos + the text's pieces, for ``state_in_prompt``).
 """
 
 from __future__ import annotations
@@ -23,7 +30,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
 import torch
+
+STATE_BINS = 256  # discretized state: equal bins over [-1, 1]
 
 
 class Tokenizer(Protocol):
@@ -43,8 +53,11 @@ class ByteTokenizer:
     vocab_size = 256 + 3
 
     def encode(self, text: str) -> list[int]:
-        cleaned = text.strip().replace("_", " ").replace("\n", " ") + "\n"
-        return [self.bos_id] + [b + self.offset for b in cleaned.encode("utf-8")]
+        return self.encode_text(clean_prompt(text) + "\n")
+
+    def encode_text(self, text: str) -> list[int]:
+        """bos + the bytes of ``text`` as it is (no cleaning)."""
+        return [self.bos_id] + [b + self.offset for b in text.encode("utf-8")]
 
     def decode(self, ids: Sequence[int]) -> str:
         data = bytes(i - self.offset for i in ids if i >= self.offset)
@@ -98,8 +111,37 @@ class SentencePieceTokenizer:
     def encode(self, text: str) -> list[int]:
         return self._sp.encode(clean_prompt(text), add_bos=True) + self._sp.encode("\n")
 
+    def encode_text(self, text: str) -> list[int]:
+        """bos + the pieces of ``text`` as it is (no cleaning, nothing appended)."""
+        return self._sp.encode(text, add_bos=True)
+
     def decode(self, ids: Sequence[int]) -> str:
         return self._sp.decode([int(i) for i in ids])
+
+
+def discretize_state(state: np.ndarray) -> list[int]:
+    """The bin of each value of a normalized state [D] among ``STATE_BINS`` equal bins of
+    [-1, 1]: i where edge_i <= x < edge_(i+1), edges -1 + 2 i / 256 (i < 256); -1 below -1,
+    255 from 1 - 2/256 up. Computed in float64."""
+    edges = np.linspace(-1.0, 1.0, STATE_BINS + 1)[:-1]  # [256] left edges
+    x = np.asarray(state, dtype=np.float64).reshape(-1)
+    return [int(i) for i in np.searchsorted(edges, x, side="right") - 1]
+
+
+def state_prompt(prompt: str, bins: Sequence[int]) -> str:
+    """openpi's pi0.5 prompt with the state: ``"Task: {cleaned}, State: 1 2 3;\nAction: "``."""
+    return f"Task: {clean_prompt(prompt)}, State: {' '.join(str(int(b)) for b in bins)};\nAction: "
+
+
+def prompt_tokens(tokenizer: Tokenizer, prompt: str, state: np.ndarray | None = None) -> list[int]:
+    """The prompt's token ids: ``tokenizer.encode(prompt)`` without a state; with the normalized
+    state [D] (``state_in_prompt``), bos + ``state_prompt(prompt, discretize_state(state))``."""
+    if state is None:
+        return tokenizer.encode(prompt)
+    encode_text = getattr(tokenizer, "encode_text", None)
+    if encode_text is None:
+        raise TokenizerError(f"{type(tokenizer).__name__}: no encode_text, needed for a state in the prompt")
+    return encode_text(state_prompt(prompt, discretize_state(state)))
 
 
 TOKENIZER_FILE = "tokenizer.model"

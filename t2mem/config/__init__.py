@@ -83,6 +83,8 @@ class MemoryConfig:
 
 
 LORA_TARGETS = ("q", "k", "v", "o", "gate_up", "down")  # the VLM layer's linear maps
+TIME_EMBEDDING_DTYPES = ("float32", "float64")
+EULER_TAUS = ("exact", "float32_sum")  # t2mem.flow.EULER_TAUS (this module imports nothing of the model)
 
 
 @dataclass(frozen=True)
@@ -140,6 +142,16 @@ class PolicyConfig:
     time_beta_alpha: float = 1.5  # training tau ~ Beta(alpha, 1) * 0.999 + 0.001
     time_min_period: float = 4e-3  # sincos flow-time embedding
     time_max_period: float = 4.0
+    # Precision of the flow-time sin/cos (``t2mem.flow.time_embedding``): "float32", or "float64"
+    # as openpi computes it (what a checkpoint imported from openpi was trained with).
+    time_embedding_dtype: str = "float32"
+    # The Euler steps' flow times (``t2mem.flow.euler_taus``): "exact" 1 - k / num_steps, or
+    # "float32_sum" as openpi's sampler accumulates them.
+    euler_taus: str = "exact"
+    # openpi's discrete state input (pi0.5's ``discrete_state_input``): the normalized state,
+    # discretized into 256 bins over [-1, 1], is written into the prompt
+    # ("Task: ..., State: ...;\nAction: "); the proprio token still carries it to the expert.
+    state_in_prompt: bool = False
     rope_base: float = 1e4  # RoPE of the joint attention (half-split, Gemma convention)
     norm_eps: float = 1e-6
     vlm_lora: LoRAConfig = field(default_factory=LoRAConfig)  # rank 0: none (merged or never added)
@@ -165,6 +177,15 @@ class PolicyConfig:
         need(0 < self.action_dim <= self.action_pad_dim, "need 0 < action_dim <= action_pad_dim")
         need(self.max_prompt_tokens >= 1 and self.horizon >= 1 and self.num_steps >= 1, "sizes >= 1")
         need(self.proprio_tokens >= 1, "proprio_tokens >= 1")
+        need(
+            self.euler_taus in EULER_TAUS,
+            f"euler_taus: expected one of {list(EULER_TAUS)}, got {self.euler_taus!r}",
+        )
+        need(
+            self.time_embedding_dtype in TIME_EMBEDDING_DTYPES,
+            f"time_embedding_dtype: expected one of {list(TIME_EMBEDDING_DTYPES)}, "
+            f"got {self.time_embedding_dtype!r}",
+        )
 
     # -- derived sizes
 

@@ -59,7 +59,8 @@ def test_init_from_an_imported_pi05_takes_its_config_and_tokenizer(synthetic_dat
     write_openpi_checkpoint(
         pi05, get_config("tiny"), seed=3, norm_stats=stats, tokenizer_model=tiny_sentencepiece(200)
     )
-    assert import_main(["--openpi", str(pi05), "--config", "tiny", "--out", str(imported)]) == 0
+    args = ["--openpi", str(pi05), "--config", "tiny", "--out", str(imported), "--max-token-len", "48"]
+    assert import_main([*args, "--discrete-state-input", "false"]) == 0
     run_cli(
         "--data",
         str(synthetic_data),

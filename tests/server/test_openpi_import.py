@@ -44,7 +44,11 @@ def imported(tmp_path_factory):
     )
     out = root / "t2mem"
     done = subprocess.run(
-        [*IMPORT, "--openpi", str(root / "openpi"), "--config", "tiny", "--out", str(out)],
+        [
+            *IMPORT,
+            *("--openpi", str(root / "openpi"), "--config", "tiny", "--out", str(out)),
+            *("--max-token-len", "48", "--discrete-state-input", "false"),
+        ],
         capture_output=True,
         text=True,
         timeout=300,
