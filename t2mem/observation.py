@@ -70,12 +70,19 @@ class Observation:
 
 
 def resize_with_pad(image: torch.Tensor, size: int) -> torch.Tensor:
-    """uint8 [H,W,3] -> uint8 [size,size,3]: keep the aspect ratio, pad with black, centered."""
+    """uint8 [H,W,3] -> uint8 [size,size,3]: keep the aspect ratio, pad with black, centered.
+
+    The sizes are openpi's (``resize_with_pad``, after tf.image.resize_with_pad): ratio =
+    max(H, W) / size, the image resized to int(H / ratio) x int(W / ratio), the padding split
+    with its odd pixel at the bottom / right. The interpolation is bilinear with antialiasing
+    (a triangle filter widened when downsampling, as jax.image.resize's "linear"), rounded to
+    uint8; measured against openpi's on 20 x 28, 18 x 30 and 20 x 24 images, a pixel differs by
+    at most 1 (``tests/server/test_openpi_presets.py``)."""
     h, w = image.shape[:2]
     if (h, w) == (size, size):
         return image
-    scale = size / max(h, w)
-    nh, nw = max(1, round(h * scale)), max(1, round(w * scale))
+    ratio = max(w / size, h / size)
+    nh, nw = max(1, int(h / ratio)), max(1, int(w / ratio))
     x = image.permute(2, 0, 1).unsqueeze(0).float()  # [1,3,H,W]
     x = F.interpolate(x, size=(nh, nw), mode="bilinear", antialias=True, align_corners=False)
     out = torch.zeros(3, size, size)

@@ -1,13 +1,22 @@
 """The openpi observation presets (t2mem_server.openpi_presets): openpi's example requests (the keys of
-its LIBERO, DROID and ALOHA clients) mapped to t2mem's observation, and the refusals."""
+its LIBERO, DROID and ALOHA clients) mapped to t2mem's observation, and the refusals; and the
+mapping held to what openpi's own input and output transforms made of fixed requests
+(``t2mem/testdata/preset_golden.safetensors``, made once by ``t2mem/testdata/make_preset_golden.py``
+with openpi's ``LiberoInputs``, ``DroidInputs``, ``AlohaInputs``, ``ResizeImages`` and outputs)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
+import torch
+from safetensors.torch import load_file
 
+import t2mem
+from t2mem.observation import resize_with_pad
 from t2mem_protos.errors import InvalidArgument
-from t2mem_server.openpi_presets import CheckpointShapes, ObservationMap, PresetError
+from t2mem_server.openpi_presets import PADDING, CheckpointShapes, ObservationMap, PresetError
 
 SHAPES = CheckpointShapes("tiny", ("front", "wrist"), 64, 5)
 RNG = np.random.default_rng(0)
@@ -73,10 +82,10 @@ def test_aloha_on_a_two_camera_checkpoint_reads_openpis_first_two_slots() -> Non
     assert "unused: images.cam_right_wrist, images.cam_low" in mapping.describe()
 
 
-def test_libero_on_a_three_camera_pi05_checkpoint_pads_a_black_right_wrist() -> None:
+def test_libero_on_a_three_camera_pi05_checkpoint_masks_the_padding_right_wrist() -> None:
     shapes = CheckpointShapes("reference", ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"), 224, 8)
     mapping = ObservationMap("libero", shapes)
-    assert mapping.camera_keys["right_wrist_0_rgb"] == "(black image)"
+    assert mapping.camera_keys["right_wrist_0_rgb"] == PADDING
     image = _img(96, 128, 3)
     obs = mapping.observation(
         {
@@ -88,6 +97,8 @@ def test_libero_on_a_three_camera_pi05_checkpoint_pads_a_black_right_wrist() -> 
     assert list(obs["images"]) == list(shapes.cameras)
     black = obs["images"]["right_wrist_0_rgb"]
     assert black.shape == image.shape and black.dtype == np.uint8 and not black.any()
+    # openpi's image mask: the padding camera is sent but not seen
+    assert obs["image_mask"] == {"base_0_rgb": True, "left_wrist_0_rgb": True, "right_wrist_0_rgb": False}
 
 
 def test_float_images_in_unit_range_become_uint8() -> None:
@@ -96,7 +107,7 @@ def test_float_images_in_unit_range_become_uint8() -> None:
         {"observation/image": image, "observation/wrist_image": image, "observation/state": np.zeros(5)}
     )
     assert obs["images"]["front"].dtype == np.uint8
-    np.testing.assert_array_equal(obs["images"]["front"], np.round(image * 255).astype(np.uint8))
+    np.testing.assert_array_equal(obs["images"]["front"], (image * 255).astype(np.uint8))  # openpi truncates
 
 
 def test_a_state_of_the_wrong_length_names_the_preset_and_the_checkpoint() -> None:
@@ -126,7 +137,7 @@ def test_a_preset_with_fewer_cameras_than_the_checkpoint_is_refused_at_start() -
         ObservationMap("droid", four)
     assert str(info.value) == (
         "--openpi-preset droid: has 3 camera slots (observation/exterior_image_1_left, "
-        "observation/wrist_image_left, (black image)); checkpoint 'big': 4 cameras [a, b, c, d] at "
+        f"observation/wrist_image_left, {PADDING}); checkpoint 'big': 4 cameras [a, b, c, d] at "
         "224x224, state [8]: expected a preset with at least 4 cameras"
     )
     with pytest.raises(PresetError, match="expected one of"):
@@ -169,3 +180,61 @@ def test_native_passes_t2mems_dict_with_the_state_cast() -> None:
     assert out["images"] is obs["images"] and out["state"].dtype == np.float32
     with pytest.raises(InvalidArgument, match=r"^observation/image: expected a key of openpi preset native"):
         ObservationMap("native", SHAPES).observation({"observation/image": _img(8, 8, 3)})
+
+
+GOLDEN = Path(t2mem.__file__).resolve().parent / "testdata" / "preset_golden.safetensors"
+PI05_CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+
+
+def golden_request(golden: dict[str, torch.Tensor], preset: str) -> dict:
+    out: dict = {"prompt": "p"}
+    head = f"{preset}.request."
+    for key, value in golden.items():
+        if key.startswith(head):
+            *parents, leaf = key[len(head) :].split(".")
+            node = out
+            for p in parents:
+                node = node.setdefault(p, {})
+            node[leaf] = value.numpy()
+    return out
+
+
+@pytest.mark.parametrize("preset", ["libero", "droid", "aloha"])
+def test_presets_do_what_openpis_transforms_do(preset: str) -> None:
+    """Cameras, channel order, float images, padding cameras (masked), the state (ALOHA's in pi0's
+    space), the resize, and the actions openpi's output transforms return (ALOHA's absolute and back
+    in Aloha's space), on a three-camera pi0.5 checkpoint."""
+    golden = load_file(str(GOLDEN))
+    state = golden[f"{preset}.state"].numpy()
+    mapping = ObservationMap(preset, CheckpointShapes("pi05", PI05_CAMERAS, 16, state.shape[0]))
+    obs = mapping.observation(golden_request(golden, preset))
+    shown = obs.get("image_mask", {})
+    for camera in PI05_CAMERAS:
+        np.testing.assert_array_equal(obs["images"][camera], golden[f"{preset}.image.{camera}"].numpy())
+        assert shown.get(camera, True) == bool(golden[f"{preset}.image_mask.{camera}"]), camera
+        resized = resize_with_pad(torch.from_numpy(obs["images"][camera]), 16).numpy().astype(int)
+        theirs = golden[f"{preset}.resized.{camera}"].numpy().astype(int)
+        assert resized.shape == theirs.shape and np.abs(resized - theirs).max() <= 1, (
+            camera
+        )  # see resize_with_pad
+    np.testing.assert_allclose(obs["state"], state, rtol=0, atol=1e-6)
+    actions = mapping.actions(golden[f"{preset}.model_actions"].numpy(), obs)
+    np.testing.assert_allclose(actions, golden[f"{preset}.actions"].numpy(), rtol=0, atol=1e-5)
+
+
+def test_aloha_images_must_be_channel_first() -> None:
+    with pytest.raises(InvalidArgument, match=r"^images.cam_high: expected a channel-first image \[3,H,W\]"):
+        ObservationMap("aloha", SHAPES).observation(
+            {"images": {"cam_high": _img(8, 8, 3)}, "state": np.zeros(5)}
+        )
+
+
+def test_aloha_without_a_wrist_camera_masks_it() -> None:
+    obs = ObservationMap("aloha", SHAPES).observation(
+        {"images": {"cam_high": _img(3, 8, 8)}, "state": np.zeros(5)}
+    )
+    assert obs["image_mask"] == {"front": True, "wrist": False} and not obs["images"]["wrist"].any()
+    with pytest.raises(InvalidArgument, match=r"^images.cam_high: expected a camera image"):
+        ObservationMap("aloha", SHAPES).observation(
+            {"images": {"cam_left_wrist": _img(3, 8, 8)}, "state": np.zeros(5)}
+        )
