@@ -311,6 +311,9 @@ def main(argv: list[str] | None = None) -> int:
                 else None
             )
             config = EngineConfig(
+                # half the prediction horizon, at most the default 32 (a pi0.5 import predicts 10
+                # to 50 actions)
+                execution_horizon=min(EngineConfig.execution_horizon, max(1, policy.cfg.horizon // 2)),
                 max_batch=args.max_batch,
                 max_queue_delay_ms=args.max_queue_delay_ms,
                 max_queue=args.max_queue,
