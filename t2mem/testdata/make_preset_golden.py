@@ -58,8 +58,11 @@ def requests(rng: np.random.Generator) -> dict[str, dict]:
             "prompt": "open the drawer",
         },
         "aloha": {
-            "images": {"cam_high": img(3, 20, 24), "cam_left_wrist": rng.random((3, 20, 24)).astype(np.float32),
-                       "cam_low": img(3, 20, 24)},  # fmt: skip
+            "images": {
+                "cam_high": img(3, 20, 24),
+                "cam_left_wrist": rng.random((3, 20, 24)).astype(np.float32),
+                "cam_low": img(3, 20, 24),
+            },
             "state": np.r_[rng.normal(size=6), rng.random(), rng.normal(size=6), rng.random()],
             "prompt": "fold the towel",
         },
@@ -77,12 +80,12 @@ def flat(prefix: str, value: object, out: dict[str, torch.Tensor]) -> None:
 
 
 def main() -> int:
-    stand_in(("orbax", "orbax.checkpoint", "openpi.models.utils.fsq_tokenizer", "openpi.shared.download", "augmax"))
-    from safetensors.torch import save_file
-
+    stand_in(("orbax", "orbax.checkpoint", "openpi.models.utils.fsq_tokenizer", "openpi.shared.download"))
+    stand_in(("augmax",))
     from openpi import transforms
     from openpi.models import model as _model
     from openpi.policies import aloha_policy, droid_policy, libero_policy
+    from safetensors.torch import save_file
 
     rng = np.random.default_rng(0)
     reqs = requests(rng)
