@@ -62,3 +62,13 @@ def test_the_import_follows_openpis_config(golden):
     cfg = golden_config(golden, discrete_state_input=True)
     assert (cfg.horizon, cfg.action_pad_dim, cfg.action_dim, cfg.proprio_dim) == (10, 8, 6, 7)
     assert cfg.max_prompt_tokens == 48 and cfg.state_in_prompt and cfg.time_embedding_dtype == "float64"
+
+
+def test_the_deviation_at_import_is_the_added_keys_not_the_read(golden):
+    """``python -m t2mem.pi05_deviation``'s figures: T2Mem's context equals act's (checked inside),
+    the added keys move the actions, the near-silent read barely does."""
+    from t2mem.pi05_deviation import deviations
+
+    full, keys, positions, proprio, gate, written = (d.max_abs for d in deviations(golden, "state", writes=2))
+    assert full > 100 * ACTION_TOL and keys > 100 * ACTION_TOL and positions > 100 * ACTION_TOL
+    assert 0 < gate < full / 1000 and 0 < written < full and proprio > 0
