@@ -7,7 +7,9 @@
 Every shipped task is accepted (``--task``, any difficulty the task has, e.g. ``easy-continuous``);
 ``--conditions`` defaults to the task's (``t2mem_evaluation.conditions.default_conditions``: VideoUnmask's
 seven, the others every condition defined for them) and must be among those defined for it.
-Without ``--server`` a local ``t2mem-serve --ckpt CKPT`` runs for the evaluation. Environment
+Without ``--server`` a local ``t2mem-serve --ckpt CKPT`` runs for the evaluation, and for the
+``pi05`` condition ("pi0.5 (no memory)") a second one with ``--memory off`` (with ``--server``:
+``--pi05-server HOST:PORT``, a running ``t2mem-serve --memory off`` of the same checkpoint). Environment
 seeds ``first-seed ..`` (held out: training data starts at seed 0) are the target episodes of
 every condition; ``--seeds`` sampling seeds per episode. Writes ``eval.md``, ``eval.json`` and
 ``eval.png`` to ``--out`` (default ``out/eval/<checkpoint name>``). ``--data`` reports how many
@@ -29,6 +31,7 @@ check.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 import time
@@ -43,6 +46,7 @@ from t2mem_evaluation import report
 from t2mem_evaluation.conditions import (
     CONDITIONS,
     CUP_PREFIX_TASKS,
+    MEMORY_OFF,
     SANITY,
     Outcome,
     conflicting_donors,
@@ -102,6 +106,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     p.add_argument("--workers", type=int, default=2, help="concurrent episodes (worker threads)")
     p.add_argument("--server", help="host:port of a running server with this checkpoint")
+    p.add_argument("--pi05-server", help="host:port of a running --memory off server of it (condition pi05)")
     p.add_argument("--transport", choices=("grpc", "http"), default="grpc")
     p.add_argument("--server-threads", type=int, default=1, help="torch threads of the local server")
     p.add_argument(
@@ -124,6 +129,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     task = TASKS[args.task]
     if args.difficulty not in task.difficulties:
         p.error(f"--difficulty {args.difficulty}: {args.task} has {', '.join(task.difficulties)}")
+    if args.server and not args.pi05_server and MEMORY_OFF[0] in (args.conditions or ()):
+        p.error("--conditions pi05 with --server: pass --pi05-server HOST:PORT (t2mem-serve --memory off)")
     allowed = task_conditions(args.task)
     if args.conditions is None:
         args.conditions = list(default_conditions(args.task))
@@ -270,8 +277,11 @@ def overlap(data_dir: Path, facts: dict[int, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def evaluate(args: argparse.Namespace, address: str) -> tuple[list[Outcome], dict[int, int], int]:
-    """Every job against the server at ``address``: (outcomes, donors, the server's write stride)."""
+def evaluate(
+    args: argparse.Namespace, address: str, pi05_address: str | None = None
+) -> tuple[list[Outcome], dict[int, int], int]:
+    """Every job against the server at ``address`` (``pi05``'s against the memory-off server at
+    ``pi05_address``): (outcomes, donors, the server's write stride)."""
     from t2mem_client.sdk import T2MemClient
     from t2mem_client.tasks import make
 
@@ -292,16 +302,24 @@ def evaluate(args: argparse.Namespace, address: str) -> tuple[list[Outcome], dic
         bar.update(1)
         bar.set_postfix_str(" ".join(f"{c} {100 * sum(v) / len(v):.0f}%" for c, v in done.items()))
 
+    groups = [(address, [j for j in jobs if j.condition not in MEMORY_OFF])]
+    groups.append((pi05_address, [j for j in jobs if j.condition in MEMORY_OFF]))
+    outcomes: list[Outcome] = []
     try:
-        outcomes = run_jobs(
-            jobs,
-            address,
-            make_env,
-            difficulty=args.difficulty,
-            workers=args.workers,
-            transport=args.transport,
-            on_done=on_done,
-        )
+        for where, part in groups:
+            if not part:
+                continue
+            if where is None:
+                raise ValueError("condition pi05: expected a --memory off server, got none")
+            outcomes += run_jobs(
+                part,
+                where,
+                make_env,
+                difficulty=args.difficulty,
+                workers=args.workers,
+                transport=args.transport,
+                on_done=on_done,
+            )
     finally:
         bar.close()
     return outcomes, donors, stride
@@ -325,10 +343,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = time.perf_counter()
     try:
         if args.server:
-            outcomes, donors, write_stride = evaluate(args, args.server)
+            outcomes, donors, write_stride = evaluate(args, args.server, args.pi05_server)
         else:
-            with LocalServer.start(args.ckpt, ["--threads", str(args.server_threads)]) as server:
-                outcomes, donors, write_stride = evaluate(args, server.address(args.transport))
+            threads = ["--threads", str(args.server_threads)]
+            with contextlib.ExitStack() as stack:
+                server = stack.enter_context(LocalServer.start(args.ckpt, threads))
+                pi05 = None
+                if any(c in MEMORY_OFF for c in args.conditions):
+                    pi05 = stack.enter_context(LocalServer.start(args.ckpt, [*threads, "--memory", "off"]))
+                outcomes, donors, write_stride = evaluate(
+                    args, server.address(args.transport), pi05.address(args.transport) if pi05 else None
+                )
     except LocalServerError as err:
         print(f"t2mem-eval: {err}", file=sys.stderr)
         return 2

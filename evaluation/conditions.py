@@ -20,6 +20,11 @@ is given:
                  execution (ButtonUnmask, no prefix) those writes are what carries it; without
                  them the memory stays W0
 
+Baseline: ``pi05`` plays the normal protocol against a server of the same checkpoint with
+``--memory off`` (``T2MemPolicy`` memory "off": pi0.5 itself, no interface keys, no proprio token;
+its writes change nothing): the paper's "pi0.5 without memory" from one checkpoint. The
+evaluator gives its episodes that server's client; ``run_condition`` plays them as ``normal``.
+
 Sanity check (not a memory intervention): ``view`` replaces the images of the first observation
 by prefix frame 8 (the binding visible, the gripper at the same start pose), with every write
 disabled: whether the policy acts correctly when the binding is in plain sight.
@@ -51,8 +56,10 @@ CONDITIONS = (
     "prefix_pre",
     "prefix_post",
     "no_exec_writes",
+    "pi05",
 )
 SANITY = ("view",)
+MEMORY_OFF = ("pi05",)  # conditions served by a --memory off server
 VIDEO_UNMASK_DEFAULT = CONDITIONS[:7]  # what ``t2mem-eval --task VideoUnmask`` runs unless told
 PREFIX_TASKS = ("VideoUnmask", "MoveCube")  # the tasks with a demonstration prefix
 CUP_PREFIX_TASKS = ("VideoUnmask",)  # ... whose prefix shows the binding before frame 32
@@ -65,7 +72,7 @@ def task_conditions(task: str) -> tuple[str, ...]:
     one they repeat normal and no_exec_writes). VideoUnmask only: conflict (donor pairing by prompt
     colour and cup), prefix_pre / prefix_post (its occlusion frame) and view (its prefix frame 8).
     """
-    allowed = {"normal", "no_writes", "no_exec_writes"}
+    allowed = {"normal", "no_writes", "no_exec_writes", "pi05"}
     if task in PREFIX_TASKS:
         allowed |= {"empty", "prefix_all"}
     if task in CUP_PREFIX_TASKS:
@@ -75,10 +82,11 @@ def task_conditions(task: str) -> tuple[str, ...]:
 
 def default_conditions(task: str) -> tuple[str, ...]:
     """What ``t2mem-eval`` runs without ``--conditions``: VideoUnmask's original seven, else every
-    condition of :func:`task_conditions` except the sanity checks."""
+    condition of :func:`task_conditions` except the sanity checks and ``pi05`` (it needs a second
+    server: ask for it)."""
     if task == "VideoUnmask":
         return VIDEO_UNMASK_DEFAULT
-    return tuple(c for c in task_conditions(task) if c not in SANITY)
+    return tuple(c for c in task_conditions(task) if c not in SANITY + MEMORY_OFF)
 
 
 @dataclass(frozen=True)
@@ -191,7 +199,7 @@ def run_condition(
             n = len(env.reset(seed=seed, difficulty=difficulty)[1]["demo"])
             frames = prefix_window(n, client.horizons.write_stride, condition.removeprefix("prefix_"))
             kwargs["schedule"] = WriteSchedule(demo=frames, execution=False)
-        elif condition != "normal":
+        elif condition not in ("normal", "pi05"):  # pi05: the normal protocol, a memory-off server
             raise ValueError(f"condition: expected one of {list(CONDITIONS + SANITY)}, got {condition!r}")
         r = run_episode(env, client, seed, difficulty, noise_seed=noise_seed, **kwargs)
         success, failure, reason, steps = r.success, r.failure, r.reason, r.steps

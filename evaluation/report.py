@@ -28,6 +28,7 @@ LABELS = {
     "prefix_post": "prefix writes only: after occlusion",
     "no_exec_writes": "prefix writes only, execution writes disabled",
     "view": "sanity: binding in view at step 0, no writes",
+    "pi05": "\u03c00.5 (no memory), same checkpoint",
 }
 
 

@@ -247,3 +247,19 @@ def test_prepare_validates_and_resizes():
     for o, msg in bad:
         with pytest.raises(ObservationError, match=msg):
             prepare(o, cfg, tok, norm)
+
+
+def test_discretized_state_bins_and_prompt_follow_openpi():
+    """256 equal bins over [-1, 1] (openpi's np.digitize over linspace(-1, 1, 257)[:-1], minus 1):
+    -1 below the range, 255 from its last edge up."""
+    import numpy as np
+
+    from t2mem.tokenizer import ByteTokenizer, discretize_state, prompt_tokens, state_prompt
+
+    x = np.array([-1.5, -1.0, -1.0 + 1 / 128 - 1e-9, -1.0 + 1 / 128, 0.0, 0.999, 1.0, 7.0])
+    assert discretize_state(x) == [-1, 0, 0, 1, 128, 255, 255, 255]
+    text = state_prompt("  pick_up\nthe cube ", [3, 250])
+    assert text == "Task: pick up the cube, State: 3 250;\nAction: "
+    tok = ByteTokenizer()
+    assert prompt_tokens(tok, "pick", np.array([0.0])) == tok.encode_text("Task: pick, State: 128;\nAction: ")
+    assert prompt_tokens(tok, "pick") == tok.encode("pick")

@@ -321,3 +321,54 @@ def test_cli_import_then_load_and_act(openpi_dir, tmp_path, capsys):
         in capsys.readouterr().err
     )
     assert not (tmp_path / "never").exists()
+
+
+def _config_error(d, **kw) -> str:
+    with pytest.raises(OpenpiImportError) as e:
+        import_openpi(d, get_config("tiny"), **kw)
+    return str(e.value)
+
+
+def test_openpis_config_is_read_and_what_cannot_be_mapped_is_refused_by_field(tmp_path, spm):
+    d = tmp_path / "pi05"
+    write_openpi_checkpoint(d, get_config("tiny"), norm_stats=STATS, tokenizer_model=spm)
+    doc = json.loads((d / "config.json").read_text())
+    assert doc == {"action_dim": 32, "action_horizon": 64, "precision": "float32"}  # the converter's fields
+    assert "field 'max_token_len': not in config.json; name the training config with --openpi-config" in (
+        _config_error(d)
+    )
+    got = import_openpi(d, get_config("tiny"), overrides=PROMPT)
+    assert (got.policy.cfg.horizon, got.policy.cfg.max_prompt_tokens) == (64, 48)
+    assert got.openpi_config.sources[0] == ("action_dim", str(d / "config.json"))
+    # a training config whose horizon is not the file's
+    assert "field 'action_horizon': " in _config_error(d, train_config="pi05_libero")
+    (d / "config.json").write_text(json.dumps({**doc, "action_horizon": 10}))
+    cfg = import_openpi(d, get_config("tiny"), train_config="pi05_libero").policy.cfg
+    assert (cfg.horizon, cfg.max_prompt_tokens, cfg.state_in_prompt) == (10, 200, False)
+    cfg = import_openpi(
+        d, get_config("tiny"), overrides={"max_token_len": 64, "discrete_state_input": True}
+    ).policy.cfg
+    assert (cfg.horizon, cfg.max_prompt_tokens, cfg.state_in_prompt) == (10, 64, True)
+    for bad, field in (
+        ({**doc, "pi05": False}, "field 'pi05': expected true, got false (a pi0 checkpoint"),
+        ({**doc, "paligemma_variant": "gemma_2b"}, "field 'paligemma_variant': gemma_2b has"),
+        ({**doc, "paligemma_variant": "gemma_7b"}, "field 'paligemma_variant': expected one of"),
+        ({**doc, "action_expert": 3}, "field 'action_expert': expected one of openpi's Pi0Config fields"),
+        ({**doc, "action_horizon": "10"}, "field 'action_horizon': expected int, got '10'"),
+        ({"format": "t2mem-checkpoint"}, "a T2Mem checkpoint, not openpi's"),
+    ):
+        (d / "config.json").write_text(json.dumps(bad))
+        assert field in _config_error(d, overrides=PROMPT), bad
+    (d / "config.json").unlink()
+    assert "expected openpi's config.json" in _config_error(d, overrides=PROMPT)
+
+
+def test_cli_refuses_before_allocating_and_names_the_field(tmp_path, spm, capsys):
+    d = tmp_path / "pi05"
+    write_openpi_checkpoint(d, get_config("tiny"), tokenizer_model=spm)
+    out = tmp_path / "never"
+    assert main(["--openpi", str(d), "--config", "tiny", "--out", str(out)]) == 2
+    assert "field 'max_token_len'" in capsys.readouterr().err and not out.exists()
+    (d / "model.safetensors").unlink()
+    assert main(["--openpi", str(d), "--config", "tiny", "--out", str(out), "--max-token-len", "48"]) == 2
+    assert "model.safetensors" in capsys.readouterr().err and not out.exists()

@@ -136,3 +136,15 @@ def test_held_out_seeds_of_the_bundled_checkpoint():
     assert held["trained_on"] == list(range(100, 120))
     held = eval_cli.held_out(ckpt, "ButtonUnmask", "easy-continuous", list(range(1490, 1510)))
     assert held["trained_on"] == list(range(1490, 1500))
+
+
+def test_eval_pi05_needs_a_memory_off_server_beside_a_given_one(tmp_path: Path, capsys):
+    """``pi05`` ("pi0.5 (no memory)") is defined for every task, run only when asked (a second,
+    --memory off server), and with --server it needs --pi05-server."""
+    for name in TASKS:
+        assert "pi05" in task_conditions(name) and "pi05" not in default_conditions(name)
+    argv = ["--ckpt", str(tmp_path), "--server", "127.0.0.1:1", "--conditions", "normal", "pi05"]
+    err = _usage_error(eval_cli.parse_args, argv, capsys)
+    assert "--pi05-server" in err and "--memory off" in err
+    args = eval_cli.parse_args([*argv, "--pi05-server", "127.0.0.1:2"])
+    assert args.conditions == ["normal", "pi05"] and args.pi05_server == "127.0.0.1:2"
