@@ -6,9 +6,9 @@ The built-in ``bytes`` tokenizer maps the UTF-8 bytes of the cleaned prompt to i
 
 ``gemma`` is the PaliGemma / Gemma SentencePiece model of a checkpoint imported from pi0.5,
 stored beside the weights as ``tokenizer.model`` (``load_tokenizer(name, directory)`` reads it).
-Prompts are encoded as openpi does for pi0-style inputs (the state is not in the text: T2Mem
-feeds it through its proprio projection): ``sp.encode(cleaned, add_bos=True) + sp.encode("\\n")``
-with ``cleaned = prompt.strip()`` and "_" and newlines replaced by spaces.
+Plain prompts are encoded as openpi does without the discrete state input:
+``sp.encode(cleaned, add_bos=True) + sp.encode("\\n")`` with ``cleaned = prompt.strip()`` and "_"
+and newlines replaced by spaces.
 
 With the config's ``state_in_prompt`` (openpi's discrete state input, pi0.5's default and
 ``pi05_droid``'s), the prompt carries the normalized state: ``prompt_tokens`` encodes
