@@ -14,8 +14,10 @@ Versions: 1 (no LoRA, built-in tokenizers only) still loads; its config has no `
 
 No pickle anywhere: JSON and safetensors only. ``load`` validates everything before any weight
 is used and raises ``CheckpointError`` naming the file, the field and what was expected: a
-missing file, malformed JSON, an unknown config field, a tensor missing from / unknown to the
-config, a shape that does not match the config, a wrong dtype.
+missing file, malformed or oversized JSON, an unknown key, a config field of the wrong type or
+out of its bounds (``t2mem.checkpoint_check``: the limits, the parameter count), norm stats that
+are not finite, a weights header that does not match the config (a tensor missing or unknown, a
+shape, a dtype, offsets), a weight that is not finite.
 
 CLI: ``t2mem-init --config tiny --seed 0 --out DIR`` writes a randomly initialized checkpoint.
 """
@@ -33,6 +35,8 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import save_file
 
+from t2mem import checkpoint_check
+from t2mem.checkpoint_check import CheckpointError
 from t2mem.config import PolicyConfig, get_config, names
 from t2mem.normalize import NormStats, NormStatsError
 from t2mem.policy import T2MemPolicy
@@ -45,20 +49,6 @@ FORMAT = "t2mem-checkpoint"
 VERSION = 2
 READABLE_VERSIONS = (1, 2)
 WEIGHT_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-_SAFETENSORS_DTYPES = {
-    "F32": torch.float32,
-    "BF16": torch.bfloat16,
-    "F16": torch.float16,
-    "F64": torch.float64,
-}
-
-
-class CheckpointError(Exception):
-    """A checkpoint that cannot be loaded. ``path``, ``field``, ``expected``, ``got`` say why."""
-
-    def __init__(self, path: Path | str, field: str, expected: str, got: str):
-        self.path, self.field, self.expected, self.got = str(path), field, expected, got
-        super().__init__(f"{path}: {field}: expected {expected}, got {got}")
 
 
 def _dtype_name(dtype: torch.dtype) -> str:
@@ -113,12 +103,7 @@ def save(
 
 
 def _read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise CheckpointError(path, "file", "an existing file", "missing")
-    try:
-        return json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise CheckpointError(path, "json", "valid JSON", f"a parse error ({err})") from None
+    return checkpoint_check.read_json(path)
 
 
 def read_config(directory: str | Path) -> tuple[PolicyConfig, str]:
@@ -136,10 +121,8 @@ def read_config(directory: str | Path) -> tuple[PolicyConfig, str]:
         raise CheckpointError(path, "weights_dtype", f"one of {list(WEIGHT_DTYPES)}", repr(wd))
     if "config" not in doc:
         raise CheckpointError(path, "config", "an object", "missing")
-    try:
-        cfg = PolicyConfig.from_dict(doc["config"])
-    except (ValueError, TypeError) as err:
-        raise CheckpointError(path, "config", "a valid PolicyConfig", str(err)) from None
+    checkpoint_check.refuse_unknown_keys(doc, path, ("format", "version", "weights_dtype", "config"), "")
+    cfg = checkpoint_check.check_config(doc["config"], path)
     if doc["version"] == 1 and (cfg.vlm_lora.enabled or cfg.tokenizer in FILE_TOKENIZERS):
         raise CheckpointError(path, "version", "2 (the config uses LoRA or a tokenizer file)", "1")
     return cfg, wd
@@ -172,6 +155,7 @@ def load(
     path = root / WEIGHTS_FILE
     if not path.is_file():
         raise CheckpointError(path, "file", "an existing file", "missing")
+    checkpoint_check.check_tokenizer_file(root, cfg.tokenizer)
     try:
         tokenizer = load_tokenizer(cfg.tokenizer, root)
     except TokenizerError as err:
@@ -186,40 +170,22 @@ def load(
             str(cfg.vocab_size),
         )
     model = T2MemPolicy(cfg, device="meta", norm_stats=norm, tokenizer=tokenizer)
+    checkpoint_check.check_parameters(model, root / CONFIG_FILE)
     keep = model.fp32_names()
-    expected = {n: tuple(p.shape) for n, p in model.named_parameters()}
+    expected = {
+        n: (
+            tuple(p.shape),
+            checkpoint_check.safetensors_dtype(torch.float32 if n in keep else WEIGHT_DTYPES[wd]),
+        )
+        for n, p in model.named_parameters()
+    }
+    checkpoint_check.check_weights(path, expected, cfg.name)  # the header, before any weight is read
     state: dict[str, torch.Tensor] = {}
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
-            stored = set(f.keys())
-            for n in sorted(expected):
-                if n not in stored:
-                    raise CheckpointError(
-                        path, f"tensor {n!r}", f"shape {list(expected[n])} (from {CONFIG_FILE})", "missing"
-                    )
-            unknown = sorted(stored - set(expected))
-            if unknown:
-                raise CheckpointError(
-                    path,
-                    f"tensor {unknown[0]!r}",
-                    f"no such tensor in config {cfg.name!r}",
-                    f"{len(unknown)} unknown tensor(s)",
-                )
-            for n, shape in expected.items():
-                sl = f.get_slice(n)
-                got_shape, got_dtype = tuple(sl.get_shape()), _SAFETENSORS_DTYPES.get(sl.get_dtype())
-                if got_shape != shape:
-                    raise CheckpointError(
-                        path,
-                        f"tensor {n!r}",
-                        f"shape {list(shape)} (from {CONFIG_FILE})",
-                        f"shape {list(got_shape)}",
-                    )
-                want = torch.float32 if n in keep else WEIGHT_DTYPES[wd]
-                if got_dtype != want:
-                    raise CheckpointError(path, f"tensor {n!r}", f"dtype {want}", f"dtype {sl.get_dtype()}")
             for n in expected:
                 t = f.get_tensor(n)
+                checkpoint_check.check_finite(path, n, t)
                 target = torch.float32 if n in keep else (dtype if dtype is not None else t.dtype)
                 state[n] = t.to(device=device, dtype=target)
     except SafetensorError as err:

@@ -135,12 +135,14 @@ def test_config_with_more_layers_than_the_weights(saved, tmp_path):
 def test_unknown_and_invalid_config_fields(saved, tmp_path):
     path = copy_of(saved[1], tmp_path)
     _edit_config(path, lambda d: d["config"].update(colour="red"))
-    with pytest.raises(CheckpointError, match=r"config\.json: config: .*unknown field\(s\) \['colour'\]"):
+    with pytest.raises(
+        CheckpointError, match=r"config\.json: config\.colour: .*got unknown key\(s\) \['colour'\]"
+    ):
         checkpoint.load(path)
     path = copy_of(saved[1], tmp_path / "b")
     _edit_config(path, lambda d: d["config"]["memory"].update(heads=3))
     with pytest.raises(
-        CheckpointError, match=r"memory\.heads\*head_dim \(96\) must equal expert\.width \(128\)"
+        CheckpointError, match=r"config\.memory\.heads: expected .* = expert\.width \(128\), not 96"
     ):
         checkpoint.load(path)
     path = copy_of(saved[1], tmp_path / "c")
@@ -178,7 +180,7 @@ def test_wrong_shape_and_dtype_and_unknown_tensor(saved, tmp_path):
     ):
         checkpoint.load(path)
     weights.write_bytes(b"\x00" * 16)
-    with pytest.raises(CheckpointError, match="safetensors: expected a readable safetensors file"):
+    with pytest.raises(CheckpointError, match=r"model\.safetensors: header length: expected 2 to 8 bytes"):
         checkpoint.load(path)
 
 

@@ -9,12 +9,15 @@ Format (lists have the robot's proprio_dim / action_dim entries, not the padded 
 mean_std:  x_n = (x - mean) / (std + 1e-6)
 quantile:  x_n = 2 (x - q01) / (q99 - q01 + 1e-6) - 1     (q01 / q99 required; pi0.5's choice)
 
-Only the keys the mode needs are required. The policy normalizes the state before padding it
-to ``state_pad_dim`` and un-normalizes the first ``action_dim`` action channels it predicts.
+Only the keys the mode needs are required. Every value is finite and at most ``MAX_ABS`` in
+magnitude; the mode's spread must be one: ``std > 0`` (mean_std), ``q01 <= q99`` (quantile).
+The policy normalizes the state before padding it to ``state_pad_dim`` and un-normalizes the
+first ``action_dim`` action channels it predicts.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,10 +25,30 @@ import torch
 
 EPS = 1e-6
 MODES = ("mean_std", "quantile")
+MAX_ABS = 1e9  # the largest magnitude of a statistic (robot units)
 
 
 class NormStatsError(ValueError):
-    """A norm-stats document that does not have the expected fields or sizes."""
+    """A norm-stats document that does not have the expected fields, sizes or values."""
+
+
+def _check_values(where: str, values: tuple[float, ...]) -> None:
+    """Every value finite and at most MAX_ABS in magnitude (so that un-normalizing stays finite)."""
+    for i, x in enumerate(values):
+        if not (math.isfinite(x) and abs(x) <= MAX_ABS):
+            raise NormStatsError(f"{where}[{i}]: expected a finite number within +-{MAX_ABS:g}, got {x!r}")
+
+
+def _check_spread(name: str, mode: str, values: dict[str, tuple[float, ...]]) -> None:
+    """The mode's spread is a spread: std > 0 (mean_std), q01 <= q99 (quantile)."""
+    if mode == "mean_std":
+        for i, s in enumerate(values["std"]):
+            if not s > 0:
+                raise NormStatsError(f"{name}.std[{i}]: expected > 0, got {s!r}")
+    else:
+        for i, (lo, hi) in enumerate(zip(values["q01"], values["q99"])):
+            if not lo <= hi:
+                raise NormStatsError(f"{name}.q01[{i}]: expected <= q99[{i}] ({hi!r}), got {lo!r}")
 
 
 @dataclass(frozen=True)
@@ -77,11 +100,15 @@ class NormStats:
                         raise NormStatsError(f"{name}.{key}: missing (required by mode {mode!r})")
                     continue
                 v = entry[key]
-                if not isinstance(v, list) or not all(isinstance(x, (int, float)) for x in v):
+                if not isinstance(v, list) or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) for x in v
+                ):
                     raise NormStatsError(f"{name}.{key}: expected a list of {dim} numbers")
                 if len(v) != dim:
                     raise NormStatsError(f"{name}.{key}: expected {dim} values, got {len(v)}")
                 values[key] = tuple(float(x) for x in v)
+                _check_values(f"{name}.{key}", values[key])
+            _check_spread(name, mode, values)
             fields[name] = FieldStats(**values)
         unknown = sorted(set(data) - {"mode", "state", "actions"})
         if unknown:

@@ -111,6 +111,11 @@ def register(name: str, factory: Callable[[], Tokenizer]) -> None:
     _REGISTRY[name] = factory
 
 
+def names() -> tuple[str, ...]:
+    """Every tokenizer name a config may give: the registered ones and the file-backed ones."""
+    return (*_REGISTRY, *FILE_TOKENIZERS)
+
+
 def get_tokenizer(name: str) -> Tokenizer:
     """A registered tokenizer by name. File-backed names raise ``TokenizerError``: use
     ``load_tokenizer`` with the checkpoint directory."""
