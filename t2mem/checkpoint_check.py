@@ -493,7 +493,13 @@ def _torch_name(dtype: str) -> str:
 
 
 def check_finite(path: Path, name: str, tensor: torch.Tensor) -> None:
-    """A weight with a NaN or an infinity is refused, naming the tensor and how many."""
+    """A weight with a NaN or an infinity is refused, naming the tensor and how many.
+
+    Cost: one sum over the tensor (a NaN or an infinity makes the sum non-finite); only when the
+    sum is not finite (a bad value, or finite values overflowing) is every element tested.
+    """
+    if bool(torch.isfinite(tensor.sum())):
+        return
     finite = torch.isfinite(tensor)
     if not bool(finite.all()):
         bad = int((~finite).sum())

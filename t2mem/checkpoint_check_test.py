@@ -427,3 +427,13 @@ def test_an_untouched_checkpoint_still_loads(saved, tmp_path):
     loaded = checkpoint.load(variant(saved, tmp_path, weights=(saved / "model.safetensors").read_bytes()))
     assert loaded.cfg == get_config("tiny") and isinstance(loaded.cfg, PolicyConfig)
     assert all(torch.isfinite(p).all() for p in loaded.parameters())
+
+
+def test_the_finite_check_is_exact_when_the_sum_overflows(tmp_path):
+    """Finite weights whose sum overflows pass (the exact test runs); one NaN among them does not."""
+    big = torch.full((4,), 3e38)
+    assert not torch.isfinite(big.sum())
+    checkpoint_check.check_finite(tmp_path / "w", "big", big)
+    big[2] = math.nan
+    with pytest.raises(CheckpointError, match=r"tensor 'big': expected finite values, got 1 NaN or infinite"):
+        checkpoint_check.check_finite(tmp_path / "w", "big", big)
