@@ -38,6 +38,7 @@ import torch
 
 from t2mem import jsondoc
 from t2mem.config import LORA_TARGETS, PolicyConfig
+from t2mem.jsondoc import shown
 from t2mem.tokenizer import FILE_TOKENIZERS, TOKENIZER_FILE
 from t2mem.tokenizer import names as tokenizer_names
 
@@ -62,12 +63,6 @@ class CheckpointError(Exception):
     def __init__(self, path: Path | str, field: str, expected: str, got: str):
         self.path, self.field, self.expected, self.got = str(path), field, expected, got
         super().__init__(f"{path}: {field}: expected {expected}, got {got}")
-
-
-def shown(value: Any, limit: int = 60) -> str:
-    """``repr(value)`` cut to ``limit`` characters (a hostile value is not echoed whole)."""
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def read_json(path: Path, max_bytes: int = MAX_JSON_BYTES) -> Any:

@@ -30,6 +30,13 @@ class DocumentError(ValueError):
         super().__init__(f"{what}: expected {expected}, got {got}")
 
 
+def shown(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters, as an error message quotes a value it refuses
+    (a hostile value is not echoed whole)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def nesting(text: str) -> int:
     """The deepest nesting of objects and arrays in JSON ``text`` (brackets inside strings do not
     count); 0 for a bare number or string. Cost: linear in len(text)."""

@@ -48,7 +48,8 @@ from typing import Any
 
 import numpy as np
 
-from t2mem.normalize import FieldStats, NormStats
+from t2mem import jsondoc
+from t2mem.normalize import MAX_ABS, FieldStats, NormStats, NormStatsError
 
 FORMAT = "t2mem-episodes"
 VERSION = 1
@@ -56,10 +57,46 @@ MANIFEST = "manifest.json"
 NORM_FILE = "norm_stats.json"
 EPISODE_DIR = "episodes"
 STD_FLOOR = 1e-2  # near-constant dims (e.g. yaw in VideoUnmask) are not blown up by normalization
+MAX_JSON_BYTES = 64 * 2**20  # manifest.json (about 500 bytes an episode), norm_stats.json
 
 
 class DataError(ValueError):
     """A dataset that cannot be used as it is; the message names the file and what is wrong."""
+
+
+def path_inside(root: Path, rel: str, what: str, error: type[DataError] = DataError) -> Path:
+    """``root / rel``, refused (``error``) unless it stays inside ``root``: ``rel`` relative with no
+    ".." part, and the file it names (links followed) inside ``root`` (links followed) too."""
+    parts = Path(rel).parts
+    if Path(rel).is_absolute() or ".." in parts:
+        raise error(f"{root}: {what}: expected a path inside the dataset, got {rel!r}")
+    path = Path(root) / rel
+    real, real_root = os.path.realpath(path), os.path.realpath(root)
+    if os.path.commonpath([real, real_root]) != real_root:
+        raise error(f"{path}: {what}: expected a file inside the dataset {real_root}, got a link to {real}")
+    return path
+
+
+def finite_rows(x: np.ndarray, what: str, error: type[DataError] = DataError, unit: str = "frame") -> None:
+    """Every value of x [N,D] finite and within +-MAX_ABS (``t2mem.normalize``: the norm stats of
+    such values stay loadable); else ``error`` naming the first bad row (``unit`` i) and column."""
+    bad = ~(np.isfinite(x) & (np.abs(x) <= MAX_ABS))
+    if bad.any():
+        i, j = (int(v[0]) for v in np.nonzero(bad.reshape(len(x), -1)))
+        value = x.reshape(len(x), -1)[i, j].item()
+        raise error(
+            f"{what}: {unit} {i}: expected finite values within +-{MAX_ABS:g}, got {value:g} at [{j}]"
+        )
+
+
+def read_json(path: Path, error: type[DataError] = DataError) -> Any:
+    """The JSON document in ``path`` (``t2mem.jsondoc``'s bounds), failures as ``error``."""
+    try:
+        return jsondoc.read(path, max_bytes=MAX_JSON_BYTES)
+    except jsondoc.DocumentError as err:
+        raise error(f"{path}: {err}") from None
+    except OSError as err:
+        raise error(f"{path}: unreadable ({err})") from None
 
 
 @dataclass
@@ -139,6 +176,8 @@ class Manifest:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any], where: str) -> Manifest:
+        if not isinstance(d, dict):
+            raise DataError(f"{where}: expected a JSON object, got {type(d).__name__}")
         if d.get("format") != FORMAT or d.get("version") != VERSION:
             raise DataError(
                 f"{where}: format/version: expected {FORMAT!r} v{VERSION}, "
@@ -154,8 +193,8 @@ class Manifest:
                 action_dim=int(d["action_dim"]),
                 episodes=[EpisodeInfo.from_dict(e) for e in d["episodes"]],
             )
-        except (KeyError, TypeError) as err:
-            raise DataError(f"{where}: malformed manifest ({err})") from None
+        except (KeyError, TypeError, ValueError) as err:
+            raise DataError(f"{where}: malformed manifest ({type(err).__name__}: {err})") from None
 
     def same_kind(self, other: Manifest) -> bool:
         """Whether two manifests describe the same task, difficulty, image size and dims."""
@@ -253,16 +292,16 @@ def read_manifest(root: Path) -> Manifest:
     path = Path(root) / MANIFEST
     if not path.is_file():
         raise DataError(f"{path}: missing (not a dataset written by t2mem-collect)")
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DataError(f"{path}: not valid JSON ({err})") from None
-    return Manifest.from_dict(doc, str(path))
+    return Manifest.from_dict(read_json(path), str(path))
 
 
 def read_episode(root: Path, info: EpisodeInfo, manifest: Manifest) -> Episode:
     """Load and check one episode file against its entry; raises ``DataError`` naming the problem."""
-    path = Path(root) / info.file
+    if not isinstance(info.file, str):
+        raise DataError(
+            f"{Path(root) / MANIFEST}: seed {info.seed}: file: expected a path, got {info.file!r}"
+        )
+    path = path_inside(Path(root), info.file, f"episode file of seed {info.seed}")
     if not path.is_file():
         raise DataError(f"{path}: missing")
     data = path.read_bytes()
@@ -288,6 +327,16 @@ def read_episode(root: Path, info: EpisodeInfo, manifest: Manifest) -> Episode:
         if arrays[key].shape != shape:
             got = list(arrays[key].shape)
             raise DataError(f"{path}: array {key!r}: expected shape {list(shape)}, got {got}")
+        want = "uint8" if len(shape) == 4 else "float32"
+        if arrays[key].dtype != np.dtype(want):
+            raise DataError(f"{path}: array {key!r}: expected {want} values, got {arrays[key].dtype}")
+    for key in ("demo_state", "state", "actions", "tail_actions"):
+        if key in expect:
+            finite_rows(
+                arrays[key].astype(np.float64),
+                f"{path}: array {key!r}",
+                unit="row" if key == "tail_actions" else "frame",
+            )
     return Episode(
         demo_images={c: arrays[f"demo_{c}"] for c in manifest.cameras},
         demo_state=arrays["demo_state"].astype(np.float32),
@@ -346,7 +395,10 @@ def load(root: str | Path, *, skip_bad: bool = False) -> Dataset:
     norm_path = root / NORM_FILE
     if not norm_path.is_file():
         raise DataError(f"{norm_path}: missing (run t2mem-collect again to finish the dataset)")
-    stats = NormStats.from_dict(json.loads(norm_path.read_text()), manifest.proprio_dim, manifest.action_dim)
+    try:
+        stats = NormStats.from_dict(read_json(norm_path), manifest.proprio_dim, manifest.action_dim)
+    except NormStatsError as err:
+        raise DataError(f"{norm_path}: {err}") from None
     return Dataset(root, manifest, episodes, stats, problems)
 
 

@@ -39,7 +39,10 @@ the state, the action, the prefix flag, the prompt); the defaults fit t2mem's ow
 usual LeRobot names. Cameras may be videos or LeRobot's "image" features (PNG/JPEG bytes in the
 rows). It returns the ``t2mem.train.data.Dataset`` the trainer takes, with norm
 stats computed from the execution frames as for the native format. Problems raise
-``LeRobotError`` naming the file and the key.
+``LeRobotError`` naming the file and the key (and the episode and frame where there is one):
+every path stays inside the dataset root (templates checked, links not followed out), every
+column has its feature's dtype in info.json, every state, action and tail value is finite and
+within ``t2mem.normalize.MAX_ABS``, no cell is null, episode metadata has its types.
 
 Costs: writing encodes each frame once per camera; reading decodes each video file once,
 sequentially, and holds one decoded file per camera.
@@ -48,16 +51,21 @@ sequentially, and holds one decoded file per camera.
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import shutil
+import string
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from fractions import Fraction
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
 
+from t2mem import jsondoc
+from t2mem.jsondoc import shown
 from t2mem.train import data
 
 CODEBASE_VERSION = "v3.0"
@@ -76,6 +84,10 @@ TOLERANCE_S = 1e-4  # a frame's timestamp vs. its video frame's (LeRobot's defau
 DEFAULT_FPS = 20  # the MuJoCo tasks' control rate
 QUANTILES = (0.01, 0.10, 0.50, 0.90, 0.99)
 STAT_KEYS = ("min", "max", "mean", "std", "count", *(f"q{round(q * 100):02d}" for q in QUANTILES))
+MAX_DIM = 4096  # the longest state / action vector, the widest or tallest image a reader takes
+MAX_FPS = 1000
+MAX_MAP_BYTES = 2**20  # a --lerobot-map file
+_SPEC = re.compile(r"(0?[0-9]{1,2})?d?")  # a template field's format spec: "", "03d", ...
 
 CAMERA_PREFIX = "observation.images."
 STATE_KEY = "observation.state"
@@ -95,6 +107,33 @@ META_COLUMN, TAIL_COLUMN = "t2mem/meta", "t2mem/tail_actions"
 
 class LeRobotError(data.DataError):
     """A LeRobot dataset that cannot be read or written as it is; names the file and the key."""
+
+
+def _inside(root: Path, rel: str | Path, what: str) -> Path:
+    """``root / rel``, refused unless inside the dataset (``data.path_inside``)."""
+    return data.path_inside(root, str(rel), what, LeRobotError)
+
+
+def _read_parquet(
+    path: Path, what: str, columns: Sequence[str] | None = None, *, schema: bool = False
+) -> Any:
+    """A parquet file's table (``columns`` only, if given), or with ``schema`` only its schema; an
+    unreadable file is refused naming itself and ``what`` it holds."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    try:
+        if schema:
+            return pq.read_schema(str(path))
+        return pq.read_table(str(path), columns=None if columns is None else list(columns))
+    except (pa.ArrowException, OSError, ValueError) as err:
+        raise LeRobotError(
+            f"{path}: expected a Parquet file ({what}), got an unreadable one ({err})"
+        ) from None
+
+
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
 
 
 def _require_pyarrow() -> Any:
@@ -666,12 +705,19 @@ class FeatureMap:
         {"cameras": {"front": "observation.images.image", "wrist": "observation.images.wrist_image"},
          "state": "observation.state", "action": "action", "demonstration": null, "prompt": "task"}
         """
-        if not text.lstrip().startswith("{") and Path(text).is_file():
-            text = Path(text).read_text()
         try:
-            doc = json.loads(text)
-        except json.JSONDecodeError as err:
-            raise LeRobotError(f"feature map: not valid JSON ({err})") from None
+            if text.lstrip().startswith(("{", "[")):
+                doc = jsondoc.parse(text.encode("utf-8", "surrogatepass"))
+            elif _is_file(text):
+                doc = jsondoc.read(text, max_bytes=MAX_MAP_BYTES)
+            else:
+                raise LeRobotError(
+                    f"feature map: expected a JSON object or a file holding one, got {shown(text)}"
+                )
+        except jsondoc.DocumentError as err:
+            raise LeRobotError(f"feature map: {err}") from None
+        except OSError as err:
+            raise LeRobotError(f"feature map: {text}: unreadable ({err})") from None
         if not isinstance(doc, dict):
             raise LeRobotError("feature map: expected a JSON object")
         unknown = sorted(set(doc) - {"cameras", "state", "action", "demonstration", "prompt"})
@@ -717,19 +763,20 @@ class FeatureMap:
                     f"got {f.get('dtype')!r}"
                 )
             shape = f.get("shape")
-            if not (isinstance(shape, list) and len(shape) == 3 and shape[2] == 3):
+            if not (isinstance(shape, list) and len(shape) == 3 and _sizes(shape[:2]) and shape[2] == 3):
                 raise LeRobotError(
-                    f"{where}: features[{key!r}].shape: expected [height, width, 3], got {shape}"
+                    f"{where}: features[{key!r}].shape: expected [height, width, 3] with 1 <= height, "
+                    f"width <= {MAX_DIM}, got {shown(shape)}"
                 )
         for role, key in (("state", self.state), ("action", self.action)):
             f = _feature(features, key, where, role)
             shape = f.get("shape")
             if f.get("dtype") not in ("float32", "float64") or not (
-                isinstance(shape, list) and len(shape) == 1
+                isinstance(shape, list) and len(shape) == 1 and _sizes(shape)
             ):
                 raise LeRobotError(
-                    f"{where}: features[{key!r}] ({role}): expected a float32/float64 vector [D], "
-                    f"got {f.get('dtype')!r} {shape}"
+                    f"{where}: features[{key!r}] ({role}): expected a float32/float64 vector [D] with "
+                    f"1 <= D <= {MAX_DIM}, got {shown(f.get('dtype'))} {shown(shape)}"
                 )
         demo = self.demonstration
         if demo == "auto":
@@ -748,6 +795,18 @@ class FeatureMap:
         return FeatureMap(tuple(cams), self.state, self.action, demo, self.prompt)
 
 
+def _is_file(text: str) -> bool:
+    try:
+        return Path(text).is_file()
+    except (OSError, ValueError):  # a name too long, a NUL byte
+        return False
+
+
+def _sizes(dims: Sequence[Any]) -> bool:
+    """Whether every entry is an integer in [1, MAX_DIM]."""
+    return all(isinstance(d, int) and not isinstance(d, bool) and 1 <= d <= MAX_DIM for d in dims)
+
+
 def _feature(features: Mapping[str, Any], key: str, where: str, role: str) -> Mapping[str, Any]:
     if key not in features:
         raise LeRobotError(f"{where}: features: {key!r} ({role}) missing; the dataset has {sorted(features)}")
@@ -764,58 +823,165 @@ def read_info(root: Path) -> dict[str, Any]:
     path = root / INFO_PATH
     if not path.is_file():
         raise LeRobotError(f"{path}: missing (not a LeRobot dataset)")
-    try:
-        info = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise LeRobotError(f"{path}: not valid JSON ({err})") from None
+    info = data.read_json(_inside(root, INFO_PATH, "info"), LeRobotError)
+    if not isinstance(info, dict):
+        raise LeRobotError(f"{path}: expected a JSON object, got {type(info).__name__}")
     if info.get("codebase_version") != CODEBASE_VERSION:
         raise LeRobotError(
-            f"{path}: codebase_version: expected {CODEBASE_VERSION!r}, got {info.get('codebase_version')!r}"
+            f"{path}: codebase_version: expected {CODEBASE_VERSION!r}, "
+            f"got {shown(info.get('codebase_version'))}"
         )
-    for key, kind in (("fps", (int, float)), ("features", dict), ("data_path", str)):
-        if not isinstance(info.get(key), kind):
-            raise LeRobotError(f"{path}: {key}: missing or of the wrong type")
-    if not info["fps"] > 0:
-        raise LeRobotError(f"{path}: fps: expected > 0, got {info['fps']}")
+    fps = info.get("fps")
+    if not (isinstance(fps, (int, float)) and not isinstance(fps, bool) and 0 < fps <= MAX_FPS):
+        raise LeRobotError(f"{path}: fps: expected a number in (0, {MAX_FPS}], got {shown(fps)}")
+    features = info.get("features")
+    if not isinstance(features, dict):
+        raise LeRobotError(f"{path}: features: expected an object, got {shown(features)}")
+    for key, f in features.items():
+        if not (isinstance(f, dict) and isinstance(f.get("dtype"), str) and isinstance(f.get("shape"), list)):
+            raise LeRobotError(
+                f"{path}: features[{key!r}]: expected an object with dtype and shape, got {shown(f)}"
+            )
+    _check_template(path, "data_path", info.get("data_path"), ("chunk_index", "file_index"))
+    info.setdefault("video_path", VIDEO_PATH)
+    if info["video_path"] is None:
+        info["video_path"] = VIDEO_PATH
+    _check_template(path, "video_path", info["video_path"], ("video_key", "chunk_index", "file_index"))
     return info
+
+
+def _check_template(path: Path, key: str, template: Any, fields: tuple[str, ...]) -> None:
+    """A path template of info.json: only ``fields`` (format specs like ``:03d``), and the path it
+    gives relative with no ".." part (each formatted path is checked again where it is read)."""
+    names = ", ".join("{" + f + "}" for f in fields[:-1]) + " and {" + fields[-1] + "}"
+    expected = f"expected a template of {names} (format specs like :03d)"
+    if not isinstance(template, str) or len(template) > 1024:
+        raise LeRobotError(f"{path}: {key}: {expected}, got {shown(template)}")
+    try:
+        parts = [(f, spec) for _, f, spec, _ in string.Formatter().parse(template) if f is not None]
+    except ValueError:
+        parts = None
+    if parts is None or not all(f in fields and _SPEC.fullmatch(spec or "") for f, spec in parts):
+        raise LeRobotError(f"{path}: {key}: {expected}, got {shown(template)}")
+    example = template.format(**{f: "key" if f == "video_key" else 0 for f in fields})
+    rel = PurePosixPath(example)
+    if rel.is_absolute() or ".." in rel.parts or not rel.parts:
+        raise LeRobotError(f"{path}: {key}: expected a path inside the dataset, got {example!r}")
 
 
 def read_tasks(root: Path) -> dict[int, str]:
     """task_index -> task from meta/tasks.parquet (the task column, or the pandas index column)."""
-    import pyarrow.parquet as pq
-
     path = root / TASKS_PATH
     if not path.is_file():
         raise LeRobotError(f"{path}: missing")
-    table = pq.read_table(str(path))
+    table = _read_parquet(_inside(root, TASKS_PATH, "tasks"), "tasks")
     index_cols = (table.schema.pandas_metadata or {}).get("index_columns", [])
     task_col = (
         "task" if "task" in table.column_names else next((c for c in index_cols if isinstance(c, str)), None)
     )
     if task_col is None or "task_index" not in table.column_names:
         raise LeRobotError(f"{path}: columns: expected 'task' and 'task_index', got {table.column_names}")
-    return dict(zip(table.column("task_index").to_pylist(), table.column(task_col).to_pylist()))
+    tasks: dict[int, str] = {}
+    for i, task in zip(table.column("task_index").to_pylist(), table.column(task_col).to_pylist()):
+        if not _is_count(i):
+            raise LeRobotError(f"{path}: task_index: expected an integer >= 0, got {shown(i)}")
+        if not isinstance(task, str):
+            raise LeRobotError(f"{path}: task_index {i}: task: expected a string, got {shown(task)}")
+        tasks[i] = task
+    return tasks
 
 
-def read_episode_rows(root: Path, features: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """Every row of meta/episodes/*/*.parquet, by episode_index, with the columns a reader needs."""
-    import pyarrow.parquet as pq
-
+def read_episode_rows(
+    root: Path, features: Mapping[str, Any], action_dim: int | None = None
+) -> list[dict[str, Any]]:
+    """Every row of meta/episodes/*/*.parquet, by episode_index, with the columns a reader needs,
+    each value checked (``check_episode_row``; with ``action_dim``, t2mem's columns parsed too)."""
     paths = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
     if not paths:
         raise LeRobotError(f"{root / 'meta/episodes'}: no episode metadata (chunk-*/file-*.parquet)")
     rows: list[dict[str, Any]] = []
     videos = [k for k, f in features.items() if f.get("dtype") == "video"]
     needed = list(EPISODE_COLUMNS) + [c for k in videos for c in video_columns(k)]
+    seen: dict[int, Path] = {}
     for path in paths:
-        table = pq.read_table(str(path))
+        path = _inside(root, path.relative_to(root), "episode metadata")
+        table = _read_parquet(path, "episode metadata")
         missing = [c for c in needed if c not in table.column_names]
         if missing:
             raise LeRobotError(f"{path}: column(s) {missing} missing")
         keep = [c for c in table.column_names if not c.startswith("stats/")]
-        rows.extend(table.select(keep).to_pylist())
+        for i, row in enumerate(table.select(keep).to_pylist()):
+            check_episode_row(row, f"{path} row {i}", videos, action_dim)
+            e = row["episode_index"]
+            if e in seen:
+                raise LeRobotError(
+                    f"{path} episode {e}: episode_index: expected each episode once, got it again "
+                    f"(first in {seen[e]})"
+                )
+            seen[e] = path
+            rows.append(row)
     rows.sort(key=lambda r: r["episode_index"])
     return rows
+
+
+def check_episode_row(row: dict[str, Any], where: str, videos: Sequence[str], action_dim: int | None) -> None:
+    """One episode-metadata row's values: indices integers >= 0, video timestamps finite and >= 0,
+    t2mem's columns of their types. With ``action_dim``, ``t2mem/meta`` (JSON text) and
+    ``t2mem/tail_actions`` ([K][A] numbers) are replaced by their parsed values (a dict, a float32
+    [K,A] array or None). ``where`` names the row until its episode_index is known."""
+    e = row.get("episode_index")
+    if not _is_count(e):
+        raise LeRobotError(f"{where}: episode_index: expected an integer >= 0, got {shown(e)}")
+    where = where.rsplit(" row ", 1)[0] + f" episode {e}"
+    counts = [c for c in EPISODE_COLUMNS if c != "tasks"]
+    counts += [c for k in videos for c in video_columns(k)[:2]]
+    for c in counts:
+        if not _is_count(row.get(c)):
+            raise LeRobotError(f"{where}: {c}: expected an integer >= 0, got {shown(row.get(c))}")
+    for k in videos:
+        for c in video_columns(k)[2:]:
+            t = row.get(c)
+            if not (isinstance(t, (int, float)) and not isinstance(t, bool) and math.isfinite(t) and t >= 0):
+                raise LeRobotError(f"{where}: {c}: expected a finite number >= 0, got {shown(t)}")
+    for c, kinds, what in (
+        (SEED_COLUMN, int, "an integer"),
+        (SUCCESS_COLUMN, bool, "true or false"),
+        (REASON_COLUMN, str, "a string"),
+        (META_COLUMN, str, "JSON text"),
+    ):
+        if c in row and (not isinstance(row[c], kinds) or (kinds is int and isinstance(row[c], bool))):
+            raise LeRobotError(f"{where}: {c}: expected {what}, got {shown(row[c])}")
+    if action_dim is None:
+        return
+    if row.get(META_COLUMN):
+        try:
+            meta = jsondoc.parse(row[META_COLUMN].encode("utf-8", "surrogatepass"))
+        except jsondoc.DocumentError as err:
+            raise LeRobotError(
+                f"{where}: {META_COLUMN}: expected a JSON object, got invalid JSON ({err})"
+            ) from None
+        if not isinstance(meta, dict):
+            raise LeRobotError(f"{where}: {META_COLUMN}: expected a JSON object, got {type(meta).__name__}")
+        row[META_COLUMN] = meta
+    else:
+        row[META_COLUMN] = {}
+    row[TAIL_COLUMN] = _tail(row.get(TAIL_COLUMN), action_dim, f"{where}: {TAIL_COLUMN}")
+
+
+def _tail(value: Any, a: int, where: str) -> np.ndarray | None:
+    """t2mem/tail_actions ([K][A] numbers, or empty / null) as float32 [K,A], or None when empty."""
+    if value is None or (isinstance(value, list) and not value):
+        return None
+    if not isinstance(value, list) or not all(isinstance(r, list) for r in value):
+        raise LeRobotError(f"{where}: expected a list of [{a}] rows, got {shown(value)}")
+    for j, r in enumerate(value):
+        if len(r) != a:
+            raise LeRobotError(f"{where}: row {j}: expected {a} values (the action dim), got {len(r)}")
+        if not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in r):
+            raise LeRobotError(f"{where}: row {j}: expected {a} numbers, got {shown(r)}")
+    tail = np.asarray(value, np.float64)
+    data.finite_rows(tail, where, LeRobotError, unit="row")
+    return tail.astype(np.float32)
 
 
 def nearest_index(sorted_times: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -833,10 +999,13 @@ class _Frames:
         self.times = np.zeros(0)
         self.frames = np.zeros((0, 0, 0, 3), np.uint8)
 
-    def at(self, path: Path, times: np.ndarray, key: str, tolerance: float) -> np.ndarray:
-        """Frames uint8 [N,H,W,3] of ``path`` nearest ``times`` [N]; each within ``tolerance`` s."""
+    def at(
+        self, path: Path, times: np.ndarray, key: str, tolerance: float, shape: Sequence[int]
+    ) -> np.ndarray:
+        """Frames uint8 [N,H,W,3] of ``path`` nearest ``times`` [N]; each within ``tolerance`` s.
+        A video whose frames are not ``shape`` [H,W,3] is refused before it is decoded."""
         if path != self.path:
-            self._decode(path, key)
+            self._decode(path, key, shape)
         if not len(self.times):
             raise LeRobotError(f"{path}: {key}: no video frames")
         nearest = nearest_index(self.times, times)
@@ -849,7 +1018,7 @@ class _Frames:
             )
         return self.frames[nearest]
 
-    def _decode(self, path: Path, key: str) -> None:
+    def _decode(self, path: Path, key: str, shape: Sequence[int]) -> None:
         import av
 
         if not path.is_file():
@@ -858,6 +1027,11 @@ class _Frames:
         try:
             with av.open(str(path)) as container:
                 stream = container.streams.video[0]
+                if [stream.height, stream.width] != list(shape[:2]):
+                    raise LeRobotError(
+                        f"{path}: {key}: frames are {[stream.height, stream.width, 3]}, "
+                        f"info.json says {list(shape)}"
+                    )
                 for f in container.decode(stream):
                     if f.pts is None:
                         continue
@@ -878,40 +1052,71 @@ class _Tables:
     root: Path
     template: str
     columns: list[str]
+    features: Mapping[str, Mapping[str, Any]]
     cache: dict[str, Any] = field(default_factory=dict)
 
     def get(self, chunk: int, file: int) -> Any:
-        import pyarrow.parquet as pq
-
         rel = data_file(chunk, file, self.template)
         if rel not in self.cache:
-            path = self.root / rel
+            path = _inside(self.root, rel, "data file")
             if not path.is_file():
                 raise LeRobotError(f"{path}: missing (data file)")
-            names = pq.read_schema(str(path)).names
-            missing = [c for c in self.columns if c not in names]
+            schema = _read_parquet(path, "data", schema=True)
+            missing = [c for c in self.columns if c not in schema.names]
             if missing:
                 raise LeRobotError(f"{path}: column(s) {missing} missing")
-            self.cache = {rel: pq.read_table(str(path), columns=self.columns)}  # one file at a time
+            for c in self.columns:
+                _check_type(path, c, schema.field(c).type, {**STANDARD_FEATURES, **self.features}[c])
+            self.cache = {rel: _read_parquet(path, "data", self.columns)}  # one file at a time
         return self.cache[rel]
 
 
-def _decode_images(column: Any, key: str, where: str) -> np.ndarray:
+def _check_type(path: Path, key: str, arrow_type: Any, feature: Mapping[str, Any]) -> None:
+    """A data column's Arrow type is its feature's dtype in info.json (a vector: a list of it; an
+    image: LeRobot's struct of bytes and path)."""
+    import pyarrow as pa
+
+    dtype = feature.get("dtype")
+    t = arrow_type
+    if dtype == "image":
+        if not (pa.types.is_struct(t) and t.get_field_index("bytes") >= 0):
+            raise LeRobotError(f"{path}: {key}: expected LeRobot's image structs (bytes, path), got {t}")
+        return
+    if pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t):
+        t = t.value_type
+    if dtype == "string":
+        ok = pa.types.is_string(t) or pa.types.is_large_string(t)
+    else:
+        try:
+            ok = t == pa.type_for_alias(str(dtype))
+        except ValueError:  # a dtype Arrow does not name: no column can be it
+            ok = False
+    if not ok:
+        raise LeRobotError(f"{path}: {key}: expected {dtype} values (info.json's dtype), got {t}")
+
+
+def _decode_images(column: Any, key: str, where: str, shape: Sequence[int]) -> np.ndarray:
     """An image column (LeRobot's ``{"bytes", "path"}`` structs, the bytes a PNG or JPEG) as uint8
-    [N,H,W,3] RGB. Images stored only as paths outside the table are refused."""
+    [N,H,W,3] RGB, each image ``shape`` [H,W,3] (its header is checked before it is decoded).
+    Images stored only as paths outside the table are refused."""
     import io
 
     from PIL import Image, UnidentifiedImageError
 
     out = []
+    want = f"expected a {list(shape)} image"
     for i, cell in enumerate(column.to_pylist()):
         raw = cell.get("bytes") if isinstance(cell, dict) else None
         if not raw:
             raise LeRobotError(f"{where}: row {i}: no image bytes in the table (expected embedded images)")
         try:
             with Image.open(io.BytesIO(raw)) as img:
+                if [img.height, img.width] != list(shape[:2]):
+                    raise LeRobotError(f"{where}: row {i}: {want}, got {img.width} x {img.height}")
                 out.append(np.asarray(img.convert("RGB")))  # [H,W,3]
-        except (UnidentifiedImageError, OSError) as err:
+        except Image.DecompressionBombError as err:
+            raise LeRobotError(f"{where}: row {i}: {want}, got a larger one ({err})") from None
+        except (UnidentifiedImageError, OSError, ValueError) as err:
             raise LeRobotError(f"{where}: row {i}: unreadable image ({err})") from None
     try:
         return np.stack(out)
@@ -920,11 +1125,38 @@ def _decode_images(column: Any, key: str, where: str) -> np.ndarray:
 
 
 def _vectors(column: Any, dim: int, where: str) -> np.ndarray:
-    """A list / fixed-size-list column of N rows as float32 [N,dim] (a wrong length raises)."""
-    flat = column.combine_chunks().flatten().to_numpy(zero_copy_only=False)
-    if flat.size != len(column) * dim:
-        raise LeRobotError(f"{where}: expected {dim} values a row, got {flat.size} over {len(column)} rows")
-    return flat.astype(np.float32).reshape(len(column), dim)
+    """A list / fixed-size-list column of N rows (or, for ``dim`` 1, a plain column: LeRobot stores
+    shape-[1] features as scalars) as float64 [N,dim]; a null or a row of another length raises,
+    naming the frame."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    col = column.combine_chunks() if isinstance(column, pa.ChunkedArray) else column
+    t = col.type
+    if not (pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)):
+        if dim != 1:
+            raise LeRobotError(f"{where}: expected {dim} values a row, got one value a row ({t})")
+        values = col
+    else:
+        lengths = pc.list_value_length(col).to_numpy(zero_copy_only=False)
+        if (lengths != dim).any():
+            i = int(np.flatnonzero(lengths != dim)[0])
+            raise LeRobotError(f"{where}: expected {dim} values a row, got {int(lengths[i])} in frame {i}")
+        values = col.flatten()
+        if values.null_count:
+            i = int(np.flatnonzero(pc.is_null(values).to_numpy(zero_copy_only=False))[0]) // dim
+            raise LeRobotError(f"{where}: frame {i}: expected a value, got null")
+    return values.to_numpy(zero_copy_only=False).astype(np.float64).reshape(len(col), dim)
+
+
+def _no_nulls(rows: Any, where: str) -> None:
+    """No null cell in any column of one episode's rows; else the first, by frame."""
+    import pyarrow.compute as pc
+
+    for name in rows.column_names:
+        if rows[name].null_count:
+            i = int(np.flatnonzero(pc.is_null(rows[name]).to_numpy(zero_copy_only=False))[0])
+            raise LeRobotError(f"{where}: {name}: frame {i}: expected a value, got null")
 
 
 def _read_source(root: Path) -> dict[str, Any]:
@@ -932,12 +1164,16 @@ def _read_source(root: Path) -> dict[str, Any]:
     path = root / T2MEM_PATH
     if not path.is_file():
         return {}
-    try:
-        doc = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise LeRobotError(f"{path}: not valid JSON ({err})") from None
+    doc = data.read_json(_inside(root, T2MEM_PATH, "t2mem facts"), LeRobotError)
     if not isinstance(doc, dict):
-        raise LeRobotError(f"{path}: expected a JSON object")
+        raise LeRobotError(f"{path}: expected a JSON object, got {type(doc).__name__}")
+    for key in ("task", "difficulty"):
+        if key in doc and not isinstance(doc[key], str):
+            raise LeRobotError(f"{path}: {key}: expected a string, got {shown(doc[key])}")
+    if "image_size" in doc and not _sizes([doc["image_size"]]):
+        raise LeRobotError(
+            f"{path}: image_size: expected an integer in [1, {MAX_DIM}], got {shown(doc['image_size'])}"
+        )
     return doc
 
 
@@ -960,14 +1196,14 @@ def load(
     fmap = feature_map.resolve(features, str(root / INFO_PATH))
     fps = float(info["fps"])
     tasks = read_tasks(root)
-    rows = read_episode_rows(root, features)
     source = _read_source(root)
     p = int(features[fmap.state]["shape"][0])
     a = int(features[fmap.action]["shape"][0])
+    rows = read_episode_rows(root, features, a)
     columns = ["episode_index", "index", "frame_index", "timestamp", "task_index", fmap.state, fmap.action]
     columns += [c for c in (fmap.demonstration, None if fmap.prompt == "task" else fmap.prompt) if c]
     columns += [key for _, key in fmap.cameras if features[key]["dtype"] == "image"]
-    tables = _Tables(root, info["data_path"], list(dict.fromkeys(columns)))
+    tables = _Tables(root, info["data_path"], list(dict.fromkeys(columns)), features)
     videos = {key: _Frames() for _, key in fmap.cameras if features[key]["dtype"] == "video"}
     shapes = {key: tuple(features[key]["shape"]) for _, key in fmap.cameras}
     episodes: list[data.Episode] = []
@@ -1027,6 +1263,7 @@ def _read_episode(
     table = tables.get(row["data/chunk_index"], row["data/file_index"])
     mask = pc.and_(pc.greater_equal(table["index"], start), pc.less(table["index"], stop))
     rows = table.filter(mask).sort_by("index")
+    _no_nulls(rows, where)
     n = rows.num_rows
     if stop - start != length or n != length:
         raise LeRobotError(
@@ -1050,6 +1287,9 @@ def _read_episode(
         )
     state = _vectors(rows[fmap.state], p, f"{where}: {fmap.state}")  # [N,P]
     action = _vectors(rows[fmap.action], a, f"{where}: {fmap.action}")  # [N,A]
+    data.finite_rows(state, f"{where}: {fmap.state}", LeRobotError)
+    data.finite_rows(action, f"{where}: {fmap.action}", LeRobotError)
+    state, action = state.astype(np.float32), action.astype(np.float32)
     if fmap.demonstration is not None:
         demo = rows[fmap.demonstration].to_numpy(zero_copy_only=False).astype(bool)
     else:
@@ -1065,26 +1305,27 @@ def _read_episode(
             raise LeRobotError(f"{where}: task_index {t}: not in {TASKS_PATH}")
         prompt = tasks[t]
     else:
-        prompt = str(rows[fmap.prompt][td].as_py())
+        prompt = rows[fmap.prompt][td].as_py()
+        if not isinstance(prompt, str):
+            raise LeRobotError(f"{where}: {fmap.prompt}: frame {td}: expected a string, got {shown(prompt)}")
     images: dict[str, np.ndarray] = {}
     for name, key in fmap.cameras:
         if key in videos:
             chunk_col, file_col, from_col, _ = video_columns(key)
-            path = root / video_file(key, row[chunk_col], row[file_col], info.get("video_path") or VIDEO_PATH)
+            rel_video = video_file(key, row[chunk_col], row[file_col], info["video_path"])
+            path = _inside(root, rel_video, f"video of {key!r}")
             frames = videos[key].at(
-                path, row[from_col] + col["timestamp"].astype(np.float64), key, tolerance_s
+                path, row[from_col] + col["timestamp"].astype(np.float64), key, tolerance_s, shapes[key]
             )
         else:
             path = root / rel
-            frames = _decode_images(rows[key], key, f"{where}: {key}")
+            frames = _decode_images(rows[key], key, f"{where}: {key}", shapes[key])
         if frames.shape[1:] != shapes[key]:
             raise LeRobotError(
                 f"{path}: {key}: frames are {list(frames.shape[1:])}, info.json says {list(shapes[key])}"
             )
         images[name] = frames  # [N,H,W,3]
-    tail_rows = row.get(TAIL_COLUMN) or []
-    tail = np.asarray(tail_rows, np.float32).reshape(len(tail_rows), a) if tail_rows else None
-    meta = json.loads(row[META_COLUMN]) if row.get(META_COLUMN) else {}
+    tail, meta = row[TAIL_COLUMN], row[META_COLUMN]  # parsed and checked by check_episode_row
     ep_info = data.EpisodeInfo(
         seed=int(row.get(SEED_COLUMN, e)),
         file=rel,

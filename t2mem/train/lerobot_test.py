@@ -488,7 +488,7 @@ def test_skip_bad_leaves_out_only_the_bad_episode(converted: Path, tmp_path: Pat
         ('{"camera": {}}', r"unknown key\(s\) \['camera'\]"),
         ('{"cameras": ["a"]}', "cameras: expected"),
         ('{"state": 3}', "state: expected a feature key"),
-        ("{not json", "not valid JSON"),
+        ("{not json", "feature map: json: expected valid JSON"),
     ],
 )
 def test_bad_feature_maps(text: str, match: str):
