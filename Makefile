@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load gpu-check train-tiny train-multi bench-eval bench-train bench-fleet clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -90,6 +90,24 @@ bench-load: $(STAMP)
 # loadtest/results/<gpu>/); ARGS="--smoke" runs each step on the CPU at tiny scale instead.
 gpu-check: $(STAMP)
 	$(PYTHON) loadtest/gpu_check.py $(ARGS)
+
+# A GPU machine with no package index (Python 3.12, PyTorch with CUDA; loadtest/results/README.md):
+# gpu-bundle fetches the Python 3.12 manylinux wheels it lacks into GPU_BUNDLE (pip of GPU_PY, or
+# of the venv's Python with GPU_PY=$(PYTHON)); gpu-check-bundled (there: no venv, no index)
+# installs them with --no-index into a fresh folder and runs gpu_check.py, tables in OUT (default
+# loadtest/results/<gpu>); gpu-bundle-proof does the latter on this CPU, offline, from a fresh
+# Python 3.12 venv that holds what the GPU machine's image holds (--device cpu --smoke).
+GPU_PY ?= $(firstword $(wildcard $(HOME)/.pyenv/versions/3.12*/bin/python3.12) python3.12)
+GPU_BUNDLE ?= build/gpu-bundle
+GPU_PYTHON ?= python3
+gpu-bundle: $(STAMP)
+	$(PYTHON) loadtest/gpu_bundle.py download --dest $(GPU_BUNDLE) --python $(GPU_PY)
+
+gpu-check-bundled:
+	PYTHON=$(GPU_PYTHON) GPU_BUNDLE=$(GPU_BUNDLE) loadtest/gpu_check_bundled.sh $(if $(OUT),--out $(OUT)) $(ARGS)
+
+gpu-bundle-proof:
+	GPU_PY=$(GPU_PY) GPU_BUNDLE=$(GPU_BUNDLE) loadtest/gpu_bundle_proof.sh
 
 # Regenerate protos/t2mem_pb2{,_grpc}.py and .pyi (commit them; tests/protos checks they are current).
 # protos/ is installed as t2mem_protos, so the proto is compiled under that virtual path: the

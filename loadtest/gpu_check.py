@@ -1,6 +1,7 @@
 """Every GPU measurement of the serving path at reference scale, in one run of a few minutes.
 
     python loadtest/gpu_check.py [--out loadtest/results/<gpu>] [--only STEP,...] [--smoke]
+                                 [--device cuda|cpu] [--budget-s S]
 
 Steps (each a subprocess with its own time limit, run in this order; a failed step is reported
 and the next one runs):
@@ -12,8 +13,11 @@ and the next one runs):
                   when within BF16 tolerance, and the median ms of each (device-synchronized);
                   beside it the in-place memory write (the torch closed form, batched over the
                   B episodes) at each B: median ms and the bytes it must move over that time,
-                  to judge whether a fused kernel could pay off
-    pytest        ``t2mem/graphs_test.py`` on the device (the CUDA test runs there; skipped here)
+                  beside a device copy of the same bytes, to judge whether a fused kernel could
+                  pay off
+    pytest        ``t2mem/graphs_test.py`` (CUDA graph vs eager, FP32 and BF16) and
+                  ``tests/sessions/test_transfer.py::test_cuda_move_overlaps_compute`` (tier moves
+                  on a copy stream overlap compute) on the device (CUDA tests: skipped without one)
     profile       ``loadtest/profile.py --scale reference --device cuda`` (the paper's protocol:
                   3 warm-up + 30 measurements, MemER high level 3 + 20, low level 4 + 30; BF16
                   weights): memory-only and end-to-end medians and ratios beside the paper's
@@ -25,8 +29,11 @@ and the next one runs):
                   batching on (--max-batch 16) and off (--max-batch 1): Act p50/p99 per level,
                   calls/s and control steps/s
 
-``--smoke`` runs every step on the CPU at tiny scale with the shortest settings (the graph
-capture and the CUDA test are skipped there: they need a CUDA device), to check the script.
+``--smoke`` runs every step at tiny scale with the shortest settings, on the CPU unless
+``--device cuda`` (on the CPU the graph capture and the CUDA tests are skipped: they need a CUDA
+device), to check the script. ``--budget-s`` bounds the whole run: each step's time limit is cut
+to what is left, a step with under ``MIN_STEP_S`` left is skipped, and summary.md is rewritten
+after every step, so a run stopped from outside still leaves the steps it finished.
 Outputs in ``--out``: one file per step (graphs.md / graphs.json, profile/, bench_server.txt,
 load-batch16/ and .txt, load-batch1/ and .txt, pytest.txt) and summary.md: the GPU's name (nvidia-smi), every
 step's command, status and wall time, and the tables.
@@ -54,6 +61,7 @@ BUCKETS = (1, 2, 4, 8, 16)
 # BF16 weights: the denoise loop's outputs (unit-scale actions) agree to about 1e-2 between two
 # orders of summation; FP32 runs (the smoke) agree to 1e-4.
 TOLERANCE = {"bfloat16": 5e-2, "float32": 1e-4}
+MIN_STEP_S = 10.0  # with --budget-s, a step with less time left than this is skipped
 
 
 @dataclass
@@ -64,9 +72,10 @@ class Step:
     output: str | None = None  # file under --out that receives stdout
 
 
-def device_name(smoke: bool) -> str:
-    """The GPU as nvidia-smi names it (name, memory, driver), else torch's name, else the CPU."""
-    if shutil.which("nvidia-smi"):
+def device_name(smoke: bool, device: str = "cuda") -> str:
+    """For ``device`` cuda: the GPU as nvidia-smi names it (name, memory, driver), else torch's
+    name; else (or without a CUDA device) the CPU."""
+    if device == "cuda" and shutil.which("nvidia-smi"):
         try:
             out = subprocess.run(
                 ["nvidia-smi", "--query-gpu=name,memory.total,driver_version", "--format=csv,noheader"],
@@ -80,7 +89,7 @@ def device_name(smoke: bool) -> str:
             pass
     import torch
 
-    if torch.cuda.is_available():
+    if device == "cuda" and torch.cuda.is_available():
         return torch.cuda.get_device_name(0)
     return f"CPU ({os.cpu_count()} cores){' smoke run' if smoke else ''}"
 
@@ -92,20 +101,21 @@ def slug(name: str) -> str:
 def steps(args: argparse.Namespace) -> list[Step]:
     py = sys.executable
     out = args.out
+    device = args.device
     if args.smoke:
-        scale, device, ckpt_scale = "tiny", "cpu", "tiny"
-        profile = ["--scale", "tiny", "--device", "cpu", "--quick"]
+        scale, ckpt_scale = "tiny", "tiny"
+        profile = ["--scale", "tiny", "--device", device, "--quick"]
         bench = ["--requests", "8", "--warmup", "2", "--repeats", "1", "--acts-each", "2", "--gap-ms", "5"]
         load = ["--duration-s", "1.5", "--warmup-s", "0.3", "--episode-steps", "40", "--demo-frames", "8"]
         load += ["--concurrency", "1,4"]
         limit, repeats = 120.0, "1"
     else:
-        scale, device, ckpt_scale = "reference", "cuda", "reference"
-        profile = ["--scale", "reference", "--device", "cuda"]
+        scale, ckpt_scale = "reference", "reference"
+        profile = ["--scale", "reference", "--device", device]
         bench = ["--requests", "60", "--warmup", "5", "--repeats", "1", "--acts-each", "6"]
         load = ["--duration-s", "8", "--warmup-s", "2", "--demo-frames", "16", "--concurrency", "1,4,16"]
         limit, repeats = 300.0, "10"
-    dtype = "float32" if args.smoke else "bfloat16"
+    dtype = "float32" if device == "cpu" else "bfloat16"
     root = str(args.ckpt_root)
     serve = ["--device", device, "--scale", ckpt_scale, "--dtype", dtype, "--ckpt-root", root]
     me = [py, "-m", "t2mem_loadtest.gpu_check"]
@@ -125,6 +135,7 @@ def steps(args: argparse.Namespace) -> list[Step]:
                 "-p",
                 "no:cacheprovider",
                 "t2mem/graphs_test.py",
+                "tests/sessions/test_transfer.py::test_cuda_move_overlaps_compute",
                 "-k",
                 "cuda or padded",
             ],
@@ -166,15 +177,35 @@ def steps(args: argparse.Namespace) -> list[Step]:
     return [s for s in out_steps if s.name in args.only]
 
 
-def run_step(step: Step, out: Path) -> dict[str, Any]:
+def step_timeout(limit_s: float, deadline: float | None, now: float) -> float | None:
+    """A step's time limit: its own ``limit_s``, cut to what is left before ``deadline`` (a
+    ``time.perf_counter`` value; ``None``: no deadline); ``None`` when under ``MIN_STEP_S`` is left."""
+    if deadline is None:
+        return limit_s
+    left = deadline - now
+    return min(limit_s, left) if left >= MIN_STEP_S else None
+
+
+def run_step(step: Step, out: Path, deadline: float | None = None) -> dict[str, Any]:
     started = time.perf_counter()
+    timeout = step_timeout(step.timeout_s, deadline, started)
+    if timeout is None:
+        print(f"gpu_check: {step.name}: skipped (the run's --budget-s is spent)", file=sys.stderr, flush=True)
+        return {
+            "name": step.name,
+            "command": shlex.join(step.command),
+            "status": "skipped (--budget-s spent)",
+            "wall_s": 0.0,
+            "stdout": "",
+            "stderr_tail": "",
+        }
     print(f"gpu_check: {step.name}: {shlex.join(step.command)}", file=sys.stderr, flush=True)
     try:
-        proc = subprocess.run(step.command, cwd=ROOT, capture_output=True, text=True, timeout=step.timeout_s)
+        proc = subprocess.run(step.command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
         status = "ok" if proc.returncode == 0 else f"failed (exit {proc.returncode})"
         stdout, stderr = proc.stdout, proc.stderr
     except subprocess.TimeoutExpired as err:
-        status = f"timed out after {step.timeout_s:g} s"
+        status = f"timed out after {timeout:g} s"
         stdout = err.stdout.decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
         stderr = err.stderr.decode() if isinstance(err.stderr, bytes) else (err.stderr or "")
     wall = time.perf_counter() - started
@@ -197,7 +228,7 @@ def summary(device: str, args: argparse.Namespace, results: list[dict[str, Any]]
     lines = [
         f"# Serving at {'tiny scale on the CPU (smoke run)' if args.smoke else 'reference scale'}: {device}",
         "",
-        f"`python loadtest/gpu_check.py{' --smoke' if args.smoke else ''}`, "
+        f"`python loadtest/gpu_check.py{' --smoke' if args.smoke else ''} --device {args.device}`, "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
         "",
         "| step | status | wall s | command |",
@@ -295,6 +326,12 @@ def graphs_step(scale: str, device_arg: str, out: Path, repeats: int) -> int:
             row["write_state_mib"] = state_bytes / 2**20
             # read W, write W' (and W0 read): at least 3 state-sized transfers
             row["write_gb_s"] = 3 * state_bytes / (row["write_ms"] / 1e3) / 1e9
+            # the same bytes copied once on the device (read + write): what the memory system gives
+            src = torch.cat([t.reshape(-1) for s in states for t in s])  # [all state elements] FP32
+            dst = torch.empty_like(src)
+            row["copy_ms"] = _median_ms(lambda src=src, dst=dst: dst.copy_(src), device, repeats)
+            row["copy_gb_s"] = 2 * state_bytes / (row["copy_ms"] / 1e3) / 1e9
+            del src, dst
             rows.append(row)
             synchronize(device)
     data = {"scale": scale, "device": str(device), "dtype": dtype_name, "tolerance": tol, "rows": rows}
@@ -310,6 +347,7 @@ def graphs_table(data: dict[str, Any]) -> str:
     graph = "graph_ms" in data["rows"][0]
     head = "| B | eager ms | padded eager ms |" + (" CUDA graph ms | graph / eager |" if graph else "")
     head += " max abs (padded, graph) vs eager | agree | write ms | state MiB | write GB/s (3 x state) |"
+    head += " copy ms | copy GB/s (2 x state) | write / copy |"
     lines = [
         f"Denoise loop (10 Euler steps) at scale `{data['scale']}`, {data['dtype']} weights, "
         f"{data['device']}; "
@@ -326,6 +364,10 @@ def graphs_table(data: dict[str, Any]) -> str:
             diffs.append(f"{r['graph_vs_eager_max_abs']:.2e}")
         cells += [", ".join(diffs), "yes" if r["agree"] else "NO", f"{r['write_ms']:.2f}"]
         cells += [f"{r['write_state_mib']:.1f}", f"{r['write_gb_s']:.1f}"]
+        if "copy_ms" in r:
+            cells += [f"{r['copy_ms']:.3f}", f"{r['copy_gb_s']:.1f}", f"{r['write_ms'] / r['copy_ms']:.1f}x"]
+        else:  # a graphs.json written before the copy was measured
+            cells += ["", "", ""]
         lines.append("| " + " | ".join(cells) + " |")
     if not graph:
         lines += ["", "CUDA graphs: not captured (no CUDA device)."]
@@ -365,18 +407,34 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--only", default=",".join(STEPS), help=f"comma-separated steps of {', '.join(STEPS)}")
     p.add_argument("--ckpt-root", type=Path, default=Path("out/ckpt"))
     p.add_argument(
-        "--smoke", action="store_true", help="every step on the CPU at tiny scale, shortest settings"
+        "--smoke",
+        action="store_true",
+        help="every step at tiny scale, shortest settings (default device: cpu)",
+    )
+    p.add_argument("--device", choices=("cuda", "cpu"), help="default: cuda (--smoke: cpu)")
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        help="the whole run's time limit: each step gets at most what is left (summary.md is kept current)",
     )
     args = p.parse_args(argv)
+    if args.device is None:
+        args.device = "cpu" if args.smoke else "cuda"
+    if args.device == "cpu" and not args.smoke:
+        p.error(
+            "--device cpu: the full run measures reference scale on a GPU; --smoke runs tiny scale on the CPU"
+        )
+    if args.budget_s is not None and args.budget_s < 0:
+        p.error(f"--budget-s: expected seconds >= 0, got {args.budget_s:g}")
     args.only = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = sorted(set(args.only) - set(STEPS))
     if unknown:
         p.error(f"--only: unknown steps {unknown}; expected some of {list(STEPS)}")
     import torch
 
-    if not args.smoke and not torch.cuda.is_available():
+    if args.device == "cuda" and not torch.cuda.is_available():
         p.error("no CUDA device is available (torch.cuda.is_available() is False); --smoke runs on the CPU")
-    device = device_name(args.smoke)
+    device = device_name(args.smoke, args.device)
     if args.out is None:
         args.out = Path("out/gpu_check_smoke") if args.smoke else Path("loadtest/results") / slug(device)
     args.out = args.out.resolve()
@@ -384,10 +442,14 @@ def main(argv: list[str] | None = None) -> int:
     args.ckpt_root = args.ckpt_root.resolve()
     print(f"gpu_check: {device}; results in {args.out}", file=sys.stderr, flush=True)
     started = time.perf_counter()
-    results = [run_step(step, args.out) for step in steps(args)]
+    deadline = None if args.budget_s is None else started + args.budget_s
+    results: list[dict[str, Any]] = []
     text = summary(device, args, results)
-    (args.out / "summary.md").write_text(text)
-    (args.out / "steps.json").write_text(json.dumps(results, indent=2) + "\n")
+    for step in steps(args):
+        results.append(run_step(step, args.out, deadline))
+        text = summary(device, args, results)  # after every step: a run stopped from outside keeps it
+        (args.out / "summary.md").write_text(text)
+        (args.out / "steps.json").write_text(json.dumps(results, indent=2) + "\n")
     print(text)
     failed = [r["name"] for r in results if r["status"] != "ok"]
     print(
