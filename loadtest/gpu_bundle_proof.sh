@@ -14,8 +14,9 @@
 #    find-links but the bundle's): pip is shown to reach no index, then
 #    loadtest/gpu_check_bundled.sh --device cpu --smoke --out $GPU_PROOF/results.
 #    Where unshare -n is refused, pip is kept off the network by PIP_NO_INDEX and a proxy that
-#    answers nothing instead, and the script says so. Torch runs one thread (OMP_NUM_THREADS=1
-#    unless set): on a shared CPU a two-thread barrier stalls, and the proof is of the install.
+#    answers nothing instead, and the script says so. Torch runs one thread (GPU_PROOF_THREADS,
+#    default 1, whatever OMP_NUM_THREADS says): on a shared CPU a two-thread barrier stalls (the
+#    graphs step then outran its limit), and the proof is of the install, not of the speed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 GPU_PY=${GPU_PY:-python3.12}
@@ -56,7 +57,7 @@ rm -rf "$GPU_PROOF/results"
 started=$(date +%s)
 "${isolate[@]}" env -u PIP_FIND_LINKS -u PIP_INDEX_URL -u PIP_EXTRA_INDEX_URL PIP_CONFIG_FILE=/dev/null \
     PYTHON="$venv/bin/python" GPU_BUNDLE="$GPU_BUNDLE" GPU_SITE="$GPU_PROOF/site" HOW="$how" \
-    OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" \
+    OMP_NUM_THREADS="${GPU_PROOF_THREADS:-1}" \
     bash -c '
     set -euo pipefail
     ip link set lo up 2>/dev/null || true
