@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
 import pytest
+
+from t2mem_loadtest.gpu_bundle import imported_modules
 
 ROOT = Path(__file__).resolve().parents[1]
 # Each folder is installed under its own import name (pyproject.toml's package-dir).
@@ -35,17 +36,6 @@ FORBIDDEN = {
 BARE = set(INSTALLED) - {"t2mem"}
 
 
-def _imports(path: Path) -> set[str]:
-    tree = ast.parse(path.read_text(), filename=str(path))
-    out = set()
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            out |= {alias.name.split(".")[0] for alias in node.names}
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            out.add(node.module.split(".")[0])
-    return out
-
-
 @pytest.mark.parametrize("folder", sorted(FORBIDDEN))
 def test_no_import_against_the_arrows(folder):
     bad = []
@@ -53,7 +43,7 @@ def test_no_import_against_the_arrows(folder):
         if path.name.endswith("_test.py") or path.name.startswith("test_"):
             continue
         rel = path.relative_to(ROOT).as_posix()
-        wrong = _imports(path) & FORBIDDEN[folder]
+        wrong = imported_modules(path) & FORBIDDEN[folder]
         if wrong:
             bad.append(f"{rel}: {sorted(wrong)}")
     assert not bad, "imports against the layout's arrows:\n" + "\n".join(bad)
@@ -65,7 +55,7 @@ def test_nothing_imports_a_folder_by_its_bare_name():
         rel = path.relative_to(ROOT)
         if rel.parts[0].startswith(".") or rel.parts[0] in ("build", "out"):
             continue
-        wrong = _imports(path) & BARE
+        wrong = imported_modules(path) & BARE
         if wrong:
             bad.append(f"{rel.as_posix()}: {sorted(wrong)}")
     assert not bad, "imports of bare folder names (use the installed t2mem_* names):\n" + "\n".join(bad)
