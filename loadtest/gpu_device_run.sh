@@ -16,7 +16,7 @@ dest=${GPU_RUN_DEST:-${OUT:-build/gpu-run}}
 mkdir -p "$dest"
 log=$dest/gpu-run.log
 {
-    echo "gpu_device_run: $(date -u '+%Y-%m-%d %H:%M:%S UTC'), $(uname -m), $(nproc) cores"
+    echo "gpu_device_run: $(date -u '+%Y-%m-%d %H:%M:%S UTC'), $(uname -m), $(getconf _NPROCESSORS_ONLN) cores"
     nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader 2>&1 || true
     ${PYTHON:-python3} -c 'import sys, torch; print("Python", sys.version.split()[0], "torch", torch.__version__, "CUDA", torch.version.cuda)' 2>&1 || true
 } | tee "$log"
