@@ -8,7 +8,8 @@
 The GPU machine runs Python 3.12 on manylinux x86_64 with PyTorch and CUDA and the distributions
 of ``gpu_image_packages.txt`` (``ON_IMAGE``), and reaches no index. ``download`` (``make gpu-bundle``)
 asks pip for the project's requirements (pyproject.toml: the dependencies and the ``server``, ``sim``
-and ``dev`` extras, less ``LEFT_OUT``) as Python 3.12 manylinux wheels into ``DEST/cache``, then
+and ``dev`` extras, less ``LEFT_OUT``) as Python 3.12 manylinux wheels into ``DEST-cache`` (beside
+``DEST``: it does not travel), then
 copies into ``DEST`` only the wheels the image lacks (``plan`` with the image's names taken as
 met), the ``FALLBACK`` wheels (held by the image, but the project needs recent versions), every
 small pure-Python wheel of a name the image holds (in case its version falls short) and the build
@@ -399,6 +400,12 @@ def select(
     return runtime_plan, runtime, build_only
 
 
+def download_cache(dest: Path) -> Path:
+    """Where ``download`` lets pip put every wheel it fetches: beside ``dest``, not in it (only
+    ``dest`` travels to the GPU machine)."""
+    return dest.parent / f"{dest.name}-cache"
+
+
 def download(dest: Path, python: str, root: Path = ROOT) -> int:
     pyproject = read_pyproject(root)
     reqs = project_requirements(pyproject)
@@ -414,8 +421,9 @@ def download(dest: Path, python: str, root: Path = ROOT) -> int:
     fetch = [r for _, r in reqs if canonicalize_name(r.name) not in skip] + [r for _, r in build]
     fetch_names = {canonicalize_name(r.name) for r in fetch}
     fetch_str = [str(r) for r in fetch] + sorted(FALLBACK - fetch_names)
-    cache = dest / "cache"
+    cache = download_cache(dest)
     cache.mkdir(parents=True, exist_ok=True)
+    dest.mkdir(parents=True, exist_ok=True)
     command = pip_download_command(python, cache, fetch_str)
     print("gpu_bundle: " + " ".join(command), file=sys.stderr, flush=True)
     subprocess.run(command, check=True)

@@ -216,3 +216,10 @@ def test_pip_download_asks_for_python_312_manylinux_binaries(tmp_path):
     platforms = [command[i + 1] for i, c in enumerate(command) if c == "--platform"]
     assert "manylinux_2_28_x86_64" in platforms and "manylinux2014_x86_64" in platforms
     assert command[-1] == "fastapi>=0.110"
+
+
+def test_the_download_cache_stays_out_of_the_folder_that_travels(tmp_path):
+    dest = tmp_path / "build" / "gpu-bundle"
+    cache = gb.download_cache(dest)
+    assert cache == tmp_path / "build" / "gpu-bundle-cache"
+    assert dest not in cache.parents and cache != dest
