@@ -47,6 +47,7 @@ import os
 import re
 import shlex
 import shutil
+import signal
 import statistics
 import subprocess
 import sys
@@ -186,6 +187,20 @@ def step_timeout(limit_s: float, deadline: float | None, now: float) -> float | 
     return min(limit_s, left) if left >= MIN_STEP_S else None
 
 
+def _stop_group(proc: subprocess.Popen[str], grace_s: float = 10.0) -> tuple[str, str]:
+    """SIGTERM to ``proc``'s process group, SIGKILL after ``grace_s``; its output so far."""
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        try:
+            os.killpg(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            return proc.communicate(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            continue
+    return proc.communicate()
+
+
 def run_step(step: Step, out: Path, deadline: float | None = None) -> dict[str, Any]:
     started = time.perf_counter()
     timeout = step_timeout(step.timeout_s, deadline, started)
@@ -200,14 +215,22 @@ def run_step(step: Step, out: Path, deadline: float | None = None) -> dict[str, 
             "stderr_tail": "",
         }
     print(f"gpu_check: {step.name}: {shlex.join(step.command)}", file=sys.stderr, flush=True)
+    # its own process group: a step stopped at its limit takes the servers it started along
+    # (they would hold the device's memory through the next steps)
+    proc = subprocess.Popen(
+        step.command,
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,
+    )
     try:
-        proc = subprocess.run(step.command, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+        stdout, stderr = proc.communicate(timeout=timeout)
         status = "ok" if proc.returncode == 0 else f"failed (exit {proc.returncode})"
-        stdout, stderr = proc.stdout, proc.stderr
-    except subprocess.TimeoutExpired as err:
-        status = f"timed out after {timeout:g} s"
-        stdout = err.stdout.decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
-        stderr = err.stderr.decode() if isinstance(err.stderr, bytes) else (err.stderr or "")
+    except subprocess.TimeoutExpired:
+        status = f"timed out after {timeout:.0f} s"
+        stdout, stderr = _stop_group(proc)
     wall = time.perf_counter() - started
     if step.output is not None:
         (out / step.output).write_text(stdout)
@@ -225,8 +248,9 @@ def run_step(step: Step, out: Path, deadline: float | None = None) -> dict[str, 
 
 
 def summary(device: str, args: argparse.Namespace, results: list[dict[str, Any]]) -> str:
+    where = f"tiny scale on {args.device} (smoke run)" if args.smoke else "reference scale"
     lines = [
-        f"# Serving at {'tiny scale on the CPU (smoke run)' if args.smoke else 'reference scale'}: {device}",
+        f"# Serving at {where}: {device}",
         "",
         f"`python loadtest/gpu_check.py{' --smoke' if args.smoke else ''} --device {args.device}`, "
         f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",

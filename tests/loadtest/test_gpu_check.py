@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+import time
 
 import pytest
 
@@ -93,3 +95,31 @@ def test_bad_options_are_refused(argv, message, capsys, tmp_path):
     assert err.value.code == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "never").exists()
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split(")")[-1].split()[0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def test_a_step_stopped_at_its_limit_takes_the_processes_it_started_along(tmp_path):
+    """A step's servers would hold the device's memory through the next steps: the whole process
+    group goes, not only the step's own process."""
+    pid_file = tmp_path / "child.pid"
+    script = (
+        "import subprocess, sys, time; "
+        "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(120)']); "
+        f"open({str(pid_file)!r}, 'w').write(str(p.pid)); print('started', flush=True); time.sleep(120)"
+    )
+    step = gpu_check.Step("server", [sys.executable, "-c", script], timeout_s=3.0)
+    result = gpu_check.run_step(step, tmp_path)
+    assert result["status"] == "timed out after 3 s"
+    assert "started" in result["stdout"]
+    child = int(pid_file.read_text())
+    deadline = time.monotonic() + 10
+    while _alive(child) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not _alive(child)
