@@ -77,9 +77,14 @@ RETRY_AFTER_KEY = "retry-after"
 
 
 class T2MemError(Exception):
-    """Base class: ``code`` is the protocol's error code, ``message`` the server's text."""
+    """Base class: ``code`` is the protocol's error code, ``message`` the server's text.
 
-    code: ClassVar[ErrorCode | str] = "unknown"  # an ErrorCode (a str) for every known error
+    Every class below has its own code. The base class itself stands for an error whose code this
+    version does not know (the SDK raises it for a newer server's code, the label kept in the
+    message): it is reported as ``internal``. The session store's errors
+    (``t2mem_sessions.errors``) are subclasses of the classes of their codes."""
+
+    code: ClassVar[ErrorCode] = ErrorCode.INTERNAL
 
     def __init__(
         self, message: str, details: Mapping[str, Any] | None = None, retry_after_s: float | None = None
@@ -98,29 +103,24 @@ class T2MemError(Exception):
 
     # -- the server side: this error on each transport -------------------------------------------
 
-    @property
-    def status(self) -> ErrorCode:
-        """The code this error is reported with (``internal`` for an unknown one)."""
-        return self.code if isinstance(self.code, ErrorCode) else ErrorCode.INTERNAL
-
     def grpc_metadata(self) -> tuple[tuple[str, str], ...]:
-        md = [(CODE_KEY, self.status.label)]
+        md = [(CODE_KEY, self.code.label)]
         if "field" in self.details:
             md.append((FIELD_KEY, str(self.details["field"])))
-        if self.status is ErrorCode.WRONG_STEP and "expected" in self.details:
+        if self.code is ErrorCode.WRONG_STEP and "expected" in self.details:
             md.append((EXPECTED_STEP_KEY, str(self.details["expected"])))
         if self.retry_after_s is not None:
             md.append((RETRY_AFTER_KEY, f"{self.retry_after_s:g}"))
         return tuple(md)
 
     def http_body(self) -> dict[str, Any]:
-        return {"error": {"code": self.status.label, "message": self.message, "details": self.details}}
+        return {"error": {"code": self.code.label, "message": self.message, "details": self.details}}
 
     def http_headers(self) -> dict[str, str]:
         headers = {}
         if self.retry_after_s is not None:
             headers["Retry-After"] = f"{self.retry_after_s:g}"
-        if self.status is ErrorCode.UNAUTHENTICATED:
+        if self.code is ErrorCode.UNAUTHENTICATED:
             headers["WWW-Authenticate"] = 'Bearer realm="t2mem"'
         return headers
 

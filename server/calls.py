@@ -261,7 +261,7 @@ class CallTable:
             fields, out = await HANDLERS[call.name](self, request)
         except Exception as exc:
             err = as_protocol_error(exc)
-            self.metrics.count(ctx.frontend, label, err.status.label)
+            self.metrics.count(ctx.frontend, label, err.code.label)
             raise err from None
         finally:
             self.budget.release(held)

@@ -60,7 +60,7 @@ def policy_handlers(table: CallTable) -> grpc.GenericRpcHandler:
                 reply = await table.run(call, decode, len(raw), ctx)
             except T2MemError as err:
                 await context.abort(
-                    err.status.grpc_status, err.message, trailing_metadata=err.grpc_metadata()
+                    err.code.grpc_status, err.message, trailing_metadata=err.grpc_metadata()
                 )
             return reply_to_proto(call.name, reply).SerializeToString()
 

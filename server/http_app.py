@@ -219,7 +219,7 @@ def _decode(request: Request, raw: bytes) -> Any:
 def _error_response(err: T2MemError) -> Response:
     return Response(
         wire.dumps_json(err.http_body()),
-        status_code=err.status.http_status,
+        status_code=err.code.http_status,
         media_type=JSON,
         headers=err.http_headers(),
     )

@@ -139,4 +139,4 @@ def pack_frame(value: Mapping[str, Any]) -> bytes:
 
 def error_text(err: T2MemError) -> str:
     """The text frame of a failed request: ``t2mem <code>: <message>``."""
-    return f"t2mem {err.status.label}: {err.message}"
+    return f"t2mem {err.code.label}: {err.message}"

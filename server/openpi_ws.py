@@ -286,7 +286,7 @@ class OpenpiServer:
         try:
             await self.table.run(CALLS["End"], _fields({"episode_id": episode_id}), 0, ctx)
         except T2MemError as err:
-            if err.status not in (ErrorCode.NOT_FOUND, ErrorCode.EXPIRED, ErrorCode.UNAVAILABLE):
+            if err.code not in (ErrorCode.NOT_FOUND, ErrorCode.EXPIRED, ErrorCode.UNAVAILABLE):
                 log.warning("openpi: End of %r failed: %s", episode_id, err.message)
 
     # -- drain ------------------------------------------------------------------------------
@@ -347,16 +347,16 @@ class Connection:
             err = as_protocol_error(exc)
             with contextlib.suppress(ConnectionClosed):
                 await self.ws.send(self._error_text(err))
-                await self.ws.close(CLOSE_INTERNAL, f"t2mem {err.status.label}")
+                await self.ws.close(CLOSE_INTERNAL, f"t2mem {err.code.label}")
 
     def refused(self, label: str, err: T2MemError) -> T2MemError:
         """``err``, counted like the table's own refusals (for what the adapter refuses before it)."""
-        self.server.metrics.count(FRONTEND, label, err.status.label)
+        self.server.metrics.count(FRONTEND, label, err.code.label)
         return err
 
     def _error_text(self, err: T2MemError) -> str:
         text = error_text(err)
-        if err.status is ErrorCode.INVALID_ARGUMENT and (err.field or "").startswith("observation."):
+        if err.code is ErrorCode.INVALID_ARGUMENT and (err.field or "").startswith("observation."):
             text += f" (openpi preset {self.server.mapping.describe()})"
         return text
 

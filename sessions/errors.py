@@ -1,42 +1,48 @@
 """Typed errors of the session store.
 
-Every error derives from ``SessionError`` and carries a stable ``code`` string, which the server
-maps to gRPC / HTTP status codes, and a ``details`` dict with the fields named in the message.
+Every error derives from ``SessionError`` and from the protocol's error class of its code
+(``t2mem_protos.errors``): ``NotFound`` is an ``EpisodeNotFound``, ``StorageError`` an
+``Unavailable``, and so on, so its ``code`` is an ``ErrorCode`` and a front-end sends it as it is.
+``details`` holds the fields named in the message.
+
+    class                 code                         protocol class
+    InvalidArgument       invalid_argument             InvalidArgument
+    SnapshotMismatch      invalid_argument (``data``)  InvalidArgument
+    InvalidSnapshot       invalid_argument (``data``)  InvalidArgument
+    NotFound              not_found                    EpisodeNotFound
+    Expired               expired                      EpisodeExpired
+    WrongStep             wrong_step                   WrongStep
+    ResourceExhausted     session_budget_exhausted     SessionBudgetExhausted
+    StorageError          unavailable                  Unavailable
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar
+from typing import Any
+
+from t2mem_protos import errors as protocol
+from t2mem_protos.errors import T2MemError
 
 
-class SessionError(Exception):
-    """Base class. ``code`` is stable; ``details`` holds the structured fields of the message."""
-
-    code: ClassVar[str] = "session_error"
+class SessionError(T2MemError):
+    """Base class of the store's errors; each is also the protocol error class of its code."""
 
     def __init__(self, message: str, **details: Any) -> None:
-        super().__init__(message)
-        self.message = message
-        self.details = details
+        super().__init__(message, details)
 
 
-class InvalidArgument(SessionError):
+class InvalidArgument(SessionError, protocol.InvalidArgument):
     """A caller-supplied value is malformed: names the field, what was expected and what came."""
-
-    code = "invalid_argument"
 
     def __init__(self, field: str, expected: str, got: object) -> None:
         super().__init__(
             f"{field}: expected {expected}, got {got!r}", field=field, expected=expected, got=got
         )
-        self.field = field
 
 
-class NotFound(SessionError):
+class NotFound(SessionError, protocol.EpisodeNotFound):
     """No episode with this ID (never reset, or ended)."""
-
-    code = "not_found"
 
     def __init__(self, episode_id: str) -> None:
         super().__init__(
@@ -46,10 +52,8 @@ class NotFound(SessionError):
         self.episode_id = episode_id
 
 
-class WrongStep(SessionError):
+class WrongStep(SessionError, protocol.WrongStep):
     """A request's step is neither the expected step nor a repeat of the last completed one."""
-
-    code = "wrong_step"
 
     def __init__(self, episode_id: str, expected: int, got: object) -> None:
         super().__init__(
@@ -59,15 +63,12 @@ class WrongStep(SessionError):
             expected=expected,
             got=got,
         )
-        self.episode_id = episode_id
-        self.expected = expected
+        self.episode_id = episode_id  # ``expected`` is the protocol class's (from ``details``)
         self.got = got
 
 
-class Expired(SessionError):
+class Expired(SessionError, protocol.EpisodeExpired):
     """The episode was idle longer than the store's TTL; its state has been freed."""
-
-    code = "expired"
 
     def __init__(self, episode_id: str, ttl_s: float) -> None:
         super().__init__(
@@ -79,10 +80,8 @@ class Expired(SessionError):
         self.episode_id = episode_id
 
 
-class ResourceExhausted(SessionError):
+class ResourceExhausted(SessionError, protocol.SessionBudgetExhausted):
     """No room for another state on a tier: names the tier, its capacity and how many are busy."""
-
-    code = "resource_exhausted"
 
     def __init__(self, tier: str, capacity: int, capacity_bytes: int, busy: int, reason: str) -> None:
         super().__init__(
@@ -98,14 +97,16 @@ class ResourceExhausted(SessionError):
         self.busy = busy
 
 
-class SnapshotMismatch(SessionError):
-    """A snapshot does not fit this store: lists every field that differs (expected vs. got)."""
+class SnapshotMismatch(SessionError, protocol.InvalidArgument):
+    """A snapshot does not fit this store: lists every field that differs (expected vs. got).
 
-    code = "snapshot_mismatch"
+    Its field is ``data`` (the snapshot bytes handed to ``import_snapshot``, and Restore's field)."""
 
     def __init__(self, differences: Sequence[tuple[str, object, object]]) -> None:
         text = "; ".join(f"{name}: expected {exp!r}, got {got!r}" for name, exp, got in differences)
-        super().__init__(f"snapshot does not match this store: {text}", differences=list(differences))
+        super().__init__(
+            f"data: snapshot does not match this store: {text}", field="data", differences=list(differences)
+        )
         self.differences = list(differences)
 
 
@@ -121,7 +122,8 @@ class InvalidSnapshot(SnapshotMismatch):
     def __init__(self, part: str, expected: str, got: str) -> None:
         SessionError.__init__(
             self,
-            f"snapshot refused: {part}: expected {expected}, got {got}",
+            f"data: snapshot refused: {part}: expected {expected}, got {got}",
+            field="data",
             differences=[(part, expected, got)],
             part=part,
         )
@@ -129,11 +131,9 @@ class InvalidSnapshot(SnapshotMismatch):
         self.part = part
 
 
-class StorageError(SessionError):
+class StorageError(SessionError, protocol.Unavailable):
     """The disk tier failed (a spill file could not be written or read back); the episode stays
     where it was. The message names the operation and the OS's reason, never a server path."""
-
-    code = "storage_error"
 
     def __init__(self, operation: str, reason: str) -> None:
         super().__init__(f"disk tier: {operation} failed ({reason})", tier="disk", operation=operation)

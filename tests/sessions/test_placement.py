@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from t2mem_protos.errors import ErrorCode
 from t2mem_sessions import ResourceExhausted, Tier
 from t2mem_sessions.placement import MovePlan, Occupancy, plan_promotion
 
@@ -58,5 +59,5 @@ def test_episode_from_full_disk_swaps_with_the_host_lru():
 def test_refusals_name_the_limit(source, overrides, tier, text):
     with pytest.raises(ResourceExhausted, match=text) as err:
         plan_promotion(source, _occ(**overrides))
-    assert err.value.tier == tier and err.value.code == "resource_exhausted"
+    assert err.value.tier == tier and err.value.code is ErrorCode.SESSION_BUDGET
     assert f"{tier} tier" in str(err.value) and "capacity" in str(err.value)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from t2mem_protos.errors import ErrorCode
 from t2mem_sessions import InvalidArgument, StepKind, WrongStep
 
 
@@ -19,7 +20,7 @@ def test_new_then_repeat_then_wrong(make_store):
         assert session.classify(0) is StepKind.REPEAT and session.cached_reply == b"a0"
         with pytest.raises(WrongStep) as err:
             session.classify(5)
-        assert err.value.expected == 1 and err.value.got == 5 and err.value.code == "wrong_step"
+        assert err.value.expected == 1 and err.value.got == 5 and err.value.code is ErrorCode.WRONG_STEP
         assert "expected step 1" in str(err.value)
         with pytest.raises(WrongStep):
             session.classify(2)

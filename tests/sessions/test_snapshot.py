@@ -7,6 +7,7 @@ import json
 import pytest
 import torch
 
+from t2mem_protos.errors import ErrorCode
 from t2mem_sessions import SessionStore, SnapshotMismatch, StateSpec, StoreConfig, decode_snapshot
 from t2mem_sessions.snapshot import FORMAT, FORMAT_VERSION
 
@@ -93,7 +94,7 @@ def test_fingerprint_mismatch_changes_nothing(make_store, spec, init, fill, read
     before = read_state(store, "a")
     with pytest.raises(SnapshotMismatch) as err:
         store.import_snapshot("a", data)
-    assert err.value.code == "snapshot_mismatch"
+    assert err.value.code is ErrorCode.INVALID_ARGUMENT and err.value.field == "data"
     assert err.value.differences == [("fingerprint", "cfg-test-1", "another-model")]
     assert "fingerprint: expected 'cfg-test-1', got 'another-model'" in str(err.value)
     assert states_equal(read_state(store, "a"), before)

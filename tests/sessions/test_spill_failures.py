@@ -15,6 +15,7 @@ from pathlib import Path
 
 import pytest
 
+from t2mem_protos.errors import ErrorCode
 from t2mem_sessions import ResourceExhausted, StorageError
 
 
@@ -80,7 +81,7 @@ def test_an_unusable_spill_directory_is_a_storage_error_and_moves_nothing(
     for _ in range(3):
         with pytest.raises(StorageError, match=r"disk tier: spill write failed \(Not a directory\)") as err:
             fill(store, "c", 3.0)
-        assert err.value.code == "storage_error" and err.value.details == {
+        assert err.value.code is ErrorCode.UNAVAILABLE and err.value.details == {
             "tier": "disk",
             "operation": "spill write",
         }

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from t2mem_protos.errors import ErrorCode
 from t2mem_sessions import (
     InvalidArgument,
     NotFound,
@@ -144,7 +145,7 @@ def test_end_frees_storage_and_later_calls_are_not_found(make_store, fill):
     with pytest.raises(NotFound, match="'e1'") as err:
         with store.use("e1"):
             pass
-    assert err.value.code == "not_found"
+    assert err.value.code is ErrorCode.NOT_FOUND
     with pytest.raises(NotFound):
         store.end("e1")
 
@@ -189,7 +190,7 @@ def test_host_tier_on_cpu_is_not_pinned(make_store):
 def test_unusable_budgets_are_invalid_arguments(spec, init, config, field):
     with pytest.raises(InvalidArgument) as err:
         SessionStore(spec, init, config)
-    assert err.value.field == field and err.value.code == "invalid_argument"
+    assert err.value.field == field and err.value.code is ErrorCode.INVALID_ARGUMENT
 
 
 def test_device_bytes_and_max_sessions_take_the_smaller(spec, init):
@@ -234,7 +235,7 @@ def test_an_unreadable_spill_file_is_a_storage_error_and_moves_nothing(make_stor
     with pytest.raises(StorageError, match="expected .* bytes") as err:
         with store.use("e0"):
             pass
-    assert err.value.code == "storage_error"
+    assert err.value.code is ErrorCode.UNAVAILABLE
     assert _tiers(store, ["e0", "e1", "e2"]) == {"e0": "disk", "e1": "host", "e2": "device"}
     assert store.stats()["busy"] == 0 and store._host.in_use == 1
     with store.use("e1") as session:  # the store keeps working

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 
+from t2mem_protos.errors import ErrorCode
 from t2mem_sessions import Expired, NotFound, Tier
 from t2mem_sessions.spill import SPARE_FILES
 
@@ -29,7 +30,7 @@ def test_idle_episode_expires_on_next_use_and_frees_its_slot(make_store, fill, c
     clock.advance(10.5)
     with pytest.raises(Expired, match="expired after more than 10 s idle") as err:
         _use(store, "a")
-    assert err.value.code == "expired"
+    assert err.value.code is ErrorCode.EXPIRED
     stats = store.stats()
     assert stats["episodes"]["device"] == 0 and stats["expirations"] == 1
     with pytest.raises(Expired):
