@@ -2,10 +2,16 @@
 
 Each ``CallSpec`` names a ``PolicyService`` call (``"Act"``), its HTTP route (``POST /v1/act``),
 its gRPC messages, its request type (a frozen dataclass below) and its reply type
-(``t2mem_protos.messages``). ``parse_request`` is the one validation of a request: both front-ends turn
-what they received into a plain mapping of field names to values and hand it here (through the
-engine, which adds the model's own rules for an observation); the SDK uses the same rules to fail
+(``t2mem_protos.messages``), and the server's engine method that answers it (``entry``).
+``parse_request`` is the one validation of a request: every front-end turns what it received
+into a plain mapping of field names to values and hands it here (through the server's call
+runner, which adds the model's own rules for an observation); the SDK uses the same rules to fail
 early. A failure is an ``invalid_argument`` naming the field and what was expected.
+
+A call is declared once, here: adding one is one ``CallSpec`` (with its request and reply
+dataclasses and its messages in ``t2mem.proto``), one engine method named by its ``entry``, and
+their tests. The gRPC service, the HTTP routes, the OpenAPI document and the SDK's transports
+are generated from ``CALLS`` (protos/README.md, "Adding a call").
 
 Field rules (the proto's types, enforced the same on every transport):
 
@@ -114,7 +120,15 @@ _OBSERVATION = FieldSpec("observation", "observation", True, doc="images, state,
 
 @dataclass(frozen=True)
 class CallSpec:
-    """One call of the protocol."""
+    """One call of the protocol: everything the server and the SDK need to know of it.
+
+    ``fields`` are the request's rules, ``request`` the typed request they build, ``reply`` the
+    reply dataclass (built with the call's result; both transports encode it). ``entry`` names
+    the server's engine method that answers it, and how the engine runs it follows from the
+    fields: a call without ``episode_id`` is answered at once; one with a ``step`` (Observe, Act)
+    is batched with other episodes' steps and answered exactly once per step; any other runs
+    alone, in its episode's order. ``changes``: the call changes an episode from outside its robot
+    loop (audited, and on a fleet replica answered once the episode is stored)."""
 
     name: str  # the gRPC method, e.g. "Act"
     path: str  # the HTTP route under /v1/, e.g. "act"
@@ -123,10 +137,16 @@ class CallSpec:
     request: type
     reply: type
     summary: str
+    changes: bool = False
 
     @property
     def label(self) -> str:
         """The call's name in metrics, limits and logs (the HTTP path)."""
+        return self.path
+
+    @property
+    def entry(self) -> str:
+        """The engine method that answers the call (``t2mem_server.engine.Engine``): its label."""
         return self.path
 
     @cached_property
@@ -134,17 +154,23 @@ class CallSpec:
         """The request's field names, computed once per call (every request checks them)."""
         return frozenset(f.name for f in self.fields)
 
-    @property
+    @cached_property
+    def episode_call(self) -> bool:
+        """The call names an episode (it runs in the engine's worker, in the episode's order)."""
+        return "episode_id" in self.field_names
+
+    @cached_property
+    def step_call(self) -> bool:
+        """The call carries a step (batched; exactly once per step, a repeat answered from cache)."""
+        return "step" in self.field_names
+
+    @cached_property
     def grpc_request(self) -> type:
         return getattr(pb, f"{self.name}Request")
 
-    @property
+    @cached_property
     def grpc_response(self) -> type:
         return getattr(pb, f"{self.name}Response")
-
-    @property
-    def episode_call(self) -> bool:
-        return any(f.name == "episode_id" for f in self.fields)
 
 
 CALLS: dict[str, CallSpec] = {
@@ -162,6 +188,7 @@ CALLS: dict[str, CallSpec] = {
                 FieldSpec("keep_step", "bool", default=False, doc="existing episode: reset only the state"),
             ),
             ResetRequest, messages.ResetReply, "Start or restart an episode (its state becomes W0)",
+            changes=True,
         ),
         CallSpec(
             "Observe", "observe", "POST", (_EPISODE, _STEP, _OBSERVATION), ObserveRequest,
@@ -178,7 +205,10 @@ CALLS: dict[str, CallSpec] = {
             ),
             ActRequest, messages.ActReply, "Actions for one observation",
         ),
-        CallSpec("End", "end", "POST", (_EPISODE,), EndRequest, messages.EndReply, "Free an episode's state"),
+        CallSpec(
+            "End", "end", "POST", (_EPISODE,), EndRequest, messages.EndReply, "Free an episode's state",
+            changes=True,
+        ),
         CallSpec(
             "Snapshot", "snapshot", "POST", (_EPISODE,), SnapshotRequest, messages.SnapshotReply,
             "An episode's state and bookkeeping as bytes",
@@ -191,11 +221,13 @@ CALLS: dict[str, CallSpec] = {
                 FieldSpec("keep_step", "bool", default=False, doc="replace only the state (donor memory)"),
             ),
             RestoreRequest, messages.RestoreReply, "Load a snapshot into an episode",
+            changes=True,
         ),
         CallSpec(
             "SetWrites", "set_writes", "POST",
             (_EPISODE, FieldSpec("enabled", "bool", True, doc="whether later writes land")),
             SetWritesRequest, messages.SetWritesReply, "Enable or disable the episode's writes",
+            changes=True,
         ),
     )
 }  # fmt: skip

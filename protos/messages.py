@@ -158,16 +158,13 @@ class SetWritesReply:
 
 R = TypeVar("R")
 
-REPLIES: dict[str, type] = {
-    "Metadata": Metadata,
-    "Reset": ResetReply,
-    "Observe": ObserveReply,
-    "Act": ActReply,
-    "End": EndReply,
-    "Snapshot": SnapshotReply,
-    "Restore": RestoreReply,
-    "SetWrites": SetWritesReply,
-}
+
+def reply_type(method: str) -> type:
+    """The reply dataclass of ``method``, as its ``CallSpec`` declares it (``t2mem_protos.calls``,
+    which imports this module: looked up when called)."""
+    from t2mem_protos.calls import CALLS
+
+    return CALLS[method].reply
 
 
 def _timings_from_proto(msg: pb.Timings) -> dict[str, float]:
@@ -233,7 +230,7 @@ _FROM_MAPPING: dict[str, Callable[[Any], Any]] = {
 
 def reply_from_proto(method: str, msg: Any) -> Any:
     """The reply dataclass of ``method`` from its gRPC response message."""
-    cls = REPLIES[method]
+    cls = reply_type(method)
     return cls(
         **{f.name: _FROM_PROTO.get(f.name, _same)(getattr(msg, f.name)) for f in dataclasses.fields(cls)}
     )
@@ -241,7 +238,7 @@ def reply_from_proto(method: str, msg: Any) -> Any:
 
 def reply_from_mapping(method: str, body: Mapping[str, Any]) -> Any:
     """The reply dataclass of ``method`` from a decoded HTTP body (a missing field: its proto default)."""
-    cls = REPLIES[method]
+    cls = reply_type(method)
     default = getattr(pb, f"{method}Response")()
     values = {}
     for f in dataclasses.fields(cls):
@@ -279,7 +276,7 @@ def reply_to_proto(method: str, reply: Any) -> Any:
 
     A flat reply (scalars, bytes, one array, the timings dict: every reply but Metadata) is built
     by one constructor call; one with nested messages is filled field by field."""
-    cls = _RESPONSES.get(method) or getattr(pb, f"{method}Response")
+    cls = getattr(pb, f"{method}Response")
     values: dict[str, Any] = {}
     for name in _field_names(type(reply)):
         item = getattr(reply, name)
@@ -294,9 +291,6 @@ def reply_to_proto(method: str, reply: Any) -> Any:
         else:
             values[name] = item  # the timings dict initializes its submessage
     return cls(**values)
-
-
-_RESPONSES: dict[str, type] = {m: getattr(pb, f"{m}Response") for m in REPLIES}
 
 
 @functools.cache

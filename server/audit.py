@@ -1,6 +1,6 @@
 """The audit log: one line (logger ``t2mem.audit``) for every call that changes an episode from
-outside its robot loop. The call table calls ``AuditLog`` after each successful Reset, Restore,
-SetWrites and End.
+outside its robot loop. The call runner calls ``AuditLog`` after each successful call that changes
+an episode (``CallSpec.changes``: Reset, Restore, SetWrites, End).
 
     audit call=restore episode="ep-7" frontend=grpc peer="ipv4:10.0.0.9:51234"
           identity=token:1a2b3c4d time=2026-12-17T05:51:41.123Z        (one line)
@@ -24,12 +24,10 @@ from typing import TYPE_CHECKING
 
 from t2mem_server.auth import ANONYMOUS, Authenticator, peer_address
 
-if TYPE_CHECKING:  # the call table imports the engine; the audit needs only the context's type
+if TYPE_CHECKING:  # the call runner imports the engine; the audit needs only the context's type
     from t2mem_server.calls import CallContext
 
 log = logging.getLogger("t2mem.audit")
-
-AUDITED_CALLS = ("reset", "restore", "set_writes", "end")
 
 
 def utc_now() -> str:

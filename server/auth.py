@@ -278,13 +278,15 @@ class Authenticator:
         self,
         source: TokenSource,
         *,
+        tokens: TokenSet | None = None,
         counter: FailureCounter | None = None,
         backoff: BackoffConfig = BackoffConfig(),
         clock: Callable[[], float] = time.monotonic,
         sleep: Callable[[float], Awaitable[object]] = asyncio.sleep,
     ) -> None:
+        """``tokens``: the source's tokens as already loaded (default: ``source.load()`` now)."""
         self.source = source
-        self.tokens = source.load()
+        self.tokens = tokens if tokens is not None else source.load()
         self.counter = counter
         self.backoff = backoff
         self.failures = FailureTable(backoff, clock)

@@ -1,13 +1,13 @@
 """The gRPC front-end (``grpc.aio``): ``t2mem.v1.PolicyService``, the standard health service and
 reflection, bearer-token auth, TLS and message size limits.
 
-The service's methods are generated from the call table (``t2mem_protos.calls``, ``t2mem_server.calls``): each
-takes the raw request bytes, so the size limit and the byte budget apply before protobuf parses
-them. Errors abort the call with the status of ``t2mem_protos.errors.ErrorCode`` and trailing metadata
-``t2mem-error-code`` (plus ``t2mem-error-field``, ``t2mem-expected-step``, ``retry-after``
-where they apply). The health service answers without a token (for probes); every other method,
-reflection included, needs ``authorization: Bearer <token>`` when the server has tokens
-(``t2mem_server.auth``).
+The service's methods are generated from the call table (``t2mem_protos.calls``) and run by the
+call runner (``t2mem_server.calls``): each takes the raw request bytes, so the size limit and the
+byte budget apply before protobuf parses them. Errors abort the call with the status of
+``t2mem_protos.errors.ErrorCode`` and trailing metadata ``t2mem-error-code`` (plus
+``t2mem-error-field``, ``t2mem-expected-step``, ``retry-after`` where they apply). The health
+service answers without a token (for probes); every other method, reflection included, needs
+``authorization: Bearer <token>`` when the server has tokens (``t2mem_server.auth``).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from t2mem_protos.calls import CALLS, CallSpec, fields_from_proto
 from t2mem_protos.errors import T2MemError, invalid
 from t2mem_protos.messages import reply_to_proto
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallTable
+from t2mem_server.calls import CallContext, CallRunner
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.metrics import ServerMetrics
 
@@ -38,8 +38,8 @@ _SLACK_BYTES = 64 << 10  # transport limit above the per-call limits (the handle
 HEALTH_GRACE_S = 1.0  # health answers NOT_SERVING this long before the server stops taking calls
 
 
-def policy_handlers(table: CallTable) -> grpc.GenericRpcHandler:
-    """The ``PolicyService`` methods, one per call of the table: raw request bytes in (sized and
+def policy_handlers(runner: CallRunner) -> grpc.GenericRpcHandler:
+    """The ``PolicyService`` methods, one per call of the runner: raw request bytes in (sized and
     budgeted before protobuf parses them), serialized reply out."""
 
     def method(call: CallSpec) -> grpc.RpcMethodHandler:
@@ -57,11 +57,9 @@ def policy_handlers(table: CallTable) -> grpc.GenericRpcHandler:
 
             ctx = CallContext(FRONTEND, context.peer() or "unknown", _authorization(context))
             try:
-                reply = await table.run(call, decode, len(raw), ctx)
+                reply = await runner.run(call, decode, len(raw), ctx)
             except T2MemError as err:
-                await context.abort(
-                    err.code.grpc_status, err.message, trailing_metadata=err.grpc_metadata()
-                )
+                await context.abort(err.code.grpc_status, err.message, trailing_metadata=err.grpc_metadata())
             return reply_to_proto(call.name, reply).SerializeToString()
 
         return grpc.unary_unary_rpc_method_handler(handle)
@@ -142,7 +140,7 @@ class GrpcFrontend:
 
 
 async def start_grpc(
-    table: CallTable,
+    runner: CallRunner,
     metrics: ServerMetrics,
     *,
     host: str,
@@ -151,7 +149,7 @@ async def start_grpc(
     tls: TlsFiles | None,
 ) -> GrpcFrontend:
     """Bind and start the gRPC server (``port`` 0: a free port; the bound one is returned)."""
-    cap = max(table.limits.max_request_bytes, table.limits.max_restore_bytes) + _SLACK_BYTES
+    cap = max(runner.limits.max_request_bytes, runner.limits.max_restore_bytes) + _SLACK_BYTES
     server = grpc.aio.server(
         interceptors=[TokenAuth(auth, metrics)] if auth is not None else [],
         options=[
@@ -159,7 +157,7 @@ async def start_grpc(
             ("grpc.max_send_message_length", cap),
         ],
     )
-    server.add_generic_rpc_handlers((policy_handlers(table),))
+    server.add_generic_rpc_handlers((policy_handlers(runner),))
     health_servicer = health.aio.HealthServicer()
     health_pb2_grpc.add_HealthServicer_to_server(health_servicer, server)
     reflection.enable_server_reflection((SERVICE_NAME, health.SERVICE_NAME, reflection.SERVICE_NAME), server)

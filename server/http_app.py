@@ -31,10 +31,10 @@ from t2mem_protos.calls import CALLS, CallSpec
 from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
 from t2mem_protos.messages import reply_to_mapping
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallTable, unavailable
-from t2mem_server.engine import server_version
+from t2mem_server.calls import CallContext, CallRunner, unavailable
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.http_schema import component_schemas, path_items
+from t2mem_server.metadata import server_version
 from t2mem_server.metrics import ServerMetrics
 
 FRONTEND = "http"
@@ -86,7 +86,7 @@ def _peer(scope: dict) -> str:
     return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
 
 
-def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | None) -> FastAPI:
+def build_app(runner: CallRunner, metrics: ServerMetrics, auth: Authenticator | None) -> FastAPI:
     app = FastAPI(
         title="t2mem",
         version=server_version(),
@@ -95,7 +95,7 @@ def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | No
     for call in CALLS.values():  # plain routes: FastAPI's per-request dependency solving is not
         # needed for a handler of the raw request (its OpenAPI items come from http_schema)
         app.router.add_route(
-            f"/v1/{call.path}", _call_route(table, call), methods=[call.http_method], include_in_schema=False
+            f"/v1/{call.path}", _call_route(runner, call), methods=[call.http_method], include_in_schema=False
         )
 
     @app.get("/healthz", summary="Liveness: 200 while the process serves HTTP")
@@ -104,7 +104,7 @@ def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | No
 
     @app.get("/readyz", summary="Readiness: 200 while requests are accepted, 503 while shutting down")
     async def readyz() -> Response:
-        if table.accepting:
+        if runner.accepting:
             return Response(wire.dumps_json({"status": "ready"}), media_type=JSON)
         return _error_response(unavailable("server: not accepting requests"))
 
@@ -129,12 +129,12 @@ def build_app(table: CallTable, metrics: ServerMetrics, auth: Authenticator | No
     return app
 
 
-def _call_route(table: CallTable, call: CallSpec) -> Callable[[Request], Awaitable[Response]]:
-    """The route of one call: body (or nothing, for GET) -> fields -> the call table -> reply."""
+def _call_route(runner: CallRunner, call: CallSpec) -> Callable[[Request], Awaitable[Response]]:
+    """The route of one call: body (or nothing, for GET) -> fields -> the call runner -> reply."""
 
     async def route(request: Request) -> Response:
         as_msgpack = _reply_is_msgpack(request)
-        limit = table.limits.limit(call.label)
+        limit = runner.limits.limit(call.label)
 
         async def decode() -> Any:
             if call.http_method == "GET":
@@ -148,7 +148,7 @@ def _call_route(table: CallTable, call: CallSpec) -> Callable[[Request], Awaitab
             size = 0 if call.http_method == "GET" else limit
         ctx = CallContext(FRONTEND, _peer(request.scope), request.headers.get("authorization"))
         try:
-            reply = await table.run(call, decode, size, ctx)
+            reply = await runner.run(call, decode, size, ctx)
         except T2MemError as err:
             return _error_response(err)
         payload = reply_to_mapping(reply)

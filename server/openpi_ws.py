@@ -1,6 +1,6 @@
 """The openpi front-end: openpi's WebSocket policy protocol on its own port, an adapter on the call
-table (``t2mem_server.calls``), so an unchanged ``openpi_client.WebsocketClientPolicy`` drives a T2Mem
-episode with server-side memory.
+runner (``t2mem_server.calls``), so an unchanged ``openpi_client.WebsocketClientPolicy`` drives a
+T2Mem episode with server-side memory.
 
 Protocol (as openpi's ``websocket_policy_server`` and ``openpi_client`` speak it):
 
@@ -28,7 +28,7 @@ connection ends it (an End frees its state). Optional request keys:
     t2mem/noise_seed: int        fixed initial noise of this Act's sampler
 
 The adapter keeps each episode's next step (steps are t2mem's, one per request). Every call goes
-through ``CallTable.run``: the size limit and byte budget, the one validation of the mapped
+through ``CallRunner.run``: the size limit and byte budget, the one validation of the mapped
 observation, batching with every other front-end's requests, sessions, metrics (front-end
 ``openpi``) and the audit hook.
 
@@ -60,7 +60,7 @@ from t2mem_protos.calls import CALLS, CallSpec
 from t2mem_protos.errors import ErrorCode, T2MemError, invalid
 from t2mem_protos.messages import reply_to_mapping
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallTable
+from t2mem_server.calls import CallContext, CallRunner
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.metrics import ServerMetrics
@@ -74,7 +74,7 @@ RESUME_S = 60.0  # a named episode of a dropped connection waits this long for a
 MAX_DETACHED = 256  # named episodes waiting for a reconnect; past it the oldest is ended
 CLOSE_INTERNAL = 1011  # openpi's close code after an error frame
 CLOSE_GOING_AWAY = 1001  # the server drains
-_SLACK_BYTES = 64 << 10  # frame limit above the call limit (the table names the error below it)
+_SLACK_BYTES = 64 << 10  # frame limit above the call limit (the runner names the error below it)
 CONTROL_KEYS = frozenset(
     {"reset", "episode_id", "t2mem/observe", "t2mem/write", "t2mem/disable_writes", "t2mem/noise_seed"}
 )
@@ -87,7 +87,7 @@ CONTROL_KEYS = frozenset(
 @dataclass(frozen=True)
 class Controls:
     """A request's control keys. ``write``, ``disable_writes`` and ``noise_seed`` go to the call
-    table as they came (it validates them); ``reset`` and ``observe`` steer the adapter."""
+    runner as they came (it validates them); ``reset`` and ``observe`` steer the adapter."""
 
     reset: bool = False
     episode_id: Any = None
@@ -210,13 +210,13 @@ class OpenpiServer:
 
     def __init__(
         self,
-        table: CallTable,
+        runner: CallRunner,
         metrics: ServerMetrics,
         mapping: ObservationMap,
         auth: Authenticator | None,
         resume_s: float = RESUME_S,
     ) -> None:
-        self.table = table
+        self.runner = runner
         self.metrics = metrics
         self.mapping = mapping
         self.auth = auth
@@ -232,7 +232,7 @@ class OpenpiServer:
         """``/healthz``; refusals while draining (503) and without an accepted token (401)."""
         if request.path.split("?", 1)[0] == "/healthz":
             return connection.respond(http.HTTPStatus.OK, "OK\n")
-        if self.draining or not self.table.accepting:
+        if self.draining or not self.runner.accepting:
             return connection.respond(
                 http.HTTPStatus.SERVICE_UNAVAILABLE, "t2mem unavailable: shutting down\n"
             )
@@ -282,9 +282,9 @@ class OpenpiServer:
         task.add_done_callback(self.background.discard)
 
     async def end(self, episode_id: str, ctx: CallContext) -> None:
-        """End an episode through the table; an episode already gone (or a draining server) is fine."""
+        """End an episode through the runner; an episode already gone (or a draining server) is fine."""
         try:
-            await self.table.run(CALLS["End"], _fields({"episode_id": episode_id}), 0, ctx)
+            await self.runner.run(CALLS["End"], _fields({"episode_id": episode_id}), 0, ctx)
         except T2MemError as err:
             if err.code not in (ErrorCode.NOT_FOUND, ErrorCode.EXPIRED, ErrorCode.UNAVAILABLE):
                 log.warning("openpi: End of %r failed: %s", episode_id, err.message)
@@ -319,9 +319,9 @@ class Connection:
         self.busy = False
 
     async def serve(self) -> None:
-        table = self.server.table
+        runner = self.server.runner
         try:
-            meta = await table.run(CALLS["Metadata"], _no_fields, 0, self.ctx)
+            meta = await runner.run(CALLS["Metadata"], _no_fields, 0, self.ctx)
             await self.ws.send(pack_frame(self.server.metadata_frame(meta)))
             prev_total_ms: float | None = None
             while not self.server.draining:
@@ -350,7 +350,7 @@ class Connection:
                 await self.ws.close(CLOSE_INTERNAL, f"t2mem {err.code.label}")
 
     def refused(self, label: str, err: T2MemError) -> T2MemError:
-        """``err``, counted like the table's own refusals (for what the adapter refuses before it)."""
+        """``err``, counted like the runner's own refusals (for what the adapter refuses before it)."""
         self.server.metrics.count(FRONTEND, label, err.code.label)
         return err
 
@@ -362,7 +362,7 @@ class Connection:
 
     async def run(self, call: CallSpec, fields: Any, size: int) -> Any:
         decode = fields if callable(fields) else _fields(fields)
-        return await self.server.table.run(call, decode, size, self.ctx)
+        return await self.server.runner.run(call, decode, size, self.ctx)
 
     async def request(self, message: bytes | str) -> dict[str, Any]:
         """One request frame: episode control, then an Act (or an Observe); the reply's keys."""
@@ -464,7 +464,7 @@ class Connection:
         if episode is None:
             return
         server = self.server
-        if server.draining or not server.table.accepting:
+        if server.draining or not server.runner.accepting:
             server.book.release(episode.episode_id)
             return
         if episode.named and episode.used:
@@ -504,7 +504,7 @@ def _ssl_context(tls: TlsFiles) -> ssl.SSLContext:
 
 
 async def start_openpi(
-    table: CallTable,
+    runner: CallRunner,
     metrics: ServerMetrics,
     mapping: ObservationMap,
     *,
@@ -515,14 +515,14 @@ async def start_openpi(
     resume_s: float = RESUME_S,
 ) -> OpenpiFrontend:
     """Bind (``port`` 0: a free port) and serve openpi's protocol; returns once it accepts."""
-    app = OpenpiServer(table, metrics, mapping, auth, resume_s)
+    app = OpenpiServer(runner, metrics, mapping, auth, resume_s)
     server = await serve(
         app.handle,
         host,
         port,
         process_request=app.process_request,
         compression=None,
-        max_size=table.limits.max_request_bytes + _SLACK_BYTES,
+        max_size=runner.limits.max_request_bytes + _SLACK_BYTES,
         ssl=_ssl_context(tls) if tls is not None else None,
     )
     bound = next(iter(server.sockets)).getsockname()[1]

@@ -6,17 +6,29 @@ warms the profiler up, the ``batches`` after it are recorded, then the trace is 
 Chrome trace JSON (``<dir>/t2mem-trace-<pid>.json``; open it in chrome://tracing or Perfetto).
 A server that stops inside the window writes what it recorded. The engine labels its regions
 (``t2mem.prepare``, ``t2mem.act``, ``t2mem.observe``, ``t2mem.write``, ``t2mem.control``) with
-``record_function``.
+``region``: a ``record_function`` while a profiler records, else nothing.
 While profiling, stage timings synchronize the device (see ``t2mem.timing``).
 """
 
 from __future__ import annotations
 
 import os
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
+from typing import Any
 
 import torch
+from torch.autograd.profiler import record_function
 from torch.profiler import ProfilerActivity, profile, schedule
+
+
+def region(name: str) -> AbstractContextManager[Any]:
+    """A ``record_function`` region while a torch profiler records (``--profile-dir`` or one
+    around the process), else nothing: entering one costs a dozen Python calls per region."""
+    return record_function(name) if torch.autograd.profiler._is_profiler_enabled else _NO_REGION
+
+
+_NO_REGION = nullcontext()
 
 
 class TraceWindow:

@@ -1,7 +1,8 @@
 """Write-through of a replica's episodes to the fleet's shared store, leases and restore-on-miss.
 
-The engine calls in at four points (all but ``admitted`` from its worker thread, which owns the
-session store):
+``Replication`` is the engine's ``Replica`` hook (``t2mem_server.hooks``), given to it at
+construction; the engine calls in at these points (all but ``admitted`` from its worker thread,
+which owns the session store):
 
 * ``admitted(episode)`` (event loop, before a call is queued): waits until the episode's last
   committed step is stored. So an episode's next call never runs before the state it follows is
@@ -15,8 +16,11 @@ session store):
 * ``after_steps(episodes)``: the batch's sessions are released; each due episode's snapshot is
   exported here (worker thread, off the reply path) and written by the writer thread, fenced by
   the lease epoch.
+* ``changed(call, episode, then)``: a call that changes the episode from outside the robot loop
+  ran (Reset, Restore, SetWrites: ``store_then``; End: ``delete_then``); it is answered by
+  ``then`` once stored.
+* ``drop_moved()``: the worker is idle (see Expiry below).
 
-Control calls that change an episode (Reset, Restore, SetWrites, End) answer only once stored.
 ``drain`` (after the worker stopped) stores every episode with unstored steps and waits.
 
 Expiry, when the session store has an idle TTL (``--idle-ttl-s``): every store, and every call's
@@ -109,6 +113,9 @@ class Replication:
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
         self._writer = threading.Thread(target=self._write_loop, name="t2mem-store-writer", daemon=True)
         self._writer.start()
+        self._metrics(registry)
+
+    def _metrics(self, registry: CollectorRegistry | None) -> None:
         self.restores = Counter(
             "t2mem_fleet_restores", "Episodes restored from the shared store", registry=registry
         )
@@ -260,6 +267,14 @@ class Replication:
             with self._lock:
                 done = self._pending[ep]
             self._queue(ep, done, None)
+
+    def changed(self, call: str, episode_id: str, then: Callable[[BaseException | None], None]) -> None:
+        """A call changed the episode from outside the robot loop: forget it in the store (End) or
+        store it now (Reset, Restore, SetWrites); ``then(error)`` once done."""
+        if call == "end":
+            self.delete_then(episode_id, then)
+        else:
+            self.store_then(episode_id, then)
 
     def store_then(self, episode_id: str, then: Callable[[BaseException | None], None]) -> None:
         """Store the episode now (a control call changed it); ``then(error)`` once written."""

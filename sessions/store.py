@@ -96,6 +96,9 @@ class SessionStore:
         clock: seconds, monotonic (injectable for tests).
         transfers: the tier-move engine (default: ``Transfers(spec.device)``: asynchronous on
             CUDA, synchronous elsewhere).
+        reply_check: validates the cached reply of every imported snapshot (raises
+            ``ValueError``). The store treats replies as opaque bytes; a server gives the check
+            that they are replies its model could have sent (``t2mem_server.replies``).
     """
 
     def __init__(
@@ -106,6 +109,7 @@ class SessionStore:
         *,
         clock: Callable[[], float] = time.monotonic,
         transfers: Transfers | None = None,
+        reply_check: ReplyCheck | None = None,
     ) -> None:
         spec.check_states(init, batch=1, name="init")
         caps = capacities(spec, config)
@@ -131,7 +135,7 @@ class SessionStore:
         self._expired: OrderedDict[str, float] = OrderedDict()  # episode ID -> expiry time
         self._in_flight: dict[str, int] = {}  # episode ID -> requests admitted and not yet settled
         self._deferred_files: list[Path] = []  # spill files of episodes expired on admission
-        self._reply_check: ReplyCheck | None = None
+        self._reply_check = reply_check
         self._metrics = StoreMetrics()
         self._closed = False
 
@@ -214,8 +218,8 @@ class SessionStore:
         ``keep_step=False`` also takes the snapshot's next step, reply and flags (migration);
         ``keep_step=True`` replaces only the state (donor-memory intervention). The whole snapshot
         is validated first (``t2mem_sessions.snapshot.decode_snapshot``: structure, integrity tag with
-        ``config.snapshot_key``, finite values, bookkeeping, the reply through the check given to
-        ``set_reply_check``): a refusal raises ``SnapshotMismatch`` before the episode is held, so
+        ``config.snapshot_key``, finite values, bookkeeping, the reply through the store's
+        ``reply_check``): a refusal raises ``SnapshotMismatch`` before the episode is held, so
         its state, step, reply, flags, tier and idle time stay as they were.
         """
         snapshot = decode_snapshot(
@@ -227,14 +231,6 @@ class SessionStore:
             keep_step,
             lambda s: s.restore(snapshot.next_step, snapshot.reply, snapshot.writes_enabled),
         )
-
-    def set_reply_check(self, check: ReplyCheck | None) -> None:
-        """Validate the cached reply of every imported snapshot with ``check`` (raises ``ValueError``).
-
-        The store treats replies as opaque bytes; the server hands in a check that they are replies
-        its model could have sent (call, flags, action shape and values).
-        """
-        self._reply_check = check
 
     def request_started(self, episode_id: str) -> None:
         """A request of ``episode_id`` was admitted (queued): it does not count as idle until

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ from t2mem_protos.calls import (
     request_fields,
 )
 from t2mem_protos.errors import InvalidArgument
-from t2mem_protos.messages import REPLIES, ActReply, reply_from_proto, reply_to_mapping, reply_to_proto
+from t2mem_protos.messages import ActReply, reply_from_proto, reply_to_mapping, reply_to_proto
 from t2mem_protos.wire import WireError
 
 
@@ -27,13 +29,15 @@ def _obs(value: object, field: str) -> object:
 
 def test_every_rpc_of_the_service_is_in_the_table_with_its_messages():
     service = pb.DESCRIPTOR.services_by_name["PolicyService"]
-    assert set(CALLS) == {m.name for m in service.methods} == set(REPLIES)
+    assert set(CALLS) == {m.name for m in service.methods}
     for method in service.methods:
         call = CALLS[method.name]
         assert call.grpc_request.DESCRIPTOR.full_name == method.input_type.full_name
         assert call.grpc_response.DESCRIPTOR.full_name == method.output_type.full_name
         proto_fields = {f.name for f in call.grpc_request.DESCRIPTOR.fields}
         assert {f.name for f in call.fields} == proto_fields, method.name
+        reply_fields = {f.name for f in dataclasses.fields(call.reply)}
+        assert reply_fields == {f.name for f in call.grpc_response.DESCRIPTOR.fields}, method.name
     assert len({c.path for c in CALLS.values()}) == len(CALLS)
 
 

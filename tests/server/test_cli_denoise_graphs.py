@@ -7,7 +7,6 @@ itself needs a CUDA device (``loadtest/gpu_check.py``).
 
 from __future__ import annotations
 
-import argparse
 import subprocess
 import sys
 import time
@@ -18,7 +17,7 @@ import pytest
 from t2mem.testing import tiny_policy
 from t2mem_client.local_server import LocalServer
 from t2mem_client.sdk import T2MemClient
-from t2mem_server import cli
+from t2mem_server import app, cli
 
 
 def test_default_is_auto():
@@ -27,7 +26,7 @@ def test_default_is_auto():
 
 def test_eager_warms_every_bucket_up_to_max_batch():
     policy = tiny_policy(0)
-    line = cli._install_denoiser(policy, argparse.Namespace(denoise_graphs="eager", max_batch=4))
+    line = app.install_denoise_loop(policy, "eager", max_batch=4)
     assert policy.denoiser is not None and policy.denoiser.buckets == (1, 2, 4)
     assert line.startswith("eager, padded to batch buckets (1, 2, 4); warm-up ms per bucket: 1: ")
     assert list(policy.denoiser.last_warm_up_ms) == [1, 2, 4]
@@ -35,7 +34,7 @@ def test_eager_warms_every_bucket_up_to_max_batch():
 
 def test_auto_on_a_cpu_keeps_the_unpadded_loop():
     policy = tiny_policy(0)
-    line = cli._install_denoiser(policy, argparse.Namespace(denoise_graphs="auto", max_batch=16))
+    line = app.install_denoise_loop(policy, "auto", max_batch=16)
     assert policy.denoiser is None
     assert line == "eager, unpadded (CUDA graphs need a CUDA device; no warm-up)"
 

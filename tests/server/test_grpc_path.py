@@ -12,7 +12,7 @@ import torch
 
 from t2mem_protos import messages, wire
 from t2mem_protos.calls import CALLS
-from t2mem_server import engine
+from t2mem_server import profiling
 
 TIMINGS = {name: float(i) * 0.5 for i, name in enumerate(messages.TIMING_FIELDS)}  # queue_ms 0.0: unset
 
@@ -95,12 +95,12 @@ def test_cached_dtypes_match_fresh_ones_and_refusals_repeat() -> None:
 
 
 def test_profiler_regions_only_while_recording() -> None:
-    assert isinstance(engine._region("t2mem.act"), nullcontext)
+    assert isinstance(profiling.region("t2mem.act"), nullcontext)
     with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-        with engine._region("t2mem.test-region"):
+        with profiling.region("t2mem.test-region"):
             torch.ones(2) + 1
     assert "t2mem.test-region" in {e.name for e in prof.events()}
-    assert isinstance(engine._region("t2mem.act"), nullcontext)
+    assert isinstance(profiling.region("t2mem.act"), nullcontext)
 
 
 def test_metric_children_cached_and_counted(reference_policy) -> None:

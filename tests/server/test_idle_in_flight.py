@@ -11,7 +11,8 @@ import asyncio
 
 import pytest
 
-from t2mem_protos.calls import ResetRequest, SnapshotRequest
+from t2mem_protos.calls import CALLS, ResetRequest, SnapshotRequest
+from t2mem_protos.messages import TIMING_FIELDS
 from t2mem_server.engine import Engine, EngineConfig
 from t2mem_server.metrics import ServerMetrics
 from t2mem_sessions import SessionStore, StoreConfig
@@ -43,6 +44,14 @@ def engine_and_clock(reference_policy):
     store.close()
 
 
+def _reset(engine, ep: str):
+    return engine.submit(CALLS["Reset"], ResetRequest(ep), dict.fromkeys(TIMING_FIELDS, 0.0))
+
+
+def _snapshot(engine, ep: str):
+    return engine.submit(CALLS["Snapshot"], SnapshotRequest(ep), dict.fromkeys(TIMING_FIELDS, 0.0))
+
+
 async def _code_of(call) -> str:
     try:
         await call
@@ -57,23 +66,23 @@ def test_requests_waiting_in_a_busy_queue_keep_their_episode(engine_and_clock):
 
     async def scenario() -> None:
         for ep in ("busy", "idle", "blocker"):
-            await engine.reset(ResetRequest(ep))
+            await _reset(engine, ep)
         with store.use("blocker"):  # the worker blocks on the blocker's request: the queue backs up
-            blocked = asyncio.ensure_future(engine.snapshot(SnapshotRequest("blocker")))
-            queued = asyncio.ensure_future(engine.snapshot(SnapshotRequest("busy")))
+            blocked = asyncio.ensure_future(_snapshot(engine, "blocker"))
+            queued = asyncio.ensure_future(_snapshot(engine, "busy"))
             await asyncio.sleep(0)  # both admitted
             clock.now += 12 * TTL_S  # far longer than the TTL, waiting in the queue
             assert store.expire_idle() == 1  # the idle episode only (what the worker's sweep does)
         assert (await queued).next_step == 0  # the queued request ran on its intact episode
         await blocked
-        assert await _code_of(engine.snapshot(SnapshotRequest("idle"))) == "expired"
+        assert await _code_of(_snapshot(engine, "idle")) == "expired"
         clock.now += TTL_S - 0.5  # idle time starts at the answer
-        assert (await engine.snapshot(SnapshotRequest("busy"))).next_step == 0
+        assert (await _snapshot(engine, "busy")).next_step == 0
         clock.now += TTL_S + 0.5
         # Idle past the TTL when the next request arrives: expired at admission, not served.
-        assert await _code_of(engine.snapshot(SnapshotRequest("busy"))) == "expired"
+        assert await _code_of(_snapshot(engine, "busy")) == "expired"
         clock.now += 3 * TTL_S  # still recognisable as expired after more than one TTL
         store.expire_idle()
-        assert await _code_of(engine.snapshot(SnapshotRequest("busy"))) == "expired"
+        assert await _code_of(_snapshot(engine, "busy")) == "expired"
 
     asyncio.run(scenario())

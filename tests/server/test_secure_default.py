@@ -29,7 +29,7 @@ from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
-from t2mem_server import cli
+from t2mem_server import app, cli
 from t2mem_server.auth import Authenticator, TokenSource, fingerprint
 
 SERVE = Path(sys.executable).with_name("t2mem-serve")
@@ -110,7 +110,7 @@ def test_every_non_loopback_host_needs_a_token_or_the_opt_out(host, monkeypatch,
 def test_a_bad_token_file_stops_the_start_before_the_model_loads(monkeypatch, capsys, tmp_path):
     for name in NO_TOKEN_ENV:
         monkeypatch.delenv(name, raising=False)
-    monkeypatch.setattr(cli, "load", lambda *a, **k: pytest.fail("the model was loaded"))
+    monkeypatch.setattr(app, "load", lambda *a, **k: pytest.fail("the model was loaded"))
     assert cli.main(["--host", "0.0.0.0", "--token-file", str(tmp_path / "absent")]) == 2
     assert f"token file {tmp_path / 'absent'}: expected a readable UTF-8 file" in capsys.readouterr().err
     empty = tmp_path / "empty"
@@ -124,18 +124,19 @@ def test_a_bad_token_file_stops_the_start_before_the_model_loads(monkeypatch, ca
 def test_start_up_lines_name_fingerprints_only(tmp_path):
     tokens = tmp_path / "tokens"
     tokens.write_text(f"{OLD}\nshort\n")
-    args = cli.parse_args(["--token-file", str(tokens)])
-    lines = cli._security_lines(args, Authenticator(cli.token_source(args)))
+    config = cli.server_config(["--token-file", str(tokens)])
+    lines = app.security_lines(config.network.host, Authenticator(config.auth.source))
     assert lines[0] == (
         f"auth: 2 tokens (fingerprints {fingerprint(OLD)}, {fingerprint('short')}) from token file {tokens}; "
         "SIGHUP re-reads it"
     )
     assert lines[1].startswith(f"WARNING: token {fingerprint('short')} is short")
     assert not any(OLD in line or "short)" in line for line in lines)
-    assert cli._security_lines(
-        cli.parse_args(["--token", OLD]), Authenticator(TokenSource.from_value(OLD, "--token"))
+    assert app.security_lines(
+        cli.server_config(["--token", OLD]).network.host,
+        Authenticator(TokenSource.from_value(OLD, "--token")),
     )[0].endswith("from --token (visible to ps and container inspection; --token-file is not)")
-    assert cli._security_lines(cli.parse_args([]), None) == ["auth: no token (loopback only)"]
+    assert app.security_lines(cli.server_config([]).network.host, None) == ["auth: no token (loopback only)"]
 
 
 def test_allow_unauthenticated_serves_with_a_warning(serve, connect):

@@ -278,9 +278,8 @@ def test_a_reply_needs_a_completed_step(make_store):
         store.import_snapshot("a", _sign(header, body))
 
 
-def test_the_reply_is_revalidated_by_the_check_the_store_was_given(make_store):
-    store = make_store(device=2)
-    data = _snapshot(store)  # reply b"reply-1"
+def test_the_reply_is_revalidated_by_the_check_the_store_was_given(make_store, spec, init):
+    data = _snapshot(make_store(device=2))  # reply b"reply-1"
     seen = []
 
     def check(reply: bytes) -> None:
@@ -288,12 +287,14 @@ def test_the_reply_is_revalidated_by_the_check_the_store_was_given(make_store):
         if not reply.startswith(b"ok"):
             raise ValueError("expected a reply of this model, got 7 bytes of something else")
 
-    store.set_reply_check(check)
-    with pytest.raises(InvalidSnapshot, match="reply: expected a reply of this model, got 7 bytes"):
-        store.import_snapshot("a", data)
-    assert seen == [b"reply-1"] and "a" not in store
-    store.set_reply_check(None)
-    store.import_snapshot("a", data)
+    store = SessionStore(spec, init, StoreConfig(max_sessions=1), reply_check=check)
+    try:
+        with pytest.raises(InvalidSnapshot, match="reply: expected a reply of this model, got 7 bytes"):
+            store.import_snapshot("a", data)
+        assert seen == [b"reply-1"] and "a" not in store
+    finally:
+        store.close()
+    make_store(device=1).import_snapshot("a", data)  # a store without a check takes it
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,122 @@
+"""The engine's hooks, given at construction: a fleet replica's write-through, metrics, profiling.
+
+Each is a protocol with a no-op default, so a single server, a test or a benchmark builds an
+engine with none of them, and the engine never asks whether one is there.
+
+``Replica``: where a fleet replica's write-through (``t2mem_server.replication.Replication``)
+meets the engine. Its hook points, in the order a call meets them:
+
+=================  ===========  =================================================================
+hook               thread       when
+=================  ===========  =================================================================
+``admitted``       event loop   before a call is queued: it may return an awaitable the call
+                                waits for (the episode's last committed step being stored)
+``before_call``    worker       before the call touches its episode (lease, restore-on-miss);
+                                may raise (the call fails, the episode unchanged)
+``step_answered``  worker       an Observe/Act of a new step is about to be answered
+``after_steps``    worker       the batch's sessions are released (export, queue the stores)
+``changed``        worker       a call that changes an episode from outside the robot loop
+                                (``CallSpec.changes``) ran: ``then(error)`` answers it once stored
+``drop_moved``     worker       the worker is idle (free the slots of episodes served elsewhere)
+``drain``          any          after the worker stopped: store what is unstored; how many
+=================  ===========  =================================================================
+
+``EngineMetrics``: queue depth, batch sizes and the stages measured off a reply's path (an Act's
+write), implemented by ``t2mem_server.metrics.ServerMetrics``. ``BatchTrace``: a profiler window
+over batches (``t2mem_server.profiling.TraceWindow``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Awaitable, Callable, Iterable
+from typing import Protocol
+
+Then = Callable[[BaseException | None], None]
+
+
+class Replica(Protocol):
+    def admitted(self, episode_id: str) -> Awaitable[None] | None: ...
+
+    def before_call(self, call: str, episode_id: str) -> None: ...
+
+    def step_answered(self, episode_id: str, step: int) -> None: ...
+
+    def after_steps(self, episode_ids: Iterable[str]) -> None: ...
+
+    def changed(self, call: str, episode_id: str, then: Then) -> None: ...
+
+    def drop_moved(self) -> int: ...
+
+    def drain(self) -> int: ...
+
+
+class LocalReplica:
+    """A single server: nothing is stored elsewhere; a changed episode is answered at once."""
+
+    def admitted(self, episode_id: str) -> None:
+        return None
+
+    def before_call(self, call: str, episode_id: str) -> None:
+        pass
+
+    def step_answered(self, episode_id: str, step: int) -> None:
+        pass
+
+    def after_steps(self, episode_ids: Iterable[str]) -> None:
+        pass
+
+    def changed(self, call: str, episode_id: str, then: Then) -> None:
+        then(None)
+
+    def drop_moved(self) -> int:
+        return 0
+
+    def drain(self) -> int:
+        return 0
+
+
+class EngineMetrics(Protocol):
+    def set_queue_depth(self, depth: int) -> None: ...
+
+    def observe_batch(self, size: int) -> None: ...
+
+    def observe_stage(self, call: str, stage: str, seconds: float) -> None: ...
+
+
+class NoMetrics:
+    """Records nothing."""
+
+    def set_queue_depth(self, depth: int) -> None:
+        pass
+
+    def observe_batch(self, size: int) -> None:
+        pass
+
+    def observe_stage(self, call: str, stage: str, seconds: float) -> None:
+        pass
+
+
+class BatchTrace(Protocol):
+    def start(self) -> None: ...
+
+    def step(self) -> None: ...
+
+    def stop(self) -> None: ...
+
+
+class NoTrace:
+    """Profiles nothing."""
+
+    def start(self) -> None:
+        pass
+
+    def step(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        pass
+
+
+LOCAL = LocalReplica()
+NO_METRICS = NoMetrics()
+NO_TRACE = NoTrace()

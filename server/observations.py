@@ -1,0 +1,65 @@
+"""The model's rules for an observation, applied once, when a request is parsed.
+
+The protocol's field rules (``t2mem_protos.calls.parse_request``) hand every observation field to
+``ObservationRules.check``: the wire checks (cameras, shapes, dtypes, a finite state:
+``t2mem_protos.wire.check_observation``) against the served model's cameras and proprio size,
+then the prompt, tokenized once and held to the model's token budget. The result,
+``CheckedObservation``, carries the token ids the policy then uses as they are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from t2mem_protos import wire
+from t2mem_protos.errors import invalid
+
+
+class Tokenizer(Protocol):
+    def encode(self, text: str) -> list[int]: ...
+
+
+@dataclass(frozen=True)
+class CheckedObservation:
+    """An observation that passed the request validation, with its prompt's token ids."""
+
+    images: dict[str, np.ndarray]  # camera -> uint8 [H,W,3]
+    state: np.ndarray  # float32 [proprio_dim], finite
+    prompt: str
+    token_ids: list[int]
+
+    def __getitem__(self, key: str) -> Any:  # the observation-dict view the policy reads
+        return getattr(self, key)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return getattr(self, key, default)
+
+
+@dataclass(frozen=True)
+class ObservationRules:
+    """The served model's observation: its cameras and proprio size, its tokenizer and budget."""
+
+    spec: wire.ObservationSpec
+    tokenizer: Tokenizer
+    max_prompt_tokens: int
+
+    @classmethod
+    def for_policy(cls, policy: Any) -> ObservationRules:
+        """The rules of a ``T2MemPolicy`` (its config's cameras, proprio_dim, max_prompt_tokens)."""
+        cfg = policy.cfg
+        spec = wire.ObservationSpec(tuple(cfg.cameras), cfg.proprio_dim)
+        return cls(spec, policy.tokenizer, cfg.max_prompt_tokens)
+
+    def check(self, observation: object, field: str = "observation") -> CheckedObservation:
+        """Validate one observation and tokenize its prompt (at most ``max_prompt_tokens`` tokens),
+        or ``invalid_argument`` naming the field. Cost: one pass over the images' headers, one
+        ``isfinite`` over the state, one tokenization."""
+        obs = wire.check_observation(observation, self.spec, field)
+        token_ids = self.tokenizer.encode(obs["prompt"])
+        if len(token_ids) > self.max_prompt_tokens:
+            got = f"{len(token_ids)} tokens"
+            raise invalid(f"{field}.prompt", f"at most {self.max_prompt_tokens} tokens", got)
+        return CheckedObservation(obs["images"], obs["state"], obs["prompt"], token_ids)

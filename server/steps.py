@@ -1,0 +1,241 @@
+"""The step runner: runs a batch plan (``t2mem_server.plan``) on the model, in four parts.
+
+1. ``prepare(plan)``: the replays and failures are answered; every new step's observation is
+   prepared (one that fails is answered with its error); the rows' states are gathered
+   (``StateBatch``: zero-copy when the slots are consecutive), acts first.
+2. ``act(batch)``: the acts' actions, with W held fixed, answered at once: nothing else is done
+   between the model and them.
+3. ``observe(batch)``: the observes read-then-write in place, their steps committed, answered.
+4. ``update(acted)``: once the event loop has taken the act replies (at most
+   ``HANDOFF_WAIT_S``: the Python set-up below would otherwise hold the GIL while the loop
+   encodes and sends them), each act reply is cached (``ReplyCache.pack``), the steps of acts
+   without a write are committed, the scheduled writes land in place, their steps committed.
+
+So an Act's write is off its reply's path, and a failed request changes nothing in its session:
+a step is committed, with its cached reply, only after its state is stored.
+
+Fixed noise: an Act with ``noise_seed`` uses ``seeded_noise(seed, horizon, action_pad_dim)``
+(documented in protos/README.md), so batched and unbatched runs are comparable.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from t2mem.observation import Observation
+from t2mem.policy import PendingWrite, T2MemPolicy
+from t2mem.timing import StageTimer
+from t2mem_protos.messages import TIMING_FIELDS, ActReply, ObserveReply
+from t2mem_server.hooks import LOCAL, NO_METRICS, EngineMetrics, Replica
+from t2mem_server.plan import BatchPlan, Row
+from t2mem_server.profiling import region
+from t2mem_server.replies import ReplyCache
+from t2mem_sessions import Batcher, StateBatch
+
+HANDOFF_WAIT_S = 0.002  # an Act's write waits at most this long for the event loop to take its reply
+_STAGES = frozenset(TIMING_FIELDS)
+
+Prepared = list[tuple[Row, Observation]]
+
+
+def seeded_noise(
+    seed: int, horizon: int, action_pad_dim: int, out: torch.Tensor | None = None
+) -> torch.Tensor:
+    """The initial noise of an Act with ``noise_seed``: float32 [horizon, action_pad_dim] on the CPU."""
+    generator = torch.Generator(device="cpu").manual_seed(seed)
+    return torch.randn((horizon, action_pad_dim), generator=generator, out=out)
+
+
+@dataclass
+class Batch:
+    """The model's batch of a plan: the prepared act and observe rows, their observations and
+    states (acts first), gathered by ``prepare``."""
+
+    acts: Prepared = field(default_factory=list)
+    observes: Prepared = field(default_factory=list)
+    obs: Observation | None = None
+    states: StateBatch | None = None
+
+
+@dataclass
+class Acted:
+    """What ``act`` leaves to ``update``: the answered acts, who writes, the pending write."""
+
+    replies: list[tuple[Row, ActReply]] = field(default_factory=list)
+    writes: list[bool] = field(default_factory=list)  # per act row: its write is scheduled
+    pending: PendingWrite | None = None
+    states: StateBatch | None = None
+
+
+class StepRunner:
+    """Runs the plans of one engine's worker thread (which owns the model and the held sessions).
+    ``act`` and ``observe`` are the engine entries of the step calls (``CallSpec.entry``)."""
+
+    def __init__(
+        self,
+        policy: T2MemPolicy,
+        replies: ReplyCache,
+        batcher: Batcher,
+        *,
+        replica: Replica = LOCAL,
+        metrics: EngineMetrics = NO_METRICS,
+        sync: bool = False,
+    ) -> None:
+        self.policy = policy
+        self.replies = replies
+        self._batcher = batcher
+        self._replica = replica
+        self._metrics = metrics
+        self._sync = sync
+        self._generator = torch.Generator(device="cpu").manual_seed(int.from_bytes(os.urandom(8), "little"))
+
+    def prepare(self, plan: BatchPlan) -> Batch:
+        """Answer the plan's replays and failures; the model inputs of its acts and observes (a row
+        whose observation fails is answered with its error), their states gathered."""
+        self._answer_known(plan)
+        timer = StageTimer(self._sync, self.policy.device)
+        with region("t2mem.prepare"), timer.stage("prepare"):
+            batch = Batch(self._prepared(plan.acts), self._prepared(plan.observes))
+        rows = batch.acts + batch.observes
+        for row, _ in rows:
+            row.work.timings["prepare_ms"] = timer.ms["prepare"]
+        if rows:
+            batch.obs = Observation.cat([o for _, o in rows])
+            batch.states = self._batcher.gather([row.session for row, _ in rows])
+        return batch
+
+    def act(self, batch: Batch) -> Acted:
+        """Actions of the act rows (W held fixed), each reply sent at once; their writes pending."""
+        acts, na = batch.acts, len(batch.acts)
+        if not acts:
+            return Acted()
+        writes = [row.work.request.write and row.session.writes_enabled for row, _ in acts]
+        mask = torch.tensor(writes, dtype=torch.bool) if any(writes) else False
+        with region("t2mem.act"):
+            res = self.policy.act(
+                batch.obs.rows(slice(0, na)),
+                batch.states.rows(0, na),
+                noise=self._noise(acts),
+                write=mask,
+                sync=self._sync,
+            )
+        replies = self._answer_acts(acts, res.actions, res.timings, writes)
+        return Acted(replies, writes, res.pending, batch.states)
+
+    def observe(self, batch: Batch) -> None:
+        """Read-then-write of the observe rows (after the act rows in the batch); steps committed,
+        replies sent. A failure fails these rows only (the acts' writes still land)."""
+        rows, start = batch.observes, len(batch.acts)
+        if not rows:
+            return
+        writes = [row.session.writes_enabled for row, _ in rows]
+        try:
+            with region("t2mem.observe"):
+                res = self.policy.observe(
+                    batch.obs.rows(slice(start, None)),
+                    batch.states.rows(start, start + len(rows)),
+                    mask=torch.tensor(writes, dtype=torch.bool),
+                    in_place=True,
+                    sync=self._sync,
+                )
+                batch.states.commit([start + i for i, wrote in enumerate(writes) if wrote])
+            self._answer_observes(rows, res.timings, writes)
+        except Exception as exc:
+            for row, _ in rows:
+                if not row.work.settled:
+                    row.work.fail(exc)
+
+    def update(self, acted: Acted) -> None:
+        """Cache the act replies, land the writes, commit the steps (module docstring)."""
+        if not acted.replies:
+            return
+        deadline = time.perf_counter() + HANDOFF_WAIT_S
+        for row, _ in acted.replies:
+            row.work.taken.wait(max(0.0, deadline - time.perf_counter()))
+        cached = [self.replies.pack(row.work.call, reply) for row, reply in acted.replies]
+        for (row, _), entry, wrote in zip(acted.replies, cached, acted.writes):
+            if not wrote:
+                row.session.commit(row.work.request.step, entry)
+        if acted.pending is None:
+            return
+        with region("t2mem.write"):
+            res = self.policy.commit_write(acted.pending, in_place=True, sync=self._sync)
+            acted.states.commit([i for i, wrote in enumerate(acted.writes) if wrote])
+        self._metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
+        for (row, _), entry, wrote in zip(acted.replies, cached, acted.writes):
+            if wrote:
+                row.session.commit(row.work.request.step, entry)
+
+    # -- parts ------------------------------------------------------------------------------------
+
+    def _answer_known(self, plan: BatchPlan) -> None:
+        """Repeats from the reply cache (``wrong_step`` if the step was the other call); failures."""
+        for row in plan.replays:
+            work = row.work
+            try:
+                work.answer(self.replies.replay(work.call, work.request, row.session, work.timings))
+            except Exception as exc:
+                work.fail(exc)
+        for work, error in plan.failures:
+            work.fail(error)
+
+    def _prepared(self, rows: Sequence[Row]) -> Prepared:
+        kept = []
+        for row in rows:
+            obs = row.work.request.observation
+            try:
+                kept.append((row, self.policy.prepare_checked([obs], [obs.token_ids])))
+            except Exception as exc:
+                row.work.fail(exc)
+        return kept
+
+    def _noise(self, acts: Prepared) -> torch.Tensor:
+        """[B, horizon, action_pad_dim] float32: each row's seeded noise, or the runner's draw."""
+        cfg = self.policy.cfg
+        noise = torch.empty(len(acts), cfg.horizon, cfg.action_pad_dim)
+        for i, (row, _) in enumerate(acts):
+            seed = row.work.request.noise_seed
+            if seed is None:
+                torch.randn((cfg.horizon, cfg.action_pad_dim), generator=self._generator, out=noise[i])
+            else:
+                seeded_noise(seed, cfg.horizon, cfg.action_pad_dim, out=noise[i])
+        return noise
+
+    def _answer_acts(
+        self, acts: Prepared, actions: torch.Tensor, timings: dict[str, float], writes: list[bool]
+    ) -> list[tuple[Row, ActReply]]:
+        """Each act's reply (actions [horizon, action_dim] float32), sent now."""
+        out: np.ndarray = actions.detach().to("cpu", torch.float32).numpy()
+        stages = _stage_ms(timings)
+        answered = []
+        for i, (row, _) in enumerate(acts):
+            work, step = row.work, row.work.request.step
+            work.timings.update(stages)
+            work.timings["write_ms"] = 0.0  # the write lands after the reply
+            reply = ActReply(work.episode_id, step, out[i].copy(), writes[i], False, work.timings)
+            self._replica.step_answered(work.episode_id, step)  # its next call waits for the store
+            work.answer(reply)
+            answered.append((row, reply))
+        return answered
+
+    def _answer_observes(self, rows: Prepared, timings: dict[str, float], writes: list[bool]) -> None:
+        """Each observe's step committed with its cached reply, then the reply sent."""
+        stages = _stage_ms(timings)
+        for (row, _), wrote in zip(rows, writes):
+            work, step = row.work, row.work.request.step
+            work.timings.update(stages)
+            reply = ObserveReply(work.episode_id, step, wrote, False, work.timings)
+            row.session.commit(step, self.replies.pack(work.call, reply))
+            self._replica.step_answered(work.episode_id, step)
+            work.answer(reply)
+
+
+def _stage_ms(timings: dict[str, float]) -> dict[str, float]:
+    """The model's stage timings (ms by stage name) as the reply's ``<stage>_ms`` timings."""
+    return {key: ms for name, ms in timings.items() if (key := f"{name}_ms") in _STAGES}
