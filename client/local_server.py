@@ -40,12 +40,19 @@ class LocalServer:
 
     @classmethod
     def start(
-        cls, ckpt: str | Path | None = None, args: Sequence[str] = (), timeout_s: float = 120.0
+        cls,
+        ckpt: str | Path | None = None,
+        args: Sequence[str] = (),
+        timeout_s: float = 120.0,
+        python: str | Path | None = None,
     ) -> LocalServer:
-        """Start ``t2mem-serve`` (``python -m t2mem_server.cli``) with ``args`` and wait until it is ready."""
+        """Start ``t2mem-serve`` (``python -m t2mem_server.cli``) with ``args`` and wait until it is
+        ready. ``python``: the interpreter (default: this one; another checkout's environment
+        serves that checkout's code)."""
         with tempfile.TemporaryDirectory(prefix="t2mem-serve-") as tmp:
             ready_file = Path(tmp) / "ready.json"
-            command = [sys.executable, "-u", "-m", "t2mem_server.cli", "--grpc-port", "0", "--http-port", "0"]
+            command = [str(python or sys.executable), "-u", "-m", "t2mem_server.cli"]
+            command += ["--grpc-port", "0", "--http-port", "0"]
             command += ["--ready-file", str(ready_file)]
             if ckpt is not None:
                 command += ["--ckpt", str(ckpt)]

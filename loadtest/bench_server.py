@@ -27,6 +27,11 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   reply arrives), batching off and on, alternating between the two servers run by run (medians),
   and their ratio; the mean batch size from /metrics.
 
+* ``--versus PYTHON``: instead of the above, the server overhead of this checkout's server against
+  the server of the checkout whose environment PYTHON is (e.g. ``/path/to/other/.venv/bin/python``;
+  same checkpoint, flags and machine), gRPC then HTTP, their Acts in alternating blocks: a change's
+  before and after measured side by side, with their p50 and p99 ratios.
+
 Targets: gRPC overhead per Act <= 1.5x the bare echo floor at p50 and <= 2x at p99; HTTP within
 2x of its own floor; batching at 16 episodes >= 1.5x batching off.
 Figures depend on the machine's load: the script prints the load average beside them.
@@ -43,6 +48,7 @@ import re
 import statistics
 import time
 from collections.abc import Callable, Mapping
+from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +61,7 @@ from t2mem.runtime import require_device, resolve_device
 from t2mem_client.local_server import LocalServer
 from t2mem_client.transports import GRPC_OPTIONS
 from t2mem_loadtest.bench_floor import grpc_echo, http_echo, percentiles, round_trip
+from t2mem_loadtest.bench_train import cpu_name
 from t2mem_loadtest.scale import scale_checkpoint
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
@@ -72,10 +79,11 @@ BLOCKS = 5  # the overhead's requests and its floors' alternate in this many blo
 SERVER_FLAGS: list[str] = []
 
 
-def serving(ckpt: Path | None, threads: int, *extra: str) -> LocalServer:
-    """A local ``t2mem-serve`` on free ports (``t2mem_client.local_server``), stopped on exit."""
+def serving(ckpt: Path | None, threads: int, *extra: str, python: str | None = None) -> LocalServer:
+    """A local ``t2mem-serve`` on free ports (``t2mem_client.local_server``), stopped on exit;
+    ``python``: another checkout's environment (default: this one)."""
     flags = [*SERVER_FLAGS, *extra, *(["--threads", str(threads)] if threads else [])]
-    return LocalServer.start(ckpt, flags, timeout_s=600.0)
+    return LocalServer.start(ckpt, flags, timeout_s=600.0, python=python)
 
 
 def observation(meta: pb.MetadataResponse, seed: int) -> dict:
@@ -321,6 +329,65 @@ def _overheads(
     return over, bare
 
 
+def versus_overheads(
+    servers: Mapping[str, LocalServer], meta: pb.MetadataResponse, args: argparse.Namespace
+) -> dict[str, dict[str, dict[str, float]]]:
+    """Overhead figures per front-end and server: each server's Acts in blocks alternating with
+    the others' (``alternating_blocks``), one episode per server, the same request and spacing."""
+    obs = observation(meta, 0)
+    gap_s, block_warmup = args.gap_ms / 1e3, max(1, args.warmup // BLOCKS)
+    out = {}
+    with ExitStack() as stack:
+        episodes: dict[str, dict[str, SyncGrpcEpisode | SyncHttpEpisode]] = {"grpc": {}, "http": {}}
+        for name, server in servers.items():
+            channel = stack.enter_context(
+                grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS))
+            )
+            http = stack.enter_context(httpx.Client(base_url=server.http_address))
+            episodes["grpc"][name] = SyncGrpcEpisode(channel, f"versus-grpc-{name}", obs)
+            episodes["http"][name] = SyncHttpEpisode(http, f"versus-http-{name}", obs)
+        for frontend, eps in episodes.items():
+            for episode in eps.values():
+                episode.reset()
+            samplers = {name: (lambda e=e: act_row(e)) for name, e in eps.items()}
+            got = alternating_blocks(samplers, args.requests, block_warmup, gap_s)
+            out[frontend] = {name: overhead_figures(rows) for name, rows in got.items()}
+    return out
+
+
+def versus(args: argparse.Namespace) -> None:
+    """``--versus PYTHON``: this checkout's server overhead beside the other checkout's."""
+    print(f"CPU: {cpu_name()}; load average at start: {os.getloadavg()[0]:.2f}")
+    with (
+        serving(args.ckpt, args.threads, "--max-batch", "16") as this,
+        serving(args.ckpt, args.threads, "--max-batch", "16", python=args.versus) as other,
+    ):
+        meta = asyncio.run(_metadata(this))
+        figures = versus_overheads({"this": this, "versus": other}, meta, args)
+    print(
+        f"Server overhead per Act (round trip - model compute), this checkout ({Path(__file__).parents[1]}) "
+        f"vs the server of {args.versus}; {args.requests} requests each, {args.gap_ms:g} ms apart, in "
+        f"{BLOCKS} alternating blocks; medians of the parts:"
+    )
+    header = (
+        f"{'front-end':<10}{'server':<8}{'p50 ms':>8}{'p99 ms':>8} | {'round trip':>10}{'compute':>9}"
+        f"{'queue':>7}{'decode':>8}{'in server':>10}{'wire+client':>12}"
+    )
+    print(header)
+    print("-" * len(header))
+    for frontend, by_server in figures.items():
+        for name, o in by_server.items():
+            print(
+                f"{frontend:<10}{name:<8}{o['p50']:>8.2f}{o['p99']:>8.2f} | "
+                f"{o['rtt']:>10.2f}{o['compute']:>9.2f}{o['queue']:>7.2f}{o['decode']:>8.2f}{o['in_server']:>10.2f}{o['outside']:>12.2f}"
+            )
+    for frontend, by_server in figures.items():
+        a, b = by_server["this"], by_server["versus"]
+        p50, p99 = a["p50"] / b["p50"], a["p99"] / b["p99"]
+        print(f"{frontend}: this / versus overhead p50 {p50:.2f}x, p99 {p99:.2f}x")
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+
+
 FLOOD_REQUESTS = 32
 FLOOD_IMAGE = (1216, 1920)  # two cameras of this size: ~14 MiB of request
 
@@ -427,6 +494,12 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument(
         "--ckpt-root", type=Path, default=Path("out/ckpt"), help="where --scale's checkpoint is kept"
     )
+    p.add_argument(
+        "--versus",
+        metavar="PYTHON",
+        help="only the server overhead, against the server of the checkout whose environment this "
+        "interpreter is (a before/after in alternating blocks)",
+    )
     args = p.parse_args(argv)
     if args.scale is not None and args.ckpt is not None:
         p.error("--scale and --ckpt: expected one of them, got both")
@@ -437,6 +510,9 @@ def main(argv: list[str] | None = None) -> None:
         device = resolve_device(args.device)
         args.ckpt = scale_checkpoint(args.scale, args.ckpt_root, device=device, dtype=args.dtype)
 
+    if args.versus is not None:
+        versus(args)
+        return
     print(f"load average at start: {os.getloadavg()[0]:.2f} (machine: {os.cpu_count()} CPUs)")
     runs: dict[tuple[int, str], list[tuple[float, float]]] = {}
     with (

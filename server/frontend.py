@@ -1,4 +1,4 @@
-"""What the gRPC and HTTP front-ends share besides the call table (``t2mem_server.calls``): TLS files and
+"""What the gRPC and HTTP front-ends share besides the call runner (``t2mem_server.calls``): TLS files and
 request size limits (the token check is ``t2mem_server.auth``)."""
 
 from __future__ import annotations

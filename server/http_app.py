@@ -113,6 +113,16 @@ def build_app(runner: CallRunner, metrics: ServerMetrics, auth: Authenticator | 
         text, content_type = metrics.render()
         return Response(text, media_type=content_type)
 
+    app.openapi = _openapi_document(app)  # type: ignore[method-assign]  (FastAPI's override)
+    if auth is not None:
+        app.add_middleware(TokenMiddleware, auth=auth, metrics=metrics)
+    return app
+
+
+def _openapi_document(app: FastAPI) -> Callable[[], dict[str, Any]]:
+    """The document of ``app``'s own routes plus the calls' (``t2mem_server.http_schema``), built
+    on the first request for it."""
+
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = get_openapi(
@@ -123,10 +133,7 @@ def build_app(runner: CallRunner, metrics: ServerMetrics, auth: Authenticator | 
             app.openapi_schema = schema
         return app.openapi_schema
 
-    app.openapi = openapi  # type: ignore[method-assign]
-    if auth is not None:
-        app.add_middleware(TokenMiddleware, auth=auth, metrics=metrics)
-    return app
+    return openapi
 
 
 def _call_route(runner: CallRunner, call: CallSpec) -> Callable[[Request], Awaitable[Response]]:

@@ -55,8 +55,8 @@ class ObservationRules:
 
     def check(self, observation: object, field: str = "observation") -> CheckedObservation:
         """Validate one observation and tokenize its prompt (at most ``max_prompt_tokens`` tokens),
-        or ``invalid_argument`` naming the field. Cost: one pass over the images' headers, one
-        ``isfinite`` over the state, one tokenization."""
+        or ``invalid_argument`` naming the field. Cost: each image's dtype and shape (not its
+        pixels), one ``isfinite`` over the state, one tokenization."""
         obs = wire.check_observation(observation, self.spec, field)
         token_ids = self.tokenizer.encode(obs["prompt"])
         if len(token_ids) > self.max_prompt_tokens:

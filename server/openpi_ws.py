@@ -75,6 +75,19 @@ MAX_DETACHED = 256  # named episodes waiting for a reconnect; past it the oldest
 CLOSE_INTERNAL = 1011  # openpi's close code after an error frame
 CLOSE_GOING_AWAY = 1001  # the server drains
 _SLACK_BYTES = 64 << 10  # frame limit above the call limit (the runner names the error below it)
+# How openpi's protocol reaches each call of the protocol (``t2mem_protos.calls.CALLS``); None: no
+# frame of openpi's protocol maps to it. tests/server/test_frontends.py holds this to CALLS and to
+# the calls this module makes.
+OPENPI_CALLS: dict[str, str | None] = {
+    "Metadata": "the metadata frame sent on connect",
+    "Reset": "an episode's first request, reset: true, a new episode_id",
+    "Observe": "a request with t2mem/observe: true",
+    "Act": "every other request",
+    "End": "a closed connection (a named episode: once it is not resumed), a new episode_id",
+    "Snapshot": None,  # interventions and migration: gRPC and HTTP
+    "Restore": None,
+    "SetWrites": None,  # an episode's writes: t2mem/disable_writes with a reset
+}
 CONTROL_KEYS = frozenset(
     {"reset", "episode_id", "t2mem/observe", "t2mem/write", "t2mem/disable_writes", "t2mem/noise_seed"}
 )
@@ -405,14 +418,8 @@ class Connection:
         starting = current is None or controls.reset or (want is not None and want != current.episode_id)
         if not starting:
             if controls.disable_writes is not None:
-                raise self.refused(
-                    "reset",
-                    invalid(
-                        "t2mem/disable_writes",
-                        "only with reset: true or on an episode's first request",
-                        "it later",
-                    ),
-                )
+                expected = "only with reset: true or on an episode's first request"
+                raise self.refused("reset", invalid("t2mem/disable_writes", expected, "it later"))
             return
         if want is not None:
             new_id = want
@@ -421,42 +428,46 @@ class Connection:
         else:
             new_id = f"openpi-{uuid.uuid4().hex}"
         named = want is not None or (current is not None and current.named and new_id == current.episode_id)
-        book = self.server.book
-        resumed: int | None = None
-        if current is None or new_id != current.episode_id:
-            if current is not None:
-                self.episode = None
-                book.release(current.episode_id)
-                await self.server.end(current.episode_id, self.ctx)
-            if isinstance(new_id, str):
-                try:
-                    resumed = book.claim(new_id)
-                except T2MemError as err:
-                    raise self.refused("reset", err) from None
-                if resumed is not None and not controls.reset:
-                    if controls.disable_writes is not None:
-                        book.release(new_id)
-                        self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
-                        raise self.refused(
-                            "reset",
-                            invalid(
-                                "t2mem/disable_writes",
-                                "only with reset: true or a new episode (this request resumes one)",
-                                controls.disable_writes,
-                            ),
-                        )
-                    self.episode = Episode(new_id, resumed, named=True, used=True)
-                    return
-        fields = {"episode_id": new_id, "disable_writes": controls.disable_writes}
+        switching = current is None or new_id != current.episode_id
+        resumed = await self._switch(current, new_id) if switching else None
+        if resumed is not None and not controls.reset:
+            self._resume(new_id, resumed, controls)
+            return
         try:
-            reply = await self.run(CALLS["Reset"], fields, 0)
+            reply = await self.run(
+                CALLS["Reset"], {"episode_id": new_id, "disable_writes": controls.disable_writes}, 0
+            )
         except T2MemError:
-            if isinstance(new_id, str) and (current is None or new_id != current.episode_id):
-                book.release(new_id)
+            if isinstance(new_id, str) and switching:  # the claim goes back (a resumable episode waits again)
+                self.server.book.release(new_id)
                 if resumed is not None:
                     self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
             raise
         self.episode = Episode(new_id, reply.next_step, named=named)
+
+    async def _switch(self, current: Episode | None, new_id: Any) -> int | None:
+        """End the connection's current episode and claim ``new_id``: its next step if it was
+        waiting for a reconnect, else None (also for an ID that is not a string: Reset refuses it)."""
+        book = self.server.book
+        if current is not None:
+            self.episode = None
+            book.release(current.episode_id)
+            await self.server.end(current.episode_id, self.ctx)
+        if not isinstance(new_id, str):
+            return None
+        try:
+            return book.claim(new_id)
+        except T2MemError as err:
+            raise self.refused("reset", err) from None
+
+    def _resume(self, episode_id: str, next_step: int, controls: Controls) -> None:
+        """Continue an episode of a dropped connection (same memory, same step count)."""
+        if controls.disable_writes is not None:
+            self.server.book.release(episode_id)
+            self.server.keep_for_reconnect(Episode(episode_id, next_step, True, True), self.ctx)
+            expected = "only with reset: true or a new episode (this request resumes one)"
+            raise self.refused("reset", invalid("t2mem/disable_writes", expected, controls.disable_writes))
+        self.episode = Episode(episode_id, next_step, named=True, used=True)
 
     async def leave(self) -> None:
         """The connection closed: a named episode waits for a reconnect, any other is ended."""

@@ -12,7 +12,10 @@
    without a write are committed, the scheduled writes land in place, their steps committed.
 
 So an Act's write is off its reply's path, and a failed request changes nothing in its session:
-a step is committed, with its cached reply, only after its state is stored.
+a step is committed, with its cached reply, only after its state is stored. (Words: a step is
+*committed*, ``Session.commit``: the episode's next step and cached reply; a write *lands*:
+``policy.commit_write`` computes it in place, ``StateBatch.commit`` stores the written rows in
+their slots when the batch's states were staged.)
 
 Fixed noise: an Act with ``noise_seed`` uses ``seeded_noise(seed, horizon, action_pad_dim)``
 (documented in protos/README.md), so batched and unbatched runs are comparable.
