@@ -46,7 +46,6 @@ from t2mem_server.config import (
     ModelConfig,
     ProfileConfig,
     ServerConfig,
-    SessionsConfig,
 )
 from t2mem_server.engine import Engine
 from t2mem_server.frontend import Limits
@@ -62,7 +61,7 @@ from t2mem_server.profiling import TraceWindow
 from t2mem_server.replication import Replication
 from t2mem_server.replies import ReplyCache
 from t2mem_server.shared_store import SharedStore
-from t2mem_sessions import SessionError, SessionStore
+from t2mem_sessions import SessionError, SessionStore, StoreConfig
 
 _MIB = 1 << 20
 
@@ -142,10 +141,10 @@ def _load_policy(model: ModelConfig) -> tuple[T2MemPolicy, torch.device]:
         raise StartupError(str(err)) from None
 
 
-def _session_store(policy: T2MemPolicy, sessions: SessionsConfig, replies: ReplyCache) -> SessionStore:
+def _session_store(policy: T2MemPolicy, sessions: StoreConfig, replies: ReplyCache) -> SessionStore:
     spec, init = Engine.state_spec(policy), policy.init_states()
     try:
-        return SessionStore(spec, init, sessions.store_config(), reply_check=replies.check)
+        return SessionStore(spec, init, sessions, reply_check=replies.check)
     except SessionError as err:
         raise StartupError(f"session budget: {err}") from None
 

@@ -14,9 +14,9 @@ or an explicit ``--allow-unauthenticated``; otherwise the process exits 2 before
 SIGHUP re-reads the token file (``t2mem_server.auth``).
 
 This module is the configuration's one builder: ``server_config(argv)`` reads the command line
-(``FLAGS``) and the environment (``$T2MEM_TOKEN``, ``$T2MEM_TOKEN_FILE``, ``$T2MEM_FUSED_WRITE``)
-into a frozen ``ServerConfig`` (``t2mem_server.config``); ``t2mem_server.app`` builds and runs
-the server from it.
+(``FLAGS``) and the environment (``$T2MEM_TOKEN``, ``$T2MEM_TOKEN_FILE``, ``$T2MEM_FUSED_WRITE``,
+the usable cores, the host name, the snapshot key file) into a frozen ``ServerConfig``
+(``t2mem_server.config``); ``t2mem_server.app`` builds and runs the server from it.
 """
 
 from __future__ import annotations
@@ -38,12 +38,13 @@ from t2mem_server.config import (
     NetworkConfig,
     ProfileConfig,
     ServerConfig,
-    SessionsConfig,
 )
 from t2mem_server.engine import EngineConfig
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.openpi_presets import PRESET_NAMES
 from t2mem_server.replication import ReplicationConfig
+from t2mem_sessions import SessionError, StoreConfig
+from t2mem_sessions.budget import read_snapshot_key
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"
 TOKEN_ENV = "T2MEM_TOKEN"
@@ -258,14 +259,7 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
         fleet = FleetConfig(a.store, replica_id, ReplicationConfig(every=a.store_every))
     return ServerConfig(
         model=ModelConfig(a.ckpt, a.device, a.threads or default_threads(), a.fused_write, a.denoise_graphs),
-        sessions=SessionsConfig(
-            max_sessions=a.max_sessions,
-            host_bytes=int(a.host_mb * _MIB),
-            disk_bytes=int(a.disk_mb * _MIB),
-            spill_dir=a.spill_dir,
-            idle_ttl_s=a.idle_ttl_s,
-            snapshot_key_file=a.snapshot_key_file,
-        ),
+        sessions=_sessions(a),
         engine=EngineConfig(
             max_batch=a.max_batch,
             max_queue_delay_ms=a.max_queue_delay_ms,
@@ -276,6 +270,23 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
         auth=AuthConfig(token_source(a), BackoffConfig(max_s=a.auth_backoff_max_s)),
         fleet=fleet,
         profile=ProfileConfig(a.profile_dir, a.profile_skip, a.profile_batches) if a.profile_dir else None,
+    )
+
+
+def _sessions(a: argparse.Namespace) -> StoreConfig:
+    """The session store's config; the snapshot key read from its file (``ValueError`` if it
+    cannot be read or is short)."""
+    try:
+        key = read_snapshot_key(a.snapshot_key_file) if a.snapshot_key_file else None
+    except SessionError as err:
+        raise ValueError(f"session budget: {err}") from None
+    return StoreConfig(
+        max_sessions=a.max_sessions,
+        host_bytes=int(a.host_mb * _MIB),
+        disk_bytes=int(a.disk_mb * _MIB),
+        spill_dir=a.spill_dir,
+        idle_ttl_s=a.idle_ttl_s,
+        snapshot_key=key,
     )
 
 

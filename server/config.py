@@ -23,7 +23,6 @@ from t2mem_server.engine import EngineConfig
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.replication import ReplicationConfig
 from t2mem_sessions import StoreConfig
-from t2mem_sessions.budget import read_snapshot_key
 
 _MIB = 1 << 20
 
@@ -35,29 +34,6 @@ class ModelConfig:
     threads: int = 1  # torch intra-op threads (t2mem-serve: every usable core but one)
     fused_write: str = "auto"  # the serving write: "auto" (measured) | "on" | "off"
     denoise_graphs: str = "auto"  # "auto" | "graph" | "eager" | "off"
-
-
-@dataclass(frozen=True)
-class SessionsConfig:
-    max_sessions: int = 64  # episodes in the device slot pool
-    host_bytes: int = 0  # host-memory tier (0: off)
-    disk_bytes: int = 0  # spill-file tier (0: off; needs spill_dir)
-    spill_dir: Path | None = None
-    idle_ttl_s: float | None = None  # None: never expire
-    snapshot_key_file: Path | None = None  # None: snapshots carry an unkeyed sha256 digest
-
-    def store_config(self) -> StoreConfig:
-        """The session store's config (reads the snapshot key file: ``InvalidArgument`` if it
-        cannot be read or is short)."""
-        key = read_snapshot_key(self.snapshot_key_file) if self.snapshot_key_file else None
-        return StoreConfig(
-            max_sessions=self.max_sessions,
-            host_bytes=self.host_bytes,
-            disk_bytes=self.disk_bytes,
-            spill_dir=self.spill_dir,
-            idle_ttl_s=self.idle_ttl_s,
-            snapshot_key=key,
-        )
 
 
 @dataclass(frozen=True)
@@ -97,7 +73,7 @@ class ProfileConfig:
 @dataclass(frozen=True)
 class ServerConfig:
     model: ModelConfig
-    sessions: SessionsConfig = field(default_factory=SessionsConfig)
+    sessions: StoreConfig = field(default_factory=lambda: StoreConfig(max_sessions=64))
     engine: EngineConfig = field(default_factory=EngineConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
     auth: AuthConfig = field(default_factory=AuthConfig)

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import logging
 import threading
 import time
 from contextlib import ExitStack
@@ -64,8 +63,6 @@ from t2mem_server.profiling import region
 from t2mem_server.replies import ReplyCache
 from t2mem_server.steps import StepRunner
 from t2mem_sessions import Session, SessionStore, StateSpec
-
-log = logging.getLogger("t2mem.server")
 
 IDLE_SWEEP_S = 1.0  # how often an idle worker expires episodes past the TTL
 
@@ -114,14 +111,8 @@ class Engine:
         batcher = store.batcher(config.max_batch)
         self.runner = StepRunner(policy, replies, batcher, replica=replica, metrics=metrics, sync=sync)
         limits = limits or Limits.for_state(16 << 20, store.spec.nbytes)
-        self.served = metadata_reply(  # the Metadata reply, without timings
-            policy,
-            store,
-            limits,
-            execution_horizon=config.execution_horizon,
-            write_stride=config.write_stride,
-            max_batch=config.max_batch,
-        )
+        horizons = {"execution_horizon": config.execution_horizon, "write_stride": config.write_stride}
+        self.served = metadata_reply(policy, store, limits, **horizons, max_batch=config.max_batch)
         self._queue: BatchQueue[Work] = BatchQueue(config.max_queue, key=lambda w: w.episode_id)
         self._thread = threading.Thread(target=self._worker, name="t2mem-engine", daemon=True)
 
