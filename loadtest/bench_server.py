@@ -72,7 +72,7 @@ IMAGE_SIZE = 224
 MODEL_STAGES = ("prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms")
 CONCURRENCY = (1, 4, 16)
 ACT_METHOD = f"/{pb.DESCRIPTOR.services_by_name['PolicyService'].full_name}/Act"
-BLOCKS = 5  # the overhead's requests and its floors' alternate in this many blocks each
+BLOCKS = 5  # the overhead's requests and its floors' alternate in this many blocks each (--blocks)
 
 
 # Flags every server of the run gets (``--device``), set by ``main`` from its options.
@@ -273,7 +273,7 @@ def _overheads(
     obs = observation(meta, 0)
     threads = args.threads or default_threads()  # the server's torch threads, for the compute echo
     gap_s = args.gap_ms / 1e3
-    block_warmup = max(1, args.warmup // BLOCKS)  # the warm-up calls of each block
+    block_warmup = max(1, args.warmup // args.blocks)  # the warm-up calls of each block
     with grpc.insecure_channel(server.grpc_address, options=list(GRPC_OPTIONS)) as channel:
         episode = SyncGrpcEpisode(channel, "overhead-grpc", obs)
         episode.reset()
@@ -296,6 +296,7 @@ def _overheads(
                 args.requests,
                 block_warmup,
                 gap_s,
+                args.blocks,
             )
     over = {"grpc": overhead_figures(got["grpc"])}
     # each compute echo's figures with the compute it ran (the gRPC warm-up's median, for both)
@@ -322,6 +323,7 @@ def _overheads(
                 args.requests,
                 block_warmup,
                 gap_s,
+                args.blocks,
             )
     over["http"] = overhead_figures(got["http"])
     bare["http"] = percentiles(got["bare"])
@@ -335,7 +337,7 @@ def versus_overheads(
     """Overhead figures per front-end and server: each server's Acts in blocks alternating with
     the others' (``alternating_blocks``), one episode per server, the same request and spacing."""
     obs = observation(meta, 0)
-    gap_s, block_warmup = args.gap_ms / 1e3, max(1, args.warmup // BLOCKS)
+    gap_s, block_warmup = args.gap_ms / 1e3, max(1, args.warmup // args.blocks)
     out = {}
     with ExitStack() as stack:
         episodes: dict[str, dict[str, SyncGrpcEpisode | SyncHttpEpisode]] = {"grpc": {}, "http": {}}
@@ -350,7 +352,7 @@ def versus_overheads(
             for episode in eps.values():
                 episode.reset()
             samplers = {name: (lambda e=e: act_row(e)) for name, e in eps.items()}
-            got = alternating_blocks(samplers, args.requests, block_warmup, gap_s)
+            got = alternating_blocks(samplers, args.requests, block_warmup, gap_s, args.blocks)
             out[frontend] = {name: overhead_figures(rows) for name, rows in got.items()}
     return out
 
@@ -367,7 +369,7 @@ def versus(args: argparse.Namespace) -> None:
     print(
         f"Server overhead per Act (round trip - model compute), this checkout ({Path(__file__).parents[1]}) "
         f"vs the server of {args.versus}; {args.requests} requests each, {args.gap_ms:g} ms apart, in "
-        f"{BLOCKS} alternating blocks; medians of the parts:"
+        f"{args.blocks} alternating blocks; medians of the parts:"
     )
     header = (
         f"{'front-end':<10}{'server':<8}{'p50 ms':>8}{'p99 ms':>8} | {'round trip':>10}{'compute':>9}"
@@ -475,6 +477,12 @@ def main(argv: list[str] | None = None) -> None:
         help="timed sequential requests per front-end (p99: the 6th-slowest of 500; of 150, the 2nd)",
     )
     p.add_argument("--warmup", type=int, default=10, help="warm-up requests, spread over the blocks")
+    p.add_argument(
+        "--blocks",
+        type=int,
+        default=BLOCKS,
+        help="alternating blocks of the overhead's requests",
+    )
     p.add_argument("--gap-ms", type=float, default=20.0, help="pause between sequential requests")
     p.add_argument(
         "--acts-each", type=int, default=6, help="Acts per episode in a throughput run (>= 24 in all)"
@@ -501,6 +509,8 @@ def main(argv: list[str] | None = None) -> None:
         "interpreter is (a before/after in alternating blocks)",
     )
     args = p.parse_args(argv)
+    if args.blocks < 1:
+        p.error(f"--blocks: expected an integer >= 1, got {args.blocks}")
     if args.scale is not None and args.ckpt is not None:
         p.error("--scale and --ckpt: expected one of them, got both")
     if (why := require_device(args.device)) is not None:

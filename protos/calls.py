@@ -98,6 +98,11 @@ class SetWritesRequest:
     enabled: bool
 
 
+Request = (
+    MetadataRequest | ResetRequest | ObserveRequest | ActRequest | EndRequest | SnapshotRequest
+    | RestoreRequest | SetWritesRequest
+)  # fmt: skip
+
 # ---------------------------------------------------------------------------------------------
 # Fields
 

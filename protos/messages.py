@@ -156,6 +156,10 @@ class SetWritesReply:
     timings: dict[str, float] = field(default_factory=dict)
 
 
+Reply = (
+    Metadata | ResetReply | ObserveReply | ActReply | EndReply | SnapshotReply | RestoreReply | SetWritesReply
+)
+
 R = TypeVar("R")
 
 

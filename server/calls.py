@@ -26,7 +26,7 @@ from typing import Any, Protocol
 
 from t2mem_protos.calls import CallSpec, parse_request
 from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
-from t2mem_protos.messages import TIMING_FIELDS
+from t2mem_protos.messages import TIMING_FIELDS, Reply
 from t2mem_server.engine import Engine
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import Limits
@@ -134,18 +134,19 @@ class CallRunner:
         elsewhere); calls already admitted finish."""
         self.draining = True
 
-    async def run(self, call: CallSpec, decode: Decode, size: int, ctx: CallContext) -> Any:
+    async def run(self, call: CallSpec, decode: Decode, size: int, ctx: CallContext) -> Reply:
         """The reply dataclass of ``call``, or raises its protocol error (counted either way).
 
         ``size`` is the request's size in bytes as received or declared (checked against the call's
         limit and the byte budget before ``decode`` runs); ``decode()`` returns its fields.
         """
         started = time.perf_counter()
+        label = call.label
         held = 0
         try:
             if self.draining:
                 raise unavailable("server: shutting down, accepting no new calls")
-            self.limits.check(call.label, size)
+            self.limits.check(label, size)
             held = self.budget.admit(size)
             request = parse_request(call, await decode(), self.rules.check)
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
@@ -153,16 +154,16 @@ class CallRunner:
             reply = await self.engine.submit(call, request, timings)
         except Exception as exc:
             err = as_protocol_error(exc)
-            self.metrics.count(ctx.frontend, call.label, err.code.label)
+            self.metrics.count(ctx.frontend, label, err.code.label)
             raise err from None
         finally:
             self.budget.release(held)
         timings["total_ms"] = (time.perf_counter() - started) * 1e3
         if self.audit is not None and call.changes:
-            self.audit(call.label, request.episode_id, ctx)
+            self.audit(label, request.episode_id, ctx)
         # The success's metrics are recorded on the loop's next turn: after the front-end has
         # encoded the reply and handed it to its transport, before the loop reads anything new.
-        asyncio.get_running_loop().call_soon(self._record_ok, ctx.frontend, call.label, timings)
+        asyncio.get_running_loop().call_soon(self._record_ok, ctx.frontend, label, timings)
         return reply
 
     def _record_ok(self, frontend: str, label: str, timings: dict[str, float]) -> None:

@@ -39,20 +39,28 @@ import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
-from typing import Any
 
 from t2mem.policy import T2MemPolicy
 from t2mem_protos.calls import (
     CallSpec,
     EndRequest,
     MetadataRequest,
+    Request,
     ResetRequest,
     RestoreRequest,
     SetWritesRequest,
     SnapshotRequest,
 )
 from t2mem_protos.errors import ErrorCode, protocol_error
-from t2mem_protos.messages import EndReply, Metadata, ResetReply, RestoreReply, SetWritesReply, SnapshotReply
+from t2mem_protos.messages import (
+    EndReply,
+    Metadata,
+    Reply,
+    ResetReply,
+    RestoreReply,
+    SetWritesReply,
+    SnapshotReply,
+)
 from t2mem_server.batching import BatchQueue, QueueClosed, QueueFull
 from t2mem_server.errors import internal_error, log_internal
 from t2mem_server.frontend import Limits
@@ -138,7 +146,7 @@ class Engine:
 
     # -- the event loop's side -----------------------------------------------------------------------
 
-    async def submit(self, call: CallSpec, request: Any, timings: Timings) -> Any:
+    async def submit(self, call: CallSpec, request: Request, timings: Timings) -> Reply:
         """The reply of ``request`` (parsed, of ``call``), or raises its protocol error. ``timings``
         become the reply's (the engine fills its stages in)."""
         if not call.episode_call:

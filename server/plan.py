@@ -12,10 +12,10 @@ import asyncio
 import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
-from t2mem_protos.calls import ActRequest, CallSpec
+from t2mem_protos.calls import ActRequest, CallSpec, Request
 from t2mem_protos.errors import T2MemError
+from t2mem_protos.messages import Reply
 from t2mem_server.errors import as_protocol_error
 from t2mem_sessions import Session, StepKind
 
@@ -30,19 +30,19 @@ class Work:
     loop has taken the reply and run the handler's next step (its encoding and hand-off)."""
 
     call: CallSpec
-    request: Any
+    request: Request
     timings: Timings
     loop: asyncio.AbstractEventLoop | None = None
-    future: asyncio.Future[Any] | None = None
+    future: asyncio.Future[Reply] | None = None
     admitted: float = 0.0
     settled: bool = False
     taken: threading.Event = field(default_factory=threading.Event)
+    episode_id: str = field(init=False)  # the request's (read by the queue, the store, the plan)
 
-    @property
-    def episode_id(self) -> str:
-        return self.request.episode_id
+    def __post_init__(self) -> None:
+        self.episode_id = self.request.episode_id
 
-    def answer(self, reply: Any) -> None:
+    def answer(self, reply: Reply) -> None:
         self.settled = True
         self.loop.call_soon_threadsafe(_deliver, self.future, reply, None, self.taken)
 
@@ -53,7 +53,7 @@ class Work:
 
 
 def _deliver(
-    future: asyncio.Future[Any], reply: Any, error: T2MemError | None, taken: threading.Event
+    future: asyncio.Future[Reply], reply: Reply | None, error: T2MemError | None, taken: threading.Event
 ) -> None:
     """On the event loop: settle ``future`` (unless the client went away), then set ``taken`` on
     the loop's next turn (after the handler has encoded the reply and handed it to its transport)."""
