@@ -110,12 +110,12 @@ class Replication:
         self._dirty: set[str] = set()  # committed steps not stored (every > 1)
         self._touch: set[str] = set()  # answered steps not due: their keys' TTL is refreshed
         self._lock = threading.Lock()
+        self._declare_metrics(registry)
         self._jobs: queue.Queue[_Job | None] = queue.Queue()
         self._writer = threading.Thread(target=self._write_loop, name="t2mem-store-writer", daemon=True)
         self._writer.start()
-        self._metrics(registry)
 
-    def _metrics(self, registry: CollectorRegistry | None) -> None:
+    def _declare_metrics(self, registry: CollectorRegistry | None) -> None:
         self.restores = Counter(
             "t2mem_fleet_restores", "Episodes restored from the shared store", registry=registry
         )
