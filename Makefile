@@ -4,10 +4,11 @@ VENV      := .venv
 BIN       := $(VENV)/bin
 PYTHON    := $(BIN)/python
 STAMP     := $(VENV)/.installed
+PEERS     := $(VENV)/.openpi-server
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-peers bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -20,7 +21,14 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m pip install --quiet --no-deps openpi-client==0.1.2
 	touch $(STAMP)
 
-setup: $(STAMP)
+# openpi's own WebsocketPolicyServer, the peer of make bench-peers (and of its tests): its one
+# dependency beyond websockets is openpi-client (above), whose numpy<2 pin would otherwise come
+# with it. A stamp of its own, so an environment made before it gets it without a full setup.
+$(PEERS): | $(STAMP)
+	$(PYTHON) -m pip install --quiet --no-deps openpi-server==0.1.0
+	touch $(PEERS)
+
+setup: $(STAMP) $(PEERS)
 
 # A local t2mem-serve on the bundled checkpoint (free ports) per line: 6 episodes of each memory
 # task on layouts never trained on (easy-continuous, seeds 100000..; training used seeds 0..1499 of
@@ -36,14 +44,14 @@ demo: $(STAMP)
 # Tests run torch single-threaded: results do not depend on it, and a shared machine's other
 # processes cannot stall a two-thread barrier. Two test workers share the two cores (conftest.py:
 # the fleet tests run alone afterwards).
-test: $(STAMP)
+test: $(STAMP) $(PEERS)
 	$(BIN)/ruff check .
 	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n 2 --dist loadfile -m "not serial"
 	OMP_NUM_THREADS=1 $(BIN)/pytest -q -m serial
 
 # The fast tier: no server processes, episodes, training runs or Python processes of the tests'
 # own (conftest.py marks those slow), on two workers.
-test-fast: $(STAMP)
+test-fast: $(STAMP) $(PEERS)
 	$(BIN)/ruff check .
 	OMP_NUM_THREADS=1 $(BIN)/pytest -q -n 2 -m "not slow"
 
@@ -71,6 +79,12 @@ bench-train: $(STAMP)
 # ARGS passes options through, e.g. make bench-server ARGS="--device cuda --scale reference"
 bench-server: $(STAMP)
 	$(PYTHON) -m t2mem_loadtest.bench_server $(ARGS)
+
+# t2mem beside the servers robot teams run today, on the same checkpoint and client load
+# (loadtest/bench_peers.py): openpi's WebsocketPolicyServer against t2mem-serve's openpi port and
+# gRPC, 1 to 16 robots, writes off and memory on, then DROID-sized requests; out/peers/.
+bench-peers: $(STAMP) $(PEERS)
+	$(PYTHON) -m t2mem_loadtest.bench_peers $(ARGS)
 
 # A fleet (embedded Redis, 2 replicas, Envoy) vs one server direct: Act throughput and p50/p99,
 # the write-through cost per write beside the write, and the time from a replica's death to its

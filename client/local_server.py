@@ -37,6 +37,7 @@ class LocalServer:
     grpc_address: str  # host:port
     http_address: str  # http://host:port
     output: deque[str] = field(default_factory=lambda: deque(maxlen=200))
+    openpi_port: int | None = None  # the openpi WebSocket port, when started with --openpi-port
 
     @classmethod
     def start(
@@ -80,7 +81,8 @@ class LocalServer:
         grpc_address = _host_port(info["grpc"]["host"], info["grpc"]["port"])
         scheme = "https" if info["http"]["tls"] else "http"
         http_address = f"{scheme}://{_host_port(info['http']['host'], info['http']['port'])}"
-        return cls(process, grpc_address, http_address, output)
+        openpi = info.get("openpi")
+        return cls(process, grpc_address, http_address, output, openpi["port"] if openpi else None)
 
     def address(self, transport: str) -> str:
         """The address a ``T2MemClient`` of ``transport`` ("grpc" or "http") connects to."""

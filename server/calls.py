@@ -8,7 +8,9 @@ error it gets back. ``run`` does the rest, the same for every front-end:
 1. the size limit of the call and the server-wide in-flight byte budget (``overloaded`` with
    Retry-After past it, before anything is decoded);
 2. decoding and the one validation of the request (``parse_request`` with the model's
-   ``ObservationRules``);
+   ``ObservationRules``); a request of ``OFF_LOOP_BYTES`` or more is validated on a decode
+   thread, its cameras resized there to the model's input (``ObservationRules.check_resized``),
+   so the event loop stays free for every other connection and the engine's thread for the model;
 3. the engine (``Engine.submit``: the engine method the call's ``CallSpec.entry`` names), whose
    reply carries the call's timings;
 4. metrics (bounded labels: front-end, call, code) and the audit hook of calls that change an
@@ -42,6 +44,10 @@ class CallContext:
     authorization: str | None = None
 
 
+# From this size a request is validated and resized off the event loop (a thread hop costs tens of
+# microseconds; a 1 MiB request's validation and resize cost milliseconds, and below it the images
+# are small: two 320x180 cameras are 0.33 MiB).
+OFF_LOOP_BYTES = 1 << 20
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
 Decode = Callable[[], Awaitable[Mapping[str, Any]]]
 
@@ -148,7 +154,11 @@ class CallRunner:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
             held = self.budget.admit(size)
-            request = parse_request(call, await decode(), self.rules.check)
+            fields = await decode()
+            if size >= OFF_LOOP_BYTES:
+                request = await asyncio.to_thread(parse_request, call, fields, self.rules.check_resized)
+            else:
+                request = parse_request(call, fields, self.rules.check)
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
             reply = await self.engine.submit(call, request, timings)

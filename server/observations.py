@@ -6,16 +6,24 @@ The protocol's field rules (``t2mem_protos.calls.parse_request``) hand every obs
 then the prompt, tokenized once (as the model's config formats it: with the discretized state
 where the config puts it in the prompt) and held to the model's token budget. The result,
 ``CheckedObservation``, carries the token ids the policy then uses as they are.
+
+``resize`` brings a checked observation's shown cameras to the model's input size (resize with
+padding, as the model's input preparation does): the call runner does it on a decode thread for
+large requests (DROID's 1280x720 cameras cost tens of ms each), so it neither blocks the event
+loop nor waits in line on the engine's thread; the engine then copies pixels already at its size.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
+from t2mem import observation as model_inputs
 from t2mem_protos import wire
 from t2mem_protos.errors import invalid
 
@@ -45,13 +53,35 @@ class ObservationRules:
     spec: wire.ObservationSpec
     prompt_tokens: Callable[[Mapping[str, Any]], list[int]]
     max_prompt_tokens: int
+    image_size: int | None = None  # the model's square input (None: ``resize`` leaves images as sent)
 
     @classmethod
     def for_policy(cls, policy: Any) -> ObservationRules:
-        """The rules of a ``T2MemPolicy`` (its config's cameras, proprio_dim, max_prompt_tokens)."""
+        """The rules of a ``T2MemPolicy`` (its config's cameras, proprio_dim, max_prompt_tokens,
+        image size)."""
         cfg = policy.cfg
         spec = wire.ObservationSpec(tuple(cfg.cameras), cfg.proprio_dim)
-        return cls(spec, policy.prompt_tokens, cfg.max_prompt_tokens)
+        return cls(spec, policy.prompt_tokens, cfg.max_prompt_tokens, cfg.vision.image_size)
+
+    def resize(self, obs: CheckedObservation) -> CheckedObservation:
+        """``obs`` with each shown camera at ``image_size`` (uint8 [S,S,3], aspect kept, black
+        padding: ``t2mem.observation.resize_with_pad``, the engine's own resize, so the model sees
+        the same pixels). Masked cameras and images already at the size are kept as they are.
+        Cost: O(H*W) per resized camera (float32 interpolation); nothing else is copied."""
+        size = self.image_size
+        shown = obs.image_mask or {}
+        todo = [c for c, img in obs.images.items() if img.shape[:2] != (size, size) and shown.get(c, True)]
+        if size is None or not todo:
+            return obs
+        images = dict(obs.images)
+        for camera in todo:
+            pixels = torch.from_numpy(np.array(obs.images[camera]))  # a writable copy of the frame's bytes
+            images[camera] = model_inputs.resize_with_pad(pixels, size).numpy()
+        return dataclasses.replace(obs, images=images)
+
+    def check_resized(self, observation: object, field: str = "observation") -> CheckedObservation:
+        """``check`` then ``resize``: a large request's validation on a decode thread."""
+        return self.resize(self.check(observation, field))
 
     def check(self, observation: object, field: str = "observation") -> CheckedObservation:
         """Validate one observation and tokenize its prompt (at most ``max_prompt_tokens`` tokens),

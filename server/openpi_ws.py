@@ -60,7 +60,7 @@ from t2mem_protos.calls import CALLS, CallSpec
 from t2mem_protos.errors import ErrorCode, T2MemError, invalid
 from t2mem_protos.messages import reply_to_mapping
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallRunner
+from t2mem_server.calls import OFF_LOOP_BYTES, CallContext, CallRunner
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.metrics import ServerMetrics
@@ -382,7 +382,9 @@ class Connection:
         try:
             if isinstance(message, str):
                 raise invalid("frame", "a binary msgpack frame (openpi's msgpack-numpy)", "a text frame")
-            controls, keys = split_request(unpack_frame(message))
+            large = len(message) >= OFF_LOOP_BYTES  # decoded on a thread, as the runner validates it
+            frame = await asyncio.to_thread(unpack_frame, message) if large else unpack_frame(message)
+            controls, keys = split_request(frame)
         except T2MemError as err:
             raise self.refused("act", err) from None
         await self.start(controls)
