@@ -62,6 +62,7 @@ from t2mem_loadtest.stats import format_load, load_average
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
 from t2mem_protos import wire
+from t2mem_server.calls import OFF_LOOP_BYTES
 
 ROBOTS = (1, 4, 8, 16)
 PROMPT = "pick up the red cube"
@@ -559,7 +560,11 @@ def stage_costs(
         mapped = mapping.observation(keys)
         checked = rules.check(mapped)
         stages = _stages(frame, raw, keys, mapped, checked, adapter)
-        row: dict[str, Any] = {"size": f"{width}x{height}", "frame_mib": len(raw) / 2**20}
+        row: dict[str, Any] = {
+            "size": f"{width}x{height}",
+            "frame_bytes": len(raw),
+            "frame_mib": len(raw) / 2**20,
+        }
         for name, fn in stages.items():
             row[name] = _median_ms(fn, repeats)
         rows.append(row)
@@ -589,15 +594,23 @@ def _stages(
     }
 
 
-STAGE_WHERE = {  # where t2mem-serve runs each stage of an openpi request
-    "client pack": "the robot",
-    "frame decode": "decode thread (event loop below 1 MiB)",
-    "preset mapping": "decode thread (event loop below 1 MiB)",
-    "validation": "decode thread (event loop below 1 MiB)",
-    "resize": "decode thread (event loop below 1 MiB)",
-    "model inputs": "engine thread",
-    "model": "engine thread",
-}
+STAGES = ("client pack", "frame decode", "preset mapping", "validation", "resize", "model inputs", "model")
+
+
+def stage_where(frame_bytes: int) -> dict[str, str]:
+    """Where ``t2mem-serve`` runs each stage of an openpi request of ``frame_bytes``: from
+    ``OFF_LOOP_BYTES`` on, decode, mapping, validation and resize on a decode thread; below it the
+    first three on the event loop and the resize (if any) with the model's inputs."""
+    large = frame_bytes >= OFF_LOOP_BYTES
+    return {
+        "client pack": "the robot",
+        "frame decode": "decode thread" if large else "event loop",
+        "preset mapping": "event loop",  # views of the decoded frame
+        "validation": "decode thread" if large else "event loop",
+        "resize": "decode thread" if large else "engine thread",
+        "model inputs": "engine thread",
+        "model": "engine thread",
+    }
 
 
 def _median_ms(fn: Callable[[], Any], repeats: int) -> float:
@@ -648,13 +661,13 @@ def plot(results: Mapping[str, Mapping[int, Mapping[str, float]]], path: Path, t
 
 
 def _stage_table(rows: Sequence[Mapping[str, Any]]) -> str:
-    sizes = [r["size"] for r in rows]
-    head = f"| stage | where t2mem runs it | {' | '.join(f'{s} ms' for s in sizes)} |"
-    lines = [head, "|---|---|" + "---:|" * len(sizes)]
+    """Stages down, sizes across: each cell the stage's median ms and where t2mem runs it."""
+    sizes = " | ".join(f"{r['size']}: ms (where t2mem runs it)" for r in rows)
     mib = " | ".join(f"{r['frame_mib']:.2f} MiB" for r in rows)
-    lines.append(f"| frame size | | {mib} |")
-    for stage, where in STAGE_WHERE.items():
-        lines.append(f"| {stage} | {where} | {' | '.join(f'{r[stage]:.2f}' for r in rows)} |")
+    lines = [f"| stage | {sizes} |", "|---|" + "---:|" * len(rows), f"| frame | {mib} |"]
+    for stage in STAGES:
+        cells = [f"{r[stage]:.2f} ({stage_where(r['frame_bytes'])[stage]})" for r in rows]
+        lines.append(f"| {stage} | {' | '.join(cells)} |")
     return "\n".join(lines)
 
 

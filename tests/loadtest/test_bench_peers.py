@@ -1,0 +1,214 @@
+"""``make bench-peers``: its pure parts (requests, figures, tables) at tiny sizes, the openpi
+``BasePolicy`` adapter against the policy itself, and openpi's real ``WebsocketPolicyServer``
+(``openpi-server`` 0.1.0) serving it beside a real ``t2mem-serve``: the same frame and noise seed
+give both servers' robots the same actions (the same compute), and a block of robots runs on each."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from t2mem_loadtest import bench_peers as bp
+from t2mem_loadtest.openpi_peer import T2MemBasePolicy, _warm_up_frame, checkpoint_shapes
+from t2mem_protos.errors import ErrorCode, T2MemError
+from t2mem_server.openpi_presets import ObservationMap
+from t2mem_server.steps import seeded_noise
+
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
+
+
+@pytest.fixture(scope="module")
+def policy():
+    from t2mem.testing import tiny_policy
+
+    torch.set_num_threads(1)
+    return tiny_policy(0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Pure parts
+
+
+def test_calls_each_shares_the_block_and_keeps_a_minimum():
+    assert bp.calls_each(1, 32, 4) == 32
+    assert bp.calls_each(3, 32, 4) == 11  # rounded up: every robot makes as many
+    assert bp.calls_each(16, 32, 4) == 4
+
+
+def test_block_order_rotates_every_round():
+    names = ["a", "b", "c"]
+    assert [bp.block_order(names, r) for r in range(4)] == [
+        ["a", "b", "c"],
+        ["b", "c", "a"],
+        ["c", "a", "b"],
+        ["a", "b", "c"],
+    ]
+
+
+@pytest.mark.parametrize("preset", ["libero", "droid"])
+@pytest.mark.parametrize("write", [True, False])
+def test_frames_are_what_t2mems_openpi_port_maps_to_the_grpc_observation(policy, preset, write):
+    """The gRPC robots' observation of a frame is what the openpi port's preset makes of it."""
+    frame = bp.PRESET_FRAMES[preset](5, 12, 7, policy.cfg.proprio_dim, write)
+    assert ("t2mem/write" in frame) is (not write)
+    if not write:
+        assert frame["t2mem/write"] is False
+    images = [v for v in frame.values() if isinstance(v, np.ndarray) and v.ndim == 3]
+    assert [img.shape for img in images] == [(7, 12, 3)] * 2 and all(i.dtype == np.uint8 for i in images)
+    cameras = tuple(policy.cfg.cameras)
+    mapped = ObservationMap(preset, checkpoint_shapes(policy)).observation(
+        {k: v for k, v in frame.items() if not k.startswith("t2mem/")}
+    )
+    native = bp.native_observation(frame, cameras)
+    assert native["prompt"] == mapped["prompt"] == bp.PROMPT
+    assert native["state"].dtype == np.float32
+    np.testing.assert_array_equal(native["state"], mapped["state"])
+    for camera in cameras:
+        np.testing.assert_array_equal(native["images"][camera], mapped["images"][camera])
+
+
+def test_native_observation_refuses_a_frame_short_of_cameras(policy):
+    frame = bp.libero_frame(0, 8, 8, policy.cfg.proprio_dim, True)
+    del frame["observation/wrist_image"]
+    with pytest.raises(ValueError, match="expected 2 cameras, got 1"):
+        bp.native_observation(frame, tuple(policy.cfg.cameras))
+
+
+def test_summaries_ratios_and_tables():
+    a = bp.Block([10.0, 20.0, 30.0, 40.0], elapsed_s=2.0)  # 2 calls/s
+    b = bp.Block([50.0, 60.0], elapsed_s=0.5)  # 4 calls/s
+    s = bp.summarize([a, b])
+    assert s["calls"] == 6
+    assert s["p50_ms"] == 35.0
+    assert s["p99_ms"] == 60.0
+    assert (s["calls_per_s"], s["calls_per_s_min"], s["calls_per_s_max"]) == (3.0, 2.0, 4.0)
+    assert bp.nearest_rank(list(range(101)), 0.99) == 99
+    assert math.isnan(bp.nearest_rank([], 0.5))
+    base = {"p50_ms": 100.0, "p99_ms": 200.0, "calls_per_s": 2.0}
+    ours = {"p50_ms": 50.0, "p99_ms": 50.0, "calls_per_s": 6.0}
+    assert bp.compare(ours, base) == {"p50": 0.5, "p99": 0.25, "throughput": 3.0}
+
+    results = {"openpi": {1: base, 8: base}, "t2mem-openpi": {8: ours, 1: base}}
+    rows = bp.table_rows(results, "openpi")
+    assert [(r["server"], r["robots"]) for r in rows] == [
+        ("openpi", 1),
+        ("openpi", 8),
+        ("t2mem-openpi", 1),
+        ("t2mem-openpi", 8),
+    ]
+    assert "vs_openpi_p50" not in rows[0]
+    assert rows[3]["vs_openpi_throughput"] == 3.0 and rows[3]["vs_openpi_p99"] == 0.25
+    for r in rows:
+        r.update(calls_per_s_min=r["calls_per_s"], calls_per_s_max=r["calls_per_s"])
+    md = bp.markdown_table(rows, "openpi").splitlines()
+    assert len(md) == 2 + len(rows)
+    assert md[-1] == "| t2mem-openpi | 8 | 50.0 | 50.0 | 6.00 (6.00–6.00) | 0.50x | 0.25x | 3.00x |"
+    lines = bp.targets(results, "t2mem-openpi", "openpi")
+    assert lines == [
+        "t2mem-openpi at 1 robot: p50 1.00x openpi's (target <= 1)",
+        "t2mem-openpi at 8 robots: throughput 3.00x openpi's (target >= 2), p99 0.25x (target <= 0.5)",
+    ]
+
+
+def test_stage_where_follows_the_off_loop_threshold():
+    small, large = bp.stage_where(100_000), bp.stage_where(5 << 20)
+    assert small["frame decode"] == "event loop" and small["resize"] == "engine thread"
+    assert large["frame decode"] == "decode thread" and large["resize"] == "decode thread"
+    assert small["model"] == large["model"] == "engine thread"
+
+
+class _Counting:
+    def __init__(self, fail_on: int | None = None) -> None:
+        self.calls, self.closed, self.fail_on = 0, False, fail_on
+
+    def act(self) -> None:
+        self.calls += 1
+        if self.calls == self.fail_on:
+            raise RuntimeError("robot failed")
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_run_block_times_every_robots_calls_after_its_warm_up():
+    robots = [_Counting() for _ in range(3)]
+    block = bp.run_block(lambda i: robots[i], 3, calls=4, warmup=2)
+    assert len(block.latencies_ms) == 12 and block.elapsed_s > 0
+    assert [r.calls for r in robots] == [6, 6, 6] and all(r.closed for r in robots)
+    with pytest.raises(RuntimeError, match="robot failed"):
+        bp.run_block(lambda i: _Counting(fail_on=3 if i == 1 else None), 2, calls=4, warmup=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# The adapter
+
+
+def test_the_adapter_is_the_policys_act_at_w0(policy):
+    adapter = T2MemBasePolicy(policy, "libero")
+    frame = bp.libero_frame(1, 40, 30, policy.cfg.proprio_dim, write=False)
+    frame["t2mem/noise_seed"] = 4
+    out = adapter.infer(frame)
+    assert set(out) == {"actions"}
+    assert out["actions"].dtype == np.float32
+    assert out["actions"].shape == (policy.cfg.horizon, min(7, policy.cfg.action_dim))
+    obs = adapter.mapping.observation({k: v for k, v in frame.items() if not k.startswith("t2mem/")})
+    noise = seeded_noise(4, policy.cfg.horizon, policy.cfg.action_pad_dim)[None]
+    expected = policy.act(policy.prepare(obs), policy.init_states(), noise=noise).actions[0].numpy()
+    np.testing.assert_allclose(out["actions"], expected[:, :7], rtol=1e-5, atol=1e-6)
+    again = adapter.infer(frame)  # W0 is never written: the same frame, the same actions
+    np.testing.assert_array_equal(again["actions"], out["actions"])
+    warm = adapter.infer(_warm_up_frame(adapter))
+    assert warm["actions"].shape == out["actions"].shape
+    meta = adapter.metadata()
+    assert meta["preset"] == "libero" and meta["cameras"] == adapter.mapping.camera_keys
+
+
+def test_the_adapter_refuses_bad_frames_naming_the_key(policy):
+    adapter = T2MemBasePolicy(policy, "libero")
+    frame = bp.libero_frame(1, 16, 16, policy.cfg.proprio_dim, write=True)
+    del frame["observation/wrist_image"]
+    with pytest.raises(T2MemError) as err:
+        adapter.infer(frame)
+    assert err.value.code is ErrorCode.INVALID_ARGUMENT and err.value.field == "observation/wrist_image"
+    bad = bp.libero_frame(1, 16, 16, policy.cfg.proprio_dim, write=True)
+    bad["observation/state"] = np.full(policy.cfg.proprio_dim, np.nan)
+    with pytest.raises(T2MemError) as err:
+        adapter.infer(bad)
+    assert err.value.field == "observation.state"
+
+
+# ---------------------------------------------------------------------------------------------
+# The real servers
+
+
+def test_openpis_server_and_t2mem_give_the_same_actions(tmp_path, policy):
+    """openpi's ``WebsocketPolicyServer`` with the adapter and ``t2mem-serve --openpi-port``
+    (writes off, the same noise seed) answer ``openpi_client`` with the same actions; gRPC
+    robots and openpi robots each run a block on them."""
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from t2mem.checkpoint import save
+
+    ckpt = tmp_path / "tiny"
+    save(policy, ckpt)
+    frame = bp.libero_frame(2, 32, 24, policy.cfg.proprio_dim, write=False)
+    frame["t2mem/noise_seed"] = 9
+    with bp.serving(ckpt, "libero", threads=1) as served:
+        replies = []
+        for port in (served.peer_port, served.ws_port):
+            client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+            replies.append(client.infer(frame)["actions"])
+            client._ws.close()
+        np.testing.assert_allclose(replies[0], replies[1], rtol=1e-5, atol=1e-6)
+        for target in (bp.PEER, bp.T2MEM_WS, bp.T2MEM_GRPC):
+            make = bp.robot_maker(
+                served, target, lambda i: bp.libero_frame(i, 16, 16, served.state_dim, True), True, "t"
+            )
+            block = bp.run_block(make, 2, calls=2)
+            assert len(block.latencies_ms) == 4 and block.rate > 0
+        report = json.dumps(bp.summarize([block]))
+        assert "p99_ms" in report
