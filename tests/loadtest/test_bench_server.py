@@ -67,6 +67,16 @@ def test_an_acts_round_trip_is_the_encoded_requests_only(monkeypatch):
     assert row["overhead"] == pytest.approx(_ClockedEpisode.SEND_MS - 0.5)
     assert row["in_server"] == pytest.approx(1.5 - 0.5 - 0.25 - 0.125)
     assert row["outside"] == pytest.approx(_ClockedEpisode.SEND_MS - 1.5)
+    assert row["server_outside"] == pytest.approx(1.5 - 0.5)
+
+
+def test_the_servers_time_outside_compute_is_a_share_of_the_acts_round_trip():
+    rows = [
+        {"overhead": 1.0 + v, "rtt": 100.0 + v, "server_outside": 2.0 + v, "compute": 97.0} for v in (0, 1, 2)
+    ]
+    share = bench_server.outside_compute_share(bench_server.overhead_figures(rows))
+    assert share["server"] == pytest.approx(3.0 / 101.0)
+    assert share["overhead"] == pytest.approx(2.0 / 101.0)
 
 
 def test_the_compute_echoes_compute_comes_from_acts_spaced_as_the_timed_ones(monkeypatch):
