@@ -739,7 +739,9 @@ def main(argv: list[str] | None = None) -> None:
             f"{k}: p50 {v['p50']:.2f}x, calls/s {v['throughput']:.2f}x" for k, v in memory_cost.items()
         ),
     ]
-    plot(results, args.out / "peers.png", f"{machine['cpu']} (load {machine['load_at_start']})")
+    plot(
+        results, args.out / "peers.png", f"{machine['cpu']}; load average at start {machine['load_at_start']}"
+    )
     print("\n".join(text[1:]), flush=True)
     if not args.no_droid:
         droid_text = droid(args.ckpt, cfg, report)
