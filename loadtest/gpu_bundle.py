@@ -109,6 +109,7 @@ LEFT_OUT = {
     "ruff": "the linter",
     "openpi-client": "openpi's client, for the openpi front-end's tests (it pins numpy<2)",
     "dm-tree": "openpi-client's chunk broker",
+    "openpi-server": "openpi's WebsocketPolicyServer, the peer of make bench-peers (loadtest/openpi_peer.py)",
     "mujoco-studio": "MuJoCo's viewer (mujoco.studio, with mujoco-studio-wasm: 11 MiB), declared by "
     "mujoco but imported by nothing here",
 }
