@@ -251,6 +251,15 @@ class ObservationMap:
             )
         if self.preset is None:
             return self._native(request)
+        images, padding = self._images(request)
+        out = {"images": images, "state": self._state(request), "prompt": request.get(PROMPT, "")}
+        if padding:
+            out["image_mask"] = {c: c not in padding for c in self.shapes.cameras}
+        return out
+
+    def _images(self, request: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], list[str]]:
+        """The checkpoint's cameras in its order, and those the preset pads: openpi's padding
+        camera is a zero image of the first camera's size, masked out."""
         preset, shapes = self.preset, self.shapes
         images = {}
         slots = preset.slots[: len(shapes.cameras)]
@@ -265,9 +274,13 @@ class ObservationMap:
             self._lookup(request, key, None)
         first = images[shapes.cameras[0]]
         padding = [c for c in shapes.cameras if c not in images]
-        for camera in padding:  # openpi's padding camera: a zero image of the first's size, masked
+        for camera in padding:
             images[camera] = np.zeros_like(first)
-        images = {c: images[c] for c in shapes.cameras}  # the checkpoint's order
+        return {c: images[c] for c in shapes.cameras}, padding
+
+    def _state(self, request: Mapping[str, Any]) -> np.ndarray:
+        """The state [proprio_dim] float32 from the preset's state parts (ALOHA's in pi space)."""
+        preset, shapes = self.preset, self.shapes
         parts = [_state_part(self._lookup(request, k, "a state array"), key_name(k)) for k in preset.state]
         state = np.concatenate(parts) if len(parts) > 1 else parts[0]
         if state.shape[0] != shapes.proprio_dim:
@@ -279,10 +292,7 @@ class ObservationMap:
             )
         if self.name == "aloha" and state.shape[0] == ALOHA_DIMS:
             state = aloha_state_to_pi(state)
-        out = {"images": images, "state": state.astype(np.float32), "prompt": request.get(PROMPT, "")}
-        if padding:
-            out["image_mask"] = {c: c not in padding for c in shapes.cameras}
-        return out
+        return state.astype(np.float32)
 
     def actions(self, actions: np.ndarray, observation: Mapping[str, Any]) -> np.ndarray:
         """The reply's actions [H,A] float32 as openpi's output transform returns them: the first
