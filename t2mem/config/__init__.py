@@ -280,6 +280,23 @@ def names() -> tuple[str, ...]:
     return tuple(_VARIANTS)
 
 
+def with_overrides(cfg: PolicyConfig, overrides: dict[str, Any]) -> PolicyConfig:
+    """``cfg`` with fields replaced: ``{"horizon": 32}`` (top level) or ``{"vision.patch_size": 8}``
+    (a field of a sub-config); each value is checked as ``from_dict`` checks it."""
+    data = cfg.to_dict()
+    for key, value in overrides.items():
+        *path, name = key.split(".")
+        node = data
+        for part in path:
+            if not isinstance(node.get(part), dict):
+                raise ValueError(f"{key}: {part!r} is not a sub-config of the model config")
+            node = node[part]
+        if name not in node:
+            raise ValueError(f"{key}: unknown field; expected one of {sorted(node)}")
+        node[name] = value
+    return PolicyConfig.from_dict(data)
+
+
 def get_config(name: str, **overrides: Any) -> PolicyConfig:
     """A named variant; ``overrides`` replace top-level fields (``get_config("tiny", horizon=32)``)."""
     try:

@@ -126,15 +126,13 @@ def sample_frames(
     rng: np.random.Generator,
     demo_view: float = 0.0,
     view_frames: int = 0,
+    first_without_prefix: bool = False,
 ) -> list[Frame]:
     """``count`` execution frames uniformly over all valid (episode, step) pairs.
 
-    With ``demo_view`` p > 0, each frame is instead, with probability p, a *demo-view* frame: a
-    prefix frame drawn from [0, view_frames] (within the prefix) of a random episode, supervised
-    with the episode's first execution chunk (see ``chunk_of``). The gripper rests at its start
-    pose throughout the prefix, so this is the observation the robot would have at step 0 had
-    the cups not yet covered the cubes: a privileged view of the binding for memory-free training.
-    A demo-view draw of an episode without a prefix keeps its execution frame.
+    With ``demo_view`` p > 0, each frame is instead, with probability p, a *first-chunk view*
+    of a random episode (``first_chunk_views``), supervised with the episode's first execution
+    chunk (see ``chunk_of``).
     """
     sizes = np.array([ep.steps for ep in episodes])
     flat = rng.integers(int(sizes.sum()), size=count)
@@ -144,11 +142,39 @@ def sample_frames(
     if demo_view > 0:
         view = rng.random(count) < demo_view
         eps = rng.integers(len(episodes), size=count)
-        last = np.minimum(view_frames, np.array([episodes[int(i)].demo_frames - 1 for i in eps]))
-        idx = rng.integers(np.maximum(last, 0) + 1)  # the same draws as integers(last + 1) where last >= 0
-        view &= last >= 0  # an episode without a prefix (ButtonUnmask): the row stays an execution frame
-        frames = [Frame(int(eps[k]), int(idx[k]), True) if view[k] else f for k, f in enumerate(frames)]
+        frames = first_chunk_views(episodes, frames, view, eps, rng, view_frames, first_without_prefix)
     return frames
+
+
+def first_chunk_views(
+    episodes: Sequence[Episode],
+    frames: list[Frame],
+    view: np.ndarray,
+    eps: np.ndarray,
+    rng: np.random.Generator,
+    view_frames: int,
+    first_without_prefix: bool,
+) -> list[Frame]:
+    """``frames`` with each row where ``view`` is set replaced by a view supervised with episode
+    ``eps[k]``'s first execution chunk: a prefix frame drawn from [0, view_frames]
+    (the gripper rests at its start pose throughout the prefix, so this is the observation the
+    robot would have at step 0 had the cups not yet covered the cubes: a privileged view of the
+    binding for memory-free training). An episode without a prefix (ButtonUnmask) has no such
+    frame: its row stays the execution frame drawn, or, with ``first_without_prefix``, becomes
+    its step-0 observation, the one its first chunk is planned from (so a task whose first
+    chunk needs localization, not memory, is supervised there as often as a task with a prefix).
+    ``view``: bool [len(frames)]; ``eps``: int64 [len(frames)] episode indices.
+    """
+    last = np.minimum(view_frames, np.array([episodes[int(i)].demo_frames - 1 for i in eps]))
+    idx = rng.integers(np.maximum(last, 0) + 1)  # the same draws as integers(last + 1) where last >= 0
+    out = []
+    for k, f in enumerate(frames):
+        if view[k] and last[k] >= 0:
+            f = Frame(int(eps[k]), int(idx[k]), True)
+        elif view[k] and first_without_prefix:
+            f = Frame(int(eps[k]), 0, False)
+        out.append(f)
+    return out
 
 
 def observation_dict(ep: Episode, frame: Frame, prompt: str) -> dict[str, Any]:

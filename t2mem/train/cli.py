@@ -38,7 +38,6 @@ weights.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Sequence
@@ -47,7 +46,7 @@ from pathlib import Path
 import torch
 
 from t2mem import checkpoint
-from t2mem.config import PolicyConfig, get_config, names
+from t2mem.config import PolicyConfig, get_config, names, with_overrides
 from t2mem.policy import T2MemPolicy
 from t2mem.train import batches, data, mixture, recipe, state
 from t2mem.train.trainer import Trainer, init_distributed
@@ -105,6 +104,15 @@ def _model_overrides(items: list[str]) -> dict:
             raise SystemExit(f"t2mem-train: --model-set {item!r}: expected FIELD=VALUE")
         out[key] = json.loads(text)
     return out
+
+
+def overridden(cfg: PolicyConfig, items: list[str]) -> PolicyConfig:
+    """``cfg`` with ``--model-set`` values: ``FIELD=VALUE`` (top level) or ``SUB.FIELD=VALUE``
+    (a field of a sub-config, e.g. ``vision.patch_size=8``); VALUE is JSON."""
+    try:
+        return with_overrides(cfg, _model_overrides(items))
+    except (TypeError, ValueError) as exc:
+        raise SystemExit(f"t2mem-train: --model-set: {exc}") from None
 
 
 def data_misfit(cfg: PolicyConfig, manifest: data.Manifest) -> str:
@@ -172,9 +180,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     if args.config is None:
-        cfg = dataclasses.replace(source.cfg, **_model_overrides(args.model_overrides))
+        cfg = overridden(source.cfg, args.model_overrides)
     else:
-        cfg = get_config(args.config, **_model_overrides(args.model_overrides))
+        cfg = overridden(get_config(args.config), args.model_overrides)
     if source is not None and source.cfg != cfg:
         print(
             f"t2mem-train: --init {args.init}: another config ({source.cfg.name}); leave --config and "

@@ -199,11 +199,18 @@ class Mixture:
         return np.asarray(self.starts)[d] + rng.integers(np.asarray(self.counts)[d])
 
     def sample_frames(
-        self, count: int, rng: np.random.Generator, demo_view: float = 0.0, view_frames: int = 0
+        self,
+        count: int,
+        rng: np.random.Generator,
+        demo_view: float = 0.0,
+        view_frames: int = 0,
+        first_without_prefix: bool = False,
     ) -> list[Frame]:
         """Stage-1 frames: the dataset by weight, then as ``batches.sample_frames`` within it."""
         if len(self.parts) == 1:
-            return batches.sample_frames(self.episodes, count, rng, demo_view, view_frames)
+            return batches.sample_frames(
+                self.episodes, count, rng, demo_view, view_frames, first_without_prefix
+            )
         d = self._draw_parts(count, rng)
         steps = [np.array([e.steps for e in p.episodes]) for p in self.parts]
         totals = np.array([int(s.sum()) for s in steps])
@@ -218,10 +225,9 @@ class Mixture:
         if demo_view > 0:
             view = rng.random(count) < demo_view
             eps = np.asarray(self.starts)[d] + rng.integers(np.asarray(self.counts)[d])
-            last = np.minimum(view_frames, np.array([self.episodes[int(i)].demo_frames - 1 for i in eps]))
-            idx = rng.integers(np.maximum(last, 0) + 1)
-            view &= last >= 0  # no prefix: the row stays an execution frame
-            frames = [Frame(int(eps[k]), int(idx[k]), True) if view[k] else f for k, f in enumerate(frames)]
+            frames = batches.first_chunk_views(
+                self.episodes, frames, view, eps, rng, view_frames, first_without_prefix
+            )
         return frames
 
     def probe_rows(self, limit: int) -> list[int]:

@@ -97,6 +97,13 @@ def test_sampling_follows_the_weights(video, button):
     assert demo and all(f.episode < 6 and f.index <= 4 for f in demo)
     assert abs(len(demo) / n - 0.25) < 0.03
     assert abs(np.mean([f.episode >= 6 for f in frames]) - 0.5) < 0.03
+    # with first_without_prefix, the button task's views are its episodes' step-0 frames instead
+    frames = even.sample_frames(
+        n, np.random.default_rng(5), demo_view=0.5, view_frames=4, first_without_prefix=True
+    )
+    first = [f for f in frames if f.episode >= 6 and f.index == 0 and not f.demo]
+    assert abs(len(first) / n - 0.25) < 0.04  # a plain draw of step 0 is 1 in ~7 of the button's rows
+    assert abs(len([f for f in frames if f.demo]) / n - 0.25) < 0.03
 
 
 def test_one_dataset_draws_what_it_always_drew(video):

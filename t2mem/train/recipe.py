@@ -54,6 +54,7 @@ class Recipe:
     stage1_batch: int = 64  # frames per update
     stage1_demo_view: float = 0.0  # fraction of Stage-1 frames that are demo-view frames (batches.py)
     demo_view_frames: int = 24  # demo-view frames come from prefix frames 0..this (binding visible)
+    stage1_first_without_prefix: bool = False  # a demo-view draw of a prefix-less episode: its step 0
     # Stage 2: sequences
     cycles: int = 2
     memory_updates: int = 500  # 2A updates per cycle

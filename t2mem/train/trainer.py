@@ -245,7 +245,9 @@ class Trainer:
         episodes = self.data.episodes
         if phase == STAGE1:
             r = self.recipe
-            frames = self.data.sample_frames(r.stage1_batch, rng, r.stage1_demo_view, r.demo_view_frames)
+            frames = self.data.sample_frames(
+                r.stage1_batch, rng, r.stage1_demo_view, r.demo_view_frames, r.stage1_first_without_prefix
+            )
             plans = [[Step(f, write=False, loss=True)] for f in frames]
         else:
             rows = self.data.sample_episodes(self.recipe.sequence_batch, rng)
