@@ -18,7 +18,9 @@
             of a small model trained from scratch; 7 cycles of 300 + 300 updates on 16
             sequences, each supervised at its replanning frame(s) only (``loss_frames = 0``);
             the demo write offset is drawn per sequence in [0, 16) so the checkpoint does not
-            depend on one phase of the stride-16 schedule (the SDK's offset 8 is one of them).
+            depend on one phase of the stride-16 schedule (the SDK's offset 8 is one of them);
+            a task without a prefix has its first-chunk views at its step-0 frame (ButtonUnmask's
+            first chunk goes to the button: localization, no memory).
     test    a handful of updates for the test suite.
 
 ``get_recipe(name, **overrides)``; ``parse_overrides(["cycles=1", ...])`` types CLI overrides
@@ -150,6 +152,7 @@ def _tiny() -> Recipe:
         stage1_lr=3e-4,
         stage1_batch=32,
         stage1_demo_view=0.5,
+        stage1_first_without_prefix=True,
         cycles=7,
         memory_updates=300,
         policy_updates=300,
