@@ -159,7 +159,7 @@ class HttpTransport:
             raise Unavailable(f"{method}: {type(err).__name__}: {err}") from None
         if response.status_code // 100 != 2:
             raise http_error(response)
-        return reply_from_mapping(method, wire.unpackb(response.content))
+        return reply_from_mapping(method, wire.unpackb(response.content, bounded=False))
 
     def close(self) -> None:
         self._client.close()

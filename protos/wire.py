@@ -31,31 +31,22 @@ import msgpack
 import numpy as np
 
 from t2mem_protos import t2mem_pb2 as pb
-from t2mem_protos.errors import InvalidArgument
+from t2mem_protos.bounds import (
+    MAX_DEPTH,
+    MAX_ITEMS,
+    WireError,
+    check_json_size,
+    child,
+    scan_msgpack,
+)
+from t2mem_protos.bounds import short as _short
 
 NDARRAY_KEY = "__ndarray__"
 MAX_DIMS = 8  # dimensions of one array
 MAX_DIM = 1 << 31  # elements along one dimension
-MAX_DEPTH = 16  # nesting of maps and lists in one document (an observation needs 4)
+MAX_DTYPE_NAME = 32  # characters of a dtype name ("float32", "<f4")
 ALLOWED_KINDS = {"b": "bool", "i": "signed integer", "u": "unsigned integer", "f": "floating"}
-_EXPECTED_DTYPE = "a bool, integer or floating dtype (not object, void or complex)"
-
-
-class WireError(InvalidArgument):
-    """A value that cannot travel or does not match what was expected: names field, expected, got."""
-
-    def __init__(self, field: str, expected: str, got: object) -> None:
-        got_text = _short(got)
-        super().__init__(
-            f"{field}: expected {expected}, got {got_text}", {"field": field, "expected": expected}
-        )
-        self.expected = expected
-        self.got = got_text
-
-
-def _short(value: object, limit: int = 120) -> str:
-    text = str(value)
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+_EXPECTED_DTYPE = "a bool, integer or floating dtype of at most 8 bytes (not object, void or complex)"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -79,11 +70,17 @@ _WIRE_DTYPES: dict[object, np.dtype] = {}
 
 
 def _wire_dtype(dtype: object, field: str) -> np.dtype:
+    if isinstance(dtype, str) and len(dtype) > MAX_DTYPE_NAME:
+        raise WireError(
+            field, f"a dtype name of at most {MAX_DTYPE_NAME} characters", f"{len(dtype)} characters"
+        )
+    if not isinstance(dtype, (str, np.dtype)):
+        raise WireError(field, "a dtype name such as 'float32'", type(dtype).__name__)
     try:
         dt = np.dtype(dtype)
-    except TypeError:
+    except (TypeError, ValueError):
         raise WireError(field, _EXPECTED_DTYPE, repr(dtype)) from None
-    if dt.kind not in ALLOWED_KINDS or dt.fields is not None or dt.subdtype is not None:
+    if dt.kind not in ALLOWED_KINDS or dt.fields is not None or dt.subdtype is not None or dt.itemsize > 8:
         raise WireError(field, _EXPECTED_DTYPE, dt.name if dt.kind != "V" else f"void {dt.descr}")
     return dt.newbyteorder("<") if dt.byteorder == ">" else dt
 
@@ -93,7 +90,7 @@ def _shape(shape: object, field: str) -> tuple[int, ...]:
     if not isinstance(shape, Sequence) or isinstance(shape, (str, bytes)):
         raise WireError(f"{field}.shape", expected, type(shape).__name__)
     if len(shape) > MAX_DIMS:
-        raise WireError(f"{field}.shape", expected, f"{len(shape)} dimensions")
+        raise WireError(f"{field}.shape", f"at most {MAX_DIMS} dimensions", f"{len(shape)} dimensions")
     out = []
     for n in shape:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 0 <= n < MAX_DIM:
@@ -161,6 +158,8 @@ def tensor_to_proto(value: object, field: str = "tensor", out: pb.Tensor | None 
 
 
 def tensor_from_proto(msg: pb.Tensor, field: str = "tensor", *, copy: bool = False) -> np.ndarray:
+    if len(msg.shape) > MAX_DIMS:  # counted before the shape is copied out
+        raise WireError(f"{field}.shape", f"at most {MAX_DIMS} dimensions", f"{len(msg.shape)} dimensions")
     return _from_bytes(msg.dtype, list(msg.shape), msg.data, field, copy)
 
 
@@ -186,15 +185,47 @@ def _encode_tree(obj: Any, field: str, as_text: bool) -> Any:
     return obj
 
 
-def _decode_tree(obj: Any, field: str, depth: int = 0) -> Any:
+def check_text(text: str, field: str) -> str:
+    """``text`` if it is UTF-8 text: no lone surrogate (JSON's ``\\udc80``, or the stand-in of an
+    invalid UTF-8 byte that the decoders leave, ``surrogateescape``). Cost: O(1) for ASCII."""
+    if text.isascii():
+        return text
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError as err:
+        bad = ord(text[err.start])
+        raise WireError(
+            field, "UTF-8 text", f"invalid UTF-8 or a lone surrogate (U+{bad:04X}) at character {err.start}"
+        ) from None
+    return text
+
+
+def _decode_tree(obj: Any, field: str, depth: int = 0, *, bounded: bool = True, root: str = "body") -> Any:
+    """The parsed document with array objects as arrays; every string checked as UTF-8 text and,
+    ``bounded``, every list and map held to ``MAX_ITEMS`` (``t2mem_protos.bounds``)."""
+    where = field or root
+    if isinstance(obj, str):
+        return check_text(obj, where)
     if isinstance(obj, (dict, list)) and depth >= MAX_DEPTH:
-        raise WireError(field or "body", f"a document nested at most {MAX_DEPTH} levels deep", "deeper")
+        raise WireError(where, f"a document nested at most {MAX_DEPTH} levels deep", "deeper")
     if isinstance(obj, dict):
+        if bounded and len(obj) > MAX_ITEMS:
+            raise WireError(where, f"a map of at most {MAX_ITEMS} entries", len(obj))
+        for key in obj:
+            if isinstance(key, str):
+                check_text(key, where)
         if NDARRAY_KEY in obj:
-            return array_from_wire(obj, field or "body")
-        return {k: _decode_tree(v, f"{field}.{k}" if field else str(k), depth + 1) for k, v in obj.items()}
+            return array_from_wire(obj, where)
+        return {
+            k: _decode_tree(v, child(where, str(k), root), depth + 1, bounded=bounded, root=root)
+            for k, v in obj.items()
+        }
     if isinstance(obj, list):
-        return [_decode_tree(v, f"{field}[{i}]", depth + 1) for i, v in enumerate(obj)]
+        if bounded and len(obj) > MAX_ITEMS:
+            raise WireError(where, f"a list of at most {MAX_ITEMS} items", len(obj))
+        return [
+            _decode_tree(v, f"{where}[{i}]", depth + 1, bounded=bounded, root=root) for i, v in enumerate(obj)
+        ]
     return obj
 
 
@@ -209,13 +240,16 @@ def packb(obj: Any) -> bytes:
         ) from None
 
 
-def unpackb(data: bytes) -> Any:
-    """Inverse of ``packb``: array objects become numpy arrays."""
+def unpackb(data: bytes, *, bounded: bool = True) -> Any:
+    """Inverse of ``packb``: array objects become numpy arrays. ``bounded`` (a request): the bytes
+    are first held to ``t2mem_protos.bounds`` (``scan_msgpack``); every string must be UTF-8."""
+    if bounded:
+        scan_msgpack(data)
     try:
-        obj = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        obj = msgpack.unpackb(data, raw=False, strict_map_key=True, unicode_errors="surrogateescape")
     except (ValueError, TypeError, RecursionError, msgpack.UnpackException) as err:
-        raise WireError("body", "a msgpack document", f"undecodable bytes ({type(err).__name__})") from None
-    return _decode_tree(obj, "")
+        raise WireError("body", "one msgpack document", f"undecodable bytes ({type(err).__name__})") from None
+    return _decode_tree(obj, "", bounded=bounded)
 
 
 def dumps_json(obj: Any) -> bytes:
@@ -227,15 +261,20 @@ def dumps_json(obj: Any) -> bytes:
         raise WireError("body", "JSON-encodable values (finite numbers)", err) from None
 
 
-def loads_json(data: bytes) -> Any:
-    """Inverse of ``dumps_json``."""
+def loads_json(data: bytes, *, bounded: bool = True) -> Any:
+    """Inverse of ``dumps_json``. ``bounded`` (a request): the document's values are first bounded
+    by its separators (``t2mem_protos.bounds.check_json_size``); every string must be UTF-8 text
+    (invalid UTF-8 bytes and lone ``\\u`` surrogates are refused naming the field)."""
+    if bounded:
+        check_json_size(data)
     try:
-        obj = json.loads(data)
+        text = data.decode("utf-8", "surrogateescape") if isinstance(data, (bytes, bytearray)) else data
+        obj = json.loads(text)
     except RecursionError:
         raise WireError("body", f"a JSON document nested at most {MAX_DEPTH} levels deep", "deeper") from None
-    except ValueError as err:  # undecodable text, bad syntax, an integer past Python's digit limit
+    except ValueError as err:  # bad syntax, an integer past Python's digit limit
         raise WireError("body", "a JSON document", f"unparsable text ({_short(err, 80)})") from None
-    return _decode_tree(obj, "")
+    return _decode_tree(obj, "", bounded=bounded)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -332,6 +371,8 @@ def observation_to_proto(obs: Mapping[str, Any], out: pb.Observation | None = No
 
 def observation_from_proto(msg: pb.Observation, field: str = "observation") -> dict[str, Any]:
     """A ``t2mem.v1.Observation`` as an observation dict (not yet validated: see ``check_observation``)."""
+    if len(msg.images) > MAX_ITEMS:
+        raise WireError(f"{field}.images", f"a map of at most {MAX_ITEMS} cameras", len(msg.images))
     images = {name: tensor_from_proto(t, f"{field}.images.{name}") for name, t in msg.images.items()}
     if not msg.HasField("state"):
         raise WireError(f"{field}.state", "a float32 tensor", "nothing")

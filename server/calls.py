@@ -43,6 +43,7 @@ class CallContext:
 
 
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
+OFF_LOOP_BYTES = 256 << 10  # a request body from this size is decoded on a worker thread
 Decode = Callable[[], Awaitable[Mapping[str, Any]]]
 
 
@@ -169,6 +170,16 @@ class CallRunner:
     def _record_ok(self, frontend: str, label: str, timings: dict[str, float]) -> None:
         self.metrics.count(frontend, label, "ok")
         self.metrics.observe_timings(label, timings)
+
+
+async def decode_body(size: int, decode: Callable[..., Any], *args: Any) -> Any:
+    """``decode(*args)``: on the event loop for a body under ``OFF_LOOP_BYTES``, else on a worker
+    thread, so that health checks and other episodes' calls are answered meanwhile. The decoders
+    are pure functions of the bytes (``t2mem_protos.wire``, ``t2mem_protos.bounds``) whose work is
+    bounded before they build anything; a thread only keeps their milliseconds off the loop."""
+    if size < OFF_LOOP_BYTES:
+        return decode(*args)
+    return await asyncio.to_thread(decode, *args)
 
 
 def unavailable(message: str) -> T2MemError:

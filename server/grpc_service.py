@@ -23,11 +23,12 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from t2mem_protos import t2mem_pb2 as pb
+from t2mem_protos.bounds import scan_proto
 from t2mem_protos.calls import CALLS, CallSpec, fields_from_proto
 from t2mem_protos.errors import T2MemError, invalid
 from t2mem_protos.messages import reply_to_proto
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallRunner
+from t2mem_server.calls import CallContext, CallRunner, decode_body
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.metrics import ServerMetrics
 
@@ -45,15 +46,19 @@ def policy_handlers(runner: CallRunner) -> grpc.GenericRpcHandler:
     def method(call: CallSpec) -> grpc.RpcMethodHandler:
         parse = call.grpc_request.FromString
 
+        descriptor = call.grpc_request.DESCRIPTOR
+
+        def fields(raw: bytes) -> dict[str, Any]:
+            scan_proto(raw, descriptor)  # the bounds and every string's UTF-8, before protobuf parses
+            try:
+                msg = parse(raw)
+            except DecodeError:
+                raise invalid("request", f"a serialized {descriptor.name}", "undecodable bytes") from None
+            return fields_from_proto(call, msg)
+
         async def handle(raw: bytes, context: grpc.aio.ServicerContext) -> bytes:
             async def decode() -> Any:
-                try:
-                    msg = parse(raw)
-                except DecodeError:
-                    raise invalid(
-                        "request", f"a serialized {call.grpc_request.__name__}", "undecodable bytes"
-                    ) from None
-                return fields_from_proto(call, msg)
+                return await decode_body(len(raw), fields, raw)
 
             ctx = CallContext(FRONTEND, context.peer() or "unknown", _authorization(context))
             try:

@@ -31,7 +31,7 @@ from t2mem_protos.calls import CALLS, CallSpec
 from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
 from t2mem_protos.messages import reply_to_mapping
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallRunner, unavailable
+from t2mem_server.calls import CallContext, CallRunner, decode_body, unavailable
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.http_schema import component_schemas, path_items
 from t2mem_server.metadata import server_version
@@ -146,7 +146,10 @@ def _call_route(runner: CallRunner, call: CallSpec) -> Callable[[Request], Await
         async def decode() -> Any:
             if call.http_method == "GET":
                 return {}
-            return _decode(request, await _read_body(request, limit))
+            body = await _read_body(request, limit)
+            return await decode_body(
+                len(body), _decode, _media_type(request.headers.get("content-type")), body
+            )
 
         declared = request.headers.get("content-length")
         if declared is not None and declared.isdigit():
@@ -208,8 +211,8 @@ def _too_large(limit: int, size: int) -> T2MemError:
     )
 
 
-def _decode(request: Request, raw: bytes) -> Any:
-    media = _media_type(request.headers.get("content-type"))
+def _decode(media: str, raw: bytes) -> Any:
+    """The fields of a body of media type ``media`` (``t2mem_protos.wire``: bounded, UTF-8 checked)."""
     if not raw:
         return {}
     if media in _MSGPACK_TYPES:

@@ -19,14 +19,16 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from t2mem_protos.bounds import scan_msgpack
 from t2mem_protos.errors import T2MemError, invalid
+from t2mem_protos.wire import MAX_DIM, MAX_DTYPE_NAME, check_text
 
 NDARRAY = b"__ndarray__"
 NPGENERIC = b"__npgeneric__"
 ALLOWED_KINDS = frozenset("biuf")  # bool, signed, unsigned, floating
 MAX_DIMS = 8
 MAX_DEPTH = 16
-_EXPECTED_DTYPE = "a bool, integer or floating dtype (not object, void or complex)"
+_EXPECTED_DTYPE = "a bool, integer or floating dtype of at most 8 bytes (not object, void or complex)"
 
 
 class _Refused(Exception):
@@ -44,11 +46,18 @@ def _dtype(value: object) -> np.dtype:
         value = value.decode("ascii", "replace")
     if not isinstance(value, str):
         raise _Refused("a dtype string such as '<f4'", type(value).__name__)
+    if len(value) > MAX_DTYPE_NAME:
+        raise _Refused(f"a dtype string of at most {MAX_DTYPE_NAME} characters", f"{len(value)} characters")
     try:
         dtype = np.dtype(value)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, MemoryError):
         raise _Refused(_EXPECTED_DTYPE, repr(value)[:40]) from None
-    if dtype.kind not in ALLOWED_KINDS or dtype.fields is not None or dtype.subdtype is not None:
+    if (
+        dtype.kind not in ALLOWED_KINDS
+        or dtype.fields is not None
+        or dtype.subdtype is not None
+        or dtype.itemsize > 8
+    ):
         raise _Refused(_EXPECTED_DTYPE, f"dtype {value!r}")
     return dtype
 
@@ -59,8 +68,8 @@ def _array(obj: Mapping[bytes, Any]) -> np.ndarray:
     shape = obj.get(b"shape")
     if not isinstance(shape, (list, tuple)) or len(shape) > MAX_DIMS:
         raise _Refused(f"a shape of at most {MAX_DIMS} dimensions", repr(shape)[:60])
-    if not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape):
-        raise _Refused("a shape of integers >= 0", repr(shape)[:60])
+    if not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d < MAX_DIM for d in shape):
+        raise _Refused(f"a shape of integers in [0, {MAX_DIM})", repr(shape)[:60])
     data = obj.get(b"data")
     if not isinstance(data, (bytes, bytearray)):
         raise _Refused("array bytes in 'data'", type(data).__name__)
@@ -82,9 +91,12 @@ def _generic(obj: Mapping[bytes, Any]) -> np.generic:
 
 
 def _decode(value: Any, where: str, depth: int) -> Any:
-    """``value`` with its array and scalar maps as numpy values; ``where`` names it in errors."""
+    """``value`` with its array and scalar maps as numpy values and every string checked as UTF-8
+    text; ``where`` names it in errors."""
+    if isinstance(value, str):
+        return check_text(value, where)
     if depth > MAX_DEPTH:
-        raise invalid(where, f"maps and lists nested at most {MAX_DEPTH} deep", "deeper")
+        raise invalid(where, f"maps and lists nested at most {MAX_DEPTH} levels deep", "deeper")
     if isinstance(value, dict):
         try:
             if NDARRAY in value:
@@ -97,6 +109,7 @@ def _decode(value: Any, where: str, depth: int) -> Any:
         for key, item in value.items():
             if not isinstance(key, str):
                 raise invalid(where, "string keys", f"key {key!r:.40}")
+            check_text(key, where)
             out[key] = _decode(item, key if depth == 0 else f"{where}.{key}", depth + 1)
         return out
     if isinstance(value, list):
@@ -104,20 +117,34 @@ def _decode(value: Any, where: str, depth: int) -> Any:
     return value
 
 
+def _kind(value: Any) -> str:
+    """What a top-level value that is not the observation map is (for the error)."""
+    if isinstance(value, dict):
+        if NDARRAY in value:
+            return "an array (msgpack-numpy ndarray)"
+        if NPGENERIC in value:
+            return "a numpy scalar"
+    return type(value).__name__
+
+
 def unpack_frame(raw: bytes, field: str = "frame") -> dict[str, Any]:
     """A request frame as a dict with str keys (arrays as numpy arrays), or ``invalid_argument``
     naming the key (``observation/state``, ``images.cam_high``).
 
-    Cost: one msgpack pass over ``raw`` and one walk of the document; array data is not copied again.
+    The frame's framing is first held to ``t2mem_protos.bounds`` (``scan_msgpack``: item, value
+    and depth counts, no extension types), so msgpack never builds more than a few thousand
+    objects. Cost: one header scan, one msgpack pass over ``raw`` and one walk of the document;
+    array data is not copied again.
     """
+    scan_msgpack(raw, field)
     try:
-        value = msgpack.unpackb(raw, raw=False, strict_map_key=False)
+        value = msgpack.unpackb(raw, raw=False, strict_map_key=False, unicode_errors="surrogateescape")
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as err:
         raise invalid(
             field, "one msgpack document (openpi's msgpack-numpy form)", type(err).__name__
         ) from None
-    if not isinstance(value, dict):
-        raise invalid(field, "a msgpack map (the observation dict)", type(value).__name__)
+    if not isinstance(value, dict) or NDARRAY in value or NPGENERIC in value:
+        raise invalid(field, "a msgpack map (the observation dict)", _kind(value))
     return _decode(value, field, 0)
 
 

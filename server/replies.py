@@ -56,7 +56,7 @@ class ReplyCache:
     def replay(call: CallSpec, request: Any, session: Session, timings: dict[str, float]) -> StepReply:
         """The reply of the repeated ``request`` from ``session``'s cached reply (``replayed``);
         ``wrong_step`` when that step was a call to the other step call."""
-        cached = wire.unpackb(session.cached_reply)
+        cached = wire.unpackb(session.cached_reply, bounded=False)
         if cached["call"] != call.label:
             was = cached["call"]
             raise protocol_error(
@@ -75,7 +75,7 @@ class ReplyCache:
         for this model: the keys of an observe or act reply, a bool ``wrote``, and for an act
         finite float32 actions ``[prediction_horizon, action_dim]``."""
         try:
-            reply = wire.unpackb(data)
+            reply = wire.unpackb(data, bounded=False)
         except Exception as exc:  # any undecodable bytes
             what = type(exc).__name__
             raise ValueError(f"expected a msgpack reply, got undecodable bytes ({what})") from None

@@ -92,7 +92,7 @@ def test_malformed_arrays():
         ({**good, "data": b"\x00" * 15}, "x.data", "16 bytes"),
         ({**good, "shape": [-1]}, "x.shape", "integers in [0, 2147483648)"),
         ({**good, "shape": "4"}, "x.shape", "integers in [0, 2147483648)"),
-        ({**good, "shape": [1] * 9}, "x.shape", "at most 8 integers"),
+        ({**good, "shape": [1] * 9}, "x.shape", "at most 8 dimensions"),
         ({**good, "shape": [0, 1 << 40, 1 << 40]}, "x.shape", "integers in [0, 2147483648)"),
         ({**good, "data": "not base64!"}, "x.data", "base64"),
         ({**good, "extra": 1}, "x", "only the keys"),
@@ -104,7 +104,7 @@ def test_malformed_arrays():
 
 
 def test_undecodable_bodies():
-    with pytest.raises(wire.WireError, match="^body: expected a msgpack document"):
+    with pytest.raises(wire.WireError, match="^body: expected one msgpack document"):
         wire.unpackb(b"\xc1")
     with pytest.raises(wire.WireError, match="^body: expected a JSON document"):
         wire.loads_json(b"{")
@@ -119,7 +119,9 @@ def test_deeply_nested_and_enormous_documents_are_invalid_arguments():
     with pytest.raises(wire.WireError, match="nested at most 16 levels"):
         wire.unpackb(msgpack.packb(deep_list))
     with pytest.raises(wire.WireError, match="nested at most 16 levels"):
-        wire.loads_json(b"[" * 100_000 + b"]" * 100_000)  # past the JSON parser's recursion
+        wire.loads_json(b"[" * 2000 + b"]" * 2000)  # past the JSON parser's recursion
+    with pytest.raises(wire.WireError, match="^body: expected a JSON document of at most 4096 keys"):
+        wire.loads_json(b"[" * 100_000 + b"]" * 100_000)  # more values than a document may hold
     with pytest.raises(wire.WireError, match="^body: expected a JSON document"):
         wire.loads_json(b'{"step": ' + b"9" * 5000 + b"}")  # an integer past the digit limit
     assert wire.unpackb(msgpack.packb(deep_list[0][0])) is not None  # 15 levels are fine

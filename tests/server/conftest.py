@@ -45,6 +45,7 @@ class ServerProcess:
     grpc_target: str
     http_url: str
     lines: list[str] = field(default_factory=list)
+    info: dict[str, Any] = field(default_factory=dict)  # what its --ready-file said
 
     def terminate(self, timeout_s: float = STOP_TIMEOUT_S) -> int:
         """SIGTERM and wait; returns the exit code (kills it past ``timeout_s``)."""
@@ -98,7 +99,7 @@ def _start(args: list[str], env: dict[str, str] | None = None) -> ServerProcess:
     host = f"[{host}]" if ":" in host else host
     scheme = "https" if info["http"]["tls"] else "http"
     return ServerProcess(
-        proc, f"{host}:{info['grpc']['port']}", f"{scheme}://{host}:{info['http']['port']}", lines
+        proc, f"{host}:{info['grpc']['port']}", f"{scheme}://{host}:{info['http']['port']}", lines, info
     )
 
 

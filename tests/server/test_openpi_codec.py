@@ -94,7 +94,7 @@ def _nested(depth: int) -> dict:
         (b"\xc1", "frame: expected one msgpack document"),
         (msgpack.packb({"a": 1}) + b"\x01", "frame: expected one msgpack document"),
         (msgpack.packb({1: 2}), "frame: expected string keys"),
-        (msgpack.packb(_nested(20)), "nested at most 16 deep"),
+        (msgpack.packb(_nested(20)), "nested at most 16 levels deep"),
     ],
 )
 def test_malformed_frames_are_refused(raw: bytes, message: str) -> None:
