@@ -256,7 +256,7 @@ def check_episode_id(value: object, field: str = "episode_id") -> str:
     raise invalid(field, f"a string of 1 to {MAX_EPISODE_ID_LENGTH} characters", got)
 
 
-def _check_uint64(value: object, field: str) -> int:
+def check_uint64(value: object, field: str) -> int:
     is_int = isinstance(value, (int, np.integer)) and not isinstance(value, (bool, np.bool_))
     if is_int and 0 <= value < STEP_LIMIT:
         return int(value)
@@ -269,7 +269,7 @@ def _check_uint64(value: object, field: str) -> int:
     raise invalid(field, "an integer in [0, 2**64)", got)
 
 
-def _check_bool(value: object, field: str) -> bool:
+def check_bool(value: object, field: str) -> bool:
     if not isinstance(value, (bool, np.bool_)):
         raise invalid(field, "a boolean", type(value).__name__)
     return bool(value)
@@ -315,9 +315,9 @@ def _check_field(spec: FieldSpec, value: object, check_observation: ObservationC
     if spec.kind == "episode_id":
         return check_episode_id(value, spec.name)
     if spec.kind in ("step", "seed"):
-        return _check_uint64(value, spec.name)
+        return check_uint64(value, spec.name)
     if spec.kind == "bool":
-        return _check_bool(value, spec.name)
+        return check_bool(value, spec.name)
     if spec.kind == "bytes":
         return _check_bytes(value, spec.name)
     if spec.kind == "observation":

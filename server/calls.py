@@ -135,11 +135,15 @@ class CallRunner:
         elsewhere); calls already admitted finish."""
         self.draining = True
 
-    async def run(self, call: CallSpec, decode: Decode, size: int, ctx: CallContext) -> Reply:
+    async def run(
+        self, call: CallSpec, decode: Decode, size: int, ctx: CallContext, *, admitted: bool = False
+    ) -> Reply:
         """The reply dataclass of ``call``, or raises its protocol error (counted either way).
 
         ``size`` is the request's size in bytes as received or declared (checked against the call's
         limit and the byte budget before ``decode`` runs); ``decode()`` returns its fields.
+        ``admitted``: the caller already holds ``size`` bytes of the budget for this request (the
+        openpi port admits a frame when it is read, before its episode controls run).
         """
         started = time.perf_counter()
         label = call.label
@@ -148,7 +152,8 @@ class CallRunner:
             if self.draining:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
-            held = self.budget.admit(size)
+            if not admitted:
+                held = self.budget.admit(size)
             request = parse_request(call, await decode(), self.rules.check)
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3

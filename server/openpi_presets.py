@@ -173,8 +173,8 @@ class CheckpointShapes:
 def _image(value: object, where: str, channel_first: bool = False) -> Any:
     """``value`` as channel-last, as openpi's input transforms parse images: ``[3,H,W]`` ->
     ``[H,W,3]`` when the first dim is 3 (always, for ``channel_first``: ALOHA's); float images
-    in [0, 1] as uint8 by truncation of 255 x (other dtypes left to the table's check). The
-    transpose is a view; the float conversion costs one pass."""
+    in [0, 1] as uint8 by truncation of 255 x (NaN and infinities refused; other dtypes left to
+    the table's check). The transpose is a view; the float conversion costs two passes."""
     if not isinstance(value, np.ndarray):
         raise invalid(where, "an image array [H,W,3] or [3,H,W]", type(value).__name__)
     img = value
@@ -183,6 +183,12 @@ def _image(value: object, where: str, channel_first: bool = False) -> Any:
     if img.ndim == 3 and img.shape[0] == 3:
         img = img.transpose(1, 2, 0)  # [3,H,W] -> [H,W,3]
     if img.dtype.kind == "f":
+        finite = np.isfinite(img)
+        if not finite.all():
+            at = np.unravel_index(int(np.argmin(finite)), img.shape)
+            raise invalid(
+                where, "a float image of finite values (openpi's [0, 1])", f"{img[at]} at {list(at)}"
+            )
         img = (255.0 * np.clip(img, 0.0, 1.0)).astype(np.uint8)
     return np.ascontiguousarray(img)
 

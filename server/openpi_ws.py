@@ -56,11 +56,11 @@ from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from t2mem_protos.calls import CALLS, CallSpec
+from t2mem_protos.calls import CALLS, CallSpec, check_bool, check_episode_id, check_uint64, parse_request
 from t2mem_protos.errors import ErrorCode, T2MemError, invalid
 from t2mem_protos.messages import reply_to_mapping
 from t2mem_server.auth import Authenticator
-from t2mem_server.calls import CallContext, CallRunner
+from t2mem_server.calls import CallContext, CallRunner, decode_body
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.metrics import ServerMetrics
@@ -74,6 +74,7 @@ RESUME_S = 60.0  # a named episode of a dropped connection waits this long for a
 MAX_DETACHED = 256  # named episodes waiting for a reconnect; past it the oldest is ended
 CLOSE_INTERNAL = 1011  # openpi's close code after an error frame
 CLOSE_GOING_AWAY = 1001  # the server drains
+MAX_QUEUED_FRAMES = 1  # frames a connection reads ahead (websockets' default, 16, held 16 x 16 MiB)
 _SLACK_BYTES = 64 << 10  # frame limit above the call limit (the runner names the error below it)
 # How openpi's protocol reaches each call of the protocol (``t2mem_protos.calls.CALLS``); None: no
 # frame of openpi's protocol maps to it. tests/server/test_frontends.py holds this to CALLS and to
@@ -137,6 +138,20 @@ def split_request(frame: Mapping[str, Any]) -> tuple[Controls, dict[str, Any]]:
             if value is not None:
                 raise invalid(key, "nothing with t2mem/observe: true (an Observe always writes)", value)
     return controls, {k: v for k, v in frame.items() if k not in CONTROL_KEYS}
+
+
+def check_controls(controls: Controls) -> None:
+    """The control keys' values, as the calls they become will check them, named by their keys:
+    ``invalid_argument`` before anything of the connection's episode changes."""
+    if controls.episode_id is not None:
+        check_episode_id(controls.episode_id)
+    for key, value, check in (
+        ("t2mem/write", controls.write, check_bool),
+        ("t2mem/disable_writes", controls.disable_writes, check_bool),
+        ("t2mem/noise_seed", controls.noise_seed, check_uint64),
+    ):
+        if value is not None:
+            check(value, key)
 
 
 def api_key_as_bearer(header: str | None) -> str | None:
@@ -373,49 +388,88 @@ class Connection:
             text += f" (openpi preset {self.server.mapping.describe()})"
         return text
 
-    async def run(self, call: CallSpec, fields: Any, size: int) -> Any:
+    async def run(self, call: CallSpec, fields: Any, size: int, *, admitted: bool = False) -> Any:
         decode = fields if callable(fields) else _fields(fields)
-        return await self.server.runner.run(call, decode, size, self.ctx)
+        return await self.server.runner.run(call, decode, size, self.ctx, admitted=admitted)
+
+    async def check_token(self) -> None:
+        """Refuse the request if the connection's token is no longer accepted (a token file
+        re-read on SIGHUP without it): an open connection is held to the current tokens."""
+        auth = self.server.auth
+        if auth is None:
+            return
+        reason = auth.verify(self.ctx.authorization)
+        if reason is not None:
+            self.server.metrics.count(FRONTEND, "act", "unauthenticated")
+            raise await auth.refuse(FRONTEND, self.ctx.peer, reason)
 
     async def request(self, message: bytes | str) -> dict[str, Any]:
-        """One request frame: episode control, then an Act (or an Observe); the reply's keys."""
+        """One request frame: its bytes admitted to the size limit and byte budget, the frame
+        decoded and every key checked (``parse_frame``), then episode control and an Act (or an
+        Observe); the reply's keys. A request refused before its call runs changes nothing."""
+        await self.check_token()
+        runner = self.server.runner
+        size = len(message)
+        label = "act"
+        held = 0
+        try:
+            runner.limits.check(label, size)
+            held = runner.budget.admit(size)
+        except T2MemError as err:
+            raise self.refused(label, err) from None
+        try:
+            return await self._request(message, size)
+        finally:
+            runner.budget.release(held)
+
+    async def _request(self, message: bytes | str, size: int) -> dict[str, Any]:
         try:
             if isinstance(message, str):
                 raise invalid("frame", "a binary msgpack frame (openpi's msgpack-numpy)", "a text frame")
-            controls, keys = split_request(unpack_frame(message))
+            controls, mapped = await decode_body(size, self.parse_frame, message)
         except T2MemError as err:
             raise self.refused("act", err) from None
         await self.start(controls)
         episode = self.episode
         assert episode is not None
-        mapping = self.server.mapping
-        mapped: dict[str, Any] = {}
-
-        async def decode() -> dict[str, Any]:
-            mapped.update(mapping.observation(keys))
-            values: dict[str, Any] = {
-                "episode_id": episode.episode_id,
-                "step": episode.next_step,
-                "observation": mapped,
-            }
-            if not controls.observe:
-                values["write"] = True if controls.write is None else controls.write
-                values["noise_seed"] = controls.noise_seed
-            return values
-
+        values: dict[str, Any] = {
+            "episode_id": episode.episode_id,
+            "step": episode.next_step,
+            "observation": mapped,
+        }
+        if not controls.observe:
+            values["write"] = True if controls.write is None else controls.write
+            values["noise_seed"] = controls.noise_seed
         call = CALLS["Observe"] if controls.observe else CALLS["Act"]
-        reply = await self.run(call, decode, len(message))
+        reply = await self.run(call, values, size, admitted=True)
         episode.next_step = reply.step + 1
         episode.used = True
         out: dict[str, Any] = {}
         if not controls.observe:
-            out["actions"] = mapping.actions(np.asarray(reply.actions, dtype=np.float32), mapped)
+            out["actions"] = self.server.mapping.actions(np.asarray(reply.actions, dtype=np.float32), mapped)
         out["t2mem/step"] = reply.step
         out["t2mem/wrote"] = reply.wrote
         return out
 
+    def parse_frame(self, message: bytes) -> tuple[Controls, dict[str, Any]]:
+        """(controls, the mapped observation) of a request frame, every key checked as the call
+        will check it: the frame's bounds and msgpack, the control keys' types, the preset's keys,
+        the observation against the model's rules. Pure (runs on a worker thread for a large frame)."""
+        controls, keys = split_request(unpack_frame(message))
+        check_controls(controls)
+        mapped = self.server.mapping.observation(keys)
+        call = CALLS["Observe"] if controls.observe else CALLS["Act"]
+        probe: dict[str, Any] = {"episode_id": "probe", "step": 0, "observation": mapped}
+        if not controls.observe:
+            probe["write"] = True if controls.write is None else controls.write
+            probe["noise_seed"] = controls.noise_seed
+        parse_request(call, probe, self.server.runner.rules.check)
+        return controls, mapped
+
     async def start(self, controls: Controls) -> None:
-        """Start, restart, switch or resume the connection's episode as the control keys say."""
+        """Start, restart, switch or resume the connection's episode as the control keys say
+        (already checked). The new episode is claimed and reset before the current one is ended,
+        so a refused start leaves the connection's episode as it was."""
         current, want = self.episode, controls.episode_id
         starting = current is None or controls.reset or (want is not None and want != current.episode_id)
         if not starting:
@@ -431,36 +485,30 @@ class Connection:
             new_id = f"openpi-{uuid.uuid4().hex}"
         named = want is not None or (current is not None and current.named and new_id == current.episode_id)
         switching = current is None or new_id != current.episode_id
-        resumed = await self._switch(current, new_id) if switching else None
+        book = self.server.book
+        resumed = None
+        if switching:
+            try:
+                resumed = book.claim(new_id)
+            except T2MemError as err:
+                raise self.refused("reset", err) from None
         if resumed is not None and not controls.reset:
             self._resume(new_id, resumed, controls)
-            return
-        try:
-            reply = await self.run(
-                CALLS["Reset"], {"episode_id": new_id, "disable_writes": controls.disable_writes}, 0
-            )
-        except T2MemError:
-            if isinstance(new_id, str) and switching:  # the claim goes back (a resumable episode waits again)
-                self.server.book.release(new_id)
-                if resumed is not None:
-                    self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
-            raise
-        self.episode = Episode(new_id, reply.next_step, named=named)
-
-    async def _switch(self, current: Episode | None, new_id: Any) -> int | None:
-        """End the connection's current episode and claim ``new_id``: its next step if it was
-        waiting for a reconnect, else None (also for an ID that is not a string: Reset refuses it)."""
-        book = self.server.book
-        if current is not None:
-            self.episode = None
+        else:
+            try:
+                reply = await self.run(
+                    CALLS["Reset"], {"episode_id": new_id, "disable_writes": controls.disable_writes}, 0
+                )
+            except T2MemError:
+                if switching:  # the claim goes back (a resumable episode waits again)
+                    book.release(new_id)
+                    if resumed is not None:
+                        self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
+                raise
+            self.episode = Episode(new_id, reply.next_step, named=named)
+        if switching and current is not None:  # the connection's previous episode ends
             book.release(current.episode_id)
             await self.server.end(current.episode_id, self.ctx)
-        if not isinstance(new_id, str):
-            return None
-        try:
-            return book.claim(new_id)
-        except T2MemError as err:
-            raise self.refused("reset", err) from None
 
     def _resume(self, episode_id: str, next_step: int, controls: Controls) -> None:
         """Continue an episode of a dropped connection (same memory, same step count)."""
@@ -536,6 +584,7 @@ async def start_openpi(
         process_request=app.process_request,
         compression=None,
         max_size=runner.limits.max_request_bytes + _SLACK_BYTES,
+        max_queue=MAX_QUEUED_FRAMES,  # read at most one frame ahead of the one being answered
         ssl=_ssl_context(tls) if tls is not None else None,
     )
     bound = next(iter(server.sockets)).getsockname()[1]
