@@ -12,7 +12,8 @@ hex digits of its SHA-256 (``printf %s "$TOKEN" | sha256sum | cut -c1-8``). Fing
 long random tokens (``openssl rand -hex 32``) reveal nothing useful about them.
 
 A call is authenticated once, when it starts: replacing the token set (``reload``) affects calls
-that start afterwards, never one in flight.
+that start afterwards, never one in flight. An openpi connection is checked at its handshake and
+again on every request, so a reload reaches connections already open.
 """
 
 from __future__ import annotations

@@ -27,6 +27,10 @@ connection ends it (an End frees its state). Optional request keys:
     t2mem/disable_writes: true   with a reset (or an episode's first request): every write skipped
     t2mem/noise_seed: int        fixed initial noise of this Act's sampler
 
+A refused request changes nothing: a frame is decoded and every key checked (control keys, the
+preset's keys, the observation against the model's rules) before the connection's episode is
+started, reset, switched or resumed, and a new episode is reset before the current one is ended.
+
 The adapter keeps each episode's next step (steps are t2mem's, one per request). Every call goes
 through ``CallRunner.run``: the size limit and byte budget, the one validation of the mapped
 observation, batching with every other front-end's requests, sessions, metrics (front-end
@@ -34,7 +38,11 @@ observation, batching with every other front-end's requests, sessions, metrics (
 
 Tokens. With ``--token`` / ``--token-file`` the WebSocket handshake needs ``Authorization:
 Api-Key <token>`` (what ``WebsocketClientPolicy(api_key=...)`` sends) or ``Bearer <token>``; a
-refused handshake is answered HTTP 401 after ``t2mem_server.auth``'s backoff.
+refused handshake is answered HTTP 401 after ``t2mem_server.auth``'s backoff. The token is
+checked again on every request (a token removed on SIGHUP stops its open connections).
+
+Memory. A frame is admitted to the size limit and the byte budget when it is read and holds its
+bytes until its reply is sent; a connection reads at most ``MAX_QUEUED_FRAMES`` frames ahead.
 """
 
 from __future__ import annotations
