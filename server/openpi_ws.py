@@ -503,20 +503,27 @@ class Connection:
         if resumed is not None and not controls.reset:
             self._resume(new_id, resumed, controls)
         else:
-            try:
-                reply = await self.run(
-                    CALLS["Reset"], {"episode_id": new_id, "disable_writes": controls.disable_writes}, 0
-                )
-            except T2MemError:
-                if switching:  # the claim goes back (a resumable episode waits again)
-                    book.release(new_id)
-                    if resumed is not None:
-                        self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
-                raise
-            self.episode = Episode(new_id, reply.next_step, named=named)
+            await self._reset(new_id, named, controls, switching, resumed)
         if switching and current is not None:  # the connection's previous episode ends
             book.release(current.episode_id)
             await self.server.end(current.episode_id, self.ctx)
+
+    async def _reset(
+        self, new_id: str, named: bool, controls: Controls, switching: bool, resumed: int | None
+    ) -> None:
+        """Reset ``new_id`` as the connection's episode; on a refusal a claim made for it goes back
+        (an episode that was waiting for its reconnect waits again)."""
+        try:
+            reply = await self.run(
+                CALLS["Reset"], {"episode_id": new_id, "disable_writes": controls.disable_writes}, 0
+            )
+        except T2MemError:
+            if switching:
+                self.server.book.release(new_id)
+                if resumed is not None:
+                    self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
+            raise
+        self.episode = Episode(new_id, reply.next_step, named=named)
 
     def _resume(self, episode_id: str, next_step: int, controls: Controls) -> None:
         """Continue an episode of a dropped connection (same memory, same step count)."""

@@ -374,7 +374,7 @@ def test_http_bodies(server, make_obs, snapshot_content):
     assert r.status_code == 415 and r.json()["error"]["code"] == "unsupported_media_type"
     r = http.post("/v1/reset", content=b"\xc1\xc1", headers={"content-type": "application/msgpack"})
     assert r.status_code == 422 and r.json()["error"]["message"].startswith(
-        "body: expected a msgpack document"
+        "body: expected one msgpack document"
     )
     r = http.post("/v1/act", json={"episode_id": "json-ep"})
     err = r.json()["error"]
