@@ -43,6 +43,7 @@ class CallContext:
 
 
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
+OFF_LOOP_BYTES = 256 << 10  # a request body from this size is decoded on a worker thread
 Decode = Callable[[], Awaitable[Mapping[str, Any]]]
 
 
@@ -134,11 +135,15 @@ class CallRunner:
         elsewhere); calls already admitted finish."""
         self.draining = True
 
-    async def run(self, call: CallSpec, decode: Decode, size: int, ctx: CallContext) -> Reply:
+    async def run(
+        self, call: CallSpec, decode: Decode, size: int, ctx: CallContext, *, admitted: bool = False
+    ) -> Reply:
         """The reply dataclass of ``call``, or raises its protocol error (counted either way).
 
         ``size`` is the request's size in bytes as received or declared (checked against the call's
         limit and the byte budget before ``decode`` runs); ``decode()`` returns its fields.
+        ``admitted``: the caller already holds ``size`` bytes of the budget for this request (the
+        openpi port admits a frame when it is read, before its episode controls run).
         """
         started = time.perf_counter()
         label = call.label
@@ -147,7 +152,8 @@ class CallRunner:
             if self.draining:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
-            held = self.budget.admit(size)
+            if not admitted:
+                held = self.budget.admit(size)
             request = parse_request(call, await decode(), self.rules.check)
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
@@ -169,6 +175,16 @@ class CallRunner:
     def _record_ok(self, frontend: str, label: str, timings: dict[str, float]) -> None:
         self.metrics.count(frontend, label, "ok")
         self.metrics.observe_timings(label, timings)
+
+
+async def decode_body(size: int, decode: Callable[..., Any], *args: Any) -> Any:
+    """``decode(*args)``: on the event loop for a body under ``OFF_LOOP_BYTES``, else on a worker
+    thread, so that health checks and other episodes' calls are answered meanwhile. The decoders
+    are pure functions of the bytes (``t2mem_protos.wire``, ``t2mem_protos.bounds``) whose work is
+    bounded before they build anything; a thread only keeps their milliseconds off the loop."""
+    if size < OFF_LOOP_BYTES:
+        return decode(*args)
+    return await asyncio.to_thread(decode, *args)
 
 
 def unavailable(message: str) -> T2MemError:
