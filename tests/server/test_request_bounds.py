@@ -299,12 +299,16 @@ def cost_episode(server, connect) -> Iterator[Any]:
     client.close()
 
 
-def _report(label: str, seconds: float, probes: Probes) -> None:
+def _report(label: str, seconds: float, probes: Probes, computed: bool = False) -> None:
+    """Every probe answered, and within ``RESPONSIVE_S``; where the request is valid and runs the
+    model (``computed``), another episode's Act waits its turn behind that compute, so only the
+    health probes are held to the bound then (the bystander's Act must still be answered)."""
     worst = {k: f"{v:.2f}" for k, v in probes.worst().items()}
     print(f"{label}: answered in {seconds:.2f} s; slowest probe answers (s): {worst}")
     assert not probes.failures, probes.failures
     assert all(len(v) >= 1 for v in probes.latencies.values()), probes.latencies
-    assert max(probes.worst().values()) < RESPONSIVE_S, worst
+    bounded = {k: v for k, v in probes.worst().items() if not (computed and k == "act")}
+    assert max(bounded.values()) < RESPONSIVE_S, worst
 
 
 @pytest.mark.parametrize("case", sorted(HTTP_CASES))
@@ -322,7 +326,7 @@ def test_http_stays_responsive_while_decoding(server, cost_episode, case) -> Non
     assert r.status_code == status, r.text[:300]
     if status != 200:
         assert r.json()["error"]["code"] == "invalid_argument"
-    _report(f"http {case}", seconds, probes)
+    _report(f"http {case}", seconds, probes, computed=status == 200)
 
 
 GRPC_CASES = {
