@@ -13,10 +13,15 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
   0..``MAX_NEXT_STEP`` = 2**63 - 1, the bound of ``t2mem_sessions.session``: it fits the protocol's uint64
   step fields with room for the next step, and a signed 64-bit integer), ``writes_enabled``
   (``true``/``false``), ``integrity``.
-* ``integrity``: ``hmac-sha256:<hex>`` with the store's snapshot key, else ``sha256:<hex>``,
-  over ``INTEGRITY_DOMAIN``, the canonical header without ``integrity``, a newline and the tensor
-  data. The digest only detects damage (anyone can recompute it); the keyed tag also proves the
-  snapshot came from a server holding the key.
+* ``integrity``: ``blake3-keyed:<hex>`` (BLAKE3 in keyed mode, its 32-byte key derived from the
+  store's snapshot key) with a snapshot key, else ``blake3:<hex>``, over ``INTEGRITY_DOMAIN``, the
+  canonical header without ``integrity``, a newline and the tensor data. The digest only detects
+  damage (anyone can recompute it); the keyed tag also proves the snapshot came from a server
+  holding the key. Snapshots written before BLAKE3 (``sha256:<hex>``, ``hmac-sha256:<hex>`` over
+  the same bytes) stay readable: ``decode_snapshot`` checks the algorithm the tag names, keyed
+  or unkeyed as the store is. Why BLAKE3: at the reference size (36.35 MiB) it costs about 24 ms
+  where sha256 costs 51 ms (one core of a loaded AMD EPYC, ``loadtest/bench_fleet.py
+  --digests``), and it has a keyed mode, so one pass gives the tag.
 
 ``decode_snapshot`` is the only way in. Before it touches a tensor it parses the header strictly
 (length in range, UTF-8 JSON object, no duplicate keys, every entry's dtype / shape /
@@ -32,6 +37,7 @@ Hosts are assumed little-endian (x86-64, AArch64), as safetensors is.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import hmac
 import json
@@ -41,6 +47,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import blake3
 import torch
 
 from t2mem.memory import FastState
@@ -92,7 +99,9 @@ _META_KEYS = frozenset(
     }
 )
 _DECIMAL = re.compile(r"0|[1-9][0-9]{0,18}")
-_TAG = re.compile(r"(sha256|hmac-sha256):([0-9a-f]{64})")
+_TAG = re.compile(r"(blake3|blake3-keyed|sha256|hmac-sha256):([0-9a-f]{64})")
+KEYED_DIGESTS = frozenset({"blake3-keyed", "hmac-sha256"})  # the unkeyed ones: blake3, sha256
+_KEY_CONTEXT = "t2mem.sessions.snapshot/2 integrity key"  # BLAKE3 derive_key context of the key
 
 ReplyCheck = Callable[[bytes], None]
 """Validates a cached reply; raises ``ValueError("expected ..., got ...")`` when it is not one."""
@@ -133,8 +142,48 @@ def encode_snapshot(
 
     Deterministic: the same state, step, reply, flag and key give the same bytes. Cost: one copy of
     the state into the output (from the device when it lives there), one hash pass over it, and
-    the copy of the output into the returned ``bytes``.
+    the copy of the output into the returned ``bytes`` (``stage_snapshot`` avoids the last).
     """
+    return bytes(stage_snapshot(spec, states, next_step, reply, writes_enabled, key=key).seal())
+
+
+@dataclass(eq=False)
+class StagedSnapshot:
+    """A snapshot whose tensors are copied in but whose integrity tag is not computed yet.
+
+    ``stage_snapshot`` makes it where the state lives (the copy); ``seal`` may run on another
+    thread (the hash pass), once, and returns the finished snapshot's bytes (a ``bytearray``,
+    the same bytes ``encode_snapshot`` returns)."""
+
+    header: dict[str, Any]
+    out: bytearray
+    base: int  # where the tensor data starts
+    key: bytes | None
+
+    @property
+    def nbytes(self) -> int:
+        return len(self.out)
+
+    def seal(self) -> bytearray:
+        meta = self.header["__metadata__"]
+        meta["integrity"] = _integrity(self.header, memoryview(self.out)[self.base :], self.key)
+        head = _padded(_canonical(self.header))
+        assert len(head) == self.base - _HEADER_LEN_BYTES
+        self.out[: self.base] = len(head).to_bytes(_HEADER_LEN_BYTES, "little") + head
+        return self.out
+
+
+def stage_snapshot(
+    spec: StateSpec,
+    states: Sequence[FastState],
+    next_step: int,
+    reply: bytes | None,
+    writes_enabled: bool,
+    *,
+    key: bytes | None = None,
+) -> StagedSnapshot:
+    """The first part of ``encode_snapshot``: every argument checked, the state and the reply
+    copied into the output (one copy, the only part that reads ``states``)."""
     spec.check_states(states, batch=1)
     if isinstance(next_step, bool) or not isinstance(next_step, int) or not 0 <= next_step <= MAX_NEXT_STEP:
         raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
@@ -156,15 +205,36 @@ def encode_snapshot(
         target.view(spec.dtype).view(entry.shape).copy_(tensor[0])  # the one copy (device -> bytes)
     if reply:
         out[base + table[-1][1].start :] = reply
-    meta["integrity"] = _integrity(header, memoryview(out)[base:], key)
-    head = _padded(_canonical(header))
-    assert len(head) == base - _HEADER_LEN_BYTES
-    out[:base] = len(head).to_bytes(_HEADER_LEN_BYTES, "little") + head
-    return bytes(out)
+    return StagedSnapshot(header, out, base, key)
 
 
 def _integrity_placeholder(key: bytes | None) -> str:
-    return f"{'hmac-sha256' if key is not None else 'sha256'}:{'0' * 64}"
+    return f"{written_digest(key)}:{'0' * 64}"
+
+
+def written_digest(key: bytes | None) -> str:
+    """The tag a snapshot (or write record) is written with: ``blake3-keyed`` with a key, else ``blake3``."""
+    return "blake3-keyed" if key is not None else "blake3"
+
+
+@functools.lru_cache(maxsize=8)
+def _blake3_key(key: bytes) -> bytes:
+    """BLAKE3's 32-byte key for the snapshot key (its derive_key mode: any length in)."""
+    return blake3.blake3(key, derive_key_context=_KEY_CONTEXT).digest()
+
+
+def new_mac(algorithm: str, key: bytes | None) -> Any:
+    """A fresh hasher of ``algorithm`` (one of the tags ``_TAG`` reads), keyed by ``key`` when the
+    algorithm is keyed (``KEYED_DIGESTS``; the key then must not be None)."""
+    if algorithm == "blake3":
+        return blake3.blake3()
+    if algorithm == "sha256":
+        return hashlib.sha256()
+    if key is None:
+        raise ValueError(f"{algorithm}: a keyed tag needs a key")
+    if algorithm == "blake3-keyed":
+        return blake3.blake3(key=_blake3_key(key))
+    return hmac.new(key, digestmod=hashlib.sha256)
 
 
 def _padded(text: bytes) -> bytes:
@@ -195,14 +265,22 @@ def _canonical(header: dict[str, Any]) -> bytes:
     return json.dumps(header, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode("ascii")
 
 
-def _integrity(header: dict[str, Any], data: memoryview, key: bytes | None) -> str:
-    """``hmac-sha256:<hex>`` (keyed) or ``sha256:<hex>``: header without ``integrity``, then the data."""
+def _integrity(
+    header: dict[str, Any],
+    data: memoryview,
+    key: bytes | None,
+    algorithm: str | None = None,
+    domain: bytes = INTEGRITY_DOMAIN,
+) -> str:
+    """``<algorithm>:<hex>`` over the domain, the header without ``integrity``, a newline and the
+    data; ``algorithm`` defaults to the written one (``written_digest``)."""
+    algorithm = algorithm or written_digest(key)
     meta = {k: v for k, v in header["__metadata__"].items() if k != "integrity"}
     text = _canonical({**header, "__metadata__": meta})
-    mac = hmac.new(key, digestmod=hashlib.sha256) if key is not None else hashlib.sha256()
-    for part in (INTEGRITY_DOMAIN, text, b"\n", data):
+    mac = new_mac(algorithm, key)
+    for part in (domain, text, b"\n", data):
         mac.update(part)
-    return f"{'hmac-sha256' if key is not None else 'sha256'}:{mac.hexdigest()}"
+    return f"{algorithm}:{mac.hexdigest()}"
 
 
 # =============================================================================================
@@ -218,7 +296,7 @@ def decode_snapshot(
 ) -> Snapshot:
     """Validate ``data`` completely, then load it; raises ``SnapshotMismatch`` / ``InvalidSnapshot``.
 
-    ``key``: the store's snapshot key (None: the snapshot must carry a plain sha256 digest).
+    ``key``: the store's snapshot key (None: the snapshot must carry an unkeyed digest).
     ``check_reply``: re-validates the cached reply as one this model could have sent.
     Cost: one hash pass and one copy of the state (into the returned CPU tensors), one finiteness
     pass over it; nothing is loaded before the header and the integrity tag have been checked.
@@ -399,21 +477,30 @@ def _check_layout(spec: StateSpec, header: dict[str, _Entry]) -> None:
 
 
 def _check_integrity(
-    header: dict[str, Any], body: memoryview, meta: dict[str, str], key: bytes | None
+    header: dict[str, Any],
+    body: memoryview,
+    meta: dict[str, str],
+    key: bytes | None,
+    domain: bytes = INTEGRITY_DOMAIN,
 ) -> None:
     match = _TAG.fullmatch(meta["integrity"])
     keyed = key is not None
-    want = "an HMAC-SHA256 tag made with this server's snapshot key" if keyed else "a sha256 digest"
+    want = (
+        "a keyed tag (blake3-keyed, or hmac-sha256 before it) made with this server's snapshot key"
+        if keyed
+        else "a digest (blake3, or sha256 before it)"
+    )
     if match is None:
         raise InvalidSnapshot("integrity", f"{want} ('<alg>:<64 hex digits>')", _short(meta["integrity"]))
-    if (match.group(1) == "hmac-sha256") != keyed:
+    algorithm = match.group(1)
+    if (algorithm in KEYED_DIGESTS) != keyed:
         got = (
-            "an unkeyed sha256 digest (a snapshot of a server without a snapshot key)"
+            f"an unkeyed {algorithm} digest (a snapshot of a server without a snapshot key)"
             if keyed
-            else "an HMAC-SHA256 tag (a snapshot of a server with a snapshot key; this one has none)"
+            else f"a keyed {algorithm} tag (a snapshot of a server with a snapshot key; this one has none)"
         )
         raise InvalidSnapshot("integrity", want, got)
-    if not hmac.compare_digest(_integrity(header, body, key), meta["integrity"]):
+    if not hmac.compare_digest(_integrity(header, body, key, algorithm, domain), meta["integrity"]):
         got = "one that does not match the contents (the bytes were altered or damaged"
         got += ", or signed with another key)" if keyed else ")"
         raise InvalidSnapshot("integrity", want, got)

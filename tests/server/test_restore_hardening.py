@@ -6,7 +6,7 @@ move nothing (the failures are real: the spill directory replaced by a plain fil
 are symlinks to ``/dev/full``, a spill file removed under the server).
 
 Snapshots are forged as a client can forge them: a server without a key protects its snapshots
-with a public sha256 digest, which ``_sign`` recomputes, so only the server's validation stands
+with a public BLAKE3 digest, which ``_sign`` recomputes, so only the server's validation stands
 between the bytes and the episode.
 """
 
@@ -272,7 +272,7 @@ def test_a_flipped_bit_names_the_integrity_check(client, episodes, call_error):
     data = bytearray(episodes["snapshot"])
     data[-100] ^= 0x01
     message = _refused(client, call_error, episodes["target"], bytes(data))
-    assert "integrity: expected a sha256 digest, got one that does not match" in message, message
+    assert "integrity: expected a digest (blake3, or sha256 before it), got one that does not match" in message, message
 
 
 @settings(
@@ -325,15 +325,15 @@ def test_a_keyed_server_accepts_only_its_own_snapshots(server, keyed_server, con
     for c in (plain, keyed):
         c.reset(ep)
     own = keyed.snapshot(ep)["data"]
-    assert _split(own)[0]["__metadata__"]["integrity"].startswith("hmac-sha256:")
+    assert _split(own)[0]["__metadata__"]["integrity"].startswith("blake3-keyed:")
     assert keyed.restore(f"{ep}-copy", own)["next_step"] == 0
     message = _refused(keyed, call_error, ep, plain.snapshot(ep)["data"])
-    assert "integrity: expected an HMAC-SHA256 tag made with this server's snapshot key" in message
+    assert "integrity: expected a keyed tag (blake3-keyed, or hmac-sha256 before it) made with this server's snapshot key" in message
     message = _refused(plain, call_error, ep, own)
-    assert "got an HMAC-SHA256 tag" in message
+    assert "got a keyed blake3-keyed tag" in message
     header, body = _split(own)
     header["__metadata__"]["next_step"] = "5"
-    header["__metadata__"]["integrity"] = "hmac-sha256:" + "0" * 64
+    header["__metadata__"]["integrity"] = "blake3-keyed:" + "0" * 64
     text = json.dumps(header, sort_keys=True, separators=(",", ":")).encode()
     text += b" " * (-len(text) % 8)
     _refused(keyed, call_error, ep, len(text).to_bytes(8, "little") + text + body)

@@ -122,14 +122,34 @@ def test_snapshots_stay_readable_by_safetensors(make_store):
     assert tensors["reply"].tobytes() == b"reply-1" and tensors["layers.1.w2"].shape == (2, 8, 4)
 
 
-def test_keyed_snapshots_carry_an_hmac(make_store, spec, init):
+def test_keyed_snapshots_carry_a_keyed_tag(make_store, spec, init):
     keyed = SessionStore(spec, init, StoreConfig(max_sessions=2, snapshot_key=KEY))
     data = _snapshot(keyed)
-    assert _split(data)[0]["__metadata__"]["integrity"].startswith("hmac-sha256:")
+    assert _split(data)[0]["__metadata__"]["integrity"].startswith("blake3-keyed:")
     keyed.import_snapshot("clone", data)
     assert keyed.export_snapshot("clone") == data
     assert KEY.decode() not in repr(keyed.config)
     keyed.close()
+
+
+@pytest.mark.parametrize(("key", "algorithm"), [(None, "sha256"), (KEY, "hmac-sha256")])
+def test_snapshots_of_the_sha256_era_stay_readable(spec, init, key, algorithm):
+    """Written before BLAKE3: the same bytes with a sha256 digest or HMAC-SHA256 tag load, bit for
+    bit the same episode; one flipped bit in them is refused as before."""
+    store = SessionStore(spec, init, StoreConfig(max_sessions=2, snapshot_key=key))
+    data = _snapshot(store)
+    header, body = _split(data)
+    header["__metadata__"]["integrity"] = _integrity(header, memoryview(body), key, algorithm)
+    old = _join(json.dumps(header, sort_keys=True, separators=(",", ":")).encode(), body)
+    assert old != data and _split(old)[0]["__metadata__"]["integrity"].startswith(algorithm + ":")
+    store.import_snapshot("old", old)
+    assert store.export_snapshot("old") == data  # re-exported with today's tag
+    damaged = bytearray(old)
+    damaged[-3] ^= 0x10
+    with pytest.raises(InvalidSnapshot, match="integrity: .* got one that does not match"):
+        store.import_snapshot("damaged", bytes(damaged))
+    assert "damaged" not in store
+    store.close()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -141,7 +161,7 @@ def test_a_flipped_bit_in_the_data_is_refused(make_store):
     data = bytearray(_snapshot(store))
     data[-40] ^= 0x04
     with pytest.raises(
-        InvalidSnapshot, match="integrity: expected a sha256 digest, got one that does not match"
+        InvalidSnapshot, match=r"integrity: expected a digest \(blake3, or sha256 before it\), got one that does not match"
     ):
         store.import_snapshot("a", bytes(data))
     assert "a" not in store
@@ -150,8 +170,8 @@ def test_a_flipped_bit_in_the_data_is_refused(make_store):
 @pytest.mark.parametrize(
     ("source_key", "target_key", "message"),
     [
-        (None, KEY, "got an unkeyed sha256 digest"),
-        (KEY, None, "got an HMAC-SHA256 tag"),
+        (None, KEY, "got an unkeyed blake3 digest"),
+        (KEY, None, "got a keyed blake3-keyed tag"),
         (b"another-key-of-16-bytes", KEY, "signed with another key"),
     ],
 )
@@ -169,7 +189,7 @@ def test_keys_must_agree(spec, init, source_key, target_key, message):
 def test_a_forged_snapshot_does_not_pass_a_keyed_store(spec, init):
     store = SessionStore(spec, init, StoreConfig(max_sessions=1, snapshot_key=KEY))
     header, body = _split(_snapshot(store))
-    header["__metadata__"]["integrity"] = "hmac-sha256:" + "0" * 64
+    header["__metadata__"]["integrity"] = "blake3-keyed:" + "0" * 64
     with pytest.raises(InvalidSnapshot, match="integrity"):
         store.import_snapshot("x", _join(json.dumps(header).encode(), body))
     store.close()
