@@ -34,6 +34,7 @@ class ErrorCode(str, enum.Enum):
     SESSION_BUDGET = "session_budget_exhausted"
     UNAUTHENTICATED = "unauthenticated"
     UNAVAILABLE = "unavailable"
+    STATE_UNUSABLE = "state_unusable"
     DEADLINE_EXCEEDED = "deadline_exceeded"
     INTERNAL = "internal"
 
@@ -64,6 +65,7 @@ _STATUSES: dict[ErrorCode, tuple[grpc.StatusCode, int]] = {
     ErrorCode.SESSION_BUDGET: (grpc.StatusCode.RESOURCE_EXHAUSTED, 507),
     ErrorCode.UNAUTHENTICATED: (grpc.StatusCode.UNAUTHENTICATED, 401),
     ErrorCode.UNAVAILABLE: (grpc.StatusCode.UNAVAILABLE, 503),
+    ErrorCode.STATE_UNUSABLE: (grpc.StatusCode.DATA_LOSS, 409),
     ErrorCode.DEADLINE_EXCEEDED: (grpc.StatusCode.DEADLINE_EXCEEDED, 504),
     ErrorCode.INTERNAL: (grpc.StatusCode.INTERNAL, 500),
 }
@@ -164,6 +166,12 @@ Unavailable = _error_class(
     ErrorCode.UNAVAILABLE,
     "The server could not be reached, is shutting down, or the connection broke (retried).",
 )
+StateUnusable = _error_class(
+    "StateUnusable",
+    ErrorCode.STATE_UNUSABLE,
+    "The episode's stored state cannot be restored (a fleet's store holds it damaged, or made by "
+    "another model): every call but Reset, Restore and End fails until one of them replaces it.",
+)
 DeadlineExceeded = _error_class(
     "DeadlineExceeded", ErrorCode.DEADLINE_EXCEEDED, "No reply within the call's timeout (retried)."
 )
@@ -197,6 +205,7 @@ _BY_CODE: dict[ErrorCode, type[T2MemError]] = {
         SessionBudgetExhausted,
         Unauthenticated,
         Unavailable,
+        StateUnusable,
         DeadlineExceeded,
         InternalError,
     )

@@ -61,6 +61,7 @@ from t2mem_server.profiling import TraceWindow
 from t2mem_server.replication import Replication
 from t2mem_server.replies import ReplyCache
 from t2mem_server.shared_store import SharedStore
+from t2mem_server.write_replay import WriteReplay, record_mib
 from t2mem_sessions import SessionError, SessionStore, StoreConfig
 
 _MIB = 1 << 20
@@ -102,7 +103,8 @@ def build_server(config: ServerConfig) -> Server:
                 config.auth.source, tokens=tokens, counter=metrics, backoff=config.auth.backoff
             )
         trace = _trace(config.profile)
-        replication = _replication(config.fleet, store, metrics) if config.fleet is not None else None
+        fleet = config.fleet
+        replication = _replication(fleet, store, metrics, policy) if fleet is not None else None
         _announce_model(policy, config.model.ckpt, device, allocator)
         _prepare_policy(policy, config, metrics)
         limits = Limits.for_state(config.network.max_request_bytes, store.spec.nbytes)
@@ -158,16 +160,29 @@ def _trace(profile: ProfileConfig | None) -> BatchTrace:
         raise StartupError(str(err)) from None
 
 
-def _replication(fleet: FleetConfig, store: SessionStore, metrics: ServerMetrics) -> Replication:
+def _replication(
+    fleet: FleetConfig, store: SessionStore, metrics: ServerMetrics, policy: T2MemPolicy
+) -> Replication:
     """The write-through to the fleet's store (checked reachable now, before the replica is ready)."""
     try:
-        shared = SharedStore(fleet.store, fleet.replica_id)
+        shared = SharedStore(fleet.store, fleet.replica_id, timeout_s=fleet.replication.store_timeout_s)
         shared.ping()
-        every = fleet.replication.every
-        print(
-            f"t2mem-serve: replica {fleet.replica_id!r}: episodes stored in {fleet.store} every {every} steps"
-        )
-        return Replication(shared, store, fleet.replication, registry=metrics.registry)
+        config = fleet.replication
+        replay = WriteReplay(policy)
+        replication = Replication(shared, store, config, registry=metrics.registry, replay=replay)
+        if replication.logged:
+            record, k = record_mib(store.spec, policy.cfg.memory.num_tokens), config.snapshot_every
+            how = (
+                f"a write record per step ({record:.2f} MiB), a snapshot "
+                f"({store.spec.nbytes / _MIB:.2f} MiB) "
+                f"every {k} records; a restore replays up to {k - 1} records "
+                f"({replay.measure_ms():.1f} ms each)"
+            )
+        else:
+            how = f"a snapshot every {config.every} steps"
+        where = f"{fleet.store} ({shared.server()})"
+        print(f"t2mem-serve: replica {fleet.replica_id!r}: episodes stored in {where}: {how}")
+        return replication
     except (ValueError, OSError, RedisError) as err:
         raise StartupError(f"--store {fleet.store}: {err}") from None
 

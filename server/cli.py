@@ -42,7 +42,7 @@ from t2mem_server.config import (
 from t2mem_server.engine import EngineConfig
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.openpi_presets import PRESET_NAMES
-from t2mem_server.replication import ReplicationConfig
+from t2mem_server.replication import SNAPSHOT_EVERY, ReplicationConfig
 from t2mem_sessions import SessionError, StoreConfig
 from t2mem_sessions.budget import read_snapshot_key
 
@@ -193,6 +193,32 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
             "but a replica's death then loses up to N-1 steps, which fails the episode); drain stores all",
         ),
     ),
+    (
+        ("--snapshot-every",),
+        dict(
+            type=int,
+            default=SNAPSHOT_EVERY,
+            help="with --store: a step stores its write record; a full snapshot every K records "
+            f"(default {SNAPSHOT_EVERY}: the store's bytes per step and a restore's replay, README)",
+        ),
+    ),
+    (
+        ("--store-backlog-mb",),
+        dict(
+            type=float,
+            default=512.0,
+            help="with --store: refuse calls that store (overloaded) while this much waits to be written",
+        ),
+    ),
+    (
+        ("--store-wait-s",),
+        dict(
+            type=float,
+            default=10.0,
+            help="with --store: how long a call waits for its episode's last step to be stored "
+            "(then overloaded)",
+        ),
+    ),
     (("--replica-id",), dict(help="this replica's name in the store's leases (default: host-pid)")),
 )  # fmt: skip
 
@@ -215,6 +241,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def _check_flags(args: argparse.Namespace) -> None:
     if args.store_every < 1:
         raise ValueError(f"--store-every: expected an integer >= 1, got {args.store_every}")
+    if args.snapshot_every < 1:
+        raise ValueError(f"--snapshot-every: expected an integer >= 1, got {args.snapshot_every}")
+    if not args.store_backlog_mb > 0 or not args.store_wait_s > 0:
+        got = f"{args.store_backlog_mb}, {args.store_wait_s}"
+        raise ValueError(f"--store-backlog-mb, --store-wait-s: expected > 0, got {got}")
     if args.fused_write is not None:
         args.fused_write = parse_mode(args.fused_write, "--fused-write")
     else:
@@ -265,7 +296,13 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
     fleet = None
     if a.store is not None:
         replica_id = a.replica_id or f"{socket.gethostname()}-{os.getpid()}"
-        fleet = FleetConfig(a.store, replica_id, ReplicationConfig(every=a.store_every))
+        replication = ReplicationConfig(
+            every=a.store_every,
+            snapshot_every=a.snapshot_every,
+            max_backlog_bytes=round(a.store_backlog_mb * (1 << 20)),
+            store_wait_s=a.store_wait_s,
+        )
+        fleet = FleetConfig(a.store, replica_id, replication)
     return ServerConfig(
         model=ModelConfig(
             a.ckpt, a.device, a.threads or default_threads(), a.fused_write, a.denoise_graphs, a.memory

@@ -14,6 +14,8 @@ hook               thread       when
 ``before_call``    worker       before the call touches its episode (lease, restore-on-miss);
                                 may raise (the call fails, the episode unchanged)
 ``step_answered``  worker       an Observe/Act of a new step is about to be answered
+``wrote``          worker       a step's memory write landed: its bindings K, V (per layer
+                                ``[1,H,N,d]``, not to be modified) and the kernel path it took
 ``after_steps``    worker       the batch's sessions are released (export, queue the stores)
 ``changed``        worker       a call that changes an episode from outside the robot loop
                                 (``CallSpec.changes``) ran: ``then(error)`` answers it once stored
@@ -28,8 +30,11 @@ over batches (``t2mem_server.profiling.TraceWindow``).
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Iterable
-from typing import Protocol
+from collections.abc import Awaitable, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    import torch
 
 Then = Callable[[BaseException | None], None]
 
@@ -40,6 +45,10 @@ class Replica(Protocol):
     def before_call(self, call: str, episode_id: str) -> None: ...
 
     def step_answered(self, episode_id: str, step: int) -> None: ...
+
+    def wrote(
+        self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
+    ) -> None: ...
 
     def after_steps(self, episode_ids: Iterable[str]) -> None: ...
 
@@ -60,6 +69,11 @@ class LocalReplica:
         pass
 
     def step_answered(self, episode_id: str, step: int) -> None:
+        pass
+
+    def wrote(
+        self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
+    ) -> None:
         pass
 
     def after_steps(self, episode_ids: Iterable[str]) -> None:

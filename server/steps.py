@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from t2mem.memory import FastState
 from t2mem.observation import Observation
 from t2mem.policy import PendingWrite, T2MemPolicy
 from t2mem.timing import StageTimer
@@ -148,6 +149,8 @@ class StepRunner:
                     sync=self._sync,
                 )
                 batch.states.commit([start + i for i, wrote in enumerate(writes) if wrote])
+            if res.bindings is not None and any(writes):
+                self._report_writes(rows, writes, *res.bindings, states=res.states)
             self._answer_observes(rows, res.timings, writes)
         except Exception as exc:
             for row, _ in rows:
@@ -171,11 +174,33 @@ class StepRunner:
             res = self.policy.commit_write(acted.pending, in_place=True, sync=self._sync)
             acted.states.commit([i for i, wrote in enumerate(acted.writes) if wrote])
         self._metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
+        pending = acted.pending
+        if pending.keys:
+            self._report_writes(
+                acted.replies, acted.writes, pending.keys, pending.values, states=pending.states
+            )
         for (row, _), entry, wrote in zip(acted.replies, cached, acted.writes):
             if wrote:
                 row.session.commit(row.work.request.step, entry)
 
     # -- parts ------------------------------------------------------------------------------------
+
+    def _report_writes(
+        self,
+        rows: Sequence[tuple[Row, object]],
+        writes: Sequence[bool],
+        keys: Sequence[torch.Tensor],
+        values: Sequence[torch.Tensor],
+        *,
+        states: Sequence[FastState],
+    ) -> None:
+        """Tell the replica each written row's bindings ([1,H,N,d] views per layer) and the path."""
+        path = self.policy.write_path(states, keys)
+        for i, ((row, _), wrote) in enumerate(zip(rows, writes)):
+            if wrote:
+                self._replica.wrote(
+                    row.work.episode_id, [k[i : i + 1] for k in keys], [v[i : i + 1] for v in values], path
+                )
 
     def _answer_known(self, plan: BatchPlan) -> None:
         """Repeats from the reply cache (``wrong_step`` if the step was the other call); failures."""

@@ -56,7 +56,14 @@ from t2mem_sessions.metrics import StoreMetrics
 from t2mem_sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
 from t2mem_sessions.pool import SlotPool
 from t2mem_sessions.session import Session
-from t2mem_sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
+from t2mem_sessions.snapshot import (
+    ReplyCheck,
+    Snapshot,
+    StagedSnapshot,
+    decode_snapshot,
+    encode_snapshot,
+    stage_snapshot,
+)
 from t2mem_sessions.spec import StateSpec
 from t2mem_sessions.spill import SpillDir
 from t2mem_sessions.transfer import Transfers, host_key, slot_key
@@ -212,6 +219,25 @@ class SessionStore:
                 key=self.config.snapshot_key,
             )
 
+    def stage_snapshot(self, episode_id: str) -> StagedSnapshot:
+        """``export_snapshot`` up to its hash pass: the state copied out now, the tag computed by
+        ``StagedSnapshot.seal`` (on any thread). Its bytes are the ones ``export_snapshot`` gives."""
+        with self.use(episode_id) as session:
+            reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
+            return stage_snapshot(
+                self.spec,
+                session.state,
+                session.next_step,
+                reply,
+                session.writes_enabled,
+                key=self.config.snapshot_key,
+            )
+
+    @property
+    def reply_check(self) -> ReplyCheck | None:
+        """The check every imported snapshot's cached reply passes (given at construction)."""
+        return self._reply_check
+
     def import_snapshot(self, episode_id: str, data: bytes, *, keep_step: bool = False) -> None:
         """Load a snapshot into ``episode_id`` (created if unknown); a refused one changes nothing.
 
@@ -225,6 +251,11 @@ class SessionStore:
         snapshot = decode_snapshot(
             self.spec, data, key=self.config.snapshot_key, check_reply=self._reply_check
         )
+        self.import_decoded(episode_id, snapshot, keep_step=keep_step)
+
+    def import_decoded(self, episode_id: str, snapshot: Snapshot, *, keep_step: bool = False) -> None:
+        """``import_snapshot`` of a snapshot already decoded and checked (``decode_snapshot``, or a
+        fleet replica's state rebuilt from its stored base and write log)."""
         self._overwrite(
             episode_id,
             lambda slot: self._pool.load(slot, snapshot.states),

@@ -151,6 +151,8 @@ class StateResult:
     states: list[FastState]
     stats: list[WriteStats] | None
     timings: dict[str, float] = field(default_factory=dict)  # ms
+    # observe: the write's bindings (K, V per layer [B,Hm,N,dm] FP32; None with memory off)
+    bindings: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None
 
 
 @dataclass
@@ -612,6 +614,13 @@ class T2MemPolicy(nn.Module):
         self.write_plan = plan
         return plan
 
+    def write_path(self, states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> str:
+        """The path an in-place write of these states and keys takes (``fused`` / ``torch``; ``none``
+        with memory off): what a record of the write names, so that its replay runs the same."""
+        if not self.memory_on:
+            return "none"
+        return dispatch.served_path(self.write_plan, states, keys)
+
     def write_kernel(self) -> str:
         """What performs serving (in-place) writes, in words: the plan's one-line summary."""
         return self.write_plan.summary()
@@ -734,7 +743,7 @@ class T2MemPolicy(nn.Module):
             iface = self.run_interface(prefix, states)
         with timer.stage("write"):
             new, stats = self.apply_write(states, iface.mem_k, iface.mem_v, mask, in_place=in_place)
-        return StateResult(new, stats, timer.ms)
+        return StateResult(new, stats, timer.ms, (iface.mem_k, iface.mem_v))
 
     # -----------------------------------------------------------------------------------------
     # Training

@@ -289,6 +289,14 @@ def plan_writes(
     )
 
 
+def served_path(plan: WritePlan, states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> str:
+    """The path ``write_in_place`` takes for these states and keys: the plan's at their batch size,
+    ``fused`` only where the kernel runs and takes them (else ``torch``)."""
+    if plan.path_for(keys[0].shape[0]) != "fused" or torch.is_grad_enabled():
+        return "torch"
+    return "fused" if cpu_write.available() and cpu_write.supports(states, keys) else "torch"
+
+
 def write_in_place(
     plan: WritePlan,
     states: Sequence[FastState],
@@ -304,11 +312,29 @@ def write_in_place(
 
     Args: states fields [B,H,...], inits W0 [1,H,...], keys/values [B,H,N,d], rho per layer
     (scalars), mask [B] bool or None. States or keys the fused kernel does not take (other
-    dtypes, devices, strides; autograd on) fall back to the torch closed form. Returns stats
-    per layer (fields [B,H]).
+    dtypes, devices, strides; autograd on) take the torch closed form (``served_path`` says
+    which). Returns stats per layer (fields [B,H]).
     """
-    batch = keys[0].shape[0]
-    if plan.path_for(batch) == "fused" and not torch.is_grad_enabled():
+    path = served_path(plan, states, keys)
+    return write_on_path(path, states, inits, keys, values, rho, adaptive=adaptive, mask=mask)
+
+
+def write_on_path(
+    path: str,
+    states: Sequence[FastState],
+    inits: Sequence[FastState],
+    keys: Sequence[torch.Tensor],
+    values: Sequence[torch.Tensor],
+    rho: Sequence[torch.Tensor],
+    *,
+    adaptive: bool,
+    mask: torch.Tensor | None,
+) -> list[WriteStats]:
+    """``write_in_place`` by a named path (``fused`` or ``torch``), as a replay of a recorded write
+    runs it; ``fused`` falls back to ``torch`` where the kernel cannot take the inputs."""
+    if path not in PATHS:
+        raise ValueError(f"path: expected one of {PATHS}, got {path!r}")
+    if path == "fused" and not torch.is_grad_enabled():
         mults = 0.5 * F.softplus(torch.stack([r.detach() for r in rho]).float())
         try:
             return cpu_write.write_layers(states, inits, keys, values, mults, adaptive=adaptive, mask=mask)
