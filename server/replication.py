@@ -187,6 +187,18 @@ class Replication:
             None if ttl is None else KeyTTL.of(ttl, config.key_margin_s, store.config.expired_retention_ttls)
         )
         self._key = store.config.snapshot_key
+        self._init_state()
+        self._declare_metrics(registry)
+        self._jobs: queue.Queue[_Job | None] = queue.Queue()
+        self._compactions: queue.Queue[_Job | None] = queue.Queue()
+        self._writer = threading.Thread(target=self._write_loop, name="t2mem-store-writer", daemon=True)
+        self._compactor = threading.Thread(
+            target=self._compact_loop, name="t2mem-store-compactor", daemon=True
+        )
+        self._writer.start()
+        self._compactor.start()
+
+    def _init_state(self) -> None:
         # worker thread
         self._epochs: dict[str, int] = {}  # episode -> lease epoch held
         self._seq: dict[str, int] = {}  # episode -> sequence number of its last record / base queued
@@ -201,22 +213,10 @@ class Replication:
         self._failed: dict[str, str] = {}  # episode -> why its last store failed
         self._compacting: set[str] = set()
         self._backlog = 0  # bytes queued, not yet written
-        self._declare_metrics(registry)
-        self._jobs: queue.Queue[_Job | None] = queue.Queue()
-        self._compactions: queue.Queue[_Job | None] = queue.Queue()
-        self._writer = threading.Thread(target=self._write_loop, name="t2mem-store-writer", daemon=True)
-        self._compactor = threading.Thread(
-            target=self._compact_loop, name="t2mem-store-compactor", daemon=True
-        )
-        self._writer.start()
-        self._compactor.start()
 
     def _declare_metrics(self, registry: CollectorRegistry | None) -> None:
         def counter(name: str, text: str, labels: Sequence[str] = ()) -> Counter:
             return Counter(name, text, labels, registry=registry)
-
-        def histogram(name: str, text: str) -> Histogram:
-            return Histogram(name, text, buckets=STORE_BUCKETS_S, registry=registry)
 
         self.restores = counter("t2mem_fleet_restores", "Episodes restored from the shared store")
         self.lease_losses = counter(
@@ -243,6 +243,12 @@ class Replication:
             "Calls refused overloaded: the store does not keep up, by reason",
             ["reason"],
         )  # reason: backlog, log, wait
+        self._declare_histograms(registry)
+
+    def _declare_histograms(self, registry: CollectorRegistry | None) -> None:
+        def histogram(name: str, text: str) -> Histogram:
+            return Histogram(name, text, buckets=STORE_BUCKETS_S, registry=registry)
+
         self.write_seconds = histogram("t2mem_fleet_store_write_seconds", "Time of one store write (fenced)")
         self.export_seconds = histogram(
             "t2mem_fleet_snapshot_export_seconds", "Worker time to export or stage one snapshot"

@@ -105,13 +105,7 @@ class WriteReplay:
     ) -> Snapshot:
         """The episode as its base plus ``log`` leave it (CPU states). ``SnapshotMismatch`` /
         ``InvalidSnapshot`` (naming the base or the record) if any part is refused."""
-        if record_format(base) == RECORD_FORMAT:
-            reset = decode_record(spec, self.writer, base, key=key, check_reply=check_reply)
-            if reset.kind != "reset":
-                raise InvalidSnapshot("base", "a snapshot or a reset record", f"a {reset.kind} record")
-            snapshot = Snapshot(self.fresh(), reset.next_step, reset.reply, reset.writes_enabled)
-        else:
-            snapshot = decode_snapshot(spec, base, key=key, check_reply=check_reply)
+        snapshot = self._base(spec, base, key, check_reply)
         states, next_step = snapshot.states, snapshot.next_step
         reply, writes_enabled = snapshot.reply, snapshot.writes_enabled
         for i, data in enumerate(log):
@@ -121,24 +115,27 @@ class WriteReplay:
                 (part, expected, got) = exc.differences[0]
                 raise InvalidSnapshot(f"log[{i}].{part}", str(expected), str(got)) from None
             if record.kind != "step" or record.next_step != next_step + 1:
-                raise InvalidSnapshot(
-                    f"log[{i}]",
-                    f"the record of step {next_step}",
-                    f"a {record.kind} record to step {record.next_step}",
-                )
+                got = f"a {record.kind} record to step {record.next_step}"
+                raise InvalidSnapshot(f"log[{i}]", f"the record of step {next_step}", got)
             if record.keys is not None and record.values is not None:
                 states = self.apply(states, record.keys, record.values, record.path)
             next_step, reply, writes_enabled = record.next_step, record.reply, record.writes_enabled
         states = [s.map(lambda t: t.to("cpu")) for s in states]
-        for layer, state in enumerate(states):
-            for name, t in zip(FastState._fields, state):
-                if not bool(torch.isfinite(t).all()):
-                    raise InvalidSnapshot(
-                        f"layers.{layer}.{name}", "finite values after the log", "non-finite"
-                    )
+        _check_finite(states)
         return dataclasses.replace(
             snapshot, states=states, next_step=next_step, reply=reply, writes_enabled=writes_enabled
         )
+
+    def _base(
+        self, spec: StateSpec, base: bytes, key: bytes | None, check_reply: ReplyCheck | None
+    ) -> Snapshot:
+        """The stored base decoded: a snapshot, or a reset record (W0 and its protocol data)."""
+        if record_format(base) != RECORD_FORMAT:
+            return decode_snapshot(spec, base, key=key, check_reply=check_reply)
+        reset = decode_record(spec, self.writer, base, key=key, check_reply=check_reply)
+        if reset.kind != "reset":
+            raise InvalidSnapshot("base", "a snapshot or a reset record", f"a {reset.kind} record")
+        return Snapshot(self.fresh(), reset.next_step, reset.reply, reset.writes_enabled)
 
     def measure_ms(self, repeats: int = 3) -> float:
         """Median ms of one replayed write (B = 1, the path B = 1 serves here) on synthetic inputs
@@ -152,3 +149,10 @@ class WriteReplay:
             states = self.apply(states, keys, values, path)
             times.append((time.perf_counter() - started) * 1e3)
         return statistics.median(times[1:])
+
+
+def _check_finite(states: Sequence[FastState]) -> None:
+    for layer, state in enumerate(states):
+        for name, t in zip(FastState._fields, state):
+            if not bool(torch.isfinite(t).all()):
+                raise InvalidSnapshot(f"layers.{layer}.{name}", "finite values after the log", "non-finite")
