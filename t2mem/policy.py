@@ -614,9 +614,11 @@ class T2MemPolicy(nn.Module):
         self.write_plan = plan
         return plan
 
+    @torch.no_grad()
     def write_path(self, states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> str:
         """The path an in-place write of these states and keys takes (``fused`` / ``torch``; ``none``
-        with memory off): what a record of the write names, so that its replay runs the same."""
+        with memory off), as ``commit_write`` and ``observe`` run it (without autograd): what a
+        record of the write names, so that its replay runs the same."""
         if not self.memory_on:
             return "none"
         return dispatch.served_path(self.write_plan, states, keys)

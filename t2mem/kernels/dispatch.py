@@ -334,6 +334,10 @@ def write_on_path(
     runs it; ``fused`` falls back to ``torch`` where the kernel cannot take the inputs."""
     if path not in PATHS:
         raise ValueError(f"path: expected one of {PATHS}, got {path!r}")
+    # Contiguous bindings: the torch form's matmuls round by the operands' layout, and a replay
+    # reads K, V back contiguous, so the write is computed on the same layout both times.
+    keys = [k.contiguous() for k in keys]
+    values = [v.contiguous() for v in values]
     if path == "fused" and not torch.is_grad_enabled():
         mults = 0.5 * F.softplus(torch.stack([r.detach() for r in rho]).float())
         try:

@@ -24,7 +24,7 @@ from t2mem_client.sdk import T2MemClient
 from t2mem_protos import wire
 from t2mem_protos.errors import EpisodeExpired, EpisodeNotFound
 from t2mem_server.replication import KEY_MARGIN_S
-from t2mem_server.shared_store import SharedStore, start_embedded
+from t2mem_server.shared_store import SharedStore, Stored, start_embedded
 
 TTL_S = 2.0
 KEY_MS = round((TTL_S + KEY_MARGIN_S) * 1e3)
@@ -37,7 +37,7 @@ class Fleet:
         self.redis = redis.Redis.from_url(url)
 
     def pttl(self, episode_id: str) -> list[int]:
-        """Remaining TTL (ms) of the lease, state and tombstone keys (-1: none, -2: no key)."""
+        """Remaining TTL (ms) of the lease, state, tombstone and log keys (-1: none, -2: no key)."""
         return [self.redis.pttl(key) for key in self.shared.keys(episode_id)]
 
     def wait_expired(self, episode_id: str, timeout_s: float = 60.0) -> None:
@@ -92,17 +92,17 @@ def test_write_through_sets_the_keys_ttl_and_every_store_refreshes_it(fleet: Fle
     client = T2MemClient(fleet.a.grpc_address)
     obs = observation(client, 1)
     episode = client.reset("exp-ttl")
-    lease_ms, state_ms, marker_ms = fleet.pttl(episode)
-    assert 0 < lease_ms <= KEY_MS and 0 < state_ms <= KEY_MS and marker_ms == -2
+    lease_ms, state_ms, marker_ms, log_ms = fleet.pttl(episode)
+    assert 0 < lease_ms <= KEY_MS and 0 < state_ms <= KEY_MS and marker_ms == log_ms == -2
     for key in fleet.shared.keys(episode)[:2]:
         fleet.redis.persist(key)  # no TTL now: only the next store can set one again
     client.infer(obs, write=True, noise_seed=1)
-    data = client.snapshot().data  # admitted once the Act's write-through is stored
-    assert fleet.shared.stored(episode) == data
-    lease_ms, state_ms, _ = fleet.pttl(episode)
-    assert 0 < lease_ms <= KEY_MS and 0 < state_ms <= KEY_MS
+    client.snapshot()  # admitted once the Act's write-through (its write record) is stored
+    assert len(fleet.shared.read(episode).log) == 1
+    lease_ms, state_ms, _, log_ms = fleet.pttl(episode)
+    assert 0 < lease_ms <= KEY_MS and 0 < state_ms <= KEY_MS and 0 < log_ms <= KEY_MS
     client.end()
-    assert fleet.pttl(episode) == [-2, -2, -2]  # End deletes every key
+    assert fleet.pttl(episode) == [-2, -2, -2, -2]  # End deletes every key
     client.close()
 
 
@@ -115,7 +115,7 @@ def test_an_idle_episode_expires_on_every_replica_and_reset_starts_it_again(flee
     assert fleet.shared.stored(episode) is not None
     restored_before = restores(fleet.b)
     fleet.wait_expired(episode)  # replica-a's sweep expired it, idle past the TTL
-    assert fleet.shared.stored(episode) is None  # the snapshot left the store with it
+    assert fleet.shared.read(episode) == Stored(None, 1, ())  # the state left the store with it
     other = attach(fleet.b.grpc_address, episode, owner.next_step)
     with pytest.raises(EpisodeExpired) as elsewhere:
         other.observe(obs)  # replica-b does not hold it: restore-on-miss finds the tombstone
@@ -137,11 +137,11 @@ def test_an_idle_episode_expires_on_every_replica_and_reset_starts_it_again(flee
     assert other.next_step == 0
     other.observe(obs)
     data = other.snapshot().data
-    assert not fleet.shared.is_expired(episode) and fleet.shared.stored(episode) == data
+    assert not fleet.shared.is_expired(episode) and len(fleet.shared.read(episode).log) == 1
     owner.next_step = other.next_step
     assert owner.snapshot().data == data  # replica-a restores the fresh episode, its old expiry gone
     owner.end()
-    assert fleet.pttl(episode) == [-2, -2, -2]
+    assert fleet.pttl(episode) == [-2, -2, -2, -2]
     owner.close()
     other.episode_id = None
     other.close()
@@ -161,7 +161,7 @@ def test_end_of_an_expired_episode_forgets_it_and_gone_keys_are_not_found(fleet:
     fleet.wait_expired(expired)
     other = attach(fleet.b.grpc_address, expired, owner.next_step)
     other.end()  # ending an expired episode succeeds, as on a single server, and forgets it
-    assert fleet.pttl(expired) == [-2, -2, -2]
+    assert fleet.pttl(expired) == [-2, -2, -2, -2]
     with pytest.raises(EpisodeNotFound):
         attach(fleet.b.grpc_address, expired, 0).observe(obs)
     for client in (owner, gone, elsewhere, other):

@@ -2,10 +2,13 @@
 
 Concurrent VideoUnmask episodes run through Envoy's front (gRPC and HTTP) with fixed noise seeds. One test
 SIGKILLs the replica that owns the most of them mid-episode, after making one of its episodes'
-last answered step look unstored (its stored snapshot set back one step: the window where the
-replica died between the reply and the write); the other restarts every replica in turn under
-load. Either way no episode errors, and every action and the final snapshot (state, step, cached
-reply: deterministic bytes) are bit-identical to the same episodes on the single server.
+last answered step look unstored (its last write record taken off the stored log: the window
+where the replica died between the reply and the write); the other restarts every replica in turn
+under load. Either way no episode errors, and every action and the final snapshot (state, step,
+cached reply: deterministic bytes) are bit-identical to the same episodes on the single server;
+the new owners rebuilt each episode from its stored base by replaying its write log, so this is
+also the replay's comparison, bit for bit. A third test takes Envoy down through its admin port
+(loopback only) and the launcher starts it again.
 """
 
 from __future__ import annotations
@@ -178,7 +181,6 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
     before, after = 4, 8  # calls before the kill (the last one's write made to look unstored), total
     ids = [f"fleet-{i}-{after}" for i in range(EPISODES)]
     results: list[dict[str, Any]] = [{} for _ in range(EPISODES)]
-    rewind: dict[str, bytes] = {}
     errors: list[BaseException] = []
     paused, resume = threading.Barrier(EPISODES + 1), threading.Event()
 
@@ -188,8 +190,6 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
                 client.reset(ids[i])
                 actions = []
                 for k in range(after):
-                    if k == before - 1:
-                        rewind[ids[i]] = client.snapshot().data  # the state before call k
                     if k == before:
                         paused.wait(60)
                         resume.wait(60)
@@ -212,7 +212,8 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
     member = next(m for m in fleet.info()["replicas"] if m["name"] == victim)
     os.kill(member["pid"], signal.SIGKILL)
     store = redis.Redis.from_url(fleet.info()["store"])
-    store.set("t2mem:state:{" + lost + "}", rewind[lost])  # call before-1 answered, its write not stored
+    assert store.llen("t2mem:log:{" + lost + "}") == before  # one record per step since the Reset
+    assert store.rpop("t2mem:log:{" + lost + "}")  # call before-1 answered, its record not stored
     resume.set()
     for t in threads:
         t.join(180)

@@ -272,7 +272,8 @@ def test_a_flipped_bit_names_the_integrity_check(client, episodes, call_error):
     data = bytearray(episodes["snapshot"])
     data[-100] ^= 0x01
     message = _refused(client, call_error, episodes["target"], bytes(data))
-    assert "integrity: expected a digest (blake3, or sha256 before it), got one that does not match" in message, message
+    expected = "integrity: expected a digest (blake3, or sha256 before it), got one that does not match"
+    assert expected in message, message
 
 
 @settings(
@@ -328,7 +329,8 @@ def test_a_keyed_server_accepts_only_its_own_snapshots(server, keyed_server, con
     assert _split(own)[0]["__metadata__"]["integrity"].startswith("blake3-keyed:")
     assert keyed.restore(f"{ep}-copy", own)["next_step"] == 0
     message = _refused(keyed, call_error, ep, plain.snapshot(ep)["data"])
-    assert "integrity: expected a keyed tag (blake3-keyed, or hmac-sha256 before it) made with this server's snapshot key" in message
+    keyed_tag = "a keyed tag (blake3-keyed, or hmac-sha256 before it) made with this server's snapshot key"
+    assert f"integrity: expected {keyed_tag}" in message
     message = _refused(plain, call_error, ep, own)
     assert "got a keyed blake3-keyed tag" in message
     header, body = _split(own)

@@ -161,7 +161,8 @@ def test_a_flipped_bit_in_the_data_is_refused(make_store):
     data = bytearray(_snapshot(store))
     data[-40] ^= 0x04
     with pytest.raises(
-        InvalidSnapshot, match=r"integrity: expected a digest \(blake3, or sha256 before it\), got one that does not match"
+        InvalidSnapshot,
+        match=r"integrity: expected a digest \(blake3, or sha256 before it\), got one that does not match",
     ):
         store.import_snapshot("a", bytes(data))
     assert "a" not in store
