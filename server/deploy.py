@@ -167,7 +167,6 @@ def kubernetes(replicas: int, envoy: dict[str, Any]) -> dict[str, dict[str, Any]
                                     "ports": [
                                         {"name": "grpc", "containerPort": GRPC_PORT},
                                         {"name": "http", "containerPort": HTTP_PORT},
-                                        {"name": "admin", "containerPort": ADMIN_PORT},
                                     ],
                                     "volumeMounts": [{"name": "config", "mountPath": "/etc/envoy"}],
                                 }

@@ -14,6 +14,10 @@ while the ring is unchanged; a call without the header goes to any replica. Per 
   ``retries`` times, each to a replica not tried yet (the ring's next one). Retrying any call is
   safe: every episode call carries its step and a repeat is answered from the replica's cache.
 
+Envoy's admin interface (stats, ``/clusters``, and ``POST /quitquitquit``, which stops Envoy:
+it has no authentication) listens on ``admin_host``, loopback by default, whatever host the
+listeners bind.
+
 ``local``: the launcher's loopback topology (static addresses); ``dns``: compose and Kubernetes,
 where each replica is a DNS name (``STRICT_DNS`` clusters).
 """
@@ -50,7 +54,9 @@ class EnvoyConfig:
     grpc_port: int = 50051
     http_port: int = 8000
     admin_port: int = 9901  # Envoy's own stats: GET /stats, /clusters
-    admin_host: str | None = None  # default: listen_host (keep it off public networks)
+    # The admin interface has no authentication and can stop Envoy (POST /quitquitquit): it
+    # listens on loopback whatever listen_host is (set another address only on a private network)
+    admin_host: str = "127.0.0.1"
     health_interval_s: float = 0.5
     ejection_s: float = 5.0
     retries: int = 3
@@ -165,7 +171,7 @@ def render_envoy(replicas: Sequence[Replica], cfg: EnvoyConfig = EnvoyConfig()) 
     if not replicas:
         raise ValueError("replicas: expected at least one replica, got none")
     return {
-        "admin": {"address": _address(cfg.admin_host or cfg.listen_host, cfg.admin_port)},
+        "admin": {"address": _address(cfg.admin_host, cfg.admin_port)},
         "static_resources": {
             "listeners": [
                 _listener("t2mem_grpc", cfg, cfg.grpc_port, "replicas_grpc", grpc=True),

@@ -78,3 +78,16 @@ def test_bad_input_names_the_field() -> None:
         EnvoyConfig(grpc_port=70000)
     with pytest.raises(ValueError, match="health_interval_s"):
         EnvoyConfig(health_interval_s=0)
+
+
+def test_the_admin_interface_listens_on_loopback_whatever_the_listeners_host() -> None:
+    """Envoy's admin has no authentication and POST /quitquitquit stops it: never on 0.0.0.0."""
+    from t2mem_server.fleet import Fleet
+
+    config = render_envoy(REPLICAS, EnvoyConfig(listen_host="0.0.0.0"))
+    assert config["admin"]["address"]["socket_address"]["address"] == "127.0.0.1"
+    listeners = config["static_resources"]["listeners"]
+    assert {x["address"]["socket_address"]["address"] for x in listeners} == {"0.0.0.0"}
+    fleet = Fleet(1, host="0.0.0.0", admin_port=9911)  # what t2mem-fleet --host 0.0.0.0 renders
+    assert fleet.envoy_config().admin_host == "127.0.0.1" and fleet.envoy_config().listen_host == "0.0.0.0"
+    assert fleet.describe()["admin"] == {"host": "127.0.0.1", "port": 9911}

@@ -262,3 +262,27 @@ def test_rolling_restart_under_load_loses_nothing(fleet: FleetProcess, single: L
     assert not errors, errors
     assert min(counts) > 4
     assert_identical(results, run_reference(single.grpc_address, frames, counts))
+
+
+def test_envoy_stopped_through_its_admin_is_started_again(fleet: FleetProcess, frames) -> None:
+    """``POST /quitquitquit`` (the admin port, on loopback) stops Envoy; the launcher starts it again
+    on the same front ports, and an episode goes on through it."""
+    info = fleet.info()
+    assert info["admin"]["host"] == "127.0.0.1"
+    with fleet.client(0) as client:
+        client.reset("envoy-restart")
+        step(client, frames[0], 0, 0)
+        request = urllib.request.Request(
+            f"http://127.0.0.1:{info['admin']['port']}/quitquitquit", method="POST"
+        )
+        with urllib.request.urlopen(request, timeout=5) as reply:
+            assert reply.status == 200
+        deadline = time.monotonic() + 120
+        while fleet.info()["envoy_pid"] == info["envoy_pid"]:
+            assert fleet.process.poll() is None, fleet.log.read_text()
+            assert time.monotonic() < deadline, fleet.log.read_text()
+            time.sleep(0.2)
+        assert fleet.info()["envoy_restarts"] == info["envoy_restarts"] + 1
+        assert step(client, frames[0], 0, 1) is not None  # the same client, through the new Envoy
+        client.end()
+    assert "exited 0; starting again" in fleet.log.read_text()
