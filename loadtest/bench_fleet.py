@@ -10,11 +10,24 @@ server reached directly, side by side on this machine.
    episode's next successful call (Envoy's retry to another replica plus the restore).
 
 Every replica and the direct server run with the same options (``--threads 1`` by default).
+
+``--state reference`` serves ``t2mem_loadtest.scale.reference_state_checkpoint`` instead (a small
+backbone with the reference memory: 18 layers x 16 heads x 64 -> 256 -> 64, 36.35 MiB of FP32
+state per episode) through the fleet alone, and reports per committed step, from the replicas'
+metrics over the run: the bytes sent to the store (records, snapshots and reset records, over
+the steps stored), the time on the critical path before the episode's next call may run (the
+store wait of each step: queued after the reply -> durable, plus the worker's share of staging
+the periodic snapshots), the Act's memory write in the same run, and the time from SIGKILL of an
+episode's owner to its next successful Act, taken where a restore costs most (a full snapshot
+plus ``snapshot_every - 1`` records to replay). ``--json PATH`` writes them (keys
+``state_bytes``, ``store_bytes_per_step``, ``critical_ms_per_step``, ``write_ms``, ``failover_s``,
+with the targets and whether each is met).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import signal
@@ -23,26 +36,37 @@ import sys
 import threading
 import time
 import urllib.request
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import redis
 
+from t2mem.config import PolicyConfig
+from t2mem.memory import state_nbytes
 from t2mem_client import tasks
 from t2mem_client.local_server import LocalServer
 from t2mem_client.sdk import T2MemClient
+from t2mem_loadtest.scale import reference_state_checkpoint
 from t2mem_server.fleet import Fleet
+from t2mem_server.replication import SNAPSHOT_EVERY
 
 
 def cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo``), else the platform's machine type."""
+    """The CPU's model name with its family and model (``/proc/cpuinfo``), else the platform's
+    machine type."""
+    fields: dict[str, str] = {}
     try:
         for line in open("/proc/cpuinfo").read().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
+            key, _, value = line.partition(":")
+            fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
-    return platform.machine()
+    if "model name" not in fields:
+        return platform.machine()
+    return (
+        f"{fields['model name']} (family {fields.get('cpu family', '?')}, model {fields.get('model', '?')})"
+    )
 
 
 def _pct(values: list[float], q: float) -> float:
@@ -106,35 +130,174 @@ def metric_sums(http_ports: list[int], names: list[str]) -> dict[str, float]:
     return out
 
 
-def failover(fleet: Fleet, frame: dict[str, Any]) -> float:
-    """Seconds from SIGKILL of an episode's owner to that episode's next successful call."""
+def metric_series(http_ports: list[int], name: str) -> float:
+    """Every series of ``name`` (any labels) summed over the replicas' /metrics."""
+    total = 0.0
+    for port in http_ports:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as reply:
+            for line in reply.read().decode().splitlines():
+                if line.startswith((name + " ", name + "{")):
+                    total += float(line.rsplit(" ", 1)[1])
+    return total
+
+
+def failover(fleet: Fleet, frame: dict[str, Any], steps: int = 3) -> float:
+    """Seconds from SIGKILL of an episode's owner, after ``steps`` writing Acts, to that episode's
+    next successful call (Envoy's retry to another replica plus the restore)."""
     front = f"{fleet.host}:{fleet.grpc_port}"
     store = redis.Redis.from_url(str(fleet.store_url))
     with T2MemClient(front) as client:
         episode = client.reset()
-        for k in range(3):
+        for k in range(steps):
             client.infer(frame, write=True, noise_seed=k)
         owner = store.hget("t2mem:lease:{" + episode + "}", "owner").decode()
         member = next(m for m in fleet.members if m.name == owner)
         assert member.process is not None
         killed = time.perf_counter()
         os.kill(member.process.pid, signal.SIGKILL)
-        client.infer(frame, write=True, noise_seed=3)
+        client.infer(frame, write=True, noise_seed=steps)
         took = time.perf_counter() - killed
         client.end()
     return took
 
 
+# Issue targets at the reference state size (README "Serving a fleet"): checked here, printed
+# beside the figures, never asserted by a timed test.
+MAX_STORE_SHARE = 0.1  # store bytes per step / state bytes
+MAX_CRITICAL_OVER_WRITE = 0.5  # critical-path write-through per step / the memory write
+MAX_FAILOVER_S = 2.0
+
+
+def reference_figures(
+    config: PolicyConfig, sums: dict[str, float], failover_s: float, snapshot_every: int
+) -> dict[str, Any]:
+    """The per-step figures and the targets from the replicas' summed metrics (``sums``: each
+    name in ``REFERENCE_METRICS``) and the measured failover."""
+    mem = config.memory
+    state = state_nbytes(mem.heads, mem.head_dim, mem.hidden, config.expert.depth)
+    steps = max(1.0, sums["t2mem_fleet_stored_steps_total"])
+    record = 2 * config.expert.depth * mem.heads * mem.num_tokens * mem.head_dim * 4  # K and V, FP32
+    per_step = sums["t2mem_fleet_store_bytes_total"] / steps
+    waits = max(1.0, sums["t2mem_fleet_store_wait_seconds_count"])
+    critical_ms = 1e3 * (
+        sums["t2mem_fleet_store_wait_seconds_sum"] / waits
+        + sums["t2mem_fleet_snapshot_export_seconds_sum"] / steps
+    )
+    writes = max(1.0, sums['t2mem_stage_seconds_count{call="act",stage="write"}'])
+    write_ms = 1e3 * sums['t2mem_stage_seconds_sum{call="act",stage="write"}'] / writes
+    return {
+        "state_bytes": state,
+        "stored_steps": int(steps),
+        "store_bytes_per_step": per_step,
+        "store_share": per_step / state,
+        "steady_store_bytes_per_step": record + state / snapshot_every,
+        "snapshot_every": snapshot_every,
+        "critical_ms_per_step": critical_ms,
+        "write_ms": write_ms,
+        "critical_over_write": critical_ms / write_ms,
+        "failover_s": failover_s,
+        "targets": {
+            "store_share_max": MAX_STORE_SHARE,
+            "critical_over_write_max": MAX_CRITICAL_OVER_WRITE,
+            "failover_s_max": MAX_FAILOVER_S,
+        },
+        "met": {
+            "store_share": per_step / state <= MAX_STORE_SHARE,
+            "critical_over_write": critical_ms / write_ms <= MAX_CRITICAL_OVER_WRITE,
+            "failover_s": failover_s <= MAX_FAILOVER_S,
+        },
+    }
+
+
+REFERENCE_METRICS = (
+    "t2mem_fleet_store_bytes_total",
+    "t2mem_fleet_stored_steps_total",
+    "t2mem_fleet_store_wait_seconds_sum",
+    "t2mem_fleet_store_wait_seconds_count",
+    "t2mem_fleet_snapshot_export_seconds_sum",
+    't2mem_stage_seconds_sum{call="act",stage="write"}',
+    't2mem_stage_seconds_count{call="act",stage="write"}',
+)
+
+
+def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str, Any]:
+    """The fleet at the reference state size (module docstring); prints and returns the figures."""
+    ckpt = reference_state_checkpoint(args.ckpt_root)
+    config = PolicyConfig.from_dict(json.loads((ckpt / "config.json").read_text())["config"])
+    k = args.snapshot_every
+    fleet = Fleet(
+        args.replicas, ckpt=ckpt, replica_args=[*server_args, "--snapshot-every", str(k)], out=sys.stderr
+    )
+    fleet.start()
+    try:
+        front = f"{fleet.host}:{fleet.grpc_port}"
+        frames = frames_for(front, args.episodes)
+        rate, lat = load(front, frames, args.acts)
+        ports = [m.http_port for m in fleet.members]
+        sums = {name: metric_series(ports, name) for name in REFERENCE_METRICS}
+        took = failover(fleet, frames[0], steps=2 * k - 1)  # a snapshot + k - 1 records to replay
+    finally:
+        fleet.stop()
+    figures = reference_figures(config, sums, took, k)
+    figures.update(
+        replicas=args.replicas, acts_per_s=rate, act_p50_ms=_pct(lat, 50), act_p99_ms=_pct(lat, 99)
+    )
+    f, t = figures, figures["targets"]
+    mib = 1 << 20
+
+    def verdict(name: str) -> str:
+        return "met" if f["met"][name] else "NOT met"
+
+    print(
+        f"\nreference state {f['state_bytes'] / mib:.2f} MiB per episode; {args.replicas} replicas + Envoy + "
+        f"embedded Redis; {args.episodes} concurrent episodes x {args.acts} writing Acts "
+        f"({rate:.2f} Acts/s, p50 {f['act_p50_ms']:.0f} ms, p99 {f['act_p99_ms']:.0f} ms); "
+        f"a snapshot every {k} records"
+        f"\n  store bytes/step    {f['store_bytes_per_step'] / mib:6.2f} MiB = {f['store_share']:.3f} x state"
+        f" (target <= {t['store_share_max']}: {verdict('store_share')}; {f['stored_steps']} stored steps; "
+        f"steady state {f['steady_store_bytes_per_step'] / mib:.2f} MiB)"
+        f"\n  critical path/step    {f['critical_ms_per_step']:7.2f} ms = {f['critical_over_write']:.2f} x "
+        f"the memory write {f['write_ms']:.2f} ms (target <= {t['critical_over_write_max']}: "
+        f"{verdict('critical_over_write')})"
+        f"\n  failover              {f['failover_s']:7.2f} s  SIGKILL of the owner -> next successful Act, "
+        f"restoring a snapshot + {k - 1} records (target <= {t['failover_s_max']} s: {verdict('failover_s')})"
+    )
+    return figures
+
+
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--state", choices=("bundled", "reference"), default="bundled",
+                   help="bundled: the bundled checkpoint, fleet vs direct; reference: the reference "
+                   "state size through the fleet (module docstring)")  # fmt: skip
     p.add_argument("--replicas", type=int, default=2)
-    p.add_argument("--episodes", type=int, default=4)
-    p.add_argument("--acts", type=int, default=15, help="Acts per episode per run")
+    p.add_argument("--episodes", type=int, default=None, help="concurrent episodes (4; reference: 2)")
+    p.add_argument("--acts", type=int, default=None, help="Acts per episode per run (15; reference: 40)")
     p.add_argument("--repeats", type=int, default=3, help="alternating runs per target (median)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--snapshot-every", type=int, default=SNAPSHOT_EVERY, help="reference: records per snapshot"
+    )
+    p.add_argument(
+        "--ckpt-root", type=Path, default=Path("out/ckpt"), help="where the reference checkpoint is kept"
+    )
+    p.add_argument("--json", type=Path, default=None, help="write the figures here (reference)")
     args = p.parse_args(argv)
+    reference = args.state == "reference"
+    args.episodes = args.episodes or (2 if reference else 4)
+    args.acts = args.acts or (40 if reference else 15)
     server_args = ["--threads", str(args.threads), "--max-batch", "8"]
     print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; python {sys.version.split()[0]}")
+    if reference:
+        figures = run_reference(args, server_args)
+        if args.json is not None:
+            figures.update(
+                cpu=cpu_name(),
+                command=" ".join(["python -m t2mem_loadtest.bench_fleet", *(argv or sys.argv[1:])]),
+            )
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(figures, indent=2) + "\n")
+        return
     fleet = Fleet(args.replicas, replica_args=server_args, out=sys.stderr)
     fleet.start()
     try:
