@@ -7,7 +7,7 @@ STAMP     := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet bench-capacity clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -74,9 +74,14 @@ bench-server: $(STAMP)
 
 # A fleet (embedded Redis, 2 replicas, Envoy) vs one server direct: Act throughput and p50/p99,
 # the write-through cost per write beside the write, and the time from a replica's death to its
-# episode's next successful call (loadtest/bench_fleet.py).
+# episode's next successful call (loadtest/bench_fleet.py). ARGS="--state reference --json
+# out/bench_fleet_reference.json": the same at the reference state size (36.35 MiB per episode),
+# with the targets; then make bench-capacity: robots per replica and per store from those figures.
 bench-fleet: $(STAMP)
-	$(PYTHON) -m t2mem_loadtest.bench_fleet
+	$(PYTHON) -m t2mem_loadtest.bench_fleet $(ARGS)
+
+bench-capacity: $(STAMP)
+	$(PYTHON) -m t2mem_loadtest.capacity $(ARGS)
 
 # The paper's latency comparison in process (small scale on a CPU), then a concurrency sweep
 # against a local tiny t2mem-serve; both write their tables and figures under out/.

@@ -22,11 +22,17 @@ episode's owner to its next successful Act, taken where a restore costs most (a 
 plus ``snapshot_every - 1`` records to replay). ``--json PATH`` writes them (keys
 ``state_bytes``, ``store_bytes_per_step``, ``critical_ms_per_step``, ``write_ms``, ``failover_s``,
 with the targets and whether each is met).
+
+``--digests`` times, at the reference state size, the digests a snapshot's integrity tag could use
+beside a plain copy of the same bytes (medians of 7, one thread): sha256 and HMAC-SHA256 (the tags
+before), BLAKE3 and keyed BLAKE3 (the tags now).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
+import hmac
 import json
 import os
 import platform
@@ -39,6 +45,7 @@ import urllib.request
 from pathlib import Path
 from typing import Any
 
+import blake3
 import numpy as np
 import redis
 
@@ -141,9 +148,12 @@ def metric_series(http_ports: list[int], name: str) -> float:
     return total
 
 
-def failover(fleet: Fleet, frame: dict[str, Any], steps: int = 3) -> float:
+def failover(
+    fleet: Fleet, frame: dict[str, Any], steps: int = 3, survivors: list[int] | None = None
+) -> float:
     """Seconds from SIGKILL of an episode's owner, after ``steps`` writing Acts, to that episode's
-    next successful call (Envoy's retry to another replica plus the restore)."""
+    next successful call (Envoy's retry to another replica plus the restore). ``survivors``, when
+    given, receives the HTTP ports of the replicas that were not killed."""
     front = f"{fleet.host}:{fleet.grpc_port}"
     store = redis.Redis.from_url(str(fleet.store_url))
     with T2MemClient(front) as client:
@@ -153,6 +163,8 @@ def failover(fleet: Fleet, frame: dict[str, Any], steps: int = 3) -> float:
         owner = store.hget("t2mem:lease:{" + episode + "}", "owner").decode()
         member = next(m for m in fleet.members if m.name == owner)
         assert member.process is not None
+        if survivors is not None:
+            survivors.extend(m.http_port for m in fleet.members if m is not member)
         killed = time.perf_counter()
         os.kill(member.process.pid, signal.SIGKILL)
         client.infer(frame, write=True, noise_seed=steps)
@@ -161,7 +173,7 @@ def failover(fleet: Fleet, frame: dict[str, Any], steps: int = 3) -> float:
     return took
 
 
-# Issue targets at the reference state size (README "Serving a fleet"): checked here, printed
+# The fleet's targets at the reference state size (README "Serving a fleet"): checked here, printed
 # beside the figures, never asserted by a timed test.
 MAX_STORE_SHARE = 0.1  # store bytes per step / state bytes
 MAX_CRITICAL_OVER_WRITE = 0.5  # critical-path write-through per step / the memory write
@@ -235,10 +247,16 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
         rate, lat = load(front, frames, args.acts)
         ports = [m.http_port for m in fleet.members]
         sums = {name: metric_series(ports, name) for name in REFERENCE_METRICS}
-        took = failover(fleet, frames[0], steps=2 * k - 1)  # a snapshot + k - 1 records to replay
+        before = {port: metric_series([port], "t2mem_fleet_restore_seconds_sum") for port in ports}
+        survivors: list[int] = []
+        took = failover(fleet, frames[0], 2 * k - 1, survivors)  # a snapshot + k - 1 records to replay
+        restore_s = sum(
+            metric_series([port], "t2mem_fleet_restore_seconds_sum") - before[port] for port in survivors
+        )
     finally:
         fleet.stop()
     figures = reference_figures(config, sums, took, k)
+    figures["failover_restore_s"] = restore_s  # of it: the survivor's rebuild (base + replay)
     figures.update(
         replicas=args.replicas, acts_per_s=rate, act_p50_ms=_pct(lat, 50), act_p99_ms=_pct(lat, 99)
     )
@@ -260,9 +278,42 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
         f"the memory write {f['write_ms']:.2f} ms (target <= {t['critical_over_write_max']}: "
         f"{verdict('critical_over_write')})"
         f"\n  failover              {f['failover_s']:7.2f} s  SIGKILL of the owner -> next successful Act, "
-        f"restoring a snapshot + {k - 1} records (target <= {t['failover_s_max']} s: {verdict('failover_s')})"
+        f"restoring a snapshot + {k - 1} records ({restore_s:.2f} s of it the rebuild; target <= "
+        f"{t['failover_s_max']} s: {verdict('failover_s')})"
     )
     return figures
+
+
+def digest_times(nbytes: int, repeats: int = 7) -> dict[str, float]:
+    """Median ms of each pass over ``nbytes`` (a state's bytes): a copy, and each digest."""
+    src = np.random.default_rng(0).integers(0, 255, nbytes, dtype=np.uint8)
+    dst = np.empty_like(src)
+    key = b"k" * 32
+    passes = {
+        "copy": lambda: np.copyto(dst, src),
+        "sha256": lambda: hashlib.sha256(src).digest(),
+        "hmac-sha256": lambda: hmac.new(key, src, "sha256").digest(),
+        "blake3": lambda: blake3.blake3(src).digest(),
+        "blake3-keyed": lambda: blake3.blake3(src, key=key).digest(),
+    }
+    out = {}
+    for name, run in passes.items():
+        times = []
+        for _ in range(repeats):
+            started = time.perf_counter()
+            run()
+            times.append((time.perf_counter() - started) * 1e3)
+        out[name] = statistics.median(times)
+    return out
+
+
+def print_digests() -> None:
+    """``--digests``: the digests at the reference state size beside a copy (module docstring)."""
+    nbytes = state_nbytes(16, 64, 256, 18)
+    times = digest_times(nbytes)
+    print(f"\none pass over {nbytes / (1 << 20):.2f} MiB (the reference state), median of 7, ms:")
+    for name, ms in times.items():
+        print(f"  {name:13} {ms:7.1f}   x{ms / times['copy']:.1f} the copy")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -282,7 +333,12 @@ def main(argv: list[str] | None = None) -> None:
         "--ckpt-root", type=Path, default=Path("out/ckpt"), help="where the reference checkpoint is kept"
     )
     p.add_argument("--json", type=Path, default=None, help="write the figures here (reference)")
+    p.add_argument("--digests", action="store_true", help="time the integrity digests at the reference size")
     args = p.parse_args(argv)
+    if args.digests:
+        print(f"CPU: {cpu_name()}, {os.cpu_count()} cores; python {sys.version.split()[0]}")
+        print_digests()
+        return
     reference = args.state == "reference"
     args.episodes = args.episodes or (2 if reference else 4)
     args.acts = args.acts or (40 if reference else 15)
