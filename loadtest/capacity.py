@@ -20,7 +20,7 @@ benchmark's Acts/s per replica), so robots per replica; robots one store takes b
 rate is reached, with the write log and with a full snapshot per step; the store's bytes/s for a
 list of robot counts. Beyond a store's rate the replicas' backlog grows to its bound
 (``--store-backlog-mb``) and calls are refused ``overloaded`` (never a lost step): the fleet then
-needs more stores (episodes sharded by ID) or a lower write rate.
+needs a faster store or fewer stored steps per robot (fewer writes per chunk, ``--store-every``).
 """
 
 from __future__ import annotations
