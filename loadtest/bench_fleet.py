@@ -234,6 +234,7 @@ REFERENCE_METRICS = (
 
 def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str, Any]:
     """The fleet at the reference state size (module docstring); prints and returns the figures."""
+    load_before = os.getloadavg()[0]
     ckpt = reference_state_checkpoint(args.ckpt_root)
     config = PolicyConfig.from_dict(json.loads((ckpt / "config.json").read_text())["config"])
     k = args.snapshot_every
@@ -257,6 +258,7 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
         fleet.stop()
     figures = reference_figures(config, sums, took, k)
     figures["failover_restore_s"] = restore_s  # of it: the survivor's rebuild (base + replay)
+    figures["load_average_before"] = load_before
     figures.update(
         replicas=args.replicas, acts_per_s=rate, act_p50_ms=_pct(lat, 50), act_p99_ms=_pct(lat, 99)
     )
@@ -270,7 +272,7 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
         f"\nreference state {f['state_bytes'] / mib:.2f} MiB per episode; {args.replicas} replicas + Envoy + "
         f"embedded Redis; {args.episodes} concurrent episodes x {args.acts} writing Acts "
         f"({rate:.2f} Acts/s, p50 {f['act_p50_ms']:.0f} ms, p99 {f['act_p99_ms']:.0f} ms); "
-        f"a snapshot every {k} records"
+        f"a snapshot every {k} records; load average {load_before:.2f} before"
         f"\n  store bytes/step    {f['store_bytes_per_step'] / mib:6.2f} MiB = {f['store_share']:.3f} x state"
         f" (target <= {t['store_share_max']}: {verdict('store_share')}; {f['stored_steps']} stored steps; "
         f"steady state {f['steady_store_bytes_per_step'] / mib:.2f} MiB)"
