@@ -19,8 +19,9 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
   damage (anyone can recompute it); the keyed tag also proves the snapshot came from a server
   holding the key. Snapshots written before BLAKE3 (``sha256:<hex>``, ``hmac-sha256:<hex>`` over
   the same bytes) stay readable: ``decode_snapshot`` checks the algorithm the tag names, keyed
-  or unkeyed as the store is. Why BLAKE3: at the reference size (36.35 MiB) it costs about 24 ms
-  where sha256 costs 51 ms (one core of a loaded AMD EPYC, ``loadtest/bench_fleet.py
+  or unkeyed as the store is. Why BLAKE3: at the reference size (36.35 MiB) it costs 15.1 ms (keyed
+  19.2 ms) where sha256 costs 36.2 ms and a plain copy 8.3 ms (medians of 7, one thread of an AMD
+  EPYC, family 25 model 1, load average about 7; ``python -m t2mem_loadtest.bench_fleet
   --digests``), and it has a keyed mode, so one pass gives the tag.
 
 ``decode_snapshot`` is the only way in. Before it touches a tensor it parses the header strictly
