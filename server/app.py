@@ -9,8 +9,10 @@ from its ``ServerConfig`` and wires them through their constructors; ``Server.se
     authenticator   <- tokens, metrics (its refusal counter)
     replica         <- session store, metrics (a fleet replica's write-through; else none)
     write plan, denoise loop   measured and warmed up on the policy before the server is ready
+    recorder        <- the policy's shapes, the checkpoint's digest, metrics, authenticator
+                       (``--record``: its directory opened and checked; else none)
     engine          <- policy, session store, reply cache, limits, metrics, replica, trace
-    call runner     <- engine, the model's observation rules, limits, metrics, audit log
+    call runner     <- engine, the model's observation rules, limits, metrics, audit log, recorder
     front-ends      <- call runner, metrics, authenticator (gRPC, HTTP, openpi WebSocket)
 
 Nothing is set on a built part from outside. ``run(config)`` is ``t2mem-serve``'s body: build,
@@ -50,14 +52,16 @@ from t2mem_server.config import (
 from t2mem_server.engine import Engine
 from t2mem_server.frontend import Limits
 from t2mem_server.grpc_service import GrpcFrontend, start_grpc
-from t2mem_server.hooks import LOCAL, NO_TRACE, BatchTrace
+from t2mem_server.hooks import LOCAL, NO_RECORDER, NO_TRACE, BatchTrace
 from t2mem_server.http_app import HttpFrontend, build_app, start_http
-from t2mem_server.metadata import metadata_fields
+from t2mem_server.metadata import config_fingerprint, metadata_fields, server_version
 from t2mem_server.metrics import ServerMetrics
 from t2mem_server.observations import ObservationRules
 from t2mem_server.openpi_presets import ObservationMap, PresetError, shapes_from_metadata
 from t2mem_server.openpi_ws import OpenpiFrontend, start_openpi
 from t2mem_server.profiling import TraceWindow
+from t2mem_server.recorded import RecordSpec
+from t2mem_server.recording import Recorder, RecordingError, checkpoint_digest, principal_name
 from t2mem_server.replication import Replication
 from t2mem_server.replies import ReplyCache
 from t2mem_server.shared_store import SharedStore
@@ -105,6 +109,7 @@ def build_server(config: ServerConfig) -> Server:
         replication = _replication(config.fleet, store, metrics) if config.fleet is not None else None
         _announce_model(policy, config.model.ckpt, device, allocator)
         _prepare_policy(policy, config, metrics)
+        recorder = _recorder(config, policy, device, metrics, auth) if config.record is not None else None
         limits = Limits.for_state(config.network.max_request_bytes, store.spec.nbytes)
         engine = Engine(
             policy, store, config.engine, metrics,
@@ -113,12 +118,15 @@ def build_server(config: ServerConfig) -> Server:
         _announce_engine(engine, config)
         rules = ObservationRules.for_policy(policy)
         inflight = config.network.max_inflight_bytes
-        runner = CallRunner(engine, rules, limits, metrics, max_inflight_bytes=inflight, audit=AuditLog(auth))
+        runner = CallRunner(
+            engine, rules, limits, metrics,
+            max_inflight_bytes=inflight, audit=AuditLog(auth), recorder=recorder or NO_RECORDER,
+        )  # fmt: skip
         openpi_map = _openpi_map(config.network.openpi_preset, engine)
     except BaseException:
         store.close()
         raise
-    return Server(config, store, engine, runner, metrics, auth, replication, openpi_map)
+    return Server(config, store, engine, runner, metrics, auth, replication, openpi_map, recorder)
 
 
 def _tokens(auth: AuthConfig) -> TokenSet | None:
@@ -170,6 +178,43 @@ def _replication(fleet: FleetConfig, store: SessionStore, metrics: ServerMetrics
         return Replication(shared, store, fleet.replication, registry=metrics.registry)
     except (ValueError, OSError, RedisError) as err:
         raise StartupError(f"--store {fleet.store}: {err}") from None
+
+
+def _recorder(
+    config: ServerConfig, policy: T2MemPolicy, device: torch.device, metrics: ServerMetrics,
+    auth: Authenticator | None,
+) -> Recorder:  # fmt: skip
+    """``--record``: the recording hook, its directory opened (and checked to fit this model)."""
+    record, cfg = config.record, policy.cfg
+    spec = RecordSpec(tuple(cfg.cameras), (), cfg.proprio_dim, cfg.action_dim, cfg.horizon)
+    serving = {
+        "server_version": server_version(), "model": cfg.name, "memory": config.model.memory,
+        "device": str(device), "threads": torch.get_num_threads(), "max_batch": config.engine.max_batch,
+        "denoise_graphs": config.model.denoise_graphs, "write_plan": policy.write_plan.as_dict(),
+    }  # fmt: skip
+    digest = checkpoint_digest(config.model.ckpt)
+    source = {"t2mem/checkpoint": digest, "t2mem/model_fingerprint": config_fingerprint(policy)}
+    try:
+        recorder = Recorder(
+            record, spec, {**source, "t2mem/serving": serving},
+            principal=principal_name(auth), registry=metrics.registry,
+        )  # fmt: skip
+    except (RecordingError, OSError) as err:
+        raise StartupError(f"--record {record.directory}: {err}") from None
+    bound = (
+        f"at most {record.max_bytes / (1 << 30):g} GiB, then recording pauses"
+        if record.max_bytes
+        else "no bound"
+    )
+    dropped = recorder.dataset.dropped_partial
+    print(
+        f"t2mem-serve: recording every episode into {record.directory} as a LeRobotDataset v3.0 "
+        f"({recorder.dataset.totals.episodes} there; {bound}; checkpoint {digest[:19]}"
+        + (f"; {dropped} partial episode(s) of an earlier process dropped" if dropped else "")
+        + ")",
+        flush=True,
+    )
+    return recorder
 
 
 def _prepare_policy(policy: T2MemPolicy, config: ServerConfig, metrics: ServerMetrics) -> None:
@@ -257,6 +302,7 @@ class Server:
     auth: Authenticator | None
     replication: Replication | None
     openpi_map: ObservationMap
+    recorder: Recorder | None = None
 
     async def serve(self) -> int:
         """Serve until SIGTERM / SIGINT, then drain (module docstring of ``t2mem_server.cli``)."""
@@ -264,6 +310,8 @@ class Server:
         for line in security_lines(self.config.network.host, self.auth):
             out = sys.stderr if line.startswith("WARNING") else sys.stdout
             print(f"t2mem-serve: {line}", file=out, flush=True)
+        if self.recorder is not None:
+            self.recorder.start()
         self.engine.start()
         fronts = await self._start_frontends()
         self._announce(fronts)
@@ -273,6 +321,8 @@ class Server:
         return 0
 
     def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
         self.store.close()
 
     async def _start_frontends(self) -> Frontends:
@@ -342,6 +392,11 @@ class Server:
         if self.replication is not None:
             stored = await asyncio.to_thread(self.replication.drain)
             print(f"t2mem-serve: stored {stored} episodes with unstored steps; every write done", flush=True)
+        if self.recorder is not None:
+            written = await asyncio.to_thread(self.recorder.close)
+            print(
+                f"t2mem-serve: recorded {written} episodes into {self.recorder.config.directory}", flush=True
+            )
         print("t2mem-serve: stopped", flush=True)
 
 
@@ -375,8 +430,9 @@ def write_ready_file(path: Path, info: dict) -> None:
 
 
 def _log_security_events() -> None:
-    """Refusal (``t2mem.auth``) and audit (``t2mem.audit``) lines to stderr, one per event."""
-    for name in ("t2mem.auth", "t2mem.audit"):
+    """Refusal (``t2mem.auth``), audit (``t2mem.audit``) and recording (``t2mem.record``) lines to
+    stderr, one per event."""
+    for name in ("t2mem.auth", "t2mem.audit", "t2mem.record"):
         logger = logging.getLogger(name)
         if not logger.handlers:
             handler = logging.StreamHandler(sys.stderr)

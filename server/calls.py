@@ -12,7 +12,9 @@ error it gets back. ``run`` does the rest, the same for every front-end:
 3. the engine (``Engine.submit``: the engine method the call's ``CallSpec.entry`` names), whose
    reply carries the call's timings;
 4. metrics (bounded labels: front-end, call, code) and the audit hook of calls that change an
-   episode from outside the robot loop (``CallSpec.changes``).
+   episode from outside the robot loop (``CallSpec.changes``);
+5. the recorder (``t2mem_server.hooks.CallRecorder``): it admits the parsed request before the
+   engine and records the successful call with the metrics, after the reply was handed on.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from t2mem_protos.messages import TIMING_FIELDS, Reply
 from t2mem_server.engine import Engine
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import Limits
+from t2mem_server.hooks import NO_RECORDER, CallRecorder
 from t2mem_server.observations import ObservationRules
 
 
@@ -115,8 +118,10 @@ class CallRunner:
         *,
         max_inflight_bytes: int | None = None,
         audit: Audit | None = None,
+        recorder: CallRecorder = NO_RECORDER,
     ) -> None:
         self.engine = engine
+        self.recorder = recorder
         self.rules = rules
         self.limits = limits
         self.metrics = metrics
@@ -148,7 +153,7 @@ class CallRunner:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
             held = self.budget.admit(size)
-            request = parse_request(call, await decode(), self.rules.check)
+            request = self.recorder.admit(call, parse_request(call, await decode(), self.rules.check))
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
             reply = await self.engine.submit(call, request, timings)
@@ -163,12 +168,15 @@ class CallRunner:
             self.audit(label, request.episode_id, ctx)
         # The success's metrics are recorded on the loop's next turn: after the front-end has
         # encoded the reply and handed it to its transport, before the loop reads anything new.
-        asyncio.get_running_loop().call_soon(self._record_ok, ctx.frontend, label, timings)
+        asyncio.get_running_loop().call_soon(self._record_ok, call, request, reply, timings, ctx)
         return reply
 
-    def _record_ok(self, frontend: str, label: str, timings: dict[str, float]) -> None:
-        self.metrics.count(frontend, label, "ok")
-        self.metrics.observe_timings(label, timings)
+    def _record_ok(
+        self, call: CallSpec, request: Any, reply: Reply, timings: dict[str, float], ctx: CallContext
+    ) -> None:
+        self.metrics.count(ctx.frontend, call.label, "ok")
+        self.metrics.observe_timings(call.label, timings)
+        self.recorder.record(call, request, reply, timings, ctx)
 
 
 def unavailable(message: str) -> T2MemError:

@@ -42,6 +42,7 @@ from t2mem_server.config import (
 from t2mem_server.engine import EngineConfig
 from t2mem_server.frontend import TlsFiles
 from t2mem_server.openpi_presets import PRESET_NAMES
+from t2mem_server.recording import RecordConfig
 from t2mem_server.replication import ReplicationConfig
 from t2mem_sessions import SessionError, StoreConfig
 from t2mem_sessions.budget import read_snapshot_key
@@ -194,6 +195,36 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
         ),
     ),
     (("--replica-id",), dict(help="this replica's name in the store's leases (default: host-pid)")),
+    (
+        ("--record",),
+        dict(
+            type=Path,
+            help="record every served episode into this directory as a LeRobotDataset v3.0 (observations, "
+            "actions, writes, interventions, timings, noise seeds; t2mem_server.recording); default: off",
+        ),
+    ),
+    (
+        ("--record-max-gb",),
+        dict(
+            type=float,
+            default=10.0,
+            help="with --record: at most this many GiB on disk; there recording pauses (later episodes are "
+            "not recorded: t2mem_record_paused); 0: no bound",
+        ),
+    ),
+    (
+        ("--record-queue-mb",),
+        dict(
+            type=float,
+            default=256.0,
+            help="with --record: MiB of calls waiting for the writer; past it a call is not recorded (its "
+            "episode is marked incomplete), never delayed",
+        ),
+    ),
+    (
+        ("--record-idle-s",),
+        dict(type=float, default=600.0, help="with --record: an episode idle this long is finished"),
+    ),
 )  # fmt: skip
 
 
@@ -281,7 +312,18 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
         auth=AuthConfig(token_source(a), BackoffConfig(max_s=a.auth_backoff_max_s)),
         fleet=fleet,
         profile=ProfileConfig(a.profile_dir, a.profile_skip, a.profile_batches) if a.profile_dir else None,
+        record=_record(a),
     )
+
+
+def _record(a: argparse.Namespace) -> RecordConfig | None:
+    """``--record``'s config (None: off); ``ValueError`` for a bound out of range."""
+    if a.record is None:
+        return None
+    if a.record_max_gb < 0:
+        raise ValueError(f"--record-max-gb: expected a number >= 0, got {a.record_max_gb:g}")
+    max_bytes = int(a.record_max_gb * (1 << 30)) or None
+    return RecordConfig(a.record, max_bytes, int(a.record_queue_mb * _MIB), a.record_idle_s)
 
 
 def _sessions(a: argparse.Namespace) -> StoreConfig:

@@ -11,6 +11,7 @@ Each part is the configuration of one component:
     auth      where the accepted tokens come from, the backoff of refused calls
     fleet     a fleet replica's shared store (None: a single server)
     profile   a profiler window over batches (None: no profiling)
+    record    where served episodes are recorded, and its bounds (None: recording off)
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from pathlib import Path
 from t2mem_server.auth import BackoffConfig, TokenSource
 from t2mem_server.engine import EngineConfig
 from t2mem_server.frontend import TlsFiles
+from t2mem_server.recording import RecordConfig
 from t2mem_server.replication import ReplicationConfig
 from t2mem_sessions import StoreConfig
 
@@ -80,3 +82,4 @@ class ServerConfig:
     auth: AuthConfig = field(default_factory=AuthConfig)
     fleet: FleetConfig | None = None
     profile: ProfileConfig | None = None
+    record: RecordConfig | None = None

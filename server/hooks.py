@@ -24,12 +24,17 @@ hook               thread       when
 ``EngineMetrics``: queue depth, batch sizes and the stages measured off a reply's path (an Act's
 write), implemented by ``t2mem_server.metrics.ServerMetrics``. ``BatchTrace``: a profiler window
 over batches (``t2mem_server.profiling.TraceWindow``).
+
+``CallRecorder``: the call runner's (``t2mem_server.calls``), on the event loop: ``admit`` a parsed
+request before the engine sees it (it may return another: a noise seed filled in), ``record`` a
+successful call after its reply was handed to its transport (it must not block). Implemented by
+``t2mem_server.recording.Recorder`` (``t2mem-serve --record``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable, Iterable
-from typing import Protocol
+from typing import Any, Protocol
 
 Then = Callable[[BaseException | None], None]
 
@@ -117,6 +122,23 @@ class NoTrace:
         pass
 
 
+class CallRecorder(Protocol):
+    def admit(self, call: Any, request: Any) -> Any: ...
+
+    def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None: ...
+
+
+class NoRecorder:
+    """Records nothing; admits every request as it is."""
+
+    def admit(self, call: Any, request: Any) -> Any:
+        return request
+
+    def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None:
+        pass
+
+
 LOCAL = LocalReplica()
 NO_METRICS = NoMetrics()
 NO_TRACE = NoTrace()
+NO_RECORDER = NoRecorder()
