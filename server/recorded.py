@@ -628,6 +628,7 @@ class RecordedEpisode:
     interventions: list[dict[str, Any]]
     finish: str
     complete: bool
+    dropped_calls: int
     frames: list[Frame]
 
 
@@ -662,7 +663,7 @@ def _read_episode(
     return RecordedEpisode(
         e, str(row["t2mem/episode_id"]), str(row["t2mem/checkpoint"]), str(row["t2mem/principal"]),
         doc["t2mem/serving"], doc["t2mem/interventions"], str(row["t2mem/finish"]),
-        bool(row["t2mem/complete"]), frames,
+        bool(row["t2mem/complete"]), int(row["t2mem/dropped_calls"]), frames,
     )  # fmt: skip
 
 
