@@ -452,14 +452,14 @@ class RecordedDataset:
         ``EPISODES_PER_META_FILE`` episodes)."""
         pa = _pa()
         k = episode["episode_index"] // EPISODES_PER_META_FILE
-        if episode["episode_index"] % EPISODES_PER_META_FILE == 0:
-            self.totals.rows = []
-        self.totals.rows.append(episode)
+        rows = [] if episode["episode_index"] % EPISODES_PER_META_FILE == 0 else list(self.totals.rows)
         chunk, file = divmod(k, lerobot.CHUNKS_SIZE)
         episode["meta/episodes/chunk_index"], episode["meta/episodes/file_index"] = chunk, file
-        table = pa.Table.from_pylist(self.totals.rows)
+        rows.append(episode)
+        table = pa.Table.from_pylist(rows)
         table = table.cast(_episode_schema(table.schema))
         _write_parquet(table, self.root / lerobot.EPISODES_PATH.format(chunk_index=chunk, file_index=file))
+        self.totals.rows = rows
 
     def _write_meta(self, features: Mapping[str, Any]) -> None:
         t = self.totals

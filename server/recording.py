@@ -341,27 +341,28 @@ class Recorder:
             self.metrics.queue_bytes.set(self._queue.bytes)
             if item is _STOP:
                 for ep in list(self._open):
-                    self._finish(ep, "drain")
+                    self._safely(self._finish, ep, "drain")
                 return
             if item is not None:
-                self._safely(self._handle, item)
+                self._safely(self._handle, item.request.episode_id, item)
             if time.monotonic() - last_sweep >= SWEEP_S:
                 last_sweep = time.monotonic()
                 self._sweep_idle()
 
-    def _safely(self, fn: Callable[..., None], *args: Any) -> None:
-        """A failure to record is logged and drops that episode; it never stops the writer."""
+    def _safely(self, fn: Callable[..., None], ep: str, *args: Any) -> None:
+        """``fn(ep, *args)``; a failure is logged and that episode is not recorded (its later
+        calls are ignored until it is finished, then counted as ``error``); the writer goes on."""
         try:
-            fn(*args)
+            fn(ep, *args)
         except Exception:
-            ep = getattr(args[0], "request", None)
-            ep = getattr(ep, "episode_id", None)
             self.logger.exception("recording failed (episode %r); that episode is not recorded", ep)
-            if ep in self._open:
-                self._drop(self._open.pop(ep), "error")
+            episode = self._open.get(ep)
+            if episode is not None:
+                episode.refused = "error"
+                self._discard(episode)
 
-    def _handle(self, item: Recorded) -> None:
-        ep, label = item.request.episode_id, item.label
+    def _handle(self, ep: str, item: Recorded) -> None:
+        label = item.label
         principal = self.principal(item.ctx)
         if label == "reset" and not item.request.keep_step and ep in self._open:
             self._open[ep].dropped_calls += item.gaps
@@ -464,11 +465,10 @@ class Recorder:
     def _sweep_idle(self) -> None:
         now = self.clock()
         for ep in [e for e, o in self._open.items() if now - o.last_s >= self.config.idle_s]:
-            self._finish(ep, "idle")
+            self._safely(self._finish, ep, "idle")
 
     def _finish(self, ep: str, finish: str) -> None:
-        episode = self._open.pop(ep)
-        self.metrics.open.set(len(self._open))
+        episode = self._open[ep]
         if episode.refused is not None:
             self._drop(episode, episode.refused)
         elif episode.acts == 0:
@@ -477,6 +477,8 @@ class Recorder:
             self._commit(episode, finish)
         else:
             self._drop(episode, "disk_full")
+        del self._open[ep]
+        self.metrics.open.set(len(self._open))
 
     def _drop(self, episode: OpenEpisode, outcome: str) -> None:
         self._discard(episode)
