@@ -62,6 +62,7 @@ VERSION = 1
 FPS = 1  # one frame per call
 PARTIAL_DIR = ".t2mem-partial"
 EPISODES_PER_META_FILE = 1000
+META_SLACK = 64 << 10  # the metadata's growth by one episode, at most (a first episode's meta/: ~25 KiB)
 PNG_LEVEL = 1  # zlib level of the cameras' PNGs: fast, lossless
 CHUNK_KEY = "t2mem.actions"
 SCALARS = {  # shape-[1] frame features: (arrow alias, LeRobot dtype)
@@ -74,6 +75,7 @@ SCALARS = {  # shape-[1] frame features: (arrow alias, LeRobot dtype)
     "t2mem.image_mask": "bool",
     "t2mem.time_s": "float64",
 }
+STAT_COLUMNS = (lerobot.STATE_KEY, lerobot.ACTION_KEY, lerobot.DEMO_KEY, *lerobot.STANDARD_FEATURES)
 EPISODE_TEXT = ("t2mem/episode_id", "t2mem/principal", "t2mem/checkpoint", "t2mem/model_fingerprint")
 EPISODE_JSON = ("t2mem/principals", "t2mem/serving", "t2mem/interventions")
 FINISHES = ("end", "reset", "idle", "drain")
@@ -319,12 +321,12 @@ def merge_stats(a: Mapping[str, np.ndarray] | None, b: Mapping[str, np.ndarray])
 def table_stats(
     table: Any, spec: RecordSpec, hist: Mapping[str, np.ndarray]
 ) -> dict[str, dict[str, np.ndarray]]:
-    """One episode's stats: per camera from its histograms, per numeric column over its frames."""
+    """One episode's stats: per camera from its histograms, for each of ``STAT_COLUMNS`` over its
+    frames (the ``t2mem.*`` features have none: LeRobot needs none, and the action chunk's would
+    cost more than the frames of a short episode)."""
     n = table.num_rows
     stats = {lerobot.CAMERA_PREFIX + c: lerobot.image_stats(hist[c], n) for c in spec.cameras}
-    for name in table.column_names:
-        if name.startswith(lerobot.CAMERA_PREFIX):
-            continue
+    for name in STAT_COLUMNS:
         values = np.asarray(table.column(name).to_pylist(), np.float64)  # [N] or [N,D] or [N,H,A]
         shape = values.shape[1:]
         s = lerobot.vector_stats(values.reshape(n, -1))
@@ -419,11 +421,11 @@ class RecordedDataset:
         episode_index."""
         table = staged.close()
         e, n = self.totals.episodes, table.num_rows
+        meta_before = _dir_bytes(self.root / "meta")
         task_index = self._tasks(table.column("prompt").to_pylist())
         final = _final_table(table.drop_columns(["prompt"]), task_index, e, self.totals.frames, self.spec)
         stats = table_stats(final, self.spec, staged.hist)
         chunk, file = divmod(e, lerobot.CHUNKS_SIZE)
-        meta_before = _dir_bytes(self.root / "meta")
         data_path = self.root / lerobot.data_file(chunk, file)
         _write_parquet(final, data_path)
         staged.path.unlink(missing_ok=True)
@@ -483,6 +485,12 @@ class RecordedDataset:
             self.root / lerobot.T2MEM_PATH, {"format": FORMAT, "version": VERSION, **self.source}
         )
         lerobot._write_json(self.root / lerobot.INFO_PATH, info)
+
+    def commit_bytes(self, staged_bytes: int) -> int:
+        """At most how many bytes a commit of an open episode of ``staged_bytes`` adds while it
+        runs: its data file beside its partial one, the metadata files beside their new copies
+        (each is rewritten by a rename), a new row's growth."""
+        return staged_bytes + 2 * _dir_bytes(self.root / "meta") + META_SLACK
 
     def disk_bytes(self) -> int:
         """Bytes of every file under the recording."""

@@ -473,7 +473,7 @@ class Recorder:
             self._drop(episode, episode.refused)
         elif episode.acts == 0:
             self._drop(episode, "no_act")
-        elif self._check_bound(episode.bytes):
+        elif self._check_bound(self.dataset.commit_bytes(episode.bytes)):
             self._commit(episode, finish)
         else:
             self._drop(episode, "disk_full")
