@@ -31,6 +31,10 @@ write and a two-camera 224x224 uint8 observation (resized by the model to its in
   the server of the checkout whose environment PYTHON is (e.g. ``/path/to/other/.venv/bin/python``;
   same checkpoint, flags and machine), gRPC then HTTP, their Acts in alternating blocks: a change's
   before and after measured side by side, with their p50 and p99 ratios.
+* ``--versus-record``: the same, this checkout's server recording every episode
+  (``--record`` into a temporary directory) against one not recording; each episode is restarted
+  every ``--record-every`` Acts (between timed calls, on both servers), so the recorder commits
+  episodes while the Acts are timed. Printed beside: what the recorder wrote and dropped.
 
 Targets: gRPC overhead per Act <= 1.5x the bare echo floor at p50 and <= 2x at p99; HTTP within
 2x of its own floor; batching at 16 episodes >= 1.5x batching off.
@@ -331,11 +335,30 @@ def _overheads(
     return over, bare
 
 
+def restarting(
+    episode: SyncGrpcEpisode | SyncHttpEpisode, every: int | None
+) -> Callable[[], dict[str, float]]:
+    """A sampler of ``act_row(episode)`` that resets the episode (untimed) every ``every`` Acts."""
+    count = [0]
+
+    def sample() -> dict[str, float]:
+        if every and count[0] and count[0] % every == 0:
+            episode.reset()
+        count[0] += 1
+        return act_row(episode)
+
+    return sample
+
+
 def versus_overheads(
-    servers: Mapping[str, LocalServer], meta: pb.MetadataResponse, args: argparse.Namespace
+    servers: Mapping[str, LocalServer],
+    meta: pb.MetadataResponse,
+    args: argparse.Namespace,
+    restart_every: int | None = None,
 ) -> dict[str, dict[str, dict[str, float]]]:
     """Overhead figures per front-end and server: each server's Acts in blocks alternating with
-    the others' (``alternating_blocks``), one episode per server, the same request and spacing."""
+    the others' (``alternating_blocks``), one episode per server, the same request and spacing
+    (restarted every ``restart_every`` Acts, if given)."""
     obs = observation(meta, 0)
     gap_s, block_warmup = args.gap_ms / 1e3, max(1, args.warmup // args.blocks)
     out = {}
@@ -351,7 +374,7 @@ def versus_overheads(
         for frontend, eps in episodes.items():
             for episode in eps.values():
                 episode.reset()
-            samplers = {name: (lambda e=e: act_row(e)) for name, e in eps.items()}
+            samplers = {name: restarting(e, restart_every) for name, e in eps.items()}
             got = alternating_blocks(samplers, args.requests, block_warmup, gap_s, args.blocks)
             out[frontend] = {name: overhead_figures(rows) for name, rows in got.items()}
     return out
@@ -371,6 +394,48 @@ def versus(args: argparse.Namespace) -> None:
         f"vs the server of {args.versus}; {args.requests} requests each, {args.gap_ms:g} ms apart, in "
         f"{args.blocks} alternating blocks; medians of the parts:"
     )
+    print_versus(figures, "this", "versus")
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+
+
+def versus_record(args: argparse.Namespace) -> None:
+    """``--versus-record``: a recording server's overhead beside a server that does not record."""
+    import tempfile
+
+    print(f"CPU: {cpu_name()}; load average at start: {os.getloadavg()[0]:.2f}")
+    with tempfile.TemporaryDirectory(prefix="t2mem-bench-record-") as tmp:
+        record = ["--record", str(Path(tmp) / "recorded")]
+        with (
+            serving(args.ckpt, args.threads, "--max-batch", "16", *record) as recording,
+            serving(args.ckpt, args.threads, "--max-batch", "16") as plain,
+        ):
+            meta = asyncio.run(_metadata(recording))
+            figures = versus_overheads({"record": recording, "off": plain}, meta, args, args.record_every)
+            metrics = httpx.get(f"{recording.http_address}/metrics").text
+        print(
+            f"Server overhead per Act (round trip - model compute), recording on (--record) vs off; "
+            f"{args.requests} requests each, {args.gap_ms:g} ms apart, in {args.blocks} alternating blocks, "
+            f"episodes restarted every {args.record_every} Acts; medians of the parts:"
+        )
+        print_versus(figures, "record", "off")
+        print("recorder: " + ", ".join(f"{k} {v:g}" for k, v in _record_counts(metrics).items()))
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+
+
+def _record_counts(metrics: str) -> dict[str, float]:
+    """The recorder's counters in a /metrics text (episodes by outcome, dropped calls, bytes)."""
+    out = {}
+    for line in metrics.splitlines():
+        if line.startswith(
+            ("t2mem_record_episodes_total", "t2mem_record_dropped_calls_total", "t2mem_record_bytes")
+        ):
+            name, value = line.rsplit(" ", 1)
+            out[name.removeprefix("t2mem_record_")] = float(value)
+    return out
+
+
+def print_versus(figures: Mapping[str, Mapping[str, Mapping[str, float]]], a: str, b: str) -> None:
+    """The versus table: per front-end and server the overhead's p50 / p99 and the parts, then a / b."""
     header = (
         f"{'front-end':<10}{'server':<8}{'p50 ms':>8}{'p99 ms':>8} | {'round trip':>10}{'compute':>9}"
         f"{'queue':>7}{'decode':>8}{'in server':>10}{'wire+client':>12}"
@@ -384,10 +449,12 @@ def versus(args: argparse.Namespace) -> None:
                 f"{o['rtt']:>10.2f}{o['compute']:>9.2f}{o['queue']:>7.2f}{o['decode']:>8.2f}{o['in_server']:>10.2f}{o['outside']:>12.2f}"
             )
     for frontend, by_server in figures.items():
-        a, b = by_server["this"], by_server["versus"]
-        p50, p99 = a["p50"] / b["p50"], a["p99"] / b["p99"]
-        print(f"{frontend}: this / versus overhead p50 {p50:.2f}x, p99 {p99:.2f}x")
-    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+        x, y = by_server[a], by_server[b]
+        p50, p99 = x["p50"] / y["p50"], x["p99"] / y["p99"]
+        rtt = x["rtt"] / y["rtt"]
+        print(
+            f"{frontend}: {a} / {b} overhead p50 {p50:.2f}x, p99 {p99:.2f}x; round trip (median) {rtt:.2f}x"
+        )
 
 
 FLOOD_REQUESTS = 32
@@ -508,6 +575,12 @@ def main(argv: list[str] | None = None) -> None:
         help="only the server overhead, against the server of the checkout whose environment this "
         "interpreter is (a before/after in alternating blocks)",
     )
+    p.add_argument(
+        "--versus-record",
+        action="store_true",
+        help="only the server overhead, recording on (--record) vs off, in alternating blocks",
+    )
+    p.add_argument("--record-every", type=int, default=32, help="--versus-record: Acts per recorded episode")
     args = p.parse_args(argv)
     if args.blocks < 1:
         p.error(f"--blocks: expected an integer >= 1, got {args.blocks}")
@@ -522,6 +595,9 @@ def main(argv: list[str] | None = None) -> None:
 
     if args.versus is not None:
         versus(args)
+        return
+    if args.versus_record:
+        versus_record(args)
         return
     print(f"load average at start: {os.getloadavg()[0]:.2f} (machine: {os.cpu_count()} CPUs)")
     runs: dict[tuple[int, str], list[tuple[float, float]]] = {}

@@ -77,3 +77,33 @@ def test_the_compute_echoes_compute_comes_from_acts_spaced_as_the_timed_ones(mon
     got = bench_server._spaced_compute(episode, acts=3, gap_s=0.02)
     assert got == [0.5, 0.5, 0.5]  # each Act's reported model compute
     assert slept == [0.02] * 3
+
+
+def test_versus_record_restarts_each_episode_between_timed_acts(monkeypatch):
+    """``--versus-record``: the episode is reset every N Acts, before an Act and outside its timing."""
+    clock = [0.0]
+    monkeypatch.setattr(bench_server.time, "perf_counter", lambda: clock[0])
+    episode = _ClockedEpisode(clock)
+    events = []
+    episode.reset = lambda: events.append("reset")
+    real_send = episode.send
+    episode.send = lambda request: (events.append("act"), real_send(request))[1]
+    sample = bench_server.restarting(episode, 2)
+    rows = [sample() for _ in range(5)]
+    assert events == ["act", "act", "reset", "act", "act", "reset", "act"]
+    assert all(r["rtt"] == pytest.approx(_ClockedEpisode.SEND_MS) for r in rows)
+
+
+def test_the_recorders_counters_are_read_from_the_metrics_text():
+    text = (
+        't2mem_record_episodes_total{outcome="written"} 12.0\n'
+        't2mem_record_episodes_total{outcome="disk_full"} 0.0\n'
+        "t2mem_record_dropped_calls_total 3.0\nt2mem_record_bytes 4096.0\nt2mem_queue_depth 1.0\n"
+    )
+    got = bench_server._record_counts(text)
+    assert got == {
+        'episodes_total{outcome="written"}': 12.0,
+        'episodes_total{outcome="disk_full"}': 0.0,
+        "dropped_calls_total": 3.0,
+        "bytes": 4096.0,
+    }
