@@ -3,7 +3,7 @@
 The layout is LeRobot's v3.0 (``t2mem.train.lerobot``), with the cameras as LeRobot "image"
 features (PNG bytes in the rows: lossless, so a replay sees the observations bit for bit) and one
 data file per episode. One frame is one served step call (an Observe or an Act), in step order;
-``timestamp`` counts calls (``fps`` 1), the wall clock is ``t2mem.time_s``::
+``timestamp`` counts calls (``fps`` 1), the wall clock is ``t2mem.time_us``::
 
     observation.images.<camera>   image  [H,W,3]   as received (PNG; H, W fixed per dataset)
     observation.state             float32 [P]      as received (not normalized)
@@ -20,7 +20,9 @@ data file per episode. One frame is one served step call (an Observe or an Act),
     t2mem.image_shown             bool [C]         per camera: shown (false: masked out)
     t2mem.image_mask              bool             the observation carried an image_mask
     t2mem.timings_ms              float32 [T]      the reply's timings (``TIMING_FIELDS``)
-    t2mem.time_s                  float64          wall clock (Unix s) when the reply went out
+    t2mem.time_us                 int64            wall clock (Unix, microseconds) at the reply
+                                                   (integral: LeRobot's items hold floats as
+                                                   float32, 2 min apart at today's clock)
     timestamp frame_index episode_index index task_index    (LeRobot's; the task is the prompt)
 
 The episode row (meta/episodes) adds ``t2mem/episode_id``, ``t2mem/principal`` (who started it:
@@ -73,7 +75,7 @@ SCALARS = {  # shape-[1] frame features: (arrow alias, LeRobot dtype)
     "t2mem.writes_enabled": "bool",
     "t2mem.noise_seed": "int64",
     "t2mem.image_mask": "bool",
-    "t2mem.time_s": "float64",
+    "t2mem.time_us": "int64",
 }
 STAT_COLUMNS = (lerobot.STATE_KEY, lerobot.ACTION_KEY, lerobot.DEMO_KEY, *lerobot.STANDARD_FEATURES)
 EPISODE_TEXT = ("t2mem/episode_id", "t2mem/principal", "t2mem/checkpoint", "t2mem/model_fingerprint")
@@ -231,7 +233,7 @@ def frame_row(spec: RecordSpec, frame: Frame, demo: bool) -> dict[str, Any]:
         "t2mem.writes_enabled": frame.writes_enabled,
         "t2mem.noise_seed": seed_to_column(frame.noise_seed),
         "t2mem.image_mask": frame.image_mask is not None,
-        "t2mem.time_s": frame.time_s,
+        "t2mem.time_us": round(frame.time_s * 1e6),
         "t2mem.image_shown": [bool(shown.get(c, True)) for c in spec.cameras],
         "t2mem.timings_ms": [float(frame.timings.get(k, 0.0)) for k in TIMING_FIELDS],
         "prompt": frame.prompt,
@@ -712,5 +714,5 @@ def _frame(spec: RecordSpec, tasks: Mapping[int, str], r: Mapping[str, Any], whe
         write=bool(r["t2mem.write"]), wrote=bool(r["t2mem.wrote"]),
         writes_enabled=bool(r["t2mem.writes_enabled"]), noise_seed=seed,
         actions=actions if r["t2mem.act"] else None,
-        timings=dict(zip(TIMING_FIELDS, r["t2mem.timings_ms"])), time_s=float(r["t2mem.time_s"]),
+        timings=dict(zip(TIMING_FIELDS, r["t2mem.timings_ms"])), time_s=int(r["t2mem.time_us"]) / 1e6,
     )  # fmt: skip
