@@ -14,7 +14,8 @@ error it gets back. ``run`` does the rest, the same for every front-end:
 4. metrics (bounded labels: front-end, call, code) and the audit hook of calls that change an
    episode from outside the robot loop (``CallSpec.changes``);
 5. the recorder (``t2mem_server.hooks.CallRecorder``): it admits the parsed request before the
-   engine and records the successful call with the metrics, after the reply was handed on.
+   engine, hears when the engine is done with it, and records the successful call with the
+   metrics, after the reply was handed on.
 """
 
 from __future__ import annotations
@@ -147,13 +148,14 @@ class CallRunner:
         """
         started = time.perf_counter()
         label = call.label
-        held = 0
+        held, admitted = 0, False
         try:
             if self.draining:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
             held = self.budget.admit(size)
             request = self.recorder.admit(call, parse_request(call, await decode(), self.rules.check))
+            admitted = True
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
             reply = await self.engine.submit(call, request, timings)
@@ -163,6 +165,8 @@ class CallRunner:
             raise err from None
         finally:
             self.budget.release(held)
+            if admitted:
+                self.recorder.finished(call)
         timings["total_ms"] = (time.perf_counter() - started) * 1e3
         if self.audit is not None and call.changes:
             self.audit(label, request.episode_id, ctx)

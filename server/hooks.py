@@ -26,8 +26,9 @@ write), implemented by ``t2mem_server.metrics.ServerMetrics``. ``BatchTrace``: a
 over batches (``t2mem_server.profiling.TraceWindow``).
 
 ``CallRecorder``: the call runner's (``t2mem_server.calls``), on the event loop: ``admit`` a parsed
-request before the engine sees it (it may return another: a noise seed filled in), ``record`` a
-successful call after its reply was handed to its transport (it must not block). Implemented by
+request before the engine sees it (it may return another: a noise seed filled in), ``finished``
+once the engine is done with an admitted call (replied or failed), ``record`` a successful call
+after its reply was handed to its transport. None of them may block. Implemented by
 ``t2mem_server.recording.Recorder`` (``t2mem-serve --record``).
 """
 
@@ -125,6 +126,8 @@ class NoTrace:
 class CallRecorder(Protocol):
     def admit(self, call: Any, request: Any) -> Any: ...
 
+    def finished(self, call: Any) -> None: ...
+
     def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None: ...
 
 
@@ -133,6 +136,9 @@ class NoRecorder:
 
     def admit(self, call: Any, request: Any) -> Any:
         return request
+
+    def finished(self, call: Any) -> None:
+        pass
 
     def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None:
         pass

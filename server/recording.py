@@ -2,7 +2,7 @@
 (``t2mem_server.recorded``), off the replies' path and within a disk bound.
 
 The hook (``Recorder``, given to the call runner at construction: ``t2mem_server.hooks``) meets
-each call twice, on the event loop:
+each call on the event loop:
 
 * ``admit``, after the request is parsed: an Act without ``noise_seed`` gets one (64 random bits,
   one per Act), so the noise the engine draws is the seeded noise of a recorded seed and a replay
@@ -22,6 +22,12 @@ finishes it: it is committed to the dataset. An episode is also finished by a ne
 ID, by ``idle_s`` without a call (``finish`` "idle") and by the drain ("drain"). Episodes with no
 Act are not written (nothing was served to act on; counted as ``no_act``), nor are those whose
 images differ in size from the recording's (``image_shape``).
+
+The writer takes its next call once no call is in the engine (the hook's third entry,
+``finished``, counts them out), or after ``defer_s`` (0.25 s) of a busy engine, or at once while
+the queue is more than half full: its work (PNG encoding, a few ms of CPU per 224x224 camera;
+a commit) falls between calls, where a robot executing its chunk leaves time, rather than
+beside a batch's compute on a machine with no core to spare.
 
 The disk bound (``max_bytes``, ``--record-max-gb``): the recording's files, open episodes
 included, never pass it. When a frame or a commit would, recording pauses: the episodes open then
@@ -76,6 +82,7 @@ class RecordConfig:
     max_bytes: int | None = 10 * _GIB  # None: no bound
     queue_bytes: int = 256 * _MIB  # calls waiting for the writer, by their images' bytes
     idle_s: float = 600.0  # an episode without a call this long is finished ("idle")
+    defer_s: float = 0.25  # the writer waits at most this long for the engine to be idle
 
     def __post_init__(self) -> None:
         if self.max_bytes is not None and self.max_bytes < 1:
@@ -84,6 +91,8 @@ class RecordConfig:
             raise ValueError(f"--record-queue-mb: expected a size > 0, got {self.queue_bytes} bytes")
         if not self.idle_s > 0:
             raise ValueError(f"--record-idle-s: expected a number > 0, got {self.idle_s:g}")
+        if not self.defer_s >= 0:
+            raise ValueError(f"defer_s: expected a number >= 0, got {self.defer_s:g}")
 
 
 def principal_name(auth: Authenticator | None) -> Callable[[Any], str]:
@@ -276,6 +285,9 @@ class Recorder:
         self._gaps: dict[str, int] = {}  # loop side: dropped calls per episode, not yet reported
         self._dropped_since_log, self._last_log = 0, 0.0
         self._open_bytes = 0  # the open episodes' partial files
+        self._in_engine = 0  # calls admitted and not finished (the loop's count)
+        self._engine_idle = threading.Event()  # set while _in_engine is 0
+        self._engine_idle.set()
         self.paused = False
         self.written = 0
         self._thread = threading.Thread(target=self._run, name="t2mem-record", daemon=True)
@@ -284,10 +296,20 @@ class Recorder:
     # -- the event loop's side ------------------------------------------------------------------
 
     def admit(self, call: CallSpec, request: Request) -> Request:
-        """An Act without a noise seed gets one (64 random bits)."""
+        """An Act without a noise seed gets one (64 random bits). The call is in the engine
+        until ``finished``."""
+        self._in_engine += 1
+        self._engine_idle.clear()
         if isinstance(request, ActRequest) and request.noise_seed is None:
             return dataclasses.replace(request, noise_seed=secrets.randbits(64))
         return request
+
+    def finished(self, call: CallSpec) -> None:
+        """An admitted call is done in the engine (replied or failed)."""
+        self._in_engine -= 1
+        if self._in_engine <= 0:
+            self._in_engine = 0
+            self._engine_idle.set()
 
     def record(
         self, call: CallSpec, request: Request, reply: Reply, timings: dict[str, float], ctx: Any
@@ -344,10 +366,18 @@ class Recorder:
                     self._safely(self._finish, ep, "drain")
                 return
             if item is not None:
+                self._defer()
                 self._safely(self._handle, item.request.episode_id, item)
             if time.monotonic() - last_sweep >= SWEEP_S:
                 last_sweep = time.monotonic()
                 self._sweep_idle()
+
+    def _defer(self) -> None:
+        """Wait, at most ``defer_s``, until no call is in the engine, so that the images are
+        encoded and the files written between calls rather than beside a batch's compute; not
+        while the queue is more than half full (a busy server's calls are written anyway)."""
+        if self._queue.bytes <= self.config.queue_bytes // 2:
+            self._engine_idle.wait(self.config.defer_s)
 
     def _safely(self, fn: Callable[..., None], ep: str, *args: Any) -> None:
         """``fn(ep, *args)``; a failure is logged and that episode is not recorded (its later

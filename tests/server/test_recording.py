@@ -77,6 +77,7 @@ class Robot:
 
     def _call(self, name: str, request: Any, reply: Any) -> Any:
         request = self.rec.admit(CALLS[name], request)
+        self.rec.finished(CALLS[name])
         self.rec.record(CALLS[name], request, reply, {"total_ms": 1.5, "decode_ms": 0.25}, self.ctx)
         return request
 
@@ -365,6 +366,38 @@ def test_a_full_queue_drops_calls_never_blocks_and_marks_the_episode(tmp_path, c
     rec.close()
     [row] = _rows(tmp_path / "rec")
     assert row["t2mem/complete"] is False and row["t2mem/dropped_calls"] >= 1
+
+
+def test_the_writer_waits_while_a_call_is_in_the_engine(tmp_path):
+    registry = CollectorRegistry()
+    rec = recorder(tmp_path / "rec", registry, defer_s=30.0)
+    busy = rec.admit(CALLS["Act"], ActRequest("other", 0, None, True, 1))  # in the engine
+    one_episode(rec, "ep-0")
+    time.sleep(1.0)
+    assert not (tmp_path / "rec" / PARTIAL_DIR).is_dir() or not any(
+        (tmp_path / "rec" / PARTIAL_DIR).iterdir()
+    )
+    assert sample(registry, "t2mem_record_queue_bytes") > 0  # every call waits in the queue
+    rec.finished(CALLS["Act"])  # the engine is idle: the writer goes on
+    assert busy.noise_seed == 1
+    deadline = time.monotonic() + 30
+    while sample(registry, "t2mem_record_episodes_total", outcome="written") < 1:
+        assert time.monotonic() < deadline, "not written once the engine was idle"
+        time.sleep(0.05)
+    rec.close()
+    assert [e.episode_id for e in read_episodes(tmp_path / "rec")] == ["ep-0"]
+
+
+def test_a_busy_engine_delays_the_writer_by_at_most_defer_s(tmp_path):
+    registry = CollectorRegistry()
+    rec = recorder(tmp_path / "rec", registry, defer_s=0.05)
+    rec.admit(CALLS["Act"], ActRequest("other", 0, None, True, 1))  # never finished
+    one_episode(rec, "ep-0")
+    deadline = time.monotonic() + 30
+    while sample(registry, "t2mem_record_episodes_total", outcome="written") < 1:
+        assert time.monotonic() < deadline, "a busy engine held the writer back for good"
+        time.sleep(0.05)
+    rec.close()
 
 
 def test_the_disk_bound_pauses_recording_and_what_is_there_stays_readable(tmp_path, caplog):

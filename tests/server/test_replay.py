@@ -66,6 +66,7 @@ def serve_and_record(
     async def call(name: str, request: Any, otherwise: bool = False) -> Any:
         request = rec.admit(CALLS[name], request)
         reply = await server.engine.submit(CALLS[name], request, dict.fromkeys(TIMING_FIELDS, 0.0))
+        rec.finished(CALLS[name])
         recorded = reply
         if otherwise:
             actions = np.array(reply.actions, np.float32)
