@@ -113,6 +113,12 @@ LEFT_OUT = {
     "mujoco but imported by nothing here",
 }
 
+# Imported only by scripts that made committed golden figures once, in an environment of their
+# own (the real implementation a figure is checked against): never installed by the project.
+REFERENCE_ONLY = {
+    "openpi": "openpi's PyTorch π0.5, for t2mem/testdata/make_pi05_golden.py and make_preset_golden.py",
+}
+
 # What this file imports beyond the standard library: held wherever pip runs (pip carries packaging).
 INSTALLER = frozenset({"pip", "packaging"})
 
@@ -215,8 +221,9 @@ def third_party_imports(root: Path = ROOT, folders: Iterable[str] = SOURCE_FOLDE
 
 def uncovered_imports(imports: Mapping[str, set[str]], requirements: Iterable[Requirement]) -> list[str]:
     """``"dist (files)"`` for each imported distribution that no requirement names and neither
-    ``LEFT_OUT`` nor ``INSTALLER`` lists: the bundle would not hold it, and nothing says why."""
-    named = {canonicalize_name(r.name) for r in requirements} | set(LEFT_OUT) | INSTALLER
+    ``LEFT_OUT``, ``REFERENCE_ONLY`` nor ``INSTALLER`` lists: the bundle would not hold it, and
+    nothing says why."""
+    named = {canonicalize_name(r.name) for r in requirements} | set(LEFT_OUT) | set(REFERENCE_ONLY) | INSTALLER
     return [
         f"{dist} ({', '.join(sorted(files))})" for dist, files in sorted(imports.items()) if dist not in named
     ]
@@ -412,7 +419,7 @@ def download(dest: Path, python: str, root: Path = ROOT) -> int:
     build = build_requirements(pyproject)
     uncovered = uncovered_imports(third_party_imports(root), [r for _, r in reqs])
     if uncovered:
-        print("gpu_bundle: imported but neither required (pyproject.toml) nor LEFT_OUT:", file=sys.stderr)
+        print("gpu_bundle: imported but neither required (pyproject.toml) nor LEFT_OUT nor REFERENCE_ONLY:", file=sys.stderr)
         print("\n".join(f"  {u}" for u in uncovered), file=sys.stderr)
         return 1
     # what the image lacks, the fallbacks, the backend (whatever the image holds: pip's isolated
