@@ -223,7 +223,8 @@ def uncovered_imports(imports: Mapping[str, set[str]], requirements: Iterable[Re
     """``"dist (files)"`` for each imported distribution that no requirement names and neither
     ``LEFT_OUT``, ``REFERENCE_ONLY`` nor ``INSTALLER`` lists: the bundle would not hold it, and
     nothing says why."""
-    named = {canonicalize_name(r.name) for r in requirements} | set(LEFT_OUT) | set(REFERENCE_ONLY) | INSTALLER
+    named = {canonicalize_name(r.name) for r in requirements} | INSTALLER
+    named |= set(LEFT_OUT) | set(REFERENCE_ONLY)
     return [
         f"{dist} ({', '.join(sorted(files))})" for dist, files in sorted(imports.items()) if dist not in named
     ]
@@ -419,7 +420,10 @@ def download(dest: Path, python: str, root: Path = ROOT) -> int:
     build = build_requirements(pyproject)
     uncovered = uncovered_imports(third_party_imports(root), [r for _, r in reqs])
     if uncovered:
-        print("gpu_bundle: imported but neither required (pyproject.toml) nor LEFT_OUT nor REFERENCE_ONLY:", file=sys.stderr)
+        print(
+            "gpu_bundle: imported but neither required (pyproject.toml) nor LEFT_OUT nor REFERENCE_ONLY:",
+            file=sys.stderr,
+        )
         print("\n".join(f"  {u}" for u in uncovered), file=sys.stderr)
         return 1
     # what the image lacks, the fallbacks, the backend (whatever the image holds: pip's isolated
