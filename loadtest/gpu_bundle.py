@@ -121,6 +121,9 @@ REFERENCE_ONLY = {
 
 # What this file imports beyond the standard library: held wherever pip runs (pip carries packaging).
 INSTALLER = frozenset({"pip", "packaging"})
+REFERENCE_ONLY["lerobot"] = (
+    "LeRobot 0.6.1's LeRobotDataset, for tests/server/recording_golden/make_golden.py (Python 3.12, own venv)"
+)
 
 # Import name -> distribution, where they differ (otherwise the import name with "-" for "_").
 IMPORT_NAMES = {

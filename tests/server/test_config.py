@@ -19,8 +19,8 @@ NO_TOKEN_ENV = ("T2MEM_TOKEN", "T2MEM_TOKEN_FILE", "T2MEM_FUSED_WRITE")
 KEY = b"a-secret-snapshot-key-for-tests"
 # cli.py's functions that read the parsed command line: the config builder
 BUILDER = {"parse_args", "_check_flags", "_environment_defaults", "_check_exposure", "token_source"}
-BUILDER |= {"server_config", "_sessions", "_network"}
-OWN_COMMANDS = {"cli.py", "deploy.py", "fleet.py"}  # t2mem-serve, the deploy files, t2mem-fleet
+BUILDER |= {"server_config", "_sessions", "_network", "_record"}
+OWN_COMMANDS = {"cli.py", "deploy.py", "fleet.py", "replay.py"}  # commands: serve, deploy, fleet, replay
 
 
 @pytest.fixture(autouse=True)
