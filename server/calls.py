@@ -148,14 +148,15 @@ class CallRunner:
         """
         started = time.perf_counter()
         label = call.label
-        held, admitted = 0, False
+        held = 0
+        in_recorder = False  # the recorder admitted the call: it hears when the engine is done
         try:
             if self.draining:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
             held = self.budget.admit(size)
             request = self.recorder.admit(call, parse_request(call, await decode(), self.rules.check))
-            admitted = True
+            in_recorder = True
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
             reply = await self.engine.submit(call, request, timings)
@@ -165,7 +166,7 @@ class CallRunner:
             raise err from None
         finally:
             self.budget.release(held)
-            if admitted:
+            if in_recorder:
                 self.recorder.finished(call)
         timings["total_ms"] = (time.perf_counter() - started) * 1e3
         if self.audit is not None and call.changes:
