@@ -26,12 +26,18 @@ hook               thread       when
 ``EngineMetrics``: queue depth, batch sizes and the stages measured off a reply's path (an Act's
 write), implemented by ``t2mem_server.metrics.ServerMetrics``. ``BatchTrace``: a profiler window
 over batches (``t2mem_server.profiling.TraceWindow``).
+
+``CallRecorder``: the call runner's (``t2mem_server.calls``), on the event loop: ``admit`` a parsed
+request before the engine sees it (it may return another: a noise seed filled in), ``finished``
+once the engine is done with an admitted call (replied or failed), ``record`` a successful call
+after its reply was handed to its transport. None of them may block. Implemented by
+``t2mem_server.recording.Recorder`` (``t2mem-serve --record``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable, Iterable, Sequence
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
     import torch
@@ -131,6 +137,28 @@ class NoTrace:
         pass
 
 
+class CallRecorder(Protocol):
+    def admit(self, call: Any, request: Any) -> Any: ...
+
+    def finished(self, call: Any) -> None: ...
+
+    def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None: ...
+
+
+class NoRecorder:
+    """Records nothing; admits every request as it is."""
+
+    def admit(self, call: Any, request: Any) -> Any:
+        return request
+
+    def finished(self, call: Any) -> None:
+        pass
+
+    def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None:
+        pass
+
+
 LOCAL = LocalReplica()
 NO_METRICS = NoMetrics()
 NO_TRACE = NoTrace()
+NO_RECORDER = NoRecorder()
