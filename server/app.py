@@ -101,11 +101,7 @@ def build_server(config: ServerConfig) -> Server:
     store = _session_store(policy, config.sessions, replies)
     try:
         metrics = ServerMetrics(store)
-        auth = None
-        if tokens is not None:
-            auth = Authenticator(
-                config.auth.source, tokens=tokens, counter=metrics, backoff=config.auth.backoff
-            )
+        auth = _authenticator(config.auth, tokens, metrics)
         trace = _trace(config.profile)
         fleet = config.fleet
         replication = _replication(fleet, store, metrics, policy) if fleet is not None else None
@@ -129,6 +125,13 @@ def build_server(config: ServerConfig) -> Server:
         store.close()
         raise
     return Server(config, store, engine, runner, metrics, auth, replication, openpi_map, recorder)
+
+
+def _authenticator(auth: AuthConfig, tokens: TokenSet | None, metrics: ServerMetrics) -> Authenticator | None:
+    """The token check (None where the server runs without tokens)."""
+    if tokens is None:
+        return None
+    return Authenticator(auth.source, tokens=tokens, counter=metrics, backoff=auth.backoff)
 
 
 def _tokens(auth: AuthConfig) -> TokenSet | None:
