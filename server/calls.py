@@ -14,7 +14,10 @@ error it gets back. ``run`` does the rest, the same for every front-end:
 3. the engine (``Engine.submit``: the engine method the call's ``CallSpec.entry`` names), whose
    reply carries the call's timings;
 4. metrics (bounded labels: front-end, call, code) and the audit hook of calls that change an
-   episode from outside the robot loop (``CallSpec.changes``).
+   episode from outside the robot loop (``CallSpec.changes``);
+5. the recorder (``t2mem_server.hooks.CallRecorder``): it admits the parsed request before the
+   engine, hears when the engine is done with it, and records the successful call with the
+   metrics, after the reply was handed on.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from t2mem_protos.messages import TIMING_FIELDS, Reply
 from t2mem_server.engine import Engine
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import Limits
+from t2mem_server.hooks import NO_RECORDER, CallRecorder
 from t2mem_server.observations import ObservationRules
 
 
@@ -44,11 +48,11 @@ class CallContext:
     authorization: str | None = None
 
 
-# From this size a request is validated and resized off the event loop (a thread hop costs tens of
-# microseconds; a 1 MiB request's validation and resize cost milliseconds, and below it the images
-# are small: two 320x180 cameras are 0.33 MiB).
-OFF_LOOP_BYTES = 1 << 20
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
+# From this size a request body is decoded, validated and its images resized on a worker thread
+# (a thread hop costs tens of microseconds; a large body's decode, validation and resize cost
+# milliseconds: two 1280x720 cameras' resize 38 ms).
+OFF_LOOP_BYTES = 256 << 10
 Decode = Callable[[], Awaitable[Mapping[str, Any]]]
 
 
@@ -121,8 +125,10 @@ class CallRunner:
         *,
         max_inflight_bytes: int | None = None,
         audit: Audit | None = None,
+        recorder: CallRecorder = NO_RECORDER,
     ) -> None:
         self.engine = engine
+        self.recorder = recorder
         self.rules = rules
         self.limits = limits
         self.metrics = metrics
@@ -140,25 +146,28 @@ class CallRunner:
         elsewhere); calls already admitted finish."""
         self.draining = True
 
-    async def run(self, call: CallSpec, decode: Decode, size: int, ctx: CallContext) -> Reply:
+    async def run(
+        self, call: CallSpec, decode: Decode, size: int, ctx: CallContext, *, admitted: bool = False
+    ) -> Reply:
         """The reply dataclass of ``call``, or raises its protocol error (counted either way).
 
         ``size`` is the request's size in bytes as received or declared (checked against the call's
         limit and the byte budget before ``decode`` runs); ``decode()`` returns its fields.
+        ``admitted``: the caller already holds ``size`` bytes of the budget for this request (the
+        openpi port admits a frame when it is read, before its episode controls run).
         """
         started = time.perf_counter()
         label = call.label
         held = 0
+        in_recorder = False  # the recorder admitted the call: it hears when the engine is done
         try:
             if self.draining:
                 raise unavailable("server: shutting down, accepting no new calls")
             self.limits.check(label, size)
-            held = self.budget.admit(size)
-            fields = await decode()
-            if size >= OFF_LOOP_BYTES:
-                request = await asyncio.to_thread(parse_request, call, fields, self.rules.check_resized)
-            else:
-                request = parse_request(call, fields, self.rules.check)
+            if not admitted:
+                held = self.budget.admit(size)
+            request = self.recorder.admit(call, await self._parse(call, await decode(), size))
+            in_recorder = True
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
             reply = await self.engine.submit(call, request, timings)
@@ -168,17 +177,39 @@ class CallRunner:
             raise err from None
         finally:
             self.budget.release(held)
+            if in_recorder:
+                self.recorder.finished(call)
         timings["total_ms"] = (time.perf_counter() - started) * 1e3
         if self.audit is not None and call.changes:
             self.audit(label, request.episode_id, ctx)
         # The success's metrics are recorded on the loop's next turn: after the front-end has
         # encoded the reply and handed it to its transport, before the loop reads anything new.
-        asyncio.get_running_loop().call_soon(self._record_ok, ctx.frontend, label, timings)
+        asyncio.get_running_loop().call_soon(self._record_ok, call, request, reply, timings, ctx)
         return reply
 
-    def _record_ok(self, frontend: str, label: str, timings: dict[str, float]) -> None:
-        self.metrics.count(frontend, label, "ok")
-        self.metrics.observe_timings(label, timings)
+    async def _parse(self, call: CallSpec, fields: Mapping[str, Any], size: int) -> Any:
+        """``call``'s request from its decoded fields: validated on the event loop for a body under
+        ``OFF_LOOP_BYTES``, else validated and its images resized on a worker thread."""
+        if size < OFF_LOOP_BYTES:
+            return parse_request(call, fields, self.rules.check)
+        return await asyncio.to_thread(parse_request, call, fields, self.rules.check_resized)
+
+    def _record_ok(
+        self, call: CallSpec, request: Any, reply: Reply, timings: dict[str, float], ctx: CallContext
+    ) -> None:
+        self.metrics.count(ctx.frontend, call.label, "ok")
+        self.metrics.observe_timings(call.label, timings)
+        self.recorder.record(call, request, reply, timings, ctx)
+
+
+async def decode_body(size: int, decode: Callable[..., Any], *args: Any) -> Any:
+    """``decode(*args)``: on the event loop for a body under ``OFF_LOOP_BYTES``, else on a worker
+    thread, so that health checks and other episodes' calls are answered meanwhile. The decoders
+    are pure functions of the bytes (``t2mem_protos.wire``, ``t2mem_protos.bounds``) whose work is
+    bounded before they build anything; a thread only keeps their milliseconds off the loop."""
+    if size < OFF_LOOP_BYTES:
+        return decode(*args)
+    return await asyncio.to_thread(decode, *args)
 
 
 def unavailable(message: str) -> T2MemError:

@@ -14,6 +14,8 @@ hook               thread       when
 ``before_call``    worker       before the call touches its episode (lease, restore-on-miss);
                                 may raise (the call fails, the episode unchanged)
 ``step_answered``  worker       an Observe/Act of a new step is about to be answered
+``wrote``          worker       a step's memory write landed: its bindings K, V (per layer
+                                ``[1,H,N,d]``, not to be modified) and the kernel path it took
 ``after_steps``    worker       the batch's sessions are released (export, queue the stores)
 ``changed``        worker       a call that changes an episode from outside the robot loop
                                 (``CallSpec.changes``) ran: ``then(error)`` answers it once stored
@@ -24,12 +26,21 @@ hook               thread       when
 ``EngineMetrics``: queue depth, batch sizes and the stages measured off a reply's path (an Act's
 write), implemented by ``t2mem_server.metrics.ServerMetrics``. ``BatchTrace``: a profiler window
 over batches (``t2mem_server.profiling.TraceWindow``).
+
+``CallRecorder``: the call runner's (``t2mem_server.calls``), on the event loop: ``admit`` a parsed
+request before the engine sees it (it may return another: a noise seed filled in), ``finished``
+once the engine is done with an admitted call (replied or failed), ``record`` a successful call
+after its reply was handed to its transport. None of them may block. Implemented by
+``t2mem_server.recording.Recorder`` (``t2mem-serve --record``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Awaitable, Callable, Iterable
-from typing import Protocol
+from collections.abc import Awaitable, Callable, Iterable, Sequence
+from typing import TYPE_CHECKING, Any, Protocol
+
+if TYPE_CHECKING:
+    import torch
 
 Then = Callable[[BaseException | None], None]
 
@@ -40,6 +51,10 @@ class Replica(Protocol):
     def before_call(self, call: str, episode_id: str) -> None: ...
 
     def step_answered(self, episode_id: str, step: int) -> None: ...
+
+    def wrote(
+        self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
+    ) -> None: ...
 
     def after_steps(self, episode_ids: Iterable[str]) -> None: ...
 
@@ -60,6 +75,11 @@ class LocalReplica:
         pass
 
     def step_answered(self, episode_id: str, step: int) -> None:
+        pass
+
+    def wrote(
+        self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
+    ) -> None:
         pass
 
     def after_steps(self, episode_ids: Iterable[str]) -> None:
@@ -117,6 +137,28 @@ class NoTrace:
         pass
 
 
+class CallRecorder(Protocol):
+    def admit(self, call: Any, request: Any) -> Any: ...
+
+    def finished(self, call: Any) -> None: ...
+
+    def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None: ...
+
+
+class NoRecorder:
+    """Records nothing; admits every request as it is."""
+
+    def admit(self, call: Any, request: Any) -> Any:
+        return request
+
+    def finished(self, call: Any) -> None:
+        pass
+
+    def record(self, call: Any, request: Any, reply: Any, timings: dict[str, float], ctx: Any) -> None:
+        pass
+
+
 LOCAL = LocalReplica()
 NO_METRICS = NoMetrics()
 NO_TRACE = NoTrace()
+NO_RECORDER = NoRecorder()

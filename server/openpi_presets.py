@@ -173,8 +173,8 @@ class CheckpointShapes:
 def _image(value: object, where: str, channel_first: bool = False) -> Any:
     """``value`` as channel-last, as openpi's input transforms parse images: ``[3,H,W]`` ->
     ``[H,W,3]`` when the first dim is 3 (always, for ``channel_first``: ALOHA's); float images
-    in [0, 1] as uint8 by truncation of 255 x (other dtypes left to the table's check). The
-    transpose is a view; the float conversion costs one pass."""
+    in [0, 1] as uint8 by truncation of 255 x (NaN and infinities refused; other dtypes left to
+    the table's check). The transpose is a view; the float conversion costs two passes."""
     if not isinstance(value, np.ndarray):
         raise invalid(where, "an image array [H,W,3] or [3,H,W]", type(value).__name__)
     img = value
@@ -183,6 +183,12 @@ def _image(value: object, where: str, channel_first: bool = False) -> Any:
     if img.ndim == 3 and img.shape[0] == 3:
         img = img.transpose(1, 2, 0)  # [3,H,W] -> [H,W,3]
     if img.dtype.kind == "f":
+        finite = np.isfinite(img)
+        if not finite.all():
+            at = np.unravel_index(int(np.argmin(finite)), img.shape)
+            raise invalid(
+                where, "a float image of finite values (openpi's [0, 1])", f"{img[at]} at {list(at)}"
+            )
         img = (255.0 * np.clip(img, 0.0, 1.0)).astype(np.uint8)
     return np.ascontiguousarray(img)
 
@@ -251,6 +257,15 @@ class ObservationMap:
             )
         if self.preset is None:
             return self._native(request)
+        images, padding = self._images(request)
+        out = {"images": images, "state": self._state(request), "prompt": request.get(PROMPT, "")}
+        if padding:
+            out["image_mask"] = {c: c not in padding for c in self.shapes.cameras}
+        return out
+
+    def _images(self, request: Mapping[str, Any]) -> tuple[dict[str, np.ndarray], list[str]]:
+        """The checkpoint's cameras in its order, and those the preset pads: openpi's padding
+        camera is a zero image of the first camera's size, masked out."""
         preset, shapes = self.preset, self.shapes
         images = {}
         slots = preset.slots[: len(shapes.cameras)]
@@ -265,9 +280,13 @@ class ObservationMap:
             self._lookup(request, key, None)
         first = images[shapes.cameras[0]]
         padding = [c for c in shapes.cameras if c not in images]
-        for camera in padding:  # openpi's padding camera: a zero image of the first's size, masked
+        for camera in padding:
             images[camera] = np.zeros_like(first)
-        images = {c: images[c] for c in shapes.cameras}  # the checkpoint's order
+        return {c: images[c] for c in shapes.cameras}, padding
+
+    def _state(self, request: Mapping[str, Any]) -> np.ndarray:
+        """The state [proprio_dim] float32 from the preset's state parts (ALOHA's in pi space)."""
+        preset, shapes = self.preset, self.shapes
         parts = [_state_part(self._lookup(request, k, "a state array"), key_name(k)) for k in preset.state]
         state = np.concatenate(parts) if len(parts) > 1 else parts[0]
         if state.shape[0] != shapes.proprio_dim:
@@ -279,10 +298,7 @@ class ObservationMap:
             )
         if self.name == "aloha" and state.shape[0] == ALOHA_DIMS:
             state = aloha_state_to_pi(state)
-        out = {"images": images, "state": state.astype(np.float32), "prompt": request.get(PROMPT, "")}
-        if padding:
-            out["image_mask"] = {c: c not in padding for c in shapes.cameras}
-        return out
+        return state.astype(np.float32)
 
     def actions(self, actions: np.ndarray, observation: Mapping[str, Any]) -> np.ndarray:
         """The reply's actions [H,A] float32 as openpi's output transform returns them: the first

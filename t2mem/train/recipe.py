@@ -18,7 +18,9 @@
             of a small model trained from scratch; 7 cycles of 300 + 300 updates on 16
             sequences, each supervised at its replanning frame(s) only (``loss_frames = 0``);
             the demo write offset is drawn per sequence in [0, 16) so the checkpoint does not
-            depend on one phase of the stride-16 schedule (the SDK's offset 8 is one of them).
+            depend on one phase of the stride-16 schedule (the SDK's offset 8 is one of them);
+            a task without a prefix has its first-chunk views at its step-0 frame (ButtonUnmask's
+            first chunk goes to the button: localization, no memory).
     test    a handful of updates for the test suite.
 
 ``get_recipe(name, **overrides)``; ``parse_overrides(["cycles=1", ...])`` types CLI overrides
@@ -54,6 +56,7 @@ class Recipe:
     stage1_batch: int = 64  # frames per update
     stage1_demo_view: float = 0.0  # fraction of Stage-1 frames that are demo-view frames (batches.py)
     demo_view_frames: int = 24  # demo-view frames come from prefix frames 0..this (binding visible)
+    stage1_first_without_prefix: bool = False  # a demo-view draw of a prefix-less episode: its step 0
     # Stage 2: sequences
     cycles: int = 2
     memory_updates: int = 500  # 2A updates per cycle
@@ -149,6 +152,7 @@ def _tiny() -> Recipe:
         stage1_lr=3e-4,
         stage1_batch=32,
         stage1_demo_view=0.5,
+        stage1_first_without_prefix=True,
         cycles=7,
         memory_updates=300,
         policy_updates=300,
