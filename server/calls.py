@@ -49,10 +49,13 @@ class CallContext:
 
 
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
-# From this size a request body is decoded, validated and its images resized on a worker thread
-# (a thread hop costs tens of microseconds; a large body's decode, validation and resize cost
-# milliseconds: two 1280x720 cameras' resize 38 ms).
-OFF_LOOP_BYTES = 256 << 10
+# From this size a request body is decoded on a worker thread (``decode_body``): a hostile body's
+# bounded decode can take milliseconds, and health checks and other episodes' calls go on meanwhile.
+DECODE_OFF_LOOP_BYTES = 256 << 10
+# From this size a request is also validated and its images resized on a worker thread (a thread
+# hop costs tens of microseconds; a 1 MiB request's validation and resize cost milliseconds, two
+# 1280x720 cameras' resize 38 ms; below it the images are small: two 320x180 cameras are 0.33 MiB).
+OFF_LOOP_BYTES = 1 << 20
 Decode = Callable[[], Awaitable[Mapping[str, Any]]]
 
 
@@ -203,11 +206,11 @@ class CallRunner:
 
 
 async def decode_body(size: int, decode: Callable[..., Any], *args: Any) -> Any:
-    """``decode(*args)``: on the event loop for a body under ``OFF_LOOP_BYTES``, else on a worker
+    """``decode(*args)``: on the event loop for a body under ``DECODE_OFF_LOOP_BYTES``, else on a worker
     thread, so that health checks and other episodes' calls are answered meanwhile. The decoders
     are pure functions of the bytes (``t2mem_protos.wire``, ``t2mem_protos.bounds``) whose work is
     bounded before they build anything; a thread only keeps their milliseconds off the loop."""
-    if size < OFF_LOOP_BYTES:
+    if size < DECODE_OFF_LOOP_BYTES:
         return decode(*args)
     return await asyncio.to_thread(decode, *args)
 
