@@ -629,8 +629,11 @@ def _owned(obs: dict[str, Any]) -> dict[str, Any]:
     """A checked observation with its own copies of the arrays (the caller may reuse its buffers).
 
     Copies every image and the state: 2 x 64x64x3 uint8 is 24 KiB, microseconds."""
-    return {
+    owned = {
         "images": {name: np.array(img, copy=True) for name, img in obs["images"].items()},
         "state": np.array(obs["state"], copy=True),
         "prompt": obs["prompt"],
     }
+    if "image_mask" in obs:
+        owned["image_mask"] = dict(obs["image_mask"])
+    return owned

@@ -17,7 +17,7 @@ class Tensor(_message.Message):
     def __init__(self, dtype: _Optional[str] = ..., shape: _Optional[_Iterable[int]] = ..., data: _Optional[bytes] = ...) -> None: ...
 
 class Observation(_message.Message):
-    __slots__ = ("images", "state", "prompt")
+    __slots__ = ("images", "state", "prompt", "image_mask")
     class ImagesEntry(_message.Message):
         __slots__ = ("key", "value")
         KEY_FIELD_NUMBER: _ClassVar[int]
@@ -25,13 +25,22 @@ class Observation(_message.Message):
         key: str
         value: Tensor
         def __init__(self, key: _Optional[str] = ..., value: _Optional[_Union[Tensor, _Mapping]] = ...) -> None: ...
+    class ImageMaskEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: bool
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[bool] = ...) -> None: ...
     IMAGES_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     PROMPT_FIELD_NUMBER: _ClassVar[int]
+    IMAGE_MASK_FIELD_NUMBER: _ClassVar[int]
     images: _containers.MessageMap[str, Tensor]
     state: Tensor
     prompt: str
-    def __init__(self, images: _Optional[_Mapping[str, Tensor]] = ..., state: _Optional[_Union[Tensor, _Mapping]] = ..., prompt: _Optional[str] = ...) -> None: ...
+    image_mask: _containers.ScalarMap[str, bool]
+    def __init__(self, images: _Optional[_Mapping[str, Tensor]] = ..., state: _Optional[_Union[Tensor, _Mapping]] = ..., prompt: _Optional[str] = ..., image_mask: _Optional[_Mapping[str, bool]] = ...) -> None: ...
 
 class Timings(_message.Message):
     __slots__ = ("queue_ms", "decode_ms", "prepare_ms", "prefix_ms", "interface_ms", "denoise_ms", "write_ms", "total_ms")

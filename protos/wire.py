@@ -327,12 +327,18 @@ def observation_to_proto(obs: Mapping[str, Any], out: pb.Observation | None = No
         tensor_to_proto(img, f"observation.images.{name}", msg.images[name])
     tensor_to_proto(obs["state"], "observation.state", msg.state)
     msg.prompt = obs.get("prompt", "")
+    for name, shown in (obs.get("image_mask") or {}).items():
+        msg.image_mask[name] = bool(shown)
     return msg
 
 
 def observation_from_proto(msg: pb.Observation, field: str = "observation") -> dict[str, Any]:
-    """A ``t2mem.v1.Observation`` as an observation dict (not yet validated: see ``check_observation``)."""
+    """A ``t2mem.v1.Observation`` as an observation dict (not yet validated: see ``check_observation``);
+    ``image_mask`` only when the message has one (an empty map: every camera shown)."""
     images = {name: tensor_from_proto(t, f"{field}.images.{name}") for name, t in msg.images.items()}
     if not msg.HasField("state"):
         raise WireError(f"{field}.state", "a float32 tensor", "nothing")
-    return {"images": images, "state": tensor_from_proto(msg.state, f"{field}.state"), "prompt": msg.prompt}
+    out = {"images": images, "state": tensor_from_proto(msg.state, f"{field}.state"), "prompt": msg.prompt}
+    if msg.image_mask:
+        out["image_mask"] = dict(msg.image_mask)
+    return out

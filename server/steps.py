@@ -118,7 +118,7 @@ class StepRunner:
         acts, na = batch.acts, len(batch.acts)
         if not acts:
             return Acted()
-        writes = [row.work.request.write and row.session.writes_enabled for row, _ in acts]
+        writes = [row.work.request.write and self._writes(row) for row, _ in acts]
         mask = torch.tensor(writes, dtype=torch.bool) if any(writes) else False
         with region("t2mem.act"):
             res = self.policy.act(
@@ -137,7 +137,7 @@ class StepRunner:
         rows, start = batch.observes, len(batch.acts)
         if not rows:
             return
-        writes = [row.session.writes_enabled for row, _ in rows]
+        writes = [self._writes(row) for row, _ in rows]
         try:
             with region("t2mem.observe"):
                 res = self.policy.observe(
@@ -176,6 +176,11 @@ class StepRunner:
                 row.session.commit(row.work.request.step, entry)
 
     # -- parts ------------------------------------------------------------------------------------
+
+    def _writes(self, row: Row) -> bool:
+        """Whether the row's observation is written: the episode's writes are enabled and the model
+        has a memory (with ``memory="off"``, pi0.5, nothing is ever written)."""
+        return self.policy.memory_on and row.session.writes_enabled
 
     def _answer_known(self, plan: BatchPlan) -> None:
         """Repeats from the reply cache (``wrong_step`` if the step was the other call); failures."""

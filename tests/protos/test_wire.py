@@ -143,6 +143,17 @@ def test_observation_proto_round_trip():
         np.testing.assert_array_equal(back["images"][c], obs["images"][c])
 
 
+def test_observation_proto_carries_the_image_mask():
+    masked = {**_obs(), "image_mask": {"wrist": False}}
+    back = wire.check_observation(wire.observation_from_proto(wire.observation_to_proto(masked)), SPEC)
+    assert back["image_mask"] == {"wrist": False}
+    assert "image_mask" not in wire.observation_from_proto(wire.observation_to_proto(_obs()))
+    msg = wire.observation_to_proto(_obs())
+    msg.image_mask["top"] = True
+    with pytest.raises(wire.WireError, match=r"^observation.image_mask: expected cameras \['front', 'wrist'\]"):
+        wire.check_observation(wire.observation_from_proto(msg), SPEC)
+
+
 def _mutate(case: str) -> dict:
     obs = _obs()
     if case == "unknown camera":
