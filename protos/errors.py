@@ -30,6 +30,7 @@ class ErrorCode(str, enum.Enum):
     NOT_FOUND = "not_found"
     EXPIRED = "expired"
     WRONG_STEP = "wrong_step"
+    OUT_OF_RANGE = "out_of_range"
     OVERLOADED = "overloaded"
     SESSION_BUDGET = "session_budget_exhausted"
     UNAUTHENTICATED = "unauthenticated"
@@ -60,6 +61,7 @@ _STATUSES: dict[ErrorCode, tuple[grpc.StatusCode, int]] = {
     ErrorCode.NOT_FOUND: (grpc.StatusCode.NOT_FOUND, 404),
     ErrorCode.EXPIRED: (grpc.StatusCode.NOT_FOUND, 410),
     ErrorCode.WRONG_STEP: (grpc.StatusCode.FAILED_PRECONDITION, 409),
+    ErrorCode.OUT_OF_RANGE: (grpc.StatusCode.OUT_OF_RANGE, 422),
     ErrorCode.OVERLOADED: (grpc.StatusCode.RESOURCE_EXHAUSTED, 503),
     ErrorCode.SESSION_BUDGET: (grpc.StatusCode.RESOURCE_EXHAUSTED, 507),
     ErrorCode.UNAUTHENTICATED: (grpc.StatusCode.UNAUTHENTICATED, 401),
@@ -150,6 +152,13 @@ EpisodeNotFound = _error_class(
 EpisodeExpired = _error_class(
     "EpisodeExpired", ErrorCode.EXPIRED, "The episode was idle past the server's TTL and its state was freed."
 )
+OutOfRange = _error_class(
+    "OutOfRange",
+    ErrorCode.OUT_OF_RANGE,
+    "What the model computed is unusable: an Act's actions not finite, or a write whose result "
+    "leaves the state range. Nothing changed; the same call fails again on the same state (not "
+    "retried): repeat without the write, disable writes, or reset the episode.",
+)
 Overloaded = _error_class(
     "Overloaded",
     ErrorCode.OVERLOADED,
@@ -193,6 +202,7 @@ _BY_CODE: dict[ErrorCode, type[T2MemError]] = {
         EpisodeNotFound,
         EpisodeExpired,
         WrongStep,
+        OutOfRange,
         Overloaded,
         SessionBudgetExhausted,
         Unauthenticated,

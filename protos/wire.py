@@ -242,6 +242,12 @@ def loads_json(data: bytes) -> Any:
 # Observations
 
 
+# |observation.state| at most this (robot units): the bound of a checkpoint's own statistics
+# (``t2mem.normalize.MAX_ABS``), so a normalized value is at most (1e9 + 1e9) / 1e-6 = 2e15 in
+# magnitude (4e15 for quantile statistics), far inside float32; the model stays finite there.
+MAX_STATE_ABS = 1e9
+
+
 @dataclass(frozen=True)
 class ObservationSpec:
     """What one observation must hold: every camera, the proprio dim (from the server's Metadata)."""
@@ -264,7 +270,8 @@ def check_observation(obs: object, spec: ObservationSpec, field: str = "observat
     image mask), whose image is still sent and checked but masked out of the model's prefix.
     Raises ``WireError`` for: a non-mapping, unknown keys, an unknown or missing camera, an image
     that is not uint8 [H,W,3] with H, W >= 1, a state that is not finite float32
-    [proprio_dim], a prompt that is not a string, an image mask that is not camera -> bool.
+    [proprio_dim] within ``MAX_STATE_ABS``, a prompt that is not a string, an image mask that is
+    not camera -> bool.
     """
     if not isinstance(obs, Mapping):
         raise WireError(field, "an object with images, state, prompt", type(obs).__name__)
@@ -298,6 +305,10 @@ def check_observation(obs: object, spec: ObservationSpec, field: str = "observat
     bad = np.flatnonzero(~np.isfinite(state))
     if bad.size:
         raise WireError(where, "finite values", f"{state[bad[0]]} at index {int(bad[0])}")
+    bad = np.flatnonzero(np.abs(state) > MAX_STATE_ABS)
+    if bad.size:
+        expected = f"finite values within ±{MAX_STATE_ABS:g} (robot units)"
+        raise WireError(where, expected, f"{state[bad[0]]} at index {int(bad[0])}")
     prompt = obs.get("prompt", "")
     if not isinstance(prompt, str):
         raise WireError(f"{field}.prompt", "a string", type(prompt).__name__)

@@ -2,8 +2,10 @@
 
 ``plan_batch`` is the schedule of one batch of step calls (Observe, Act), a pure function of the
 works and their held sessions: which are answered from the reply cache (a repeat of the last
-step), which fail (the episode could not be held, a wrong step), which run as acts and which as
-observes. It reads each session's step protocol (``Session.classify``) and changes nothing.
+step), which fail (the episode could not be held, a wrong step), which are answered with their
+episode's pending error (an earlier Act's write refused after its reply), which run as acts and
+which as observes. It reads each session's step protocol (``Session.classify``) and changes
+nothing.
 """
 
 from __future__ import annotations
@@ -77,6 +79,7 @@ class Row:
 class BatchPlan:
     replays: tuple[Row, ...] = ()  # repeats of the last step: answered from the cache
     failures: tuple[tuple[Work, BaseException], ...] = ()  # answered with the error
+    pending: tuple[Row, ...] = ()  # answered with their session's pending error (then cleared)
     acts: tuple[Row, ...] = ()  # new Act steps, in arrival order
     observes: tuple[Row, ...] = ()  # new Observe steps, in arrival order
 
@@ -89,12 +92,16 @@ class BatchPlan:
 def plan_batch(works: Sequence[Work], sessions: Mapping[str, Session | BaseException]) -> BatchPlan:
     """The plan of a batch of step calls. ``sessions`` maps each work's episode to its held
     session, or to the error that holding it raised. A work fails when its episode could not be
-    held or its step is neither the next one nor a repeat (``WrongStep``, ``InvalidArgument``)."""
-    replays, failures, acts, observes = [], [], [], []
+    held or its step is neither the next one nor a repeat (``WrongStep``, ``InvalidArgument``);
+    whatever its step, it is answered with its session's ``pending_error`` when there is one."""
+    replays, failures, pending, acts, observes = [], [], [], [], []
     for work in works:
         session = sessions[work.episode_id]
         if isinstance(session, BaseException):
             failures.append((work, session))
+            continue
+        if session.pending_error is not None:
+            pending.append(Row(work, session))
             continue
         try:
             kind = session.classify(work.request.step)
@@ -107,4 +114,4 @@ def plan_batch(works: Sequence[Work], sessions: Mapping[str, Session | BaseExcep
             acts.append(Row(work, session))
         else:
             observes.append(Row(work, session))
-    return BatchPlan(tuple(replays), tuple(failures), tuple(acts), tuple(observes))
+    return BatchPlan(tuple(replays), tuple(failures), tuple(pending), tuple(acts), tuple(observes))

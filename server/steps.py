@@ -12,7 +12,13 @@
    without a write are committed, the scheduled writes land in place, their steps committed.
 
 So an Act's write is off its reply's path, and a failed request changes nothing in its session:
-a step is committed, with its cached reply, only after its state is stored. (Words: a step is
+a step is committed, with its cached reply, only after its state is stored. What the model
+computed is checked before it is kept (``t2mem_server.output_checks``): an Act with non-finite
+actions is answered ``out_of_range`` and writes nothing; a write is kept only once its rows are
+in the state range (their states are kept before it, ``StateBatch.keep``, and put back when a
+row leaves the range or the write raises); a refused Observe is answered ``out_of_range``, a
+refused Act's write (its reply already sent) leaves its step uncommitted and the episode's
+``pending_error`` for its next step call. (Words: a step is
 *committed*, ``Session.commit``: the episode's next step and cached reply; a write *lands*:
 ``policy.commit_write`` computes it in place, ``StateBatch.commit`` stores the written rows in
 their slots when the batch's states were staged.)
@@ -25,7 +31,8 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -36,10 +43,12 @@ from t2mem.policy import PendingWrite, T2MemPolicy
 from t2mem.timing import StageTimer
 from t2mem_protos.messages import TIMING_FIELDS, ActReply, ObserveReply
 from t2mem_server.hooks import LOCAL, NO_METRICS, EngineMetrics, Replica
+from t2mem_server.output_checks import actions_error, non_finite_rows, write_error
 from t2mem_server.plan import BatchPlan, Row
 from t2mem_server.profiling import region
 from t2mem_server.replies import ReplyCache
 from t2mem_sessions import Batcher, StateBatch
+from t2mem_sessions.spec import in_range
 
 HANDOFF_WAIT_S = 0.002  # an Act's write waits at most this long for the event loop to take its reply
 _STAGES = frozenset(TIMING_FIELDS)
@@ -68,9 +77,10 @@ class Batch:
 
 @dataclass
 class Acted:
-    """What ``act`` leaves to ``update``: the answered acts, who writes, the pending write."""
+    """What ``act`` leaves to ``update``: the answered acts (by batch row), who writes, the
+    pending write."""
 
-    replies: list[tuple[Row, ActReply]] = field(default_factory=list)
+    replies: list[tuple[int, Row, ActReply]] = field(default_factory=list)  # (batch row, row, reply)
     writes: list[bool] = field(default_factory=list)  # per act row: its write is scheduled
     pending: PendingWrite | None = None
     states: StateBatch | None = None
@@ -128,8 +138,14 @@ class StepRunner:
                 write=mask,
                 sync=self._sync,
             )
-        replies = self._answer_acts(acts, res.actions, res.timings, writes)
-        return Acted(replies, writes, res.pending, batch.states)
+        refused = self._refuse_non_finite(acts, res.actions)
+        pending = res.pending
+        if refused and pending is not None:  # a refused Act writes nothing
+            writes = [w and i not in refused for i, w in enumerate(writes)]
+            pending.mask = torch.tensor(writes, dtype=torch.bool, device=self.policy.device)
+            pending = pending if any(writes) else None
+        replies = self._answer_acts(acts, res.actions, res.timings, writes, refused)
+        return Acted(replies, writes, pending, batch.states)
 
     def observe(self, batch: Batch) -> None:
         """Read-then-write of the observe rows (after the act rows in the batch); steps committed,
@@ -138,8 +154,9 @@ class StepRunner:
         if not rows:
             return
         writes = [self._writes(row) for row, _ in rows]
+        written = [start + i for i, wrote in enumerate(writes) if wrote]
         try:
-            with region("t2mem.observe"):
+            with region("t2mem.observe"), _undone_on_error(batch.states, written):
                 res = self.policy.observe(
                     batch.obs.rows(slice(start, None)),
                     batch.states.rows(start, start + len(rows)),
@@ -147,8 +164,9 @@ class StepRunner:
                     in_place=True,
                     sync=self._sync,
                 )
-                batch.states.commit([start + i for i, wrote in enumerate(writes) if wrote])
-            self._answer_observes(rows, res.timings, writes)
+                refused = self._refuse_out_of_range(batch.states, written)
+                batch.states.commit([r for r in written if r not in refused])
+            self._answer_observes(rows, res.timings, writes, {r - start: m for r, m in refused.items()})
         except Exception as exc:
             for row, _ in rows:
                 if not row.work.settled:
@@ -159,20 +177,25 @@ class StepRunner:
         if not acted.replies:
             return
         deadline = time.perf_counter() + HANDOFF_WAIT_S
-        for row, _ in acted.replies:
+        for _, row, _ in acted.replies:
             row.work.taken.wait(max(0.0, deadline - time.perf_counter()))
-        cached = [self.replies.pack(row.work.call, reply) for row, reply in acted.replies]
-        for (row, _), entry, wrote in zip(acted.replies, cached, acted.writes):
-            if not wrote:
+        cached = [self.replies.pack(row.work.call, reply) for _, row, reply in acted.replies]
+        for (i, row, _), entry in zip(acted.replies, cached):
+            if not acted.writes[i]:
                 row.session.commit(row.work.request.step, entry)
         if acted.pending is None:
             return
-        with region("t2mem.write"):
+        written = [i for i, wrote in enumerate(acted.writes) if wrote]
+        with region("t2mem.write"), _undone_on_error(acted.states, written):
             res = self.policy.commit_write(acted.pending, in_place=True, sync=self._sync)
-            acted.states.commit([i for i, wrote in enumerate(acted.writes) if wrote])
+            refused = self._refuse_out_of_range(acted.states, written)
+            acted.states.commit([i for i in written if i not in refused])
         self._metrics.observe_stage("act", "write", res.timings["write"] / 1e3)
-        for (row, _), entry, wrote in zip(acted.replies, cached, acted.writes):
-            if wrote:
+        for (i, row, _), entry in zip(acted.replies, cached):
+            if i in refused:  # answered already: its episode's next step call learns it
+                work = row.work
+                row.session.pending_error = write_error(work.episode_id, work.request.step, "act", refused[i])
+            elif acted.writes[i]:
                 row.session.commit(row.work.request.step, entry)
 
     # -- parts ------------------------------------------------------------------------------------
@@ -182,8 +205,29 @@ class StepRunner:
         has a memory (with ``memory="off"``, pi0.5, nothing is ever written)."""
         return self.policy.memory_on and row.session.writes_enabled
 
+    def _refuse_non_finite(self, acts: Prepared, actions: torch.Tensor) -> dict[int, tuple[int, int]]:
+        """Fail the acts whose actions are not finite (``out_of_range``); their rows -> counts."""
+        refused = non_finite_rows(actions)
+        for i, counts in refused.items():
+            work = acts[i][0].work
+            work.fail(actions_error(work.episode_id, work.request.step, counts, actions[i].numel()))
+        return refused
+
+    @staticmethod
+    def _refuse_out_of_range(states: StateBatch, written: list[int]) -> dict[int, float]:
+        """The written rows whose state left the range (row -> largest magnitude), put back as they
+        were before the write (``StateBatch.undo``)."""
+        refused = {
+            row: magnitude
+            for row, magnitude in zip(written, states.magnitudes(written))
+            if not in_range(magnitude)
+        }
+        states.undo(list(refused))
+        return refused
+
     def _answer_known(self, plan: BatchPlan) -> None:
-        """Repeats from the reply cache (``wrong_step`` if the step was the other call); failures."""
+        """Repeats from the reply cache (``wrong_step`` if the step was the other call); failures;
+        the pending errors of episodes (each answered once, then cleared)."""
         for row in plan.replays:
             work = row.work
             try:
@@ -192,6 +236,9 @@ class StepRunner:
                 work.fail(exc)
         for work, error in plan.failures:
             work.fail(error)
+        for row in plan.pending:
+            error, row.session.pending_error = row.session.pending_error, None
+            row.work.fail(error)
 
     def _prepared(self, rows: Sequence[Row]) -> Prepared:
         kept = []
@@ -216,32 +263,57 @@ class StepRunner:
         return noise
 
     def _answer_acts(
-        self, acts: Prepared, actions: torch.Tensor, timings: dict[str, float], writes: list[bool]
-    ) -> list[tuple[Row, ActReply]]:
-        """Each act's reply (actions [horizon, action_dim] float32), sent now."""
+        self,
+        acts: Prepared,
+        actions: torch.Tensor,
+        timings: dict[str, float],
+        writes: list[bool],
+        refused: dict[int, tuple[int, int]],
+    ) -> list[tuple[int, Row, ActReply]]:
+        """Each act's reply (actions [horizon, action_dim] float32), sent now (but the refused)."""
         out: np.ndarray = actions.detach().to("cpu", torch.float32).numpy()
         stages = _stage_ms(timings)
         answered = []
         for i, (row, _) in enumerate(acts):
+            if i in refused:
+                continue
             work, step = row.work, row.work.request.step
             work.timings.update(stages)
             work.timings["write_ms"] = 0.0  # the write lands after the reply
             reply = ActReply(work.episode_id, step, out[i].copy(), writes[i], False, work.timings)
             self._replica.step_answered(work.episode_id, step)  # its next call waits for the store
             work.answer(reply)
-            answered.append((row, reply))
+            answered.append((i, row, reply))
         return answered
 
-    def _answer_observes(self, rows: Prepared, timings: dict[str, float], writes: list[bool]) -> None:
-        """Each observe's step committed with its cached reply, then the reply sent."""
+    def _answer_observes(
+        self, rows: Prepared, timings: dict[str, float], writes: list[bool], refused: dict[int, float]
+    ) -> None:
+        """Each observe's step committed with its cached reply, then the reply sent; the refused
+        (row -> the largest magnitude its write gave) answered with ``out_of_range``."""
         stages = _stage_ms(timings)
-        for (row, _), wrote in zip(rows, writes):
+        for i, ((row, _), wrote) in enumerate(zip(rows, writes)):
             work, step = row.work, row.work.request.step
+            if i in refused:
+                work.fail(write_error(work.episode_id, step, "observe", refused[i]))
+                continue
             work.timings.update(stages)
             reply = ObserveReply(work.episode_id, step, wrote, False, work.timings)
             row.session.commit(step, self.replies.pack(work.call, reply))
             self._replica.step_answered(work.episode_id, step)
             work.answer(reply)
+
+
+@contextmanager
+def _undone_on_error(states: StateBatch, written: list[int]) -> Iterator[None]:
+    """An in-place write of ``written`` rows inside the block: their states kept before it
+    (``StateBatch.keep``) and put back if the block raises, so a failed write changes nothing."""
+    states.keep(written)
+    try:
+        yield
+    except BaseException:
+        states.undo(written)
+        raise
 
 
 def _stage_ms(timings: dict[str, float]) -> dict[str, float]:

@@ -7,7 +7,8 @@ slot index.
 
 Which calls copy:
 
-* ``view``, ``range_view``, ``slot_blocks``, ``fields``           zero-copy views.
+* ``view``, ``range_view``, ``slot_blocks``, ``fields``,
+  ``Staging.row_blocks``                                      zero-copy views.
 * ``Staging.gather(slots)``                                    copies the slots into the staging buffers.
 * ``Staging.scatter(slots, states)``                           copies states into the slots (index_copy_).
 * ``copy_to_host``, ``copy_from_host``, ``load``, ``load_blocks``  one copy of one episode's state.
@@ -108,9 +109,10 @@ class Staging:
         self.pool = pool
         self.capacity = capacity
         spec = pool.spec
-        self._buffers = _layers(
-            _carve(torch.zeros(capacity * spec.numel, dtype=spec.dtype, device=spec.device), spec, capacity)
+        self._blocks = _carve(
+            torch.zeros(capacity * spec.numel, dtype=spec.dtype, device=spec.device), spec, capacity
         )
+        self._buffers = _layers(self._blocks)
         self._index = torch.zeros(capacity, dtype=torch.long, device=spec.device)
 
     def gather(self, slots: Sequence[int]) -> list[FastState]:
@@ -124,6 +126,12 @@ class Staging:
         for src, buf in zip(self.pool.fields, self._buffers):
             out.append(FastState(*(torch.index_select(s, 0, index, out=b[:batch]) for s, b in zip(src, buf))))
         return out
+
+    def row_blocks(self, row: int) -> FastState:
+        """Staging row ``row`` as four strided field blocks ``[L,...]`` (no copy)."""
+        if not 0 <= row < self.capacity:
+            raise InvalidArgument("row", f"a staging row in [0, {self.capacity})", row)
+        return self._blocks.map(lambda t: t[:, row])
 
     def scatter(self, slots: Sequence[int], states: Sequence[FastState]) -> None:
         """Copy ``states`` (fields ``[len(slots),...]``) into the given (distinct) slots with index_copy_."""

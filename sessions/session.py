@@ -46,6 +46,7 @@ class Session:
         "_writes_enabled",
         "_state",
         "_slot",
+        "pending_error",
     )
 
     def __init__(self, episode_id: str, spec: StateSpec, now: float) -> None:
@@ -59,6 +60,10 @@ class Session:
         self._writes_enabled = True
         self._state: list[FastState] | None = None
         self._slot: int | None = None
+        # An error to answer the episode's next step call with, once: set by a server when the
+        # write of an answered Act was refused after its reply (its step left uncommitted).
+        # Cleared when the state is replaced (reset, import).
+        self.pending_error: Exception | None = None
 
     # -- protocol ------------------------------------------------------------------------------
 

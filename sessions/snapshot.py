@@ -22,7 +22,8 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
 (length in range, UTF-8 JSON object, no duplicate keys, every entry's dtype / shape /
 data_offsets well typed, offsets inside the buffer, sizes matching shapes, no overlap, no gap, no
 trailing bytes); then it compares the model fields (``SnapshotMismatch`` listing every difference)
-and the tensor table, checks the integrity tag, then every value (finite, with the tensor's name)
+and the tensor table, checks the integrity tag, then every value (finite and within
++-``MAX_STATE_ABS``, with the tensor's name)
 and the bookkeeping (next step range, reply only after a completed step, the reply re-validated
 by the caller's ``check_reply``). Every refusal is a ``SnapshotMismatch`` (damage and hostile
 content: its subclass ``InvalidSnapshot``) naming what is wrong; nothing else escapes.
@@ -46,7 +47,7 @@ import torch
 from t2mem.memory import FastState
 from t2mem_sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
 from t2mem_sessions.session import MAX_NEXT_STEP
-from t2mem_sessions.spec import FIELDS, StateSpec
+from t2mem_sessions.spec import FIELDS, MAX_STATE_ABS, StateSpec
 
 FORMAT = "t2mem.sessions.snapshot"
 FORMAT_VERSION = "2"
@@ -220,8 +221,9 @@ def decode_snapshot(
 
     ``key``: the store's snapshot key (None: the snapshot must carry a plain sha256 digest).
     ``check_reply``: re-validates the cached reply as one this model could have sent.
-    Cost: one hash pass and one copy of the state (into the returned CPU tensors), one finiteness
-    pass over it; nothing is loaded before the header and the integrity tag have been checked.
+    Cost: one hash pass and one copy of the state (into the returned CPU tensors), one range pass
+    over it (``aminmax``); nothing is loaded before the header and the integrity tag have been
+    checked.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InvalidSnapshot("format", "safetensors bytes", type(data).__name__)
@@ -426,11 +428,12 @@ def _parse_next_step(text: str) -> int:
 
 
 def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -> list[FastState]:
-    """CPU tensors ``[1,...]`` of every layer (one copy of the data), checked finite in one pass
-    (the failing tensor is named)."""
+    """CPU tensors ``[1,...]`` of every layer (one copy of the data), checked finite and within
+    +-``MAX_STATE_ABS`` in one ``aminmax`` pass (the failing tensor is named)."""
     span = header[_key(spec.layers - 1, FIELDS[-1])].stop
     flat = torch.frombuffer(bytearray(body[:span]), dtype=spec.dtype)  # [numel]; span > 0 (sizes >= 1)
-    all_finite = bool(torch.isfinite(flat).all())
+    low, high = torch.aminmax(flat)  # NaN when any value is NaN: the comparison fails
+    all_in_range = bool(low >= -MAX_STATE_ABS) and bool(high <= MAX_STATE_ABS)
     states = []
     itemsize = spec.itemsize
     for layer in range(spec.layers):
@@ -439,7 +442,7 @@ def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -
             key = _key(layer, name)
             entry = header[key]
             tensor = flat[entry.start // itemsize : entry.stop // itemsize].view(entry.shape)
-            if not all_finite:
+            if not all_in_range:
                 _check_finite(key, tensor)
             fields.append(tensor.unsqueeze(0))
         states.append(FastState(*fields))
@@ -447,15 +450,20 @@ def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -
 
 
 def _check_finite(name: str, tensor: torch.Tensor) -> None:
-    finite = torch.isfinite(tensor)
-    if bool(finite.all()):
-        return
+    """Every value finite and within +-MAX_STATE_ABS (only run on a state that failed the pass)."""
     flat = tensor.reshape(-1)
+    inside = flat.abs() <= MAX_STATE_ABS  # False for NaN and infinities
+    if bool(inside.all()):
+        return
     nan = int(torch.isnan(flat).sum())
-    inf = flat.numel() - int(finite.sum()) - nan
-    first = int((~finite.reshape(-1)).nonzero()[0, 0])
+    inf = int(torch.isinf(flat).sum())
+    beyond = flat.numel() - int(inside.sum()) - nan - inf
+    first = int((~inside).nonzero()[0, 0])
     raise InvalidSnapshot(
-        name, "finite values", f"{nan} NaN and {inf} infinite (the first at flat index {first})"
+        name,
+        f"finite values within ±{MAX_STATE_ABS:g}",
+        f"{nan} NaN, {inf} infinite and {beyond} beyond (the first at flat index {first}: "
+        f"{float(flat[first]):g})",
     )
 
 

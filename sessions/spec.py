@@ -23,6 +23,11 @@ from t2mem_sessions.errors import InvalidArgument
 
 FIELDS: tuple[str, ...] = FastState._fields  # ("w1", "b1", "w2", "b2")
 
+# Every value of a state the store holds (W0, a restored snapshot, the result of a write) is
+# finite and within +-MAX_STATE_ABS. A write stays finite up to about 3e5 at the tiny and the
+# reference memory sizes (loadtest/bench_numbers.py); states served stay near 1.
+MAX_STATE_ABS = 1e4
+
 
 @dataclass(frozen=True)
 class StateSpec:
@@ -125,6 +130,19 @@ class StateSpec:
                     raise InvalidArgument(
                         f"{name}[{layer}].{fname}", f"shape {list(expected)} {self.dtype}", _describe(tensor)
                     )
+
+
+def largest_magnitude(chunks: Sequence[torch.Tensor]) -> torch.Tensor:
+    """max |x| over ``chunks`` (each contiguous, e.g. one layer's field of one episode), NaN when
+    any value is NaN: a 0-dim tensor on the chunks' device. Cost: one ``aminmax`` pass per chunk
+    (no temporary; about a sum's cost, a sixth of an element-wise ``isfinite``)."""
+    ends = torch.stack([torch.stack(torch.aminmax(c)) for c in chunks])  # [n, 2]: (min, max)
+    return torch.maximum(-ends[:, 0], ends[:, 1]).amax()
+
+
+def in_range(magnitude: float) -> bool:
+    """Whether a state whose largest magnitude is ``magnitude`` is one the store holds (NaN: no)."""
+    return magnitude <= MAX_STATE_ABS
 
 
 def _describe(tensor: object) -> str:

@@ -57,7 +57,7 @@ from t2mem_sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
 from t2mem_sessions.pool import SlotPool
 from t2mem_sessions.session import Session
 from t2mem_sessions.snapshot import ReplyCheck, decode_snapshot, encode_snapshot
-from t2mem_sessions.spec import StateSpec
+from t2mem_sessions.spec import MAX_STATE_ABS, StateSpec, in_range, largest_magnitude
 from t2mem_sessions.spill import SpillDir
 from t2mem_sessions.transfer import Transfers, host_key, slot_key
 
@@ -112,6 +112,9 @@ class SessionStore:
         reply_check: ReplyCheck | None = None,
     ) -> None:
         spec.check_states(init, batch=1, name="init")
+        magnitude = float(largest_magnitude([t.detach().reshape(-1) for state in init for t in state]))
+        if not in_range(magnitude):
+            raise InvalidArgument("init", f"finite values within ±{MAX_STATE_ABS:g}", magnitude)
         caps = capacities(spec, config)
         self.spec = spec
         self.config = config
@@ -464,6 +467,7 @@ class SessionStore:
                 self._bring_to_device(entry, keep_state=False)
             self._transfers.ready_on_stream(slot_key(entry.slot))
             write_state(entry.slot)
+            entry.session.pending_error = None  # it was about the state just replaced
             if created or not keep_step:
                 set_protocol(entry.session)
         except BaseException:

@@ -150,7 +150,8 @@ def test_observation_proto_carries_the_image_mask():
     assert "image_mask" not in wire.observation_from_proto(wire.observation_to_proto(_obs()))
     msg = wire.observation_to_proto(_obs())
     msg.image_mask["top"] = True
-    with pytest.raises(wire.WireError, match=r"^observation.image_mask: expected cameras \['front', 'wrist'\]"):
+    expected = r"^observation.image_mask: expected cameras \['front', 'wrist'\]"
+    with pytest.raises(wire.WireError, match=expected):
         wire.check_observation(wire.observation_from_proto(msg), SPEC)
 
 

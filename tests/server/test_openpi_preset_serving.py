@@ -27,8 +27,8 @@ from t2mem import checkpoint
 from t2mem.config import get_config
 from t2mem.normalize import NormStats
 from t2mem.policy import T2MemPolicy
-from t2mem_server.steps import seeded_noise
 from t2mem_server.openpi_presets import CheckpointShapes, ObservationMap
+from t2mem_server.steps import seeded_noise
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used:DeprecationWarning")
 CAMERAS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")

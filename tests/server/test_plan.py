@@ -68,6 +68,19 @@ def test_a_step_past_the_counter_fails_as_invalid_and_planning_changes_nothing()
     assert not any(w.settled for w in works)  # planning answers nothing
 
 
+def test_a_pending_error_answers_the_next_step_call_whatever_its_step():
+    """An earlier Act's write was refused after its reply: the episode's next step call (new, a
+    repeat or a wrong step) is answered with it; other episodes are planned as usual."""
+    faulted, fine = session("faulted", 1, b"r"), session("fine", 1, b"r")
+    faulted.pending_error = ValueError("the write of step 1 left the range")
+    for step in (0, 1, 7):
+        works = [act("faulted", step), observe("fine", 1)]
+        plan = plan_batch(works, {"faulted": faulted, "fine": fine})
+        assert [r.work for r in plan.pending] == [works[0]] and plan.pending[0].session is faulted
+        assert [r.work for r in plan.observes] == [works[1]] and not plan.failures
+    assert faulted.pending_error is not None and faulted.next_step == 1  # planning changes nothing
+
+
 def test_an_empty_batch_has_an_empty_plan():
     assert plan_batch([], {}) == BatchPlan()
 
@@ -77,6 +90,7 @@ def test_every_work_lands_in_exactly_one_part(step):
     works = [act(f"e{i}", step) for i in range(4)] + [observe(f"o{i}", step) for i in range(3)]
     sessions = {w.episode_id: session(w.episode_id, 1, b"r") for w in works}
     plan = plan_batch(works, sessions)
-    placed = [r.work for r in plan.replays + plan.acts + plan.observes] + [w for w, _ in plan.failures]
+    rows = plan.replays + plan.pending + plan.acts + plan.observes
+    placed = [r.work for r in rows] + [w for w, _ in plan.failures]
     assert sorted(map(id, placed)) == sorted(map(id, works))
     assert len(plan.replays) == (7 if step == 0 else 0) and len(plan.rows) == (0 if step == 0 else 7)

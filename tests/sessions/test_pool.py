@@ -7,7 +7,7 @@ from contextlib import ExitStack
 import pytest
 import torch
 
-from t2mem_sessions import InvalidArgument, SlotPool, Staging, contiguous_range
+from t2mem_sessions import Batcher, InvalidArgument, Session, SlotPool, Staging, contiguous_range
 
 
 def _numbered(pool: SlotPool) -> None:
@@ -140,3 +140,37 @@ def test_a_lone_episodes_batch_is_its_slot_and_a_write_lands_there(make_store, f
         batch.commit([0])
         session.commit(session.next_step, b"done")
     assert all(bool((t == 6.0).all()) for layer in read_state(store, "solo") for t in layer)
+
+
+def _sessions(pool: SlotPool, slots: list[int]) -> list[Session]:
+    out = []
+    for slot in slots:
+        session = Session(f"e{slot}", pool.spec, 0.0)
+        session.attach(slot, pool.view(slot))
+        out.append(session)
+    return out
+
+
+@pytest.mark.parametrize(("slots", "in_pool"), [([1, 2, 3], True), ([4, 0, 2], False)])
+def test_a_batch_keeps_undoes_and_measures_its_rows(spec, slots, in_pool):
+    """A write in place (in the pool) or into the staged copies (not committed) is undone exactly;
+    each row's largest magnitude is measured (NaN for a NaN)."""
+    pool = SlotPool(spec, slots=5)
+    _numbered(pool)
+    before = pool.fields[1].w2.clone()
+    batch = Batcher(pool, capacity=3).gather(_sessions(pool, slots))
+    assert batch.in_pool is in_pool
+    batch.keep([0, 2])
+    for layer in batch.states:  # the "write": rows 0 and 2 of every field
+        for tensor in layer:
+            tensor[0].fill_(float("nan"))
+            tensor[2].mul_(-3.0)
+    assert batch.magnitudes([0, 1, 2])[1:] == [float(slots[1]), 3.0 * slots[2]]
+    assert batch.magnitudes([0])[0] != batch.magnitudes([0])[0]  # NaN
+    batch.undo([0, 2])
+    batch.commit([1])  # row 1 was not written: nothing to store
+    assert torch.equal(pool.fields[1].w2, before)  # the slots are as they were
+    if in_pool:  # the batch is the slots themselves
+        assert batch.magnitudes([0, 1, 2]) == [float(s) for s in slots]
+        with pytest.raises(ValueError, match="row 1: expected a row kept before its write"):
+            batch.undo([1])

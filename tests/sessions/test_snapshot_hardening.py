@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from t2mem_sessions import InvalidArgument, InvalidSnapshot, SessionStore, SnapshotMismatch, StoreConfig, Tier
 from t2mem_sessions.session import MAX_NEXT_STEP
 from t2mem_sessions.snapshot import _integrity, decode_snapshot, encode_snapshot
+from t2mem_sessions.spec import MAX_STATE_ABS
 
 KEY = b"0123456789abcdef-test-key"
 PROPERTY = settings(
@@ -192,18 +193,40 @@ def _with_value(body: bytes, header: dict, name: str, index: int, value: float) 
 
 
 @pytest.mark.parametrize(
-    ("value", "what"), [(math.nan, "1 NaN and 0 infinite"), (-math.inf, "0 NaN and 1 infinite")]
+    ("value", "what"),
+    [
+        (math.nan, "1 NaN, 0 infinite and 0 beyond (the first at flat index 3: nan)"),
+        (-math.inf, "0 NaN, 1 infinite and 0 beyond (the first at flat index 3: -inf)"),
+        (1e30, "0 NaN, 0 infinite and 1 beyond (the first at flat index 3: 1e+30)"),
+        (-10000.5, "0 NaN, 0 infinite and 1 beyond (the first at flat index 3: -10000.5)"),
+    ],
 )
-def test_non_finite_state_is_refused_naming_the_tensor(make_store, value, what):
+def test_a_state_outside_the_range_is_refused_naming_the_tensor(make_store, value, what):
     store = make_store(device=2)
     header, body = _split(_snapshot(store))
     forged = _sign(header, _with_value(body, header, "layers.1.b2", 3, value))
-    with pytest.raises(
-        InvalidSnapshot,
-        match=rf"layers\.1\.b2: expected finite values, got {what} \(the first at flat index 3\)",
-    ):
+    with pytest.raises(InvalidSnapshot) as err:
         store.import_snapshot("a", forged)
+    assert (
+        err.value.message
+        == f"data: snapshot refused: layers.1.b2: expected finite values within ±10000, got {what}"
+    )
     assert "a" not in store
+
+
+def test_a_state_at_the_bound_is_accepted(make_store):
+    store = make_store(device=2)
+    header, body = _split(_snapshot(store))
+    body = _with_value(body, header, "layers.1.b2", 3, -MAX_STATE_ABS)
+    store.import_snapshot("a", _sign(header, _with_value(body, header, "layers.0.w1", 0, MAX_STATE_ABS)))
+    assert "a" in store
+
+
+def test_a_store_refuses_an_initial_state_outside_the_range(spec, init):
+    big = [s.map(lambda t: t.clone()) for s in init]
+    big[1].w2.view(-1)[5] = 2e4
+    with pytest.raises(InvalidArgument, match=r"^init: expected finite values within ±10000, got 20000.0$"):
+        SessionStore(spec, big, StoreConfig(max_sessions=1))
 
 
 def test_encoding_a_nan_state_gives_a_snapshot_that_import_refuses(make_store, spec, init):
