@@ -113,7 +113,15 @@ def build_server(config: ServerConfig) -> Server:
         _announce_engine(engine, config)
         rules = ObservationRules.for_policy(policy)
         inflight = config.network.max_inflight_bytes
-        runner = CallRunner(engine, rules, limits, metrics, max_inflight_bytes=inflight, audit=AuditLog(auth))
+        runner = CallRunner(
+            engine,
+            rules,
+            limits,
+            metrics,
+            max_inflight_bytes=inflight,
+            audit=AuditLog(auth),
+            principals=auth.principal if auth is not None else None,
+        )
         openpi_map = _openpi_map(config.network.openpi_preset, engine)
     except BaseException:
         store.close()

@@ -8,9 +8,10 @@ an episode (``CallSpec.changes``: Reset, Restore, SetWrites, End).
 Lines: every Restore and SetWrites; an End by another client than the one that last reset the
 episode (``reset_by`` names that one, or ``unknown`` if this process did not see the Reset or has
 forgotten it). A client is its address without the source port (which changes when it reconnects)
-plus its token identity (``token:<fingerprint>``, ``none`` without tokens); a token is never
-written. Client-supplied text (episode id, peer) is JSON-quoted, so a line cannot be forged by
-newlines in an episode id.
+plus its token identity (``token:<fingerprint>``, ``none`` without tokens), followed by
+``principal=NAME`` when the token file names the token's principal (``t2mem_server.auth``) and
+``admin=true`` when it marks the token admin; a token is never written. Client-supplied text
+(episode id, peer) is JSON-quoted, so a line cannot be forged by newlines in an episode id.
 """
 
 from __future__ import annotations
@@ -69,6 +70,12 @@ class AuditLog:
 
     def _record(self, call: str, episode_id: str, ctx: CallContext) -> None:
         identity = self.identity(ctx)
+        principal = self.auth.principal(ctx.authorization) if self.auth is not None else None
+        marks = ""
+        if principal is not None and principal.name != identity:
+            marks += f" principal={principal.name}"
+        if principal is not None and principal.admin:
+            marks += " admin=true"
         client = (peer_address(ctx.peer), identity)
         if call == "reset":
             self._reset_by.pop(episode_id, None)
@@ -85,12 +92,13 @@ class AuditLog:
         elif call not in ("restore", "set_writes"):
             return
         self.logger.info(
-            "audit call=%s episode=%s frontend=%s peer=%s identity=%s%s time=%s",
+            "audit call=%s episode=%s frontend=%s peer=%s identity=%s%s%s time=%s",
             call,
             json.dumps(episode_id),
             ctx.frontend if ctx.frontend.isidentifier() else json.dumps(ctx.frontend),
             json.dumps(ctx.peer),
             identity,
+            marks,
             extra,
             self.clock(),
         )

@@ -13,6 +13,12 @@ long random tokens (``openssl rand -hex 32``) reveal nothing useful about them.
 
 A call is authenticated once, when it starts: replacing the token set (``reload``) affects calls
 that start afterwards, never one in flight.
+
+Tokens are principals (``t2mem_sessions.owners``): a call's principal is ``token:<fingerprint>``
+of its token (``none`` on a server without tokens), or the name the token file gives it
+(``<token> principal=NAME``: tokens of one name are one principal, so a token rotates without
+losing its episodes), the owner of the episodes it creates. A token marked ``admin`` in the token
+file (``<token> admin``) is an admin principal: it may act on every episode.
 """
 
 from __future__ import annotations
@@ -21,22 +27,30 @@ import asyncio
 import hashlib
 import hmac
 import ipaddress
+import itertools
 import logging
+import re
 import socket
 import time
 from collections import OrderedDict
-from collections.abc import Awaitable, Callable, Iterable
+from collections.abc import Awaitable, Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
 from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
+from t2mem_sessions.owners import Principal
 
 log = logging.getLogger("t2mem.auth")
 
 FRONTENDS = ("grpc", "http", "openpi")
 FAILURE_REASONS = ("missing", "malformed", "wrong_token")
 ANONYMOUS = "none"  # the identity of a call on a server without tokens
+ADMIN_MARK = "admin"  # the word after a token in the token file that makes it an admin
+PRINCIPAL_OPTION = "principal="  # the token file's principal=NAME after a token
+# A NAME: a label, or another token's principal token:<fingerprint> (a rotated token keeps its
+# predecessor's episodes).
+PRINCIPAL_LABEL = re.compile(r"[A-Za-z0-9._-]{1,48}|token:[0-9a-f]{8}")
 MIN_TOKEN_CHARS = 16  # shorter tokens are accepted with a warning
 
 
@@ -62,37 +76,89 @@ def check_token(token: str, where: str) -> str:
     return token
 
 
-def parse_token_file(text: str, path: Path | str) -> tuple[str, ...]:
-    """The tokens of a token file's ``text``: one per line; blank lines and lines starting with ``#``
-    are skipped, and a token may be followed by whitespace and a ``# comment``. Duplicates count
-    once. ``TokenError`` (naming the file and line) for anything else, or for a file without tokens."""
+def parse_token_file(text: str, path: Path | str) -> TokenSet:
+    """The tokens of a token file's ``text``: one token per line, optionally followed by the words
+    ``admin`` (the token may act on every episode) and ``principal=NAME`` (the principal its
+    episodes belong to: tokens of one name share their episodes, so a robot's token rotates
+    without losing them; default ``token:<fingerprint>``); blank lines and lines starting with
+    ``#`` are skipped, and a line may end with whitespace and a ``# comment``. A token on several
+    lines counts once (admin if any line says so, its first name). ``TokenError`` (naming the file
+    and line, never the token) for anything else, for two tokens with one fingerprint, or for a
+    file without tokens."""
     tokens: dict[str, None] = {}
+    admins: set[str] = set()
+    names: dict[str, str] = {}
     for number, line in enumerate(text.splitlines(), 1):
         fields = line.split()
         if not fields or fields[0].startswith("#"):
             continue
-        if len(fields) > 1 and not fields[1].startswith("#"):
-            raise TokenError(
-                f"token file {path} line {number}: expected one token (optionally followed by "
-                "'# comment'), got several words"
-            )
-        tokens[check_token(fields[0], f"token file {path} line {number}")] = None
+        where = f"token file {path} line {number}"
+        token = check_token(fields[0], where)
+        words = list(itertools.takewhile(lambda w: not w.startswith("#"), fields[1:]))
+        admin, name = _token_options(words, where)
+        tokens[token] = None
+        if admin:
+            admins.add(token)
+        if name is not None:
+            names.setdefault(token, name)
     if not tokens:
         raise TokenError(f"token file {path}: expected at least one token line, got none")
-    return tuple(tokens)
+    seen: dict[str, str] = {}
+    for token in tokens:
+        other = seen.setdefault(fingerprint(token), token)
+        if other != token:
+            raise TokenError(
+                f"token file {path}: expected tokens with distinct fingerprints, got two with "
+                f"fingerprint {fingerprint(token)} (replace one)"
+            )
+    return TokenSet.of(tokens, admins, names)
+
+
+def _token_options(words: list[str], where: str) -> tuple[bool, str | None]:
+    """The words after a token: (``admin`` given, the ``principal=NAME`` name or None)."""
+    admin, name = False, None
+    for word in words:
+        if word == ADMIN_MARK and not admin:
+            admin = True
+        elif word.startswith(PRINCIPAL_OPTION) and name is None:
+            name = word[len(PRINCIPAL_OPTION) :]
+            if PRINCIPAL_LABEL.fullmatch(name) is None or name == ANONYMOUS:
+                raise TokenError(
+                    f"{where}: expected {PRINCIPAL_OPTION}NAME with NAME 1 to 48 of [A-Za-z0-9._-] "
+                    f"(not '{ANONYMOUS}') or token:<8 hex digits>, got {word[:60]!r}"
+                )
+        else:
+            raise TokenError(
+                f"{where}: expected one token, optionally followed by '{ADMIN_MARK}' and "
+                f"'{PRINCIPAL_OPTION}NAME' (once each), then '# comment', got another word"
+            )
+    return admin, name
 
 
 @dataclass(frozen=True)
 class TokenSet:
-    """The tokens accepted at one moment (immutable: a reload replaces the whole set)."""
+    """The tokens accepted at one moment (immutable: a reload replaces the whole set), with the
+    admin tokens and the principal names given to tokens (by fingerprint)."""
 
     tokens: tuple[bytes, ...]
     fingerprints: tuple[str, ...]
+    admins: frozenset[str] = frozenset()  # fingerprints of the admin tokens
+    names: tuple[tuple[str, str], ...] = ()  # (fingerprint, principal name) of the named tokens
 
     @classmethod
-    def of(cls, tokens: Iterable[str]) -> TokenSet:
+    def of(
+        cls, tokens: Iterable[str], admins: Iterable[str] = (), names: Mapping[str, str] | None = None
+    ) -> TokenSet:
         unique = tuple(dict.fromkeys(tokens))
-        return cls(tuple(t.encode() for t in unique), tuple(fingerprint(t) for t in unique))
+        admin = frozenset(fingerprint(t) for t in admins)
+        named = tuple((fingerprint(t), n) for t, n in (names or {}).items())
+        return cls(tuple(t.encode() for t in unique), tuple(fingerprint(t) for t in unique), admin, named)
+
+    def principal_of(self, fp: str) -> Principal:
+        """The principal of the token with fingerprint ``fp``: its name (default
+        ``token:<fingerprint>``) and whether it is an admin."""
+        name = dict(self.names).get(fp, f"token:{fp}")
+        return Principal(name, admin=fp in self.admins)
 
     def accepts(self, value: str) -> bool:
         """Whether ``value`` is one of the tokens. Every token is compared (constant time each), so
@@ -107,7 +173,12 @@ class TokenSet:
         """``2 tokens (fingerprints 1a2b3c4d, 5e6f7a8b)``: for the start-up and reload lines."""
         n = len(self.tokens)
         plural = "s" if n != 1 else ""
-        return f"{n} token{plural} (fingerprint{plural} {', '.join(self.fingerprints)})"
+        named = dict(self.names)
+        listed = ", ".join(
+            f + (" admin" if f in self.admins else "") + (f" principal={named[f]}" if f in named else "")
+            for f in self.fingerprints
+        )
+        return f"{n} token{plural} (fingerprint{plural} {listed})"
 
     def short(self) -> tuple[str, ...]:
         """Fingerprints of tokens shorter than ``MIN_TOKEN_CHARS``."""
@@ -143,7 +214,7 @@ class TokenSource:
             raise TokenError(
                 f"token file {self.path}: expected a readable UTF-8 file, got {reason}"
             ) from None
-        return TokenSet.of(parse_token_file(text, self.path))
+        return parse_token_file(text, self.path)
 
 
 class FailureCounter(Protocol):
@@ -307,6 +378,14 @@ class Authenticator:
         """The identity of an accepted call's ``authorization`` value: ``token:<fingerprint>``."""
         value = bearer_value(header)
         return f"token:{fingerprint(value)}" if value is not None else ANONYMOUS
+
+    def principal(self, header: str | None) -> Principal:
+        """The principal of an accepted call's ``authorization`` value: its identity, admin when
+        the token set marks its token so (read at the call's start, like the token check)."""
+        value = bearer_value(header)
+        if value is None:
+            return Principal(ANONYMOUS)
+        return self.tokens.principal_of(fingerprint(value))
 
     async def refuse(self, frontend: str, peer: str, reason: str) -> T2MemError:
         """Account for one refused call and return the error to answer it with: counted (labels

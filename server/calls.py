@@ -10,7 +10,8 @@ error it gets back. ``run`` does the rest, the same for every front-end:
 2. decoding and the one validation of the request (``parse_request`` with the model's
    ``ObservationRules``);
 3. the engine (``Engine.submit``: the engine method the call's ``CallSpec.entry`` names), whose
-   reply carries the call's timings;
+   reply carries the call's timings, with the call's principal (``principal``: from its token,
+   ``t2mem_server.auth``; an episode is its creator's, ``t2mem_sessions.owners``);
 4. metrics (bounded labels: front-end, call, code) and the audit hook of calls that change an
    episode from outside the robot loop (``CallSpec.changes``).
 """
@@ -31,6 +32,7 @@ from t2mem_server.engine import Engine
 from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import Limits
 from t2mem_server.observations import ObservationRules
+from t2mem_sessions.owners import Principal
 
 
 @dataclass(frozen=True)
@@ -43,6 +45,7 @@ class CallContext:
 
 
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
+Principals = Callable[[str | None], Principal]  # the principal of an accepted Authorization value
 Decode = Callable[[], Awaitable[Mapping[str, Any]]]
 
 
@@ -115,14 +118,22 @@ class CallRunner:
         *,
         max_inflight_bytes: int | None = None,
         audit: Audit | None = None,
+        principals: Principals | None = None,
     ) -> None:
+        """``principals``: the principal of a call's Authorization value (``Authenticator.principal``);
+        None on a server without tokens, whose calls are all the server's own (no owners)."""
         self.engine = engine
+        self.principals = principals
         self.rules = rules
         self.limits = limits
         self.metrics = metrics
         self.audit = audit
         self.budget = InflightBudget(max_inflight_bytes or default_inflight_bytes(limits.max_restore_bytes))
         self.draining = False  # set on SIGTERM: new calls are refused as unavailable
+
+    def principal(self, ctx: CallContext) -> Principal | None:
+        """Who makes a call of ``ctx`` (None on a server without tokens)."""
+        return None if self.principals is None else self.principals(ctx.authorization)
 
     @property
     def accepting(self) -> bool:
@@ -151,7 +162,7 @@ class CallRunner:
             request = parse_request(call, await decode(), self.rules.check)
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
-            reply = await self.engine.submit(call, request, timings)
+            reply = await self.engine.submit(call, request, timings, self.principal(ctx))
         except Exception as exc:
             err = as_protocol_error(exc)
             self.metrics.count(ctx.frontend, label, err.code.label)

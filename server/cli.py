@@ -110,8 +110,9 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
         ("--token-file",),
         dict(
             type=Path,
-            help="file of accepted bearer tokens, one per line ('#' comments); SIGHUP re-reads it "
-            f"(default: ${TOKEN_FILE_ENV})",
+            help="file of accepted bearer tokens, one per line ('#' comments; '<token> admin' may act "
+            "on every episode, others only on their principal's; '<token> principal=NAME' shares "
+            f"episodes between tokens); SIGHUP re-reads it (default: ${TOKEN_FILE_ENV})",
         ),
     ),
     (

@@ -21,7 +21,10 @@ connection ends it (an End frees its state). Optional request keys:
     episode_id: "..."            name the episode; a new value ends the current one and starts that
                                  one. A named episode outlives a dropped connection for ``resume_s``
                                  (60 s): a connection whose first request names it continues it
-                                 (same memory, same step count); later it is ended.
+                                 (same memory, same step count); later it is ended. Only a
+                                 connection of the same principal (token) or an admin continues
+                                 it; another one's request is a Reset of that ID, which answers
+                                 ``not_found`` (``t2mem_sessions.owners``) and changes nothing.
     t2mem/observe: true          write the observation (an Observe, read-then-write); no actions
     t2mem/write: false           this request's Act does not write (default: written after the reply)
     t2mem/disable_writes: true   with a reset (or an episode's first request): every write skipped
@@ -66,6 +69,7 @@ from t2mem_server.frontend import TlsFiles
 from t2mem_server.metrics import ServerMetrics
 from t2mem_server.openpi_codec import error_text, pack_frame, unpack_frame
 from t2mem_server.openpi_presets import ObservationMap
+from t2mem_sessions.owners import Principal
 
 log = logging.getLogger("t2mem.openpi")
 
@@ -160,6 +164,7 @@ class Episode:
     next_step: int
     named: bool  # the client gave its ID (it may reconnect to it)
     used: bool = False  # a call of this connection took effect after the start
+    left_by: Principal | None = None  # resumed: the principal of the connection that left it
 
 
 @dataclass
@@ -168,30 +173,44 @@ class EpisodeBook:
     reconnect (with their next step), oldest first. Event-loop only."""
 
     attached: set[str] = field(default_factory=set)
-    detached: OrderedDict[str, tuple[int, asyncio.TimerHandle | None]] = field(default_factory=OrderedDict)
+    # episode -> (next step, its timer, the principal of the connection that left it)
+    detached: OrderedDict[str, tuple[int, asyncio.TimerHandle | None, Principal | None]] = field(
+        default_factory=OrderedDict
+    )
 
-    def claim(self, episode_id: str) -> int | None:
-        """Attach ``episode_id`` to a connection; its next step if it was waiting for a reconnect."""
+    def claim(self, episode_id: str, principal: Principal | None = None) -> int | None:
+        """Attach ``episode_id`` to a connection of ``principal``; its next step if it was waiting
+        for a reconnect of a connection that may continue it (its principal's, or an admin's)."""
         if episode_id in self.attached:
             raise invalid("episode_id", "an episode no other connection is driving", f"{episode_id!r:.80}")
+        waiting = self.detached.get(episode_id)
+        if waiting is not None and not _may_continue(principal, waiting[2]):
+            waiting = None  # it stays waiting; the connection's Reset of the ID is refused
         self.attached.add(episode_id)
-        entry = self.detached.pop(episode_id, None)
-        if entry is None:
+        if waiting is None:
             return None
-        if entry[1] is not None:
-            entry[1].cancel()
-        return entry[0]
+        del self.detached[episode_id]
+        if waiting[1] is not None:
+            waiting[1].cancel()
+        return waiting[0]
 
     def release(self, episode_id: str) -> None:
         self.attached.discard(episode_id)
 
-    def detach(self, episode_id: str, next_step: int, timer: asyncio.TimerHandle | None) -> list[str]:
-        """Keep a named episode for a reconnect; returns the IDs evicted past ``MAX_DETACHED``."""
+    def detach(
+        self,
+        episode_id: str,
+        next_step: int,
+        timer: asyncio.TimerHandle | None,
+        principal: Principal | None = None,
+    ) -> list[str]:
+        """Keep a named episode of ``principal`` for a reconnect; returns the IDs evicted past
+        ``MAX_DETACHED``."""
         self.attached.discard(episode_id)
-        self.detached[episode_id] = (next_step, timer)
+        self.detached[episode_id] = (next_step, timer, principal)
         evicted = []
         while len(self.detached) > MAX_DETACHED:
-            old, (_, handle) = self.detached.popitem(last=False)
+            old, (_, handle, _) = self.detached.popitem(last=False)
             if handle is not None:
                 handle.cancel()
             evicted.append(old)
@@ -200,6 +219,12 @@ class EpisodeBook:
     def expire(self, episode_id: str) -> bool:
         """Drop a waiting episode; whether it was still waiting."""
         return self.detached.pop(episode_id, None) is not None
+
+
+def _may_continue(principal: Principal | None, left_by: Principal | None) -> bool:
+    """Whether a connection of ``principal`` continues an episode a connection of ``left_by``
+    left (None: a server without tokens)."""
+    return principal is None or principal.admin or left_by is None or principal.name == left_by.name
 
 
 # ---------------------------------------------------------------------------------------------
@@ -282,7 +307,8 @@ class OpenpiServer:
     def keep_for_reconnect(self, episode: Episode, ctx: CallContext) -> None:
         loop = asyncio.get_running_loop()
         timer = loop.call_later(self.resume_s, self._expire, episode.episode_id, ctx)
-        for old in self.book.detach(episode.episode_id, episode.next_step, timer):
+        principal = episode.left_by or self.runner.principal(ctx)  # an admin's resume keeps the owner's
+        for old in self.book.detach(episode.episode_id, episode.next_step, timer, principal):
             self._end_later(old, ctx)
 
     def _expire(self, episode_id: str, ctx: CallContext) -> None:
@@ -329,6 +355,7 @@ class Connection:
         self.ws = ws
         self.ctx = ctx
         self.episode: Episode | None = None
+        self.left_by: Principal | None = None  # of the episode this connection last claimed
         self.busy = False
 
     async def serve(self) -> None:
@@ -443,7 +470,8 @@ class Connection:
             if isinstance(new_id, str) and switching:  # the claim goes back (a resumable episode waits again)
                 self.server.book.release(new_id)
                 if resumed is not None:
-                    self.server.keep_for_reconnect(Episode(new_id, resumed, True, True), self.ctx)
+                    waiting = Episode(new_id, resumed, True, True, self.left_by)
+                    self.server.keep_for_reconnect(waiting, self.ctx)
             raise
         self.episode = Episode(new_id, reply.next_step, named=named)
 
@@ -457,8 +485,10 @@ class Connection:
             await self.server.end(current.episode_id, self.ctx)
         if not isinstance(new_id, str):
             return None
+        waiting = book.detached.get(new_id)
+        self.left_by = waiting[2] if waiting is not None else None  # kept when it is resumed
         try:
-            return book.claim(new_id)
+            return book.claim(new_id, self.server.runner.principal(self.ctx))
         except T2MemError as err:
             raise self.refused("reset", err) from None
 
@@ -466,10 +496,10 @@ class Connection:
         """Continue an episode of a dropped connection (same memory, same step count)."""
         if controls.disable_writes is not None:
             self.server.book.release(episode_id)
-            self.server.keep_for_reconnect(Episode(episode_id, next_step, True, True), self.ctx)
+            self.server.keep_for_reconnect(Episode(episode_id, next_step, True, True, self.left_by), self.ctx)
             expected = "only with reset: true or a new episode (this request resumes one)"
             raise self.refused("reset", invalid("t2mem/disable_writes", expected, controls.disable_writes))
-        self.episode = Episode(episode_id, next_step, named=True, used=True)
+        self.episode = Episode(episode_id, next_step, named=True, used=True, left_by=self.left_by)
 
     async def leave(self) -> None:
         """The connection closed: a named episode waits for a reconnect, any other is ended."""
@@ -503,7 +533,7 @@ class OpenpiFrontend:
         except asyncio.TimeoutError:
             self.server.close(close_connections=True)
             await self.server.wait_closed()
-        for _, timer in self.app.book.detached.values():
+        for _, timer, _ in self.app.book.detached.values():
             if timer is not None:
                 timer.cancel()
         if self.app.background:

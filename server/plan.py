@@ -20,6 +20,7 @@ from t2mem_protos.errors import T2MemError
 from t2mem_protos.messages import Reply
 from t2mem_server.errors import as_protocol_error
 from t2mem_sessions import Session, StepKind
+from t2mem_sessions.owners import Principal
 
 Timings = dict[str, float]  # ms by the proto's Timings field names (``queue_ms`` ... ``total_ms``)
 
@@ -37,6 +38,7 @@ class Work:
     loop: asyncio.AbstractEventLoop | None = None
     future: asyncio.Future[Reply] | None = None
     admitted: float = 0.0
+    principal: Principal | None = None  # who made it (None: the server itself)
     settled: bool = False
     taken: threading.Event = field(default_factory=threading.Event)
     episode_id: str = field(init=False)  # the request's (read by the queue, the store, the plan)

@@ -47,6 +47,7 @@ class Session:
         "_state",
         "_slot",
         "pending_error",
+        "owner",
     )
 
     def __init__(self, episode_id: str, spec: StateSpec, now: float) -> None:
@@ -64,6 +65,8 @@ class Session:
         # write of an answered Act was refused after its reply (its step left uncommitted).
         # Cleared when the state is replaced (reset, import).
         self.pending_error: Exception | None = None
+        # The principal the episode belongs to (``t2mem_sessions.owners``); None: anyone's.
+        self.owner: str | None = None
 
     # -- protocol ------------------------------------------------------------------------------
 

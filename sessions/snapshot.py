@@ -12,7 +12,8 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
   ``layers``, ``heads``, ``head_dim``, ``hidden``, ``dtype``, ``next_step`` (decimal,
   0..``MAX_NEXT_STEP`` = 2**63 - 1, the bound of ``t2mem_sessions.session``: it fits the protocol's uint64
   step fields with room for the next step, and a signed 64-bit integer), ``writes_enabled``
-  (``true``/``false``), ``integrity``.
+  (``true``/``false``), ``integrity``, and ``principal`` when the episode has an owner (its name,
+  ``t2mem_sessions.owners.PRINCIPAL_NAME``; covered by the integrity tag).
 * ``integrity``: ``hmac-sha256:<hex>`` with the store's snapshot key, else ``sha256:<hex>``,
   over ``INTEGRITY_DOMAIN``, the canonical header without ``integrity``, a newline and the tensor
   data. The digest only detects damage (anyone can recompute it); the keyed tag also proves the
@@ -46,6 +47,7 @@ import torch
 
 from t2mem.memory import FastState
 from t2mem_sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
+from t2mem_sessions.owners import PRINCIPAL_NAME
 from t2mem_sessions.session import MAX_NEXT_STEP
 from t2mem_sessions.spec import FIELDS, MAX_STATE_ABS, StateSpec
 
@@ -92,6 +94,7 @@ _META_KEYS = frozenset(
         "integrity",
     }
 )
+_OPTIONAL_META_KEYS = frozenset({"principal"})
 _DECIMAL = re.compile(r"0|[1-9][0-9]{0,18}")
 _TAG = re.compile(r"(sha256|hmac-sha256):([0-9a-f]{64})")
 
@@ -107,6 +110,7 @@ class Snapshot:
     next_step: int
     reply: bytes | None
     writes_enabled: bool
+    principal: str | None = None  # the episode's owner, when it had one
 
 
 @dataclass(frozen=True)
@@ -129,8 +133,10 @@ def encode_snapshot(
     writes_enabled: bool,
     *,
     key: bytes | None = None,
+    principal: str | None = None,
 ) -> bytes:
-    """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device).
+    """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device; ``principal``:
+    its owner, None for none).
 
     Deterministic: the same state, step, reply, flag and key give the same bytes. Cost: one copy of
     the state into the output (from the device when it lives there), one hash pass over it, and
@@ -141,10 +147,14 @@ def encode_snapshot(
         raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
     if reply is not None and not isinstance(reply, bytes):
         raise InvalidArgument("reply", "bytes or None", type(reply).__name__)
+    if principal is not None and (not isinstance(principal, str) or not PRINCIPAL_NAME.fullmatch(principal)):
+        raise InvalidArgument("principal", "None or 1 to 64 of [A-Za-z0-9:._-]", principal)
     table = _layout(spec, None if reply is None else len(reply))
     meta = _model_metadata(spec)
     meta["next_step"] = str(next_step)
     meta["writes_enabled"] = "true" if writes_enabled else "false"
+    if principal is not None:
+        meta["principal"] = principal
     header = {"__metadata__": meta, **{name: _entry_json(e) for name, e in table}}
     meta["integrity"] = _integrity_placeholder(key)  # the tag's length is fixed: the header's too
     head = _padded(_canonical(header))
@@ -242,6 +252,9 @@ def decode_snapshot(
     next_step = _parse_next_step(meta["next_step"])
     if meta["writes_enabled"] not in ("true", "false"):
         raise InvalidSnapshot("writes_enabled", "'true' or 'false'", repr(meta["writes_enabled"]))
+    principal = meta.get("principal")
+    if principal is not None and PRINCIPAL_NAME.fullmatch(principal) is None:
+        raise InvalidSnapshot("principal", "1 to 64 of [A-Za-z0-9:._-]", repr(principal[:80]))
     states = _load_states(spec, header, body)
     reply = None
     if "reply" in header:
@@ -254,7 +267,7 @@ def decode_snapshot(
                 check_reply(reply)
             except ValueError as exc:
                 raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
-    return Snapshot(states, next_step, reply, meta["writes_enabled"] == "true")
+    return Snapshot(states, next_step, reply, meta["writes_enabled"] == "true", principal)
 
 
 def _parse_header(view: memoryview) -> tuple[dict[str, Any], memoryview]:
@@ -381,10 +394,12 @@ def _table_differences(spec: StateSpec, header: dict[str, _Entry]) -> list[tuple
 
 
 def _check_metadata_keys(meta: dict[str, str]) -> None:
-    missing, extra = sorted(_META_KEYS - set(meta)), sorted(set(meta) - _META_KEYS)
+    missing = sorted(_META_KEYS - set(meta))
+    extra = sorted(set(meta) - _META_KEYS - _OPTIONAL_META_KEYS)
     if missing or extra:
         got = "; ".join(p for p in (missing and f"missing {missing}", extra and f"unknown {extra[:8]}") if p)
-        raise InvalidSnapshot("__metadata__", f"exactly the keys {sorted(_META_KEYS)}", got)
+        expected = f"exactly the keys {sorted(_META_KEYS)} (and optionally {sorted(_OPTIONAL_META_KEYS)})"
+        raise InvalidSnapshot("__metadata__", expected, got)
 
 
 def _check_layout(spec: StateSpec, header: dict[str, _Entry]) -> None:

@@ -31,6 +31,12 @@ On CUDA, tier moves are enqueued on a dedicated copy stream and do not wait (see
 that brought the state in, and a later move of a slot waits only for the work enqueued on the
 current stream up to the exit of that slot's last ``use``. Work that a request enqueued on
 another stream must be synchronized with the current stream before its ``use`` block exits.
+
+Owners (``t2mem_sessions.owners``): every operation takes an optional ``principal``. An episode
+created by a principal belongs to it (``Session.owner``; a restored one as ``owners.creator``
+says); a principal that may not use an episode gets ``NotFound`` exactly as for an unknown ID,
+whether the episode is live or expired, and nothing changes. ``principal=None`` is the server
+itself: every episode.
 """
 
 from __future__ import annotations
@@ -53,6 +59,7 @@ from t2mem_sessions.budget import StoreConfig, capacities
 from t2mem_sessions.errors import Expired, InvalidArgument, NotFound, ResourceExhausted, StorageError
 from t2mem_sessions.host import HostBuffer, HostPool
 from t2mem_sessions.metrics import StoreMetrics
+from t2mem_sessions.owners import Principal, creator, may_use
 from t2mem_sessions.placement import MovePlan, Occupancy, Tier, plan_promotion
 from t2mem_sessions.pool import SlotPool
 from t2mem_sessions.session import Session
@@ -135,7 +142,8 @@ class SessionStore:
         self._transfer = threading.Lock()
         self._entries: dict[str, _Entry] = {}
         self._lru: dict[Tier, OrderedDict[_Entry, None]] = {tier: OrderedDict() for tier in Tier}
-        self._expired: OrderedDict[str, float] = OrderedDict()  # episode ID -> expiry time
+        # episode ID -> (expiry time, its owner)
+        self._expired: OrderedDict[str, tuple[float, str | None]] = OrderedDict()
         self._in_flight: dict[str, int] = {}  # episode ID -> requests admitted and not yet settled
         self._deferred_files: list[Path] = []  # spill files of episodes expired on admission
         self._reply_check = reply_check
@@ -146,12 +154,13 @@ class SessionStore:
     # Public API
 
     @contextmanager
-    def use(self, episode_id: str) -> Iterator[Session]:
+    def use(self, episode_id: str, principal: Principal | None = None) -> Iterator[Session]:
         """Hold ``episode_id``, bring its state to the device tier and yield its session (busy until exit).
 
-        Raises ``NotFound``, ``Expired``, ``ResourceExhausted`` (nothing changed in the session).
+        Raises ``NotFound`` (also: not ``principal``'s), ``Expired``, ``ResourceExhausted`` (nothing
+        changed in the session).
         """
-        entry = self._hold_active(episode_id, create=False)
+        entry = self._hold_active(episode_id, create=False, principal=principal)
         try:
             self._bring_to_device(entry)
             self._transfers.ready_on_stream(slot_key(entry.slot))
@@ -166,8 +175,16 @@ class SessionStore:
         finally:
             self._release(entry)
 
-    def reset(self, episode_id: str, *, writes_enabled: bool = True, keep_step: bool = False) -> None:
-        """State <- W0 (creating the episode if unknown). Step 0 and no cached reply unless ``keep_step``.
+    def reset(
+        self,
+        episode_id: str,
+        *,
+        writes_enabled: bool = True,
+        keep_step: bool = False,
+        principal: Principal | None = None,
+    ) -> None:
+        """State <- W0 (creating the episode if unknown, owned by ``principal``). Step 0 and no
+        cached reply unless ``keep_step``. ``NotFound`` for another principal's episode.
 
         ``keep_step=True`` is the "empty memory" intervention: only the state changes.
         """
@@ -176,15 +193,17 @@ class SessionStore:
             lambda slot: self._pool.load_blocks(slot, self._init),
             keep_step,
             lambda s: s.restart(writes_enabled),
+            principal=principal,
+            owner=creator(principal),
         )
 
-    def end(self, episode_id: str) -> None:
+    def end(self, episode_id: str, principal: Principal | None = None) -> None:
         """Free the episode's state; later calls get ``NotFound``. Waits for an in-flight request.
 
-        Ending an expired episode succeeds and forgets it.
+        Ending an expired episode succeeds and forgets it. ``NotFound`` for another principal's.
         """
         try:
-            entry = self._hold(episode_id, create=False)
+            entry = self._hold(episode_id, create=False, principal=principal)
         except Expired:
             with self._lock:
                 self._expired.pop(episode_id, None)
@@ -202,9 +221,10 @@ class SessionStore:
             self._release(entry)
         self._release_file(doomed)
 
-    def export_snapshot(self, episode_id: str) -> bytes:
-        """Safetensors bytes of the episode's state, next step, cached reply (if bytes) and flags."""
-        with self.use(episode_id) as session:
+    def export_snapshot(self, episode_id: str, principal: Principal | None = None) -> bytes:
+        """Safetensors bytes of the episode's state, next step, cached reply (if bytes), flags and
+        owner (``principal`` metadata)."""
+        with self.use(episode_id, principal) as session:
             reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
             return encode_snapshot(
                 self.spec,
@@ -213,10 +233,16 @@ class SessionStore:
                 reply,
                 session.writes_enabled,
                 key=self.config.snapshot_key,
+                principal=session.owner,
             )
 
-    def import_snapshot(self, episode_id: str, data: bytes, *, keep_step: bool = False) -> None:
+    def import_snapshot(
+        self, episode_id: str, data: bytes, *, keep_step: bool = False, principal: Principal | None = None
+    ) -> None:
         """Load a snapshot into ``episode_id`` (created if unknown); a refused one changes nothing.
+
+        A created episode's owner is ``owners.creator(principal, the snapshot's principal)``; an
+        existing one keeps its owner (``NotFound`` when it is another principal's).
 
         ``keep_step=False`` also takes the snapshot's next step, reply and flags (migration);
         ``keep_step=True`` replaces only the state (donor-memory intervention). The whole snapshot
@@ -233,6 +259,8 @@ class SessionStore:
             lambda slot: self._pool.load(slot, snapshot.states),
             keep_step,
             lambda s: s.restore(snapshot.next_step, snapshot.reply, snapshot.writes_enabled),
+            principal=principal,
+            owner=creator(principal, snapshot.principal),
         )
 
     def request_started(self, episode_id: str) -> None:
@@ -285,7 +313,7 @@ class SessionStore:
             if episode_id in self._entries:
                 return
             self._expired.pop(episode_id, None)
-            self._expired[episode_id] = self._clock()
+            self._expired[episode_id] = (self._clock(), None)
             while len(self._expired) > self.config.max_expired_ids:
                 self._expired.popitem(last=False)
 
@@ -294,7 +322,7 @@ class SessionStore:
         with self._lock:
             entry = self._entries.get(episode_id)
             if entry is None:
-                raise self._missing_locked(episode_id)
+                raise self._missing_locked(episode_id, None)
             return entry.tier
 
     def __contains__(self, episode_id: object) -> bool:
@@ -362,8 +390,16 @@ class SessionStore:
     # =========================================================================================
     # Holding an episode (FIFO hand-off per episode)
 
-    def _hold(self, episode_id: str, *, create: bool) -> _Entry:
-        """Become the episode's holder (waiting behind earlier holders). Creates it when asked."""
+    def _hold(
+        self,
+        episode_id: str,
+        *,
+        create: bool,
+        principal: Principal | None = None,
+        owner: str | None = None,
+    ) -> _Entry:
+        """Become the episode's holder (waiting behind earlier holders). Creates it when asked
+        (owned by ``owner``). ``NotFound`` when ``principal`` may not use it."""
         if not isinstance(episode_id, str) or not episode_id:
             raise InvalidArgument("episode_id", "a non-empty string", episode_id)
         me = threading.get_ident()
@@ -373,8 +409,10 @@ class SessionStore:
             entry = self._entries.get(episode_id)
             if entry is None:
                 if not create:
-                    raise self._missing_locked(episode_id)
-                return self._create_locked(episode_id, me)
+                    raise self._missing_locked(episode_id, principal)
+                return self._create_locked(episode_id, me, owner)
+            if not may_use(principal, entry.session.owner):
+                raise NotFound(episode_id)
             if not entry.held:
                 entry.held, entry.owner = True, me
                 return entry
@@ -386,10 +424,17 @@ class SessionStore:
         turn.acquire()  # released by the previous holder, who made us the owner
         return entry
 
-    def _hold_active(self, episode_id: str, *, create: bool) -> _Entry:
+    def _hold_active(
+        self,
+        episode_id: str,
+        *,
+        create: bool,
+        principal: Principal | None = None,
+        owner: str | None = None,
+    ) -> _Entry:
         """Hold a live entry: raises NotFound / Expired, or (``create``) replaces a dead one."""
         while True:
-            entry = self._hold(episode_id, create=create)
+            entry = self._hold(episode_id, create=create, principal=principal, owner=owner)
             doomed = None
             try:
                 with self._lock:
@@ -426,15 +471,17 @@ class SessionStore:
         else:
             entry.held, entry.owner = False, None
 
-    def _create_locked(self, episode_id: str, owner: int) -> _Entry:
+    def _create_locked(self, episode_id: str, holder: int, owner: str | None) -> _Entry:
         entry = _Entry(Session(episode_id, self.spec, self._clock()))
-        entry.held, entry.owner = True, owner
+        entry.session.owner = owner
+        entry.held, entry.owner = True, holder
         self._entries[episode_id] = entry
         self._expired.pop(episode_id, None)
         return entry
 
-    def _missing_locked(self, episode_id: str) -> Exception:
-        if episode_id in self._expired:
+    def _missing_locked(self, episode_id: str, principal: Principal | None) -> Exception:
+        marker = self._expired.get(episode_id)
+        if marker is not None and may_use(principal, marker[1]):
             return Expired(episode_id, self.config.idle_ttl_s or 0.0)
         return NotFound(episode_id)
 
@@ -453,9 +500,13 @@ class SessionStore:
         write_state: Callable[[int], None],
         keep_step: bool,
         set_protocol: Callable[[Session], None],
+        *,
+        principal: Principal | None,
+        owner: str | None,
     ) -> None:
-        """Hold (or create) the episode, bring it to the device, ``write_state(slot)``, set its protocol."""
-        entry = self._hold_active(episode_id, create=True)
+        """Hold (or create, owned by ``owner``) the episode, bring it to the device,
+        ``write_state(slot)``, set its protocol. ``NotFound`` when ``principal`` may not use it."""
+        entry = self._hold_active(episode_id, create=True, principal=principal, owner=owner)
         created = entry.tier is None
         try:
             try:
@@ -709,7 +760,7 @@ class SessionStore:
         doomed = self._remove_locked(entry, _Status.EXPIRED)
         episode_id = entry.session.episode_id
         self._expired.pop(episode_id, None)
-        self._expired[episode_id] = self._clock()
+        self._expired[episode_id] = (self._clock(), entry.session.owner)
         while len(self._expired) > self.config.max_expired_ids:
             self._expired.popitem(last=False)  # the oldest marker goes first
         self._metrics.expirations += 1
@@ -733,7 +784,7 @@ class SessionStore:
                 stale.append(entry)
             doomed.extend(self._expire_locked(entry) for entry in stale)
         retention = ttl * self.config.expired_retention_ttls
-        while self._expired and now - next(iter(self._expired.values())) > retention:
+        while self._expired and now - next(iter(self._expired.values()))[0] > retention:
             self._expired.popitem(last=False)
         return [path for path in doomed if path is not None]
 

@@ -20,6 +20,7 @@ from t2mem.memory import init_state
 from t2mem_server.replication import Replication, ReplicationConfig
 from t2mem_server.shared_store import SharedStore, start_embedded
 from t2mem_sessions import Expired, NotFound, SessionStore, StateSpec, StoreConfig
+from t2mem_sessions.owners import Principal
 
 TTL_S = 5.0
 
@@ -49,19 +50,20 @@ class Replica:
     def metric(self, name: str) -> float:
         return self.registry.get_sample_value(name) or 0.0
 
-    def call(self, call: str, episode_id: str) -> None:
-        """Admit and run one control call or step; a change is stored before it returns."""
+    def call(self, call: str, episode_id: str, principal: Principal | None = None) -> None:
+        """Admit and run one control call or step (made by ``principal``); a change is stored
+        before it returns."""
         asyncio.run(self.replication.admitted(episode_id))
         self.store.request_started(episode_id)
         step = None
         try:
             self.replication.before_call(call, episode_id)
             if call == "reset":
-                self.store.reset(episode_id)
+                self.store.reset(episode_id, principal=principal)
             elif call == "end":
-                self.store.end(episode_id)
+                self.store.end(episode_id, principal)
             else:  # a step: the session is used and its step committed
-                with self.store.use(episode_id) as session:
+                with self.store.use(episode_id, principal) as session:
                     step = session.next_step
                     session.commit(step, b"reply")
         finally:
@@ -132,3 +134,23 @@ def test_an_expiry_on_admission_marks_the_store_and_end_elsewhere_forgets_it(rep
     assert not shared.is_expired("ep-admitted") and shared.epoch("ep-admitted") is None
     with pytest.raises(NotFound):
         b.call("observe", "ep-admitted")
+
+
+def test_a_restore_on_miss_keeps_the_owner_of_the_stored_snapshot(replicas) -> None:
+    """The owner travels in the stored snapshot: on the other replica the episode is still its
+    creator's, and another principal's call there is ``NotFound`` (after the restore, which
+    changes nothing of the episode)."""
+    a, b, shared = replicas
+    alice, bob = Principal("token:aaaaaaaa"), Principal("token:bbbbbbbb")
+    a.call("reset", "ep-owned", alice)
+    a.call("observe", "ep-owned", alice)
+    with pytest.raises(NotFound):
+        b.call("observe", "ep-owned", bob)
+    assert b.metric("t2mem_fleet_restores_total") == 1
+    with b.store.use("ep-owned") as session:
+        assert (session.owner, session.next_step) == (alice.name, 1)
+    b.call("observe", "ep-owned", alice)  # its owner goes on there
+    with pytest.raises(NotFound):
+        b.call("end", "ep-owned", bob)
+    b.call("end", "ep-owned", alice)
+    assert shared.epoch("ep-owned") is None

@@ -17,7 +17,9 @@ TOKEN_A = "token-a-0123456789abcdef"
 TOKEN_B = "token-b-fedcba9876543210"
 LINE = re.compile(
     r"audit call=(?P<call>\w+) episode=(?P<episode>\"(?:[^\"\\]|\\.)*\") frontend=(?P<frontend>\w+) "
-    r"peer=(?P<peer>\"[^\"]*\") identity=(?P<identity>\S+)(?: reset_by=(?P<reset_by>\S+))? "
+    r"peer=(?P<peer>\"[^\"]*\") identity=(?P<identity>\S+)"
+    r"(?: principal=(?P<principal>\S+))?(?P<admin> admin=true)?"
+    r"(?: reset_by=(?P<reset_by>\S+))? "
     r"time=(?P<time>\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z)$"
 )
 
@@ -58,6 +60,24 @@ def test_restore_and_set_writes_always_leave_a_line(audit, caplog):
     assert got[1]["identity"] == f"token:{fingerprint(TOKEN_B)}" and got[1]["frontend"] == "http"
     assert json.loads(got[1]["episode"]) == "ep-1"
     assert TOKEN_A not in caplog.text and TOKEN_B not in caplog.text
+
+
+def test_a_line_names_a_named_principal_and_says_admin(tmp_path, caplog):
+    path = tmp_path / "tokens"
+    path.write_text(f"{TOKEN_A} principal=robot-7\n{TOKEN_B} admin  # operators\n")
+    audit = AuditLog(Authenticator(TokenSource.from_file(path)))
+    with caplog.at_level(logging.INFO, logger="t2mem.audit"):
+        audit("reset", "ep", robot())
+        audit("set_writes", "ep", robot(token=TOKEN_B))
+        audit("end", "ep", robot(token=TOKEN_B))
+        audit("restore", "ep", robot())
+    got = lines(caplog)
+    assert [(g["call"], g["identity"], g["principal"], g["admin"]) for g in got] == [
+        ("set_writes", f"token:{fingerprint(TOKEN_B)}", None, " admin=true"),
+        ("end", f"token:{fingerprint(TOKEN_B)}", None, " admin=true"),
+        ("restore", f"token:{fingerprint(TOKEN_A)}", "robot-7", None),
+    ]
+    assert got[1]["reset_by"] == f'"10.0.0.5"/token:{fingerprint(TOKEN_A)}'
 
 
 def test_end_by_the_resetting_client_is_quiet_and_by_another_is_not(audit, caplog):

@@ -22,6 +22,7 @@ from t2mem_server.auth import (
     parse_token_file,
     peer_address,
 )
+from t2mem_sessions.owners import Principal
 
 OLD = "old-token-0123456789abcdef"
 NEW = "new-token-fedcba9876543210"
@@ -52,7 +53,42 @@ class Clock:
 
 def test_token_file_lines_comments_and_duplicates():
     text = f"# rotated 2026-12\n\n  {OLD}   # robot fleet A\n{NEW}\n{OLD}\n   # trailing comment\n"
-    assert parse_token_file(text, "t.txt") == (OLD, NEW)
+    assert parse_token_file(text, "t.txt") == TokenSet.of([OLD, NEW])
+
+
+def test_a_token_marked_admin_is_an_admin_principal_and_others_are_not():
+    text = f"{OLD} admin   # operators\n{NEW}\n{OLD}\n"
+    tokens = parse_token_file(text, "t.txt")
+    assert tokens == TokenSet.of([OLD, NEW], admins=[OLD])
+    assert tokens.describe() == f"2 tokens (fingerprints {fingerprint(OLD)} admin, {fingerprint(NEW)})"
+    auth = Authenticator(TokenSource.from_value(NEW, "--token"), tokens=tokens)
+    assert auth.principal(f"Bearer {OLD}") == Principal(f"token:{fingerprint(OLD)}", admin=True)
+    assert auth.principal(f"bearer {NEW}") == Principal(f"token:{fingerprint(NEW)}", admin=False)
+    assert auth.principal(None) == Principal("none")
+
+
+def test_tokens_given_one_principal_name_are_one_principal():
+    """The way a robot's token rotates without losing its episodes."""
+    third = "third-token-0123456789abcdef"
+    text = f"{OLD} principal=robot-7\n{NEW} principal=robot-7 admin # new\n{third}\n"
+    auth = Authenticator(TokenSource.from_value(NEW, "--token"), tokens=parse_token_file(text, "t.txt"))
+    assert auth.principal(f"Bearer {OLD}") == Principal("robot-7")
+    assert auth.principal(f"Bearer {NEW}") == Principal("robot-7", admin=True)
+    assert auth.principal(f"Bearer {third}") == Principal(f"token:{fingerprint(third)}")
+    rotated = parse_token_file(f"{OLD}\n{NEW} principal=token:{fingerprint(OLD)}\n", "t.txt")
+    assert rotated.principal_of(fingerprint(NEW)) == Principal(f"token:{fingerprint(OLD)}")
+    assert auth.tokens.describe() == (
+        f"3 tokens (fingerprints {fingerprint(OLD)} principal=robot-7, {fingerprint(NEW)} admin "
+        f"principal=robot-7, {fingerprint(third)})"
+    )
+
+
+def test_two_tokens_with_one_fingerprint_are_refused():
+    a, b = "collide-00021911", "collide-00032584"  # found by a search over such names
+    assert a != b and fingerprint(a) == fingerprint(b) == "6b12a79f"
+    with pytest.raises(TokenError, match=r"^token file t.txt: expected tokens with distinct fingerprints, "
+                       r"got two with fingerprint 6b12a79f \(replace one\)$"):  # fmt: skip
+        parse_token_file(f"{a}\n{b}\n", "t.txt")
 
 
 @pytest.mark.parametrize(
@@ -60,7 +96,18 @@ def test_token_file_lines_comments_and_duplicates():
     [
         ("", "t.txt: expected at least one token line, got none"),
         ("# only a comment\n\n", "t.txt: expected at least one token line, got none"),
-        (f"{OLD}\ntwo words\n", "t.txt line 2: expected one token (optionally followed by '# comment')"),
+        (
+            f"{OLD}\ntwo words\n",
+            "t.txt line 2: expected one token, optionally followed by 'admin' and 'principal=NAME' "
+            "(once each), then '# comment', got another word",
+        ),
+        (f"{OLD} admin admin\n", "t.txt line 1: expected one token, optionally followed by 'admin' and"),
+        (
+            f"{OLD} principal=a:b\n",
+            "t.txt line 1: expected principal=NAME with NAME 1 to 48 of [A-Za-z0-9._-]",
+        ),
+        (f"{OLD} principal=none\n", "(not 'none') or token:<8 hex digits>, got 'principal=none'"),
+        (f"{OLD} principal=\n", "t.txt line 1: expected principal=NAME"),
         (f"{OLD}\nbad\x01token\n", "t.txt line 2: expected visible ASCII characters without spaces"),
         ("tökén\n", "t.txt line 1: expected visible ASCII characters without spaces"),
     ],

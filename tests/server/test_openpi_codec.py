@@ -11,6 +11,7 @@ from openpi_client import msgpack_numpy
 from t2mem_protos.errors import InvalidArgument
 from t2mem_server.openpi_codec import error_text, pack_frame, unpack_frame
 from t2mem_server.openpi_ws import MAX_DETACHED, EpisodeBook, api_key_as_bearer, split_request
+from t2mem_sessions.owners import Principal
 
 
 def _raw_array(dtype: str, shape: list[int], data: bytes) -> dict:
@@ -168,3 +169,18 @@ def test_episode_book_claims_detaches_resumes_and_evicts_the_oldest() -> None:
     assert book.detach("a", 1, None) == ["e0"]  # past the bound the oldest waiting one goes
     assert book.expire("e1") and not book.expire("e1")
     assert book.claim("e2") == 2 and "e0" not in book.detached
+
+
+def test_a_waiting_episode_is_resumed_only_by_its_principal_or_an_admin() -> None:
+    alice, bob, admin = Principal("token:aaaaaaaa"), Principal("token:bbbbbbbb"), Principal("token:c", True)
+    book = EpisodeBook()
+    book.claim("a", alice)
+    book.detach("a", 5, None, alice)
+    assert book.claim("a", bob) is None  # not resumed: Bob's request is a Reset of the ID
+    assert book.detached["a"][:1] == (5,)  # still waiting for its owner
+    book.release("a")  # Bob's Reset was refused
+    assert book.claim("a", alice) == 5 and "a" not in book.detached
+    book.detach("a", 6, None, alice)
+    assert book.claim("a", admin) == 6
+    book.detach("a", 7, None, None)  # a server without tokens: anyone's
+    assert book.claim("a", bob) == 7

@@ -223,7 +223,7 @@ def start_with_sighup_while_loading(args: list[str]) -> StartedServer:
 def token_server(checkpoint, tmp_path_factory):
     """On 0.0.0.0 with a token file; a SIGHUP while it loads neither stops it nor is lost."""
     path = tmp_path_factory.mktemp("auth") / "tokens"
-    path.write_text(f"# fleet tokens\n{OLD}  # robots of cell A\n{SPARE}\n")
+    path.write_text(f"# fleet tokens\n{OLD} principal=cell-a  # robots of cell A\n{SPARE} admin\n")
     started = time.monotonic()
     args = [
         "--ckpt",
@@ -250,8 +250,8 @@ def token_server(checkpoint, tmp_path_factory):
 def test_token_file_rotates_on_sighup_without_a_restart(token_server, connect, call_error):
     local, tokens = token_server.server, token_server.path
     assert (
-        f"auth: 2 tokens (fingerprints {fingerprint(OLD)}, {fingerprint(SPARE)}) from token file {tokens}"
-        in local.output
+        f"auth: 2 tokens (fingerprints {fingerprint(OLD)} principal=cell-a, {fingerprint(SPARE)} admin) "
+        f"from token file {tokens}" in local.output
     )
     for frontend in ("grpc", "http"):
         c = connect(local, frontend, token=OLD)
@@ -287,13 +287,15 @@ def test_token_file_rotates_on_sighup_without_a_restart(token_server, connect, c
     assert sent_first.wait(WAIT_S)
     assert httpx.get(local.http_url + "/v1/metadata", headers=bearer(OLD), timeout=30).status_code == 200
 
-    tokens.write_text(f"{NEW}\n{OTHER}  # spare\n")
+    tokens.write_text(f"{NEW} principal=cell-a\n{OTHER} admin  # spare\n")  # cell A's episodes go on
     seen = len(local.lines)
     local.proc.send_signal(signal.SIGHUP)
     wait_for(lambda: any("reloaded" in line for line in local.lines[seen:]), "token file reloaded", local)
     token_server.tokens = [NEW, OTHER]
     reload_line = next(line for line in local.lines[seen:] if "reloaded" in line)
-    assert f"2 tokens (fingerprints {fingerprint(NEW)}, {fingerprint(OTHER)})" in reload_line
+    assert f"2 tokens (fingerprints {fingerprint(NEW)} principal=cell-a, {fingerprint(OTHER)} admin)" in (
+        reload_line
+    )
 
     for frontend in ("grpc", "http"):
         for token in (OLD, SPARE):
@@ -323,7 +325,7 @@ def test_token_file_rotates_on_sighup_without_a_restart(token_server, connect, c
     local.proc.send_signal(signal.SIGHUP)
     wait_for(lambda: any("still accepting" in line for line in local.lines[seen:]), "reload refused", local)
     assert connect(local, "http", token=NEW).meta()["model_name"] == "tiny"
-    tokens.write_text(f"{NEW}\n{OTHER}\n")
+    tokens.write_text(f"{NEW} principal=cell-a\n{OTHER} admin\n")
 
 
 def test_audit_lines_name_fingerprints_never_tokens(token_server, connect):
@@ -352,7 +354,7 @@ def test_audit_lines_name_fingerprints_never_tokens(token_server, connect):
     assert [re.search(r"call=(\w+)", line).group(1) for line in lines] == ["set_writes", "restore", "end"], (
         lines
     )
-    op = f"identity=token:{fingerprint(second)}"
+    op = f"identity=token:{fingerprint(second)} admin=true"  # the operator's token is an admin's
     assert re.search(rf'call=set_writes episode="aud-1" frontend=http {peer} {op} {time_}$', lines[0]), lines[
         0
     ]
