@@ -114,14 +114,9 @@ def build_server(config: ServerConfig) -> Server:
         rules = ObservationRules.for_policy(policy)
         inflight = config.network.max_inflight_bytes
         runner = CallRunner(
-            engine,
-            rules,
-            limits,
-            metrics,
-            max_inflight_bytes=inflight,
-            audit=AuditLog(auth),
+            engine, rules, limits, metrics, max_inflight_bytes=inflight, audit=AuditLog(auth),
             principals=auth.principal if auth is not None else None,
-        )
+        )  # fmt: skip
         openpi_map = _openpi_map(config.network.openpi_preset, engine)
     except BaseException:
         store.close()

@@ -27,10 +27,6 @@ arrival order. An Act's write is off its reply's path, and the episode's next re
 in the queue while the worker is busy) always sees it. A failed request changes nothing in its
 session; requests are validated before any state is touched.
 
-Owners. ``submit`` takes the call's principal (``t2mem_sessions.owners``): every store call of an
-episode is made with it, so another principal's episode answers ``not_found`` as an unknown one
-does, and an episode is created owned by its creator.
-
 Hooks given at construction (``t2mem_server.hooks``; no-op defaults): a fleet replica's
 write-through (``replica``), metrics, a profiler window (``trace``).
 """
@@ -75,7 +71,7 @@ from t2mem_server.profiling import region
 from t2mem_server.replies import ReplyCache
 from t2mem_server.steps import StepRunner
 from t2mem_sessions import Session, SessionStore, StateSpec
-from t2mem_sessions.owners import Principal
+from t2mem_sessions.owners import Who  # a call's principal: every store call of its episode has it
 
 IDLE_SWEEP_S = 1.0  # how often an idle worker expires episodes past the TTL
 DEFAULT_EXECUTION = 32  # actions executed per chunk, where the prediction horizon has room (64)
@@ -155,19 +151,16 @@ class Engine:
 
     # -- the event loop's side -----------------------------------------------------------------------
 
-    async def submit(
-        self, call: CallSpec, request: Request, timings: Timings, principal: Principal | None = None
-    ) -> Reply:
-        """The reply of ``request`` (parsed, of ``call``), or raises its protocol error. ``timings``
-        become the reply's (the engine fills its stages in). ``principal``: who makes the call
-        (None: the server itself, every episode)."""
+    async def submit(self, call: CallSpec, request: Request, timings: Timings, who: Who = None) -> Reply:
+        """The reply of ``request`` (parsed, of ``call``, made by ``who``), or raises its protocol
+        error. ``timings`` become the reply's (the engine fills its stages in)."""
         if not call.episode_call:
             return getattr(self, call.entry)(request, timings)
         waiting = self.replica.admitted(request.episode_id)
         if waiting is not None:  # the episode's last committed step is stored first
             await waiting
         loop = asyncio.get_running_loop()
-        work = Work(call, request, timings, loop, loop.create_future(), time.perf_counter(), principal)
+        work = Work(call, request, timings, loop, loop.create_future(), time.perf_counter(), who)
         self.store.request_started(work.episode_id)  # in flight (not idle) from admission until answered
         try:
             self.metrics.set_queue_depth(self._enqueue(work))
@@ -244,8 +237,7 @@ class Engine:
         for work in works:
             try:
                 self.replica.before_call(work.call.label, work.episode_id)
-                use = self.store.use(work.episode_id, work.principal)
-                sessions[work.episode_id] = held.enter_context(use)
+                sessions[work.episode_id] = held.enter_context(self.store.use(work.episode_id, work.who))
             except Exception as exc:
                 sessions[work.episode_id] = exc
         return sessions
@@ -262,7 +254,7 @@ class Engine:
         try:
             with region("t2mem.control"):
                 self.replica.before_call(work.call.label, work.episode_id)
-                reply = getattr(self, work.call.entry)(work.request, work.timings, work.principal)
+                reply = getattr(self, work.call.entry)(work.request, work.timings, work.who)
         except Exception as exc:
             work.fail(exc)
             return
@@ -277,42 +269,31 @@ class Engine:
         """Event loop: what this server serves (it does not change while it runs)."""
         return dataclasses.replace(self.served, timings=timings)
 
-    def reset(
-        self, request: ResetRequest, timings: Timings, principal: Principal | None = None
-    ) -> ResetReply:
-        ep = request.episode_id
-        self.store.reset(
-            ep, writes_enabled=not request.disable_writes, keep_step=request.keep_step, principal=principal
-        )
+    def reset(self, request: ResetRequest, timings: Timings, who: Who = None) -> ResetReply:
+        ep, writes = request.episode_id, not request.disable_writes
+        self.store.reset(ep, writes_enabled=writes, keep_step=request.keep_step, principal=who)
         return ResetReply(ep, *self._status(ep), timings)
 
-    def end(self, request: EndRequest, timings: Timings, principal: Principal | None = None) -> EndReply:
-        self.store.end(request.episode_id, principal)
+    def end(self, request: EndRequest, timings: Timings, who: Who = None) -> EndReply:
+        self.store.end(request.episode_id, who)
         return EndReply(request.episode_id, timings)
 
-    def snapshot(
-        self, request: SnapshotRequest, timings: Timings, principal: Principal | None = None
-    ) -> SnapshotReply:
-        data = self.store.export_snapshot(request.episode_id, principal)
+    def snapshot(self, request: SnapshotRequest, timings: Timings, who: Who = None) -> SnapshotReply:
+        data = self.store.export_snapshot(request.episode_id, who)
         next_step, _ = self._status(request.episode_id)
         return SnapshotReply(request.episode_id, data, next_step, timings)
 
-    def restore(
-        self, request: RestoreRequest, timings: Timings, principal: Principal | None = None
-    ) -> RestoreReply:
+    def restore(self, request: RestoreRequest, timings: Timings, who: Who = None) -> RestoreReply:
         ep = request.episode_id
-        self.store.import_snapshot(ep, request.data, keep_step=request.keep_step, principal=principal)
+        self.store.import_snapshot(ep, request.data, keep_step=request.keep_step, principal=who)
         return RestoreReply(ep, *self._status(ep), timings)
 
-    def set_writes(
-        self, request: SetWritesRequest, timings: Timings, principal: Principal | None = None
-    ) -> SetWritesReply:
-        with self.store.use(request.episode_id, principal) as session:
+    def set_writes(self, request: SetWritesRequest, timings: Timings, who: Who = None) -> SetWritesReply:
+        with self.store.use(request.episode_id, who) as session:
             session.set_writes(request.enabled)
             return SetWritesReply(request.episode_id, session.writes_enabled, timings)
 
     def _status(self, episode_id: str) -> tuple[int, bool]:
-        """The episode's next step and write flag (read after the call's own store call, which
-        checked its principal: the worker runs the episode's calls one at a time)."""
+        """The episode's next step and write flag (after the call's own store call checked ``who``)."""
         with self.store.use(episode_id) as session:
             return session.next_step, session.writes_enabled

@@ -38,7 +38,7 @@ class Work:
     loop: asyncio.AbstractEventLoop | None = None
     future: asyncio.Future[Reply] | None = None
     admitted: float = 0.0
-    principal: Principal | None = None  # who made it (None: the server itself)
+    who: Principal | None = None  # who made it (None: the server itself)
     settled: bool = False
     taken: threading.Event = field(default_factory=threading.Event)
     episode_id: str = field(init=False)  # the request's (read by the queue, the store, the plan)

@@ -34,6 +34,10 @@ class Principal:
         return self.admin or owner is None or owner == self.name
 
 
+# Who makes a call: a principal, or None for the server itself (which may use every episode).
+Who = Principal | None
+
+
 def may_use(principal: Principal | None, owner: str | None) -> bool:
     """``principal.may_use(owner)``; the server itself (None) may use every episode."""
     return principal is None or principal.may_use(owner)
