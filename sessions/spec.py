@@ -24,8 +24,9 @@ from t2mem_sessions.errors import InvalidArgument
 FIELDS: tuple[str, ...] = FastState._fields  # ("w1", "b1", "w2", "b2")
 
 # Every value of a state the store holds (W0, a restored snapshot, the result of a write) is
-# finite and within +-MAX_STATE_ABS. A write stays finite up to about 3e5 at the tiny and the
-# reference memory sizes (loadtest/bench_numbers.py); states served stay near 1.
+# finite and within +-MAX_STATE_ABS. One write from a state of magnitude 3e5 stays finite, from 1e6
+# it gives NaN, at the tiny and the reference memory sizes; one from 1e4 reaches 1.9e4
+# (``python loadtest/bench_numbers.py``, AMD EPYC family 25 model 1). States served stay near 1.
 MAX_STATE_ABS = 1e4
 
 
