@@ -281,6 +281,12 @@ def loads_json(data: bytes, *, bounded: bool = True) -> Any:
 # Observations
 
 
+# |observation.state| at most this (robot units): the bound of a checkpoint's own statistics
+# (``t2mem.normalize.MAX_ABS``), so a normalized value is at most (1e9 + 1e9) / 1e-6 = 2e15 in
+# magnitude (4e15 for quantile statistics), far inside float32; the model stays finite there.
+MAX_STATE_ABS = 1e9
+
+
 @dataclass(frozen=True)
 class ObservationSpec:
     """What one observation must hold: every camera, the proprio dim (from the server's Metadata)."""
@@ -303,7 +309,8 @@ def check_observation(obs: object, spec: ObservationSpec, field: str = "observat
     image mask), whose image is still sent and checked but masked out of the model's prefix.
     Raises ``WireError`` for: a non-mapping, unknown keys, an unknown or missing camera, an image
     that is not uint8 [H,W,3] with H, W >= 1, a state that is not finite float32
-    [proprio_dim], a prompt that is not a string, an image mask that is not camera -> bool.
+    [proprio_dim] within ``MAX_STATE_ABS``, a prompt that is not a string, an image mask that is
+    not camera -> bool.
     """
     if not isinstance(obs, Mapping):
         raise WireError(field, "an object with images, state, prompt", type(obs).__name__)
@@ -337,6 +344,10 @@ def check_observation(obs: object, spec: ObservationSpec, field: str = "observat
     bad = np.flatnonzero(~np.isfinite(state))
     if bad.size:
         raise WireError(where, "finite values", f"{state[bad[0]]} at index {int(bad[0])}")
+    bad = np.flatnonzero(np.abs(state) > MAX_STATE_ABS)
+    if bad.size:
+        expected = f"finite values within ±{MAX_STATE_ABS:g} (robot units)"
+        raise WireError(where, expected, f"{state[bad[0]]} at index {int(bad[0])}")
     prompt = obs.get("prompt", "")
     if not isinstance(prompt, str):
         raise WireError(f"{field}.prompt", "a string", type(prompt).__name__)
@@ -366,14 +377,20 @@ def observation_to_proto(obs: Mapping[str, Any], out: pb.Observation | None = No
         tensor_to_proto(img, f"observation.images.{name}", msg.images[name])
     tensor_to_proto(obs["state"], "observation.state", msg.state)
     msg.prompt = obs.get("prompt", "")
+    for name, shown in (obs.get("image_mask") or {}).items():
+        msg.image_mask[name] = bool(shown)
     return msg
 
 
 def observation_from_proto(msg: pb.Observation, field: str = "observation") -> dict[str, Any]:
-    """A ``t2mem.v1.Observation`` as an observation dict (not yet validated: see ``check_observation``)."""
+    """A ``t2mem.v1.Observation`` as an observation dict (not yet validated: see ``check_observation``);
+    ``image_mask`` only when the message has one (an empty map: every camera shown)."""
     if len(msg.images) > MAX_ITEMS:
         raise WireError(f"{field}.images", f"a map of at most {MAX_ITEMS} cameras", len(msg.images))
     images = {name: tensor_from_proto(t, f"{field}.images.{name}") for name, t in msg.images.items()}
     if not msg.HasField("state"):
         raise WireError(f"{field}.state", "a float32 tensor", "nothing")
-    return {"images": images, "state": tensor_from_proto(msg.state, f"{field}.state"), "prompt": msg.prompt}
+    out = {"images": images, "state": tensor_from_proto(msg.state, f"{field}.state"), "prompt": msg.prompt}
+    if msg.image_mask:
+        out["image_mask"] = dict(msg.image_mask)
+    return out

@@ -119,6 +119,7 @@ def build_server(config: ServerConfig) -> Server:
         runner = CallRunner(
             engine, rules, limits, metrics,
             max_inflight_bytes=inflight, audit=AuditLog(auth), recorder=recorder or NO_RECORDER,
+            principals=auth.principal if auth is not None else None,
         )  # fmt: skip
         openpi_map = _openpi_map(config.network.openpi_preset, engine)
     except BaseException:

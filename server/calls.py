@@ -12,7 +12,8 @@ error it gets back. ``run`` does the rest, the same for every front-end:
    thread, its cameras resized there to the model's input (``ObservationRules.check_resized``),
    so the event loop stays free for every other connection and the engine's thread for the model;
 3. the engine (``Engine.submit``: the engine method the call's ``CallSpec.entry`` names), whose
-   reply carries the call's timings;
+   reply carries the call's timings, with the call's principal (``principal``: from its token,
+   ``t2mem_server.auth``; an episode is its creator's, ``t2mem_sessions.owners``);
 4. metrics (bounded labels: front-end, call, code) and the audit hook of calls that change an
    episode from outside the robot loop (``CallSpec.changes``);
 5. the recorder (``t2mem_server.hooks.CallRecorder``): it admits the parsed request before the
@@ -37,6 +38,7 @@ from t2mem_server.errors import as_protocol_error
 from t2mem_server.frontend import Limits
 from t2mem_server.hooks import NO_RECORDER, CallRecorder
 from t2mem_server.observations import ObservationRules
+from t2mem_sessions.owners import Principal
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,7 @@ class CallContext:
 
 
 Audit = Callable[[str, str, CallContext], None]  # (call label, episode_id, context)
+Principals = Callable[[str | None], Principal]  # the principal of an accepted Authorization value
 # From this size a request body is decoded on a worker thread (``decode_body``): a hostile body's
 # bounded decode can take milliseconds, and health checks and other episodes' calls go on meanwhile.
 DECODE_OFF_LOOP_BYTES = 256 << 10
@@ -129,15 +132,23 @@ class CallRunner:
         max_inflight_bytes: int | None = None,
         audit: Audit | None = None,
         recorder: CallRecorder = NO_RECORDER,
+        principals: Principals | None = None,
     ) -> None:
+        """``principals``: the principal of a call's Authorization value (``Authenticator.principal``);
+        None on a server without tokens, whose calls are all the server's own (no owners)."""
         self.engine = engine
         self.recorder = recorder
+        self.principals = principals
         self.rules = rules
         self.limits = limits
         self.metrics = metrics
         self.audit = audit
         self.budget = InflightBudget(max_inflight_bytes or default_inflight_bytes(limits.max_restore_bytes))
         self.draining = False  # set on SIGTERM: new calls are refused as unavailable
+
+    def principal(self, ctx: CallContext) -> Principal | None:
+        """Who makes a call of ``ctx`` (None on a server without tokens)."""
+        return None if self.principals is None else self.principals(ctx.authorization)
 
     @property
     def accepting(self) -> bool:
@@ -173,7 +184,7 @@ class CallRunner:
             in_recorder = True
             timings = dict.fromkeys(TIMING_FIELDS, 0.0)
             timings["decode_ms"] = (time.perf_counter() - started) * 1e3
-            reply = await self.engine.submit(call, request, timings)
+            reply = await self.engine.submit(call, request, timings, self.principal(ctx))
         except Exception as exc:
             err = as_protocol_error(exc)
             self.metrics.count(ctx.frontend, label, err.code.label)

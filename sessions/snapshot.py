@@ -12,7 +12,8 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
   ``layers``, ``heads``, ``head_dim``, ``hidden``, ``dtype``, ``next_step`` (decimal,
   0..``MAX_NEXT_STEP`` = 2**63 - 1, the bound of ``t2mem_sessions.session``: it fits the protocol's uint64
   step fields with room for the next step, and a signed 64-bit integer), ``writes_enabled``
-  (``true``/``false``), ``integrity``.
+  (``true``/``false``), ``integrity``, and ``principal`` when the episode has an owner (its name,
+  ``t2mem_sessions.owners.PRINCIPAL_NAME``; covered by the integrity tag).
 * ``integrity``: ``blake3-keyed:<hex>`` (BLAKE3 in keyed mode, its 32-byte key derived from the
   store's snapshot key) with a snapshot key, else ``blake3:<hex>``, over ``INTEGRITY_DOMAIN``, the
   canonical header without ``integrity``, a newline and the tensor data. The digest only detects
@@ -28,7 +29,8 @@ Layout (a valid safetensors file, written by this module, byte for byte determin
 (length in range, UTF-8 JSON object, no duplicate keys, every entry's dtype / shape /
 data_offsets well typed, offsets inside the buffer, sizes matching shapes, no overlap, no gap, no
 trailing bytes); then it compares the model fields (``SnapshotMismatch`` listing every difference)
-and the tensor table, checks the integrity tag, then every value (finite, with the tensor's name)
+and the tensor table, checks the integrity tag, then every value (finite and within
++-``MAX_STATE_ABS``, with the tensor's name)
 and the bookkeeping (next step range, reply only after a completed step, the reply re-validated
 by the caller's ``check_reply``). Every refusal is a ``SnapshotMismatch`` (damage and hostile
 content: its subclass ``InvalidSnapshot``) naming what is wrong; nothing else escapes.
@@ -53,8 +55,9 @@ import torch
 
 from t2mem.memory import FastState
 from t2mem_sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
+from t2mem_sessions.owners import PRINCIPAL_NAME
 from t2mem_sessions.session import MAX_NEXT_STEP
-from t2mem_sessions.spec import FIELDS, StateSpec
+from t2mem_sessions.spec import FIELDS, MAX_STATE_ABS, StateSpec
 
 FORMAT = "t2mem.sessions.snapshot"
 FORMAT_VERSION = "2"
@@ -99,6 +102,7 @@ _META_KEYS = frozenset(
         "integrity",
     }
 )
+_OPTIONAL_META_KEYS = frozenset({"principal"})
 _DECIMAL = re.compile(r"0|[1-9][0-9]{0,18}")
 _TAG = re.compile(r"(blake3|blake3-keyed|sha256|hmac-sha256):([0-9a-f]{64})")
 KEYED_DIGESTS = frozenset({"blake3-keyed", "hmac-sha256"})  # the unkeyed ones: blake3, sha256
@@ -116,6 +120,7 @@ class Snapshot:
     next_step: int
     reply: bytes | None
     writes_enabled: bool
+    principal: str | None = None  # the episode's owner, when it had one
 
 
 @dataclass(frozen=True)
@@ -138,14 +143,17 @@ def encode_snapshot(
     writes_enabled: bool,
     *,
     key: bytes | None = None,
+    principal: str | None = None,
 ) -> bytes:
-    """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device).
+    """Serialize one episode (``states``: L layers, fields ``[1,...]`` on any device; ``principal``:
+    its owner, None for none).
 
     Deterministic: the same state, step, reply, flag and key give the same bytes. Cost: one copy of
     the state into the output (from the device when it lives there), one hash pass over it, and
     the copy of the output into the returned ``bytes`` (``stage_snapshot`` avoids the last).
     """
-    return bytes(stage_snapshot(spec, states, next_step, reply, writes_enabled, key=key).seal())
+    staged = stage_snapshot(spec, states, next_step, reply, writes_enabled, key=key, principal=principal)
+    return bytes(staged.seal())
 
 
 @dataclass(eq=False)
@@ -182,6 +190,7 @@ def stage_snapshot(
     writes_enabled: bool,
     *,
     key: bytes | None = None,
+    principal: str | None = None,
 ) -> StagedSnapshot:
     """The first part of ``encode_snapshot``: every argument checked, the state and the reply
     copied into the output (one copy, the only part that reads ``states``)."""
@@ -190,10 +199,14 @@ def stage_snapshot(
         raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
     if reply is not None and not isinstance(reply, bytes):
         raise InvalidArgument("reply", "bytes or None", type(reply).__name__)
+    if principal is not None and (not isinstance(principal, str) or not PRINCIPAL_NAME.fullmatch(principal)):
+        raise InvalidArgument("principal", "None or 1 to 64 of [A-Za-z0-9:._-]", principal)
     table = _layout(spec, None if reply is None else len(reply))
     meta = _model_metadata(spec)
     meta["next_step"] = str(next_step)
     meta["writes_enabled"] = "true" if writes_enabled else "false"
+    if principal is not None:
+        meta["principal"] = principal
     header = {"__metadata__": meta, **{name: _entry_json(e) for name, e in table}}
     meta["integrity"] = _integrity_placeholder(key)  # the tag's length is fixed: the header's too
     head = _padded(_canonical(header))
@@ -299,8 +312,9 @@ def decode_snapshot(
 
     ``key``: the store's snapshot key (None: the snapshot must carry an unkeyed digest).
     ``check_reply``: re-validates the cached reply as one this model could have sent.
-    Cost: one hash pass and one copy of the state (into the returned CPU tensors), one finiteness
-    pass over it; nothing is loaded before the header and the integrity tag have been checked.
+    Cost: one hash pass and one copy of the state (into the returned CPU tensors), one range pass
+    over it (``aminmax``); nothing is loaded before the header and the integrity tag have been
+    checked.
     """
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise InvalidSnapshot("format", "safetensors bytes", type(data).__name__)
@@ -319,6 +333,9 @@ def decode_snapshot(
     next_step = _parse_next_step(meta["next_step"])
     if meta["writes_enabled"] not in ("true", "false"):
         raise InvalidSnapshot("writes_enabled", "'true' or 'false'", repr(meta["writes_enabled"]))
+    principal = meta.get("principal")
+    if principal is not None and PRINCIPAL_NAME.fullmatch(principal) is None:
+        raise InvalidSnapshot("principal", "1 to 64 of [A-Za-z0-9:._-]", repr(principal[:80]))
     states = _load_states(spec, header, body)
     reply = None
     if "reply" in header:
@@ -331,7 +348,7 @@ def decode_snapshot(
                 check_reply(reply)
             except ValueError as exc:
                 raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
-    return Snapshot(states, next_step, reply, meta["writes_enabled"] == "true")
+    return Snapshot(states, next_step, reply, meta["writes_enabled"] == "true", principal)
 
 
 def _parse_header(view: memoryview) -> tuple[dict[str, Any], memoryview]:
@@ -458,10 +475,12 @@ def _table_differences(spec: StateSpec, header: dict[str, _Entry]) -> list[tuple
 
 
 def _check_metadata_keys(meta: dict[str, str]) -> None:
-    missing, extra = sorted(_META_KEYS - set(meta)), sorted(set(meta) - _META_KEYS)
+    missing = sorted(_META_KEYS - set(meta))
+    extra = sorted(set(meta) - _META_KEYS - _OPTIONAL_META_KEYS)
     if missing or extra:
         got = "; ".join(p for p in (missing and f"missing {missing}", extra and f"unknown {extra[:8]}") if p)
-        raise InvalidSnapshot("__metadata__", f"exactly the keys {sorted(_META_KEYS)}", got)
+        expected = f"exactly the keys {sorted(_META_KEYS)} (and optionally {sorted(_OPTIONAL_META_KEYS)})"
+        raise InvalidSnapshot("__metadata__", expected, got)
 
 
 def _check_layout(spec: StateSpec, header: dict[str, _Entry]) -> None:
@@ -514,11 +533,12 @@ def _parse_next_step(text: str) -> int:
 
 
 def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -> list[FastState]:
-    """CPU tensors ``[1,...]`` of every layer (one copy of the data), checked finite in one pass
-    (the failing tensor is named)."""
+    """CPU tensors ``[1,...]`` of every layer (one copy of the data), checked finite and within
+    +-``MAX_STATE_ABS`` in one ``aminmax`` pass (the failing tensor is named)."""
     span = header[_key(spec.layers - 1, FIELDS[-1])].stop
     flat = torch.frombuffer(bytearray(body[:span]), dtype=spec.dtype)  # [numel]; span > 0 (sizes >= 1)
-    all_finite = bool(torch.isfinite(flat).all())
+    low, high = torch.aminmax(flat)  # NaN when any value is NaN: the comparison fails
+    all_in_range = bool(low >= -MAX_STATE_ABS) and bool(high <= MAX_STATE_ABS)
     states = []
     itemsize = spec.itemsize
     for layer in range(spec.layers):
@@ -527,7 +547,7 @@ def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -
             key = _key(layer, name)
             entry = header[key]
             tensor = flat[entry.start // itemsize : entry.stop // itemsize].view(entry.shape)
-            if not all_finite:
+            if not all_in_range:
                 _check_finite(key, tensor)
             fields.append(tensor.unsqueeze(0))
         states.append(FastState(*fields))
@@ -535,15 +555,20 @@ def _load_states(spec: StateSpec, header: dict[str, _Entry], body: memoryview) -
 
 
 def _check_finite(name: str, tensor: torch.Tensor) -> None:
-    finite = torch.isfinite(tensor)
-    if bool(finite.all()):
-        return
+    """Every value finite and within +-MAX_STATE_ABS (only run on a state that failed the pass)."""
     flat = tensor.reshape(-1)
+    inside = flat.abs() <= MAX_STATE_ABS  # False for NaN and infinities
+    if bool(inside.all()):
+        return
     nan = int(torch.isnan(flat).sum())
-    inf = flat.numel() - int(finite.sum()) - nan
-    first = int((~finite.reshape(-1)).nonzero()[0, 0])
+    inf = int(torch.isinf(flat).sum())
+    beyond = flat.numel() - int(inside.sum()) - nan - inf
+    first = int((~inside).nonzero()[0, 0])
     raise InvalidSnapshot(
-        name, "finite values", f"{nan} NaN and {inf} infinite (the first at flat index {first})"
+        name,
+        f"finite values within ±{MAX_STATE_ABS:g}",
+        f"{nan} NaN, {inf} infinite and {beyond} beyond (the first at flat index {first}: "
+        f"{float(flat[first]):g})",
     )
 
 
