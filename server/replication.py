@@ -594,7 +594,7 @@ class Replication:
                     reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
                     base: bytearray | StagedSnapshot = encode_reset(
                         self.store.spec, self.replay.writer, session.next_step, reply, session.writes_enabled,
-                        key=self._key,
+                        key=self._key, principal=session.owner,
                     )  # fmt: skip
             else:
                 base = self.store.stage_snapshot(episode_id)

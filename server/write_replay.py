@@ -135,7 +135,7 @@ class WriteReplay:
         reset = decode_record(spec, self.writer, base, key=key, check_reply=check_reply)
         if reset.kind != "reset":
             raise InvalidSnapshot("base", "a snapshot or a reset record", f"a {reset.kind} record")
-        return Snapshot(self.fresh(), reset.next_step, reset.reply, reset.writes_enabled)
+        return Snapshot(self.fresh(), reset.next_step, reset.reply, reset.writes_enabled, reset.principal)
 
     def measure_ms(self, repeats: int = 3) -> float:
         """Median ms of one replayed write (B = 1, the path B = 1 serves here) on synthetic inputs

@@ -40,6 +40,7 @@ from dataclasses import dataclass
 import torch
 
 from t2mem_sessions.errors import InvalidArgument, InvalidSnapshot, SnapshotMismatch
+from t2mem_sessions.owners import PRINCIPAL_NAME
 from t2mem_sessions.session import MAX_NEXT_STEP
 from t2mem_sessions.snapshot import (
     _HEADER_LEN_BYTES,
@@ -87,6 +88,7 @@ _META_KEYS = frozenset(
         "integrity",
     }
 )
+_OPTIONAL_META_KEYS = frozenset({"principal"})  # a reset record's: the episode's owner
 
 
 @dataclass(frozen=True)
@@ -101,6 +103,7 @@ class WriteRecord:
     path: str
     keys: list[torch.Tensor] | None
     values: list[torch.Tensor] | None
+    principal: str | None = None  # a reset record's: the episode's owner, when it has one
 
     @property
     def wrote(self) -> bool:
@@ -154,11 +157,15 @@ def encode_reset(
     writes_enabled: bool,
     *,
     key: bytes | None = None,
+    principal: str | None = None,
 ) -> bytearray:
-    """A base that says: the state is W0, with this next step, reply and flag (a Reset)."""
+    """A base that says: the state is W0, with this next step, reply and flag (a Reset), and the
+    episode's owner (``principal``, covered by the integrity tag; None for none)."""
     if not 0 <= next_step <= MAX_NEXT_STEP:
         raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
-    return _encode(spec, writer, "reset", next_step, reply, writes_enabled, "none", 0, [], key)
+    if principal is not None and (not isinstance(principal, str) or not PRINCIPAL_NAME.fullmatch(principal)):
+        raise InvalidArgument("principal", "None or 1 to 64 of [A-Za-z0-9:._-]", principal)
+    return _encode(spec, writer, "reset", next_step, reply, writes_enabled, "none", 0, [], key, principal)
 
 
 def _encode(
@@ -172,6 +179,7 @@ def _encode(
     tokens: int,
     tensors: list[tuple[str, torch.Tensor]],
     key: bytes | None,
+    principal: str | None = None,
 ) -> bytearray:
     if reply is not None and not isinstance(reply, bytes):
         raise InvalidArgument("reply", "bytes or None", type(reply).__name__)
@@ -185,6 +193,8 @@ def _encode(
         path=path,
         integrity=_integrity_placeholder(key),
     )
+    if principal is not None:
+        meta["principal"] = principal
     header = {"__metadata__": meta, **{name: _entry_json(e) for name, e in table}}
     head = _padded(_canonical(header))
     base = _HEADER_LEN_BYTES + len(head)
@@ -278,13 +288,18 @@ def decode_record(
     differences = [(n, want, meta.get(n)) for n, want in expected.items() if meta.get(n) != want]
     if differences:
         raise SnapshotMismatch(differences)
-    missing, extra = sorted(_META_KEYS - set(meta)), sorted(set(meta) - _META_KEYS)
+    missing, extra = sorted(_META_KEYS - set(meta)), sorted(set(meta) - _META_KEYS - _OPTIONAL_META_KEYS)
     if missing or extra:
         got = "; ".join(p for p in (missing and f"missing {missing}", extra and f"unknown {extra[:8]}") if p)
         raise InvalidSnapshot("__metadata__", f"exactly the keys {sorted(_META_KEYS)}", got)
     kind, path = meta["kind"], meta["path"]
     if kind not in KINDS:
         raise InvalidSnapshot("kind", f"one of {list(KINDS)}", _short(kind))
+    principal = meta.get("principal")
+    if principal is not None and (kind != "reset" or PRINCIPAL_NAME.fullmatch(principal) is None):
+        raise InvalidSnapshot(
+            "principal", "only in a reset record: 1 to 64 of [A-Za-z0-9:._-]", _short(principal)
+        )
     if path not in PATHS or (kind == "reset" and path != "none"):
         raise InvalidSnapshot("path", f"one of {list(PATHS)} ('none' for a reset)", _short(path))
     tokens = int(meta["tokens"]) if re.fullmatch(r"0|[1-9][0-9]{0,3}", meta["tokens"]) else -1
@@ -329,4 +344,6 @@ def decode_record(
                 check_reply(reply)
             except ValueError as exc:
                 raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
-    return WriteRecord(kind, next_step, reply, meta["writes_enabled"] == "true", path, keys, values)
+    return WriteRecord(
+        kind, next_step, reply, meta["writes_enabled"] == "true", path, keys, values, principal
+    )

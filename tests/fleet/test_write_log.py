@@ -13,7 +13,7 @@ from t2mem.kernels import cpu_write
 from t2mem.testing import random_observation, tiny_policy
 from t2mem_server.engine import Engine
 from t2mem_server.write_replay import WriteReplay
-from t2mem_sessions import InvalidSnapshot, SnapshotMismatch
+from t2mem_sessions import InvalidArgument, InvalidSnapshot, SnapshotMismatch
 from t2mem_sessions.writelog import decode_record, encode_reset, encode_step
 
 ROWS = 3
@@ -118,3 +118,21 @@ def test_a_damaged_foreign_or_missing_record_is_refused_by_name(policy):
         )
     )
     assert decode_record(spec, replay.writer, keyed, key=b"a-snapshot-key-of-the-store").next_step == 1
+
+
+def test_a_reset_base_keeps_the_episodes_owner(policy):
+    """A replica that rebuilds an owned episode from a reset record (no snapshot stored yet) gives
+    it back to its owner, not to anyone; the owner is covered by the integrity tag, and only a
+    reset record may carry one."""
+    spec, replay, _, records, _ = serve(policy, "auto", steps=2)
+    log = [bytes(r) for r in records[0]]
+    owned = bytes(encode_reset(spec, replay.writer, 0, None, True, principal="token:0a1b2c3d"))
+    rebuilt = replay.rebuild(spec, owned, log, key=None, check_reply=None)
+    assert rebuilt.principal == "token:0a1b2c3d" and rebuilt.next_step == 2
+    anyones = bytes(encode_reset(spec, replay.writer, 0, None, True))
+    assert replay.rebuild(spec, anyones, log, key=None, check_reply=None).principal is None
+    retagged = owned.replace(b"token:0a1b2c3d", b"token:ffffffff")  # another owner, same length
+    with pytest.raises(InvalidSnapshot, match="integrity"):
+        replay.rebuild(spec, retagged, log, key=None, check_reply=None)
+    with pytest.raises(InvalidArgument, match="principal"):
+        encode_reset(spec, replay.writer, 0, None, True, principal="not a name!")
