@@ -152,7 +152,6 @@ def _tiny() -> Recipe:
         stage1_lr=3e-4,
         stage1_batch=32,
         stage1_demo_view=0.5,
-        stage1_first_without_prefix=True,
         cycles=7,
         memory_updates=300,
         policy_updates=300,
