@@ -62,7 +62,7 @@ from t2mem_loadtest.stats import format_load, load_average
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
 from t2mem_protos import wire
-from t2mem_server.calls import OFF_LOOP_BYTES
+from t2mem_server.calls import DECODE_OFF_LOOP_BYTES, OFF_LOOP_BYTES
 
 ROBOTS = (1, 4, 8, 16)
 PROMPT = "pick up the red cube"
@@ -599,15 +599,17 @@ STAGES = ("client pack", "frame decode", "preset mapping", "validation", "resize
 
 def stage_where(frame_bytes: int) -> dict[str, str]:
     """Where ``t2mem-serve`` runs each stage of an openpi request of ``frame_bytes``: from
-    ``OFF_LOOP_BYTES`` on, decode, mapping, validation and resize on a decode thread; below it the
-    first three on the event loop and the resize (if any) with the model's inputs."""
-    large = frame_bytes >= OFF_LOOP_BYTES
+    ``DECODE_OFF_LOOP_BYTES`` on, the frame's decode, mapping and validation on a decode thread
+    (below it on the event loop); from ``OFF_LOOP_BYTES`` on, the resize there too (below it with
+    the model's inputs, on the engine's thread)."""
+    decoded_off = frame_bytes >= DECODE_OFF_LOOP_BYTES
+    resized_off = frame_bytes >= OFF_LOOP_BYTES
     return {
         "client pack": "the robot",
-        "frame decode": "decode thread" if large else "event loop",
-        "preset mapping": "event loop",  # views of the decoded frame
-        "validation": "decode thread" if large else "event loop",
-        "resize": "decode thread" if large else "engine thread",
+        "frame decode": "decode thread" if decoded_off else "event loop",
+        "preset mapping": "decode thread" if decoded_off else "event loop",
+        "validation": "decode thread" if decoded_off else "event loop",
+        "resize": "decode thread" if resized_off else "engine thread",
         "model inputs": "engine thread",
         "model": "engine thread",
     }

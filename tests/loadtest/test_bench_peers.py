@@ -114,11 +114,13 @@ def test_summaries_ratios_and_tables():
     ]
 
 
-def test_stage_where_follows_the_off_loop_threshold():
-    small, large = bp.stage_where(100_000), bp.stage_where(5 << 20)
+def test_stage_where_follows_the_off_loop_thresholds():
+    small, droid, large = bp.stage_where(100_000), bp.stage_where(345_600), bp.stage_where(5 << 20)
     assert small["frame decode"] == "event loop" and small["resize"] == "engine thread"
+    assert droid["frame decode"] == droid["validation"] == "decode thread"  # 2 x 320x180: 0.33 MiB
+    assert droid["resize"] == "engine thread"
     assert large["frame decode"] == "decode thread" and large["resize"] == "decode thread"
-    assert small["model"] == large["model"] == "engine thread"
+    assert small["model"] == droid["model"] == large["model"] == "engine thread"
 
 
 class _Counting:
