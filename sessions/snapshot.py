@@ -199,8 +199,7 @@ def stage_snapshot(
         raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
     if reply is not None and not isinstance(reply, bytes):
         raise InvalidArgument("reply", "bytes or None", type(reply).__name__)
-    if principal is not None and (not isinstance(principal, str) or not PRINCIPAL_NAME.fullmatch(principal)):
-        raise InvalidArgument("principal", "None or 1 to 64 of [A-Za-z0-9:._-]", principal)
+    _check_principal_arg(principal)
     table = _layout(spec, None if reply is None else len(reply))
     meta = _model_metadata(spec)
     meta["next_step"] = str(next_step)
@@ -220,6 +219,26 @@ def stage_snapshot(
     if reply:
         out[base + table[-1][1].start :] = reply
     return StagedSnapshot(header, out, base, key)
+
+
+def _check_principal_arg(principal: object) -> None:
+    """``InvalidArgument`` unless ``principal`` is None or a principal's name (``PRINCIPAL_NAME``)."""
+    if principal is not None and (not isinstance(principal, str) or not PRINCIPAL_NAME.fullmatch(principal)):
+        raise InvalidArgument("principal", "None or 1 to 64 of [A-Za-z0-9:._-]", principal)
+
+
+def _load_reply(body: memoryview, entry: _Entry, next_step: int, check_reply: ReplyCheck | None) -> bytes:
+    """The cached reply's bytes at ``entry`` of ``body``, refused at ``next_step`` 0 (no step
+    completed) or by ``check_reply`` (``InvalidSnapshot`` naming ``reply``)."""
+    reply = bytes(body[entry.start : entry.stop])
+    if next_step == 0:
+        raise InvalidSnapshot("reply", "no cached reply at next_step 0 (no step completed)", "a reply")
+    if check_reply is not None:
+        try:
+            check_reply(reply)
+        except ValueError as exc:
+            raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
+    return reply
 
 
 def _integrity_placeholder(key: bytes | None) -> str:
@@ -337,17 +356,7 @@ def decode_snapshot(
     if principal is not None and PRINCIPAL_NAME.fullmatch(principal) is None:
         raise InvalidSnapshot("principal", "1 to 64 of [A-Za-z0-9:._-]", repr(principal[:80]))
     states = _load_states(spec, header, body)
-    reply = None
-    if "reply" in header:
-        entry = header["reply"]
-        reply = bytes(body[entry.start : entry.stop])
-        if next_step == 0:
-            raise InvalidSnapshot("reply", "no cached reply at next_step 0 (no step completed)", "a reply")
-        if check_reply is not None:
-            try:
-                check_reply(reply)
-            except ValueError as exc:
-                raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
+    reply = None if "reply" not in header else _load_reply(body, header["reply"], next_step, check_reply)
     return Snapshot(states, next_step, reply, meta["writes_enabled"] == "true", principal)
 
 

@@ -68,7 +68,6 @@ from t2mem_sessions.snapshot import (
     Snapshot,
     StagedSnapshot,
     decode_snapshot,
-    encode_snapshot,
     stage_snapshot,
 )
 from t2mem_sessions.spec import MAX_STATE_ABS, StateSpec, in_range, largest_magnitude
@@ -231,22 +230,12 @@ class SessionStore:
     def export_snapshot(self, episode_id: str, principal: Principal | None = None) -> bytes:
         """Safetensors bytes of the episode's state, next step, cached reply (if bytes), flags and
         owner (``principal`` metadata)."""
-        with self.use(episode_id, principal) as session:
-            reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
-            return encode_snapshot(
-                self.spec,
-                session.state,
-                session.next_step,
-                reply,
-                session.writes_enabled,
-                key=self.config.snapshot_key,
-                principal=session.owner,
-            )
+        return bytes(self.stage_snapshot(episode_id, principal).seal())
 
-    def stage_snapshot(self, episode_id: str) -> StagedSnapshot:
+    def stage_snapshot(self, episode_id: str, principal: Principal | None = None) -> StagedSnapshot:
         """``export_snapshot`` up to its hash pass: the state copied out now, the tag computed by
         ``StagedSnapshot.seal`` (on any thread). Its bytes are the ones ``export_snapshot`` gives."""
-        with self.use(episode_id) as session:
+        with self.use(episode_id, principal) as session:
             reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
             return stage_snapshot(
                 self.spec,

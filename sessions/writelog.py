@@ -51,16 +51,17 @@ from t2mem_sessions.snapshot import (
     _canonical,
     _check_finite,
     _check_integrity,
+    _check_principal_arg,
     _dtype_name,
     _Entry,
     _entry_json,
     _integrity,
     _integrity_placeholder,
+    _load_reply,
     _padded,
     _parse_header,
     _parse_next_step,
     _short,
-    _split_problem,
 )
 from t2mem_sessions.spec import StateSpec
 
@@ -163,8 +164,7 @@ def encode_reset(
     episode's owner (``principal``, covered by the integrity tag; None for none)."""
     if not 0 <= next_step <= MAX_NEXT_STEP:
         raise InvalidArgument("next_step", f"an integer in [0, {MAX_NEXT_STEP}]", next_step)
-    if principal is not None and (not isinstance(principal, str) or not PRINCIPAL_NAME.fullmatch(principal)):
-        raise InvalidArgument("principal", "None or 1 to 64 of [A-Za-z0-9:._-]", principal)
+    _check_principal_arg(principal)
     return _encode(spec, writer, "reset", next_step, reply, writes_enabled, "none", 0, [], key, principal)
 
 
@@ -334,16 +334,7 @@ def decode_record(
                 tensor = torch.frombuffer(raw, dtype=spec.dtype).view(entry.shape)
                 _check_finite(f"layers.{layer}.{name}", tensor)
                 out.append(tensor.unsqueeze(0))
-    reply = None
-    if reply_entry is not None:
-        reply = bytes(body[reply_entry.start : reply_entry.stop])
-        if next_step == 0:
-            raise InvalidSnapshot("reply", "no cached reply at next_step 0 (no step completed)", "a reply")
-        if check_reply is not None:
-            try:
-                check_reply(reply)
-            except ValueError as exc:
-                raise InvalidSnapshot("reply", *_split_problem(str(exc))) from None
+    reply = None if reply_entry is None else _load_reply(body, reply_entry, next_step, check_reply)
     return WriteRecord(
         kind, next_step, reply, meta["writes_enabled"] == "true", path, keys, values, principal
     )
