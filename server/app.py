@@ -180,7 +180,7 @@ def _replication(
         shared = SharedStore(fleet.store, fleet.replica_id, timeout_s=fleet.replication.store_timeout_s)
         shared.ping()
         config = fleet.replication
-        replay = WriteReplay(policy)
+        replay = WriteReplay(policy, threads=config.replay_threads)
         replication = Replication(shared, store, config, registry=metrics.registry, replay=replay)
         if replication.logged:
             record, k = record_mib(store.spec, policy.cfg.memory.num_tokens), config.snapshot_every
@@ -188,7 +188,7 @@ def _replication(
                 f"a write record per step ({record:.2f} MiB), a snapshot "
                 f"({store.spec.nbytes / _MIB:.2f} MiB) "
                 f"every {k} records; a restore replays up to {k - 1} records "
-                f"({replay.measure_ms():.1f} ms each)"
+                f"({replay.measure_ms():.1f} ms each, {replay.threads} threads)"
             )
         else:
             how = f"a snapshot every {config.every} steps"

@@ -221,6 +221,15 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
             "(then overloaded)",
         ),
     ),
+    (
+        ("--replay-threads",),
+        dict(
+            type=int,
+            default=None,
+            help="with --store: threads of a restore's replay of the write log (default: every CPU "
+            "this process may use; a restore is rare and delays the episode's next call)",
+        ),
+    ),
     (("--replica-id",), dict(help="this replica's name in the store's leases (default: host-pid)")),
     (
         ("--record",),
@@ -273,6 +282,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 def _check_flags(args: argparse.Namespace) -> None:
     if args.store_every < 1:
         raise ValueError(f"--store-every: expected an integer >= 1, got {args.store_every}")
+    if args.replay_threads is not None and args.replay_threads < 1:
+        raise ValueError(f"--replay-threads: expected an integer >= 1, got {args.replay_threads}")
     if args.snapshot_every < 1:
         raise ValueError(f"--snapshot-every: expected an integer >= 1, got {args.snapshot_every}")
     if not args.store_backlog_mb > 0 or not args.store_wait_s > 0:
@@ -333,6 +344,7 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
             snapshot_every=a.snapshot_every,
             max_backlog_bytes=round(a.store_backlog_mb * (1 << 20)),
             store_wait_s=a.store_wait_s,
+            replay_threads=a.replay_threads,
         )
         fleet = FleetConfig(a.store, replica_id, replication)
     return ServerConfig(

@@ -117,6 +117,7 @@ class ReplicationConfig:
     store_wait_s: float = 10.0  # an episode's next call waits this long for its last store
     write_retries: int = 3  # retries of a failed store write (0.1, 0.2, 0.4 s apart)
     store_timeout_s: float = 10.0  # the longest one store command may take
+    replay_threads: int | None = None  # a restore's replay threads (None: every usable CPU)
 
     def __post_init__(self) -> None:
         if self.every < 1:
@@ -328,7 +329,7 @@ class Replication:
             if call != "end":
                 self._forget(episode_id)
             return
-        if lease.state is not None or lease.log:  # else: unknown everywhere; the call fails "not found"
+        if lease.has_base or lease.records:  # else: unknown everywhere; the call fails "not found"
             self._restore(call, episode_id, lease)
 
     def _took(self, episode_id: str, lease: Lease) -> None:
@@ -346,23 +347,36 @@ class Replication:
             self._based.pop(episode_id, None)
 
     def _restore(self, call: str, episode_id: str, lease: Lease) -> None:
-        """The stored base (and log) into the session store; ``state_unusable`` if refused."""
+        """The stored base (and log) into the session store; ``state_unusable`` if refused. The
+        log's records are read while the ones before them replay (``SharedStore.log_records``)."""
         started = time.perf_counter()
         try:
-            if lease.state is None:
+            base = self.shared.base(episode_id)
+            if base is None:
                 raise SnapshotMismatch([("base", "a stored snapshot before the write log", None)])
             if self.replay is not None:
+                records = self.shared.log_records(episode_id, lease)
                 snapshot = self.replay.rebuild(
-                    self.store.spec, lease.state, lease.log, key=self._key, check_reply=self.store.reply_check
+                    self.store.spec, base, records, key=self._key, check_reply=self.store.reply_check
                 )
+                self._still_owned(episode_id, lease)
                 self.store.import_decoded(episode_id, snapshot)
-                self.replayed.inc(len(lease.log))
-            elif lease.log:
+                self.replayed.inc(lease.records)
+            elif lease.records:
                 raise SnapshotMismatch(
-                    [("log", "no write records (this replica replays none)", len(lease.log))]
+                    [("log", "no write records (this replica replays none)", lease.records)]
                 )
             else:
-                self.store.import_snapshot(episode_id, lease.state)
+                self._still_owned(episode_id, lease)
+                self.store.import_snapshot(episode_id, base)
+        except LeaseLost:
+            self._forget(episode_id)
+            raise protocol_error(
+                ErrorCode.UNAVAILABLE,
+                f"store: another replica took the lease of episode {episode_id!r} during its restore; retry",
+                field="store",
+                call=call,
+            ) from None
         except SnapshotMismatch as exc:
             self.unusable.inc()
             log.warning("episode %r: stored state unusable: %s", episode_id, exc.message)
@@ -376,6 +390,11 @@ class Replication:
             ) from None
         self.replay_seconds.observe(time.perf_counter() - started)
         self.restores.inc()
+
+    def _still_owned(self, episode_id: str, lease: Lease) -> None:
+        """``LeaseLost`` unless ``lease`` is still current: what was read is then its own."""
+        if not self.shared.owns(episode_id, lease.epoch):
+            raise LeaseLost(episode_id, lease.epoch)
 
     def _expired_here(self, episode_id: str) -> bool:
         """Whether the session store answers ``Expired`` for the episode (it holds no state)."""

@@ -23,10 +23,14 @@ from the log; a base older than the one stored is ignored (a compaction that a n
 overtook). Bases of control calls take a sequence number of their own.
 
 Ownership. A replica serves an episode only while it holds its lease at a known epoch. Taking the
-lease (``acquire``) increments the epoch atomically and names the new owner; the base and the log
-are read in the same script, so the state a replica restores is the newest one stored before it
-became owner. Fencing: ``put_base`` and ``append`` write only if the lease's epoch is still the
-writer's (one Lua script, so check and write are atomic in the store). A replica whose lease was
+lease (``acquire``) increments the epoch atomically and names the new owner; the script reports
+what is stored (a base or not, the sequence numbers) but returns none of its bytes. Only the
+lease's holder writes, so the base and log a replica reads after taking the lease (``base``,
+``log_records``: the records read by a background thread while the caller replays the ones
+before) are the newest ones stored before it became owner, unless another replica took the lease
+meanwhile, which ``log_records`` and a closing ``owns`` show. Fencing: ``put_base`` and
+``append`` write only if the lease's epoch is still the writer's (one Lua script, so check and
+write are atomic in the store). A replica whose lease was
 taken over gets ``LeaseLost`` and can never write an older state over a newer one. ``owns`` is
 the cheap check a replica makes (one HGET); ``touch`` is the same check that also refreshes the
 keys' TTL.
@@ -47,12 +51,17 @@ keys on one slot. They use only commands Redis 6.2 and Valkey 7+ have alike.
 
 from __future__ import annotations
 
+import concurrent.futures
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import redis
+
+LOG_CHUNK = 4  # records per LRANGE of a restore's log reads (9 MiB at the reference size)
 
 # KEYS: lease, state, expired marker, log. ARGV of the refreshing scripts: key_ms, idle_ms,
 # marker_ms (key_ms 0: no TTL, the keys are kept until End; a store then clears any TTL, a touch
@@ -78,8 +87,8 @@ local function current(epoch)
   return tonumber(redis.call('HGET', KEYS[1], 'epoch')) == tonumber(epoch)
 end
 """
-# ARGV: owner, read (1: read the base, the log and the tombstone), key_ms.
-# Returns {epoch, expired, seq, base_seq[, base, record...]}.
+# ARGV: owner, read (1: check the tombstone and the idle TTL, and whether a base is stored), key_ms.
+# Returns {epoch, expired, seq, base_seq, has_base}.
 _ACQUIRE = (
     _REFRESH
     + """
@@ -89,22 +98,18 @@ redis.call('HSET', KEYS[1], 'owner', ARGV[1])
 if pttl == -2 and tonumber(ARGV[3]) > 0 then redis.call('PEXPIRE', KEYS[1], ARGV[3]) end
 local first = base_seq()
 local seq = first + redis.call('LLEN', KEYS[4])
-if ARGV[2] ~= '1' then return {epoch, 0, seq, first} end
-if redis.call('EXISTS', KEYS[3]) == 1 then return {epoch, 1, seq, first} end
-local state = redis.call('GET', KEYS[2])
-if not state then return {epoch, 0, seq, first} end
+if ARGV[2] ~= '1' then return {epoch, 0, seq, first, 0} end
+if redis.call('EXISTS', KEYS[3]) == 1 then return {epoch, 1, seq, first, 0} end
+if redis.call('EXISTS', KEYS[2]) == 0 then return {epoch, 0, seq, first, 0} end
 local lease = redis.call('HMGET', KEYS[1], 'key_ms', 'idle_ms', 'marker_ms')
 local key_ms, idle_ms, marker_ms = tonumber(lease[1]), tonumber(lease[2]), tonumber(lease[3])
 if key_ms and pttl >= 0 and key_ms - pttl > idle_ms then
   redis.call('DEL', KEYS[2], KEYS[4])
   redis.call('SET', KEYS[3], idle_ms, 'PX', marker_ms)
   redis.call('PEXPIRE', KEYS[1], marker_ms)
-  return {epoch, 1, first, first}
+  return {epoch, 1, first, first, 0}
 end
-local out = {epoch, 0, seq, first, state}
-local records = redis.call('LRANGE', KEYS[4], 0, -1)
-for i = 1, #records do out[#out + 1] = records[i] end
-return out
+return {epoch, 0, seq, first, 1}
 """
 )
 # ARGV: epoch, base, seq (0: after every record stored), key_ms, idle_ms, marker_ms.
@@ -231,19 +236,24 @@ def _ttl_args(ttl: KeyTTL | None) -> tuple[int, int, int]:
 
 @dataclass(frozen=True)
 class Lease:
-    """A taken lease: the epoch to write with, and what was stored before it: the base (None:
-    none), the records after it (``log``) and the sequence numbers (``base_seq`` of the base,
-    ``seq`` of the last record; the next record is ``seq + 1``).
+    """A taken lease: the epoch to write with, and what was stored before it: whether a base is
+    (``has_base``; read with ``SharedStore.base``) and the sequence numbers (``base_seq`` of the
+    base, ``seq`` of the last record; the log holds ``records`` of them, read with
+    ``SharedStore.log_records``; the next record is ``seq + 1``).
 
     ``expired``: the episode expired idle (a tombstone, or a stored state idle past the TTL,
-    which ``acquire`` has just turned into one); ``state`` is then None."""
+    which ``acquire`` has just turned into one); ``has_base`` is then False."""
 
     epoch: int
-    state: bytes | None
+    has_base: bool = False
     expired: bool = False
     seq: int = 0
     base_seq: int = 0
-    log: tuple[bytes, ...] = ()
+
+    @property
+    def records(self) -> int:
+        """The write records stored after the base."""
+        return self.seq - self.base_seq
 
 
 @dataclass(frozen=True)
@@ -282,6 +292,8 @@ class SharedStore:
         self._touch = self._redis.register_script(_TOUCH)
         self._expire = self._redis.register_script(_EXPIRE)
         self._delete = self._redis.register_script(_DELETE)
+        self._reader_lock = threading.Lock()
+        self._log_reader: concurrent.futures.ThreadPoolExecutor | None = None
 
     def keys(self, episode_id: str) -> list[str]:
         """The episode's keys: lease, state (the base), expired marker, log."""
@@ -301,15 +313,49 @@ class SharedStore:
         return f"{info.get('server_name', 'redis')} {info.get('redis_version', '?')}"
 
     def acquire(self, episode_id: str, *, read: bool = True, ttl: KeyTTL | None = None) -> Lease:
-        """Take the episode's lease (epoch + 1, owner: this replica); with ``read``, read its base
-        and log, or learn that it expired (``Lease.expired``). A lease created here lives
-        ``ttl.key_ms`` (until the first store refreshes it)."""
+        """Take the episode's lease (epoch + 1, owner: this replica); with ``read``, learn what is
+        stored to restore (``Lease.has_base``, ``Lease.records``) or that it expired
+        (``Lease.expired``). A lease created here lives ``ttl.key_ms`` (until the first store
+        refreshes it). One round trip, no state bytes."""
         reply = self._acquire(
             keys=self.keys(episode_id), args=[self.replica_id, int(read), _ttl_args(ttl)[0]]
         )
-        epoch, expired, seq, base_seq = (int(x) for x in reply[:4])
-        state = reply[4] if len(reply) > 4 else None
-        return Lease(epoch, state, bool(expired), seq, base_seq, tuple(reply[5:]))
+        epoch, expired, seq, base_seq, has_base = (int(x) for x in reply)
+        return Lease(epoch, bool(has_base), bool(expired), seq, base_seq)
+
+    def base(self, episode_id: str) -> bytes | None:
+        """The stored base (None: none); read after ``acquire``, it is the lease's base unless
+        another replica took the lease since (``owns`` says)."""
+        return self._redis.get(self.keys(episode_id)[1])
+
+    def log_records(self, episode_id: str, lease: Lease, chunk: int = LOG_CHUNK) -> Iterator[bytes]:
+        """The ``lease.records`` records after the lease's base, oldest first. Every read is
+        queued at once to a background thread (``chunk`` records per LRANGE), so the records after
+        the first arrive while the caller replays the ones before. ``LeaseLost`` if the log is not
+        the lease's (another replica took the lease and stored since); reads not yet made are
+        dropped when the caller stops early."""
+        key, count = self.keys(episode_id)[3], lease.records
+        reads = [
+            self._reader().submit(self._redis.lrange, key, first, min(first + chunk, count) - 1)
+            for first in range(0, count, chunk)
+        ]
+        try:
+            for i, read in enumerate(reads):
+                records = read.result()
+                if len(records) != min(chunk, count - i * chunk):
+                    raise LeaseLost(episode_id, lease.epoch)
+                yield from records
+        finally:
+            for read in reads:
+                read.cancel()
+
+    def _reader(self) -> concurrent.futures.ThreadPoolExecutor:
+        with self._reader_lock:
+            if self._log_reader is None:
+                self._log_reader = concurrent.futures.ThreadPoolExecutor(
+                    1, thread_name_prefix="t2mem-log-read"
+                )
+            return self._log_reader
 
     def owns(self, episode_id: str, epoch: int) -> bool:
         """Whether ``epoch`` is still the episode's current lease epoch (reads only)."""
@@ -388,6 +434,10 @@ class SharedStore:
         return None if value is None else int(value)
 
     def close(self) -> None:
+        with self._reader_lock:
+            if self._log_reader is not None:
+                self._log_reader.shutdown(cancel_futures=True)
+                self._log_reader = None
         self._redis.close()
 
 

@@ -23,9 +23,10 @@ whose model writes differently refuses them, as a snapshot of another config is 
 from __future__ import annotations
 
 import dataclasses
+import os
 import statistics
 import time
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 import blake3
 import torch
@@ -56,10 +57,27 @@ def record_mib(spec: StateSpec, tokens: int) -> float:
     return 2 * spec.layers * spec.heads * tokens * spec.head_dim * spec.itemsize / (1 << 20)
 
 
-class WriteReplay:
-    """The policy's write, as a replay of records (W0 and ρ copied at construction)."""
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the platform has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity masks here
+        return os.cpu_count() or 1
 
-    def __init__(self, policy: T2MemPolicy) -> None:
+
+class WriteReplay:
+    """The policy's write, as a replay of records (W0 and ρ copied at construction).
+
+    ``threads``: the fused kernel's worker threads for a replay (default: every CPU this process
+    may run on, ``usable_cpus``). A restore is rare and stands between a failover and the
+    episode's next Act, so it may take the cores the serving threads leave; the kernel's tasks
+    are whole (layer, episode, head) writes, so the bits do not depend on the count. The torch
+    path replays with torch's intra-op threads."""
+
+    def __init__(self, policy: T2MemPolicy, threads: int | None = None) -> None:
+        if threads is not None and threads < 1:
+            raise ValueError(f"threads: expected >= 1, got {threads}")
+        self.threads = usable_cpus() if threads is None else threads
         self.device = policy.device
         self.adaptive = policy.cfg.memory.adaptive
         rho = torch.stack([m.rho.detach() for m in policy.interface.memory]).float()
@@ -90,20 +108,22 @@ class WriteReplay:
         rho = list(self._rho[device].unbind(0))
         with torch.no_grad():
             dispatch.write_on_path(
-                path, states, self._init[device], keys, values, rho, adaptive=self.adaptive, mask=None
-            )
+                path, states, self._init[device], keys, values, rho,
+                adaptive=self.adaptive, mask=None, threads=self.threads,
+            )  # fmt: skip
         return states
 
     def rebuild(
         self,
         spec: StateSpec,
         base: bytes,
-        log: Sequence[bytes],
+        log: Iterable[bytes],
         *,
         key: bytes | None,
         check_reply: ReplyCheck | None,
     ) -> Snapshot:
-        """The episode as its base plus ``log`` leave it (CPU states). ``SnapshotMismatch`` /
+        """The episode as its base plus ``log`` leave it (CPU states); ``log`` is consumed in
+        order, one record at a time (records may still be arriving). ``SnapshotMismatch`` /
         ``InvalidSnapshot`` (naming the base or the record) if any part is refused."""
         snapshot = self._base(spec, base, key, check_reply)
         states, next_step = snapshot.states, snapshot.next_step

@@ -329,9 +329,12 @@ def write_on_path(
     *,
     adaptive: bool,
     mask: torch.Tensor | None,
+    threads: int | None = None,
 ) -> list[WriteStats]:
     """``write_in_place`` by a named path (``fused`` or ``torch``), as a replay of a recorded write
-    runs it; ``fused`` falls back to ``torch`` where the kernel cannot take the inputs."""
+    runs it; ``fused`` falls back to ``torch`` where the kernel cannot take the inputs. ``threads``:
+    the fused kernel's worker threads (default: torch's intra-op threads); its tasks are whole
+    (layer, head, episode) writes, so the bits do not depend on it."""
     if path not in PATHS:
         raise ValueError(f"path: expected one of {PATHS}, got {path!r}")
     # Contiguous bindings: the torch form's matmuls round by the operands' layout, and a replay
@@ -341,7 +344,9 @@ def write_on_path(
     if path == "fused" and not torch.is_grad_enabled():
         mults = 0.5 * F.softplus(torch.stack([r.detach() for r in rho]).float())
         try:
-            return cpu_write.write_layers(states, inits, keys, values, mults, adaptive=adaptive, mask=mask)
+            return cpu_write.write_layers(
+                states, inits, keys, values, mults, adaptive=adaptive, mask=mask, threads=threads
+            )
         except (cpu_write.Unsupported, cpu_write.KernelUnavailable):  # the torch form below
             pass
     return [

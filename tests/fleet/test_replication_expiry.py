@@ -17,6 +17,7 @@ import torch
 from prometheus_client import CollectorRegistry
 
 from t2mem.memory import init_state
+from t2mem_protos.errors import Unavailable
 from t2mem_server.replication import Replication, ReplicationConfig
 from t2mem_server.shared_store import SharedStore, start_embedded
 from t2mem_sessions import Expired, NotFound, SessionStore, StateSpec, StoreConfig
@@ -154,3 +155,27 @@ def test_a_restore_on_miss_keeps_the_owner_of_the_stored_snapshot(replicas) -> N
         b.call("end", "ep-owned", bob)
     b.call("end", "ep-owned", alice)
     assert shared.epoch("ep-owned") is None
+
+
+def test_a_lease_taken_during_a_restore_fails_the_call_unavailable_and_imports_nothing(replicas) -> None:
+    """A restore reads the base after taking the lease; if another replica takes it meanwhile, what
+    was read may not be the newest state: the call fails ``unavailable`` (a retry restores again)."""
+    a, b, shared = replicas
+    a.call("reset", "ep-raced")
+    a.call("observe", "ep-raced")
+    read = b.replication.shared.base
+
+    def base_then_taken(episode_id: str) -> bytes | None:
+        stored = read(episode_id)
+        a.replication.before_call("observe", episode_id)  # replica-a takes the lease back meanwhile
+        return stored
+
+    b.replication.shared.base = base_then_taken
+    with pytest.raises(Unavailable, match="during its restore"):
+        b.call("observe", "ep-raced")
+    assert "ep-raced" not in b.store and b.metric("t2mem_fleet_restores_total") == 0
+    b.replication.shared.base = read
+    b.call("observe", "ep-raced")  # the retry restores the newest state
+    with b.store.use("ep-raced") as session:
+        assert session.next_step == 2
+    assert b.metric("t2mem_fleet_restores_total") == 1

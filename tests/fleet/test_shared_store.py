@@ -25,10 +25,10 @@ def url(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
 def test_a_replica_that_lost_the_lease_cannot_overwrite_the_newer_state(url: str) -> None:
     a, b = SharedStore(url, "replica-a"), SharedStore(url, "replica-b")
     first = a.acquire("ep-fence")
-    assert first.state is None
+    assert not first.has_base
     a.put("ep-fence", first.epoch, b"state-1")
     taken = b.acquire("ep-fence")
-    assert taken.epoch == first.epoch + 1 and taken.state == b"state-1"
+    assert taken.epoch == first.epoch + 1 and taken.has_base and b.base("ep-fence") == b"state-1"
     b.put("ep-fence", taken.epoch, b"state-2")
     with pytest.raises(LeaseLost, match="epoch"):
         a.put("ep-fence", first.epoch, b"stale")
@@ -97,14 +97,14 @@ def test_an_expired_episode_is_a_tombstone_that_fences_its_old_owner_until_reset
         state_ms == log_ms == -2 and TTL.key_ms < marker_ms <= TTL.marker_ms and 0 < lease_ms <= TTL.marker_ms
     )
     taken = b.acquire("ep-dead", ttl=TTL)  # restore-on-miss elsewhere: expired, nothing to restore
-    assert taken == Lease(first.epoch + 1, None, expired=True, seq=1, base_seq=1)
+    assert taken == Lease(first.epoch + 1, has_base=False, expired=True, seq=1, base_seq=1)
     with pytest.raises(LeaseLost):
         a.put("ep-dead", first.epoch, b"late write")  # the old owner's pending write cannot revive it
     assert not a.expire("ep-dead", first.epoch, TTL)
     fresh = b.acquire("ep-dead", read=False, ttl=TTL)  # Reset: a fresh episode
     b.put("ep-dead", fresh.epoch, b"fresh", TTL)
     assert not b.is_expired("ep-dead") and b.stored("ep-dead") == b"fresh"
-    assert a.acquire("ep-dead", ttl=TTL).state == b"fresh"
+    assert a.acquire("ep-dead", ttl=TTL).has_base and a.base("ep-dead") == b"fresh"
     again = b.acquire("ep-dead", ttl=TTL)
     assert b.expire("ep-dead", again.epoch, TTL)
     b.delete("ep-dead", again.epoch)  # End of an expired episode forgets every key
@@ -120,11 +120,11 @@ def test_a_stored_state_idle_past_the_ttl_is_expired_by_the_restore_itself(url: 
     a.put("ep-idle", lease.epoch, b"state-1", TTL)
     raw.pexpire(a.keys("ep-idle")[0], TTL.key_ms - TTL.idle_ms + 1000)  # refreshed idle_ms - 1 s ago
     within = b.acquire("ep-idle", ttl=TTL)
-    assert within.state == b"state-1" and not within.expired
+    assert within.has_base and not within.expired and b.base("ep-idle") == b"state-1"
     b.put("ep-idle", within.epoch, b"state-2", TTL)
     raw.pexpire(a.keys("ep-idle")[0], TTL.key_ms - TTL.idle_ms - 1000)  # refreshed idle_ms + 1 s ago
     past = a.acquire("ep-idle", ttl=TTL)
-    assert past.expired and past.state is None
+    assert past.expired and not past.has_base
     assert b.stored("ep-idle") is None and b.is_expired("ep-idle")
 
 
@@ -135,7 +135,7 @@ def test_keys_gone_from_the_store_are_an_unknown_episode(url: str) -> None:
     redis.Redis.from_url(url).delete(*a.keys("ep-gone"))  # what Redis does once they expire
     assert not a.touch("ep-gone", lease.epoch, TTL)  # the old owner's copy is no longer current
     again = a.acquire("ep-gone", ttl=TTL)
-    assert again.state is None and not again.expired  # the replica answers not_found
+    assert not again.has_base and not again.expired  # the replica answers not_found
     assert 0 < _pttl(url, a, "ep-gone")[0] <= TTL.key_ms  # the lease it left behind expires
 
 
@@ -170,13 +170,10 @@ def test_the_log_holds_each_record_once_in_order_and_a_base_takes_the_records_it
         (b"record-4", b"record-5"),
         5,
     )
-    taken = b.acquire("ep-log")  # a restore reads base and log in one step
-    assert (taken.state, taken.log, taken.seq, taken.base_seq) == (
-        b"snapshot-3",
-        (b"record-4", b"record-5"),
-        5,
-        3,
-    )
+    taken = b.acquire("ep-log")  # a restore: the lease says what is stored, then base and log are read
+    assert (taken.has_base, taken.records, taken.seq, taken.base_seq) == (True, 2, 5, 3)
+    assert b.base("ep-log") == b"snapshot-3"
+    assert list(b.log_records("ep-log", taken)) == [b"record-4", b"record-5"]
     with pytest.raises(LeaseLost):
         a.append("ep-log", lease.epoch, 6, b"stale record")  # fenced as a base is
     with pytest.raises(LeaseLost):
@@ -187,3 +184,25 @@ def test_the_log_holds_each_record_once_in_order_and_a_base_takes_the_records_it
     assert (stored.base, stored.base_seq, stored.log) == (b"reset again", 7, ())
     b.delete("ep-log", taken.epoch)
     assert b.read("ep-log").seq == 0 and b.epoch("ep-log") is None
+
+
+def test_a_restores_log_reads_come_in_chunks_and_show_a_lease_taken_meanwhile(url: str) -> None:
+    a, b = SharedStore(url, "replica-a"), SharedStore(url, "replica-b")
+    lease = a.acquire("ep-read", read=False)
+    a.put_base("ep-read", lease.epoch, b"reset", 1)
+    for seq in range(2, 9):
+        a.append("ep-read", lease.epoch, seq, f"record-{seq}".encode())
+    taken = b.acquire("ep-read")
+    assert taken.records == 7
+    every = [f"record-{seq}".encode() for seq in range(2, 9)]
+    for chunk in (1, 3, 7, 10):  # the records, in order, whatever the reads' size
+        assert list(b.log_records("ep-read", taken, chunk=chunk)) == every
+    records = b.log_records("ep-read", taken, chunk=2)
+    assert next(records) == b"record-2"
+    records.close()  # a caller that stops early: the reads not yet made are dropped
+    again = a.acquire("ep-read")  # another replica takes the lease and compacts before b has read
+    assert a.put_base("ep-read", again.epoch, b"snapshot-8", 8)
+    with pytest.raises(LeaseLost, match=f"epoch {taken.epoch}"):
+        list(b.log_records("ep-read", taken, chunk=3))
+    assert not b.owns("ep-read", taken.epoch)
+    a.delete("ep-read", again.epoch)

@@ -61,12 +61,16 @@ def serve(policy, mode: str, steps: int = 4):
     return spec, replay, states, records, paths
 
 
+@pytest.mark.parametrize("threads", [1, 3], ids=["replay-1-thread", "replay-3-threads"])
 @pytest.mark.parametrize("mode", ["on", "off"], ids=["fused", "torch"])
-def test_a_replayed_log_is_the_served_state_bit_for_bit(policy, mode):
+def test_a_replayed_log_is_the_served_state_bit_for_bit(policy, mode, threads):
+    """Served with one intra-op thread, replayed with ``threads`` kernel threads (a restore takes
+    every usable core): the same bits."""
     if mode == "on" and not cpu_write.available():
         pytest.skip(f"the fused kernel cannot run here: {cpu_write.unavailable_reason()}")
-    spec, replay, states, records, paths = serve(policy, mode)
+    spec, _, states, records, paths = serve(policy, mode)
     assert paths == {"fused" if mode == "on" else "torch"}
+    replay = WriteReplay(policy, threads=threads)
     base = encode_reset(spec, replay.writer, 0, None, True)
     for row in range(ROWS):
         rebuilt = replay.rebuild(
@@ -108,6 +112,8 @@ def test_a_damaged_foreign_or_missing_record_is_refused_by_name(policy):
     ):
         replay.rebuild(spec, base, [log[0], log[2]], key=None, check_reply=None)  # one left out
     other = WriteReplay(tiny_policy(1))  # another model's writes (other W0 and rho)
+    with pytest.raises(ValueError, match="threads: expected >= 1, got 0"):
+        WriteReplay(policy, threads=0)
     with pytest.raises(SnapshotMismatch, match="writer"):
         other.rebuild(spec, base, log, key=None, check_reply=None)
     with pytest.raises(InvalidSnapshot, match="integrity"):
