@@ -19,9 +19,15 @@ the steps stored), the time on the critical path before the episode's next call 
 store wait of each step: queued after the reply -> durable, plus the worker's share of staging
 the periodic snapshots), the Act's memory write in the same run, and the time from SIGKILL of an
 episode's owner to its next successful Act, taken where a restore costs most (a full snapshot
-plus ``snapshot_every - 1`` records to replay). ``--json PATH`` writes them (keys
-``state_bytes``, ``store_bytes_per_step``, ``critical_ms_per_step``, ``write_ms``, ``failover_s``,
-with the targets and whether each is met).
+plus ``snapshot_every - 1`` records to replay): the median of ``--failovers`` kills made once
+the last step is stored (a step's store takes tens of ms of a robot's cycle between calls), with
+its parts (the killed process gone, the survivor's rebuild, the rest), and one kill made at once
+after a reply, before its record is stored (the step is repeated). The killed replica is started
+again between kills. The load's episodes are placed one per replica (a Reset again until its
+lease names a replica no other episode is on), so the figures do not depend on where the ring
+hash happened to put them. ``--json PATH`` writes them (keys ``state_bytes``,
+``store_bytes_per_step``, ``critical_ms_per_step``, ``write_ms``, ``failover_s``, with the
+targets and whether each is met, each failover run, the parts' medians and the lost-step run).
 
 ``--digests`` times, at the reference state size, the digests a snapshot's integrity tag could use
 beside a plain copy of the same bytes (medians of 7, one thread): sha256 and HMAC-SHA256 (the tags
@@ -91,38 +97,68 @@ def frames_for(address: str, episodes: int) -> list[dict[str, Any]]:
     return out
 
 
-def load(address: str, frames: list[dict[str, Any]], acts: int) -> tuple[float, list[float]]:
-    """Acts per second over every episode, and each Act's latency (ms), episodes concurrent."""
+def load(
+    address: str, frames: list[dict[str, Any]], acts: int, spread: redis.Redis | None = None
+) -> tuple[float, list[float]]:
+    """Acts per second over every episode, and each Act's latency (ms), episodes concurrent.
+    ``spread`` (the fleet's store): each episode is placed on a replica no other one is on, while
+    there are replicas enough (a Reset again until its lease names a new owner)."""
     latencies: list[float] = []
     lock = threading.Lock()
     errors: list[BaseException] = []
+    clients = [T2MemClient(address) for _ in frames]
+    owners: set[str] = set()
+    for client in clients:
+        client.reset()
+        for _ in range(32 if spread is not None else 0):
+            owner = lease_owner(spread, str(client.episode_id))
+            if owner not in owners:
+                owners.add(owner)
+                break
+            client.end()
+            client.reset()
 
-    def episode(i: int) -> None:
+    def episode(i: int, client: T2MemClient) -> None:
         try:
-            with T2MemClient(address) as client:
-                client.reset()
-                client.infer(frames[i], write=True, noise_seed=i)  # warm-up (the episode's restore, if any)
-                mine = []
-                for k in range(acts):
-                    started = time.perf_counter()
-                    client.infer(frames[i], write=True, noise_seed=k)
-                    mine.append((time.perf_counter() - started) * 1e3)
-                client.end()
+            client.infer(frames[i], write=True, noise_seed=i)  # warm-up (the episode's restore, if any)
+            mine = []
+            for k in range(acts):
+                started = time.perf_counter()
+                client.infer(frames[i], write=True, noise_seed=k)
+                mine.append((time.perf_counter() - started) * 1e3)
+            client.end()
             with lock:
                 latencies.extend(mine)
         except BaseException as exc:
             errors.append(exc)
 
-    threads = [threading.Thread(target=episode, args=(i,)) for i in range(len(frames))]
+    threads = [threading.Thread(target=episode, args=(i, c)) for i, c in enumerate(clients)]
     started = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     wall = time.perf_counter() - started
+    for client in clients:
+        client.close()
     if errors:
         raise errors[0]
     return len(latencies) / wall, latencies
+
+
+def lease_owner(store: redis.Redis, episode_id: str) -> str:
+    """The replica holding the episode's lease (the fleet's store, ``t2mem_server.shared_store``)."""
+    return store.hget("t2mem:lease:{" + episode_id + "}", "owner").decode()
+
+
+def wait_stored(store: redis.Redis, episode_id: str, seq: int, timeout_s: float = 30.0) -> None:
+    """Until the store holds the episode's record (or a base) ``seq``: the step is durable."""
+    lease, log = ("t2mem:" + k + ":{" + episode_id + "}" for k in ("lease", "log"))
+    deadline = time.monotonic() + timeout_s
+    while int(store.hget(lease, "base_seq") or 0) + store.llen(log) < seq:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"episode {episode_id}: record {seq} not stored within {timeout_s:g} s")
+        time.sleep(0.002)
 
 
 def metric_sums(http_ports: list[int], names: list[str]) -> dict[str, float]:
@@ -148,29 +184,54 @@ def metric_series(http_ports: list[int], name: str) -> float:
     return total
 
 
-def failover(
-    fleet: Fleet, frame: dict[str, Any], steps: int = 3, survivors: list[int] | None = None
-) -> float:
-    """Seconds from SIGKILL of an episode's owner, after ``steps`` writing Acts, to that episode's
-    next successful call (Envoy's retry to another replica plus the restore). ``survivors``, when
-    given, receives the HTTP ports of the replicas that were not killed."""
+def failover(fleet: Fleet, frame: dict[str, Any], steps: int = 3, durable: bool = True) -> dict[str, float]:
+    """One failover: an episode's owner is SIGKILLed after ``steps`` writing Acts, once the last
+    one is stored (``durable``; else at once after its reply, before its record reaches the store:
+    the next call finds the step lost and the SDK repeats it, the fleet's lost-step rule).
+    Seconds from the kill to the episode's next successful call (``failover_s``), and of it: until
+    the killed process is gone and its sockets closed (``exit_s``), the survivor's rebuild from
+    the store (``restore_s``: base + replay, its metric), and the rest (``rest_s``: Envoy's retry,
+    the base's read, the Act itself, and a repeated step)."""
     front = f"{fleet.host}:{fleet.grpc_port}"
     store = redis.Redis.from_url(str(fleet.store_url))
     with T2MemClient(front) as client:
         episode = client.reset()
         for k in range(steps):
             client.infer(frame, write=True, noise_seed=k)
-        owner = store.hget("t2mem:lease:{" + episode + "}", "owner").decode()
+        if durable:
+            wait_stored(store, episode, steps + 1)  # the Reset's record, then one per step
+        owner = lease_owner(store, episode)
         member = next(m for m in fleet.members if m.name == owner)
-        assert member.process is not None
-        if survivors is not None:
-            survivors.extend(m.http_port for m in fleet.members if m is not member)
+        process = member.process
+        assert process is not None
+        survivors = [m.http_port for m in fleet.members if m is not member]
+        before = metric_series(survivors, "t2mem_fleet_restore_seconds_sum")
+        gone: list[float] = []
+        waiter = threading.Thread(target=lambda: (process.wait(), gone.append(time.perf_counter())))
         killed = time.perf_counter()
-        os.kill(member.process.pid, signal.SIGKILL)
+        os.kill(process.pid, signal.SIGKILL)
+        waiter.start()
         client.infer(frame, write=True, noise_seed=steps)
         took = time.perf_counter() - killed
+        waiter.join()
         client.end()
-    return took
+    restore = metric_series(survivors, "t2mem_fleet_restore_seconds_sum") - before
+    exit_s = gone[0] - killed
+    return {"failover_s": took, "exit_s": exit_s, "restore_s": restore, "rest_s": took - exit_s - restore}
+
+
+def failovers(
+    fleet: Fleet, frame: dict[str, Any], steps: int, repeats: int
+) -> tuple[list[dict[str, float]], dict[str, float]]:
+    """``repeats`` failovers with the last step stored, then one killed before it is (``failover``);
+    the killed replica is started again (and Envoy sees it healthy) before each next one."""
+    runs = []
+    for durable in [True] * repeats + [False]:
+        if runs:
+            fleet.supervise_once()
+            fleet._wait_envoy_healthy()
+        runs.append(failover(fleet, frame, steps, durable))
+    return runs[:-1], runs[-1]
 
 
 # The fleet's targets at the reference state size (README "Serving a fleet"): checked here, printed
@@ -245,19 +306,15 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
     try:
         front = f"{fleet.host}:{fleet.grpc_port}"
         frames = frames_for(front, args.episodes)
-        rate, lat = load(front, frames, args.acts)
+        rate, lat = load(front, frames, args.acts, spread=redis.Redis.from_url(str(fleet.store_url)))
         ports = [m.http_port for m in fleet.members]
         sums = {name: metric_series(ports, name) for name in REFERENCE_METRICS}
-        before = {port: metric_series([port], "t2mem_fleet_restore_seconds_sum") for port in ports}
-        survivors: list[int] = []
-        took = failover(fleet, frames[0], 2 * k - 1, survivors)  # a snapshot + k - 1 records to replay
-        restore_s = sum(
-            metric_series([port], "t2mem_fleet_restore_seconds_sum") - before[port] for port in survivors
-        )
+        runs, lost = failovers(fleet, frames[0], 2 * k - 1, args.failovers)  # a snapshot + k - 1 records
     finally:
         fleet.stop()
-    figures = reference_figures(config, sums, took, k)
-    figures["failover_restore_s"] = restore_s  # of it: the survivor's rebuild (base + replay)
+    median = {name: statistics.median(r[name] for r in runs) for name in runs[0]}
+    figures = reference_figures(config, sums, median["failover_s"], k)
+    figures.update(failover_runs=runs, failover_median=median, failover_lost_step=lost)
     figures["load_average_before"] = load_before
     figures.update(
         replicas=args.replicas, acts_per_s=rate, act_p50_ms=_pct(lat, 50), act_p99_ms=_pct(lat, 99)
@@ -270,7 +327,7 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
 
     print(
         f"\nreference state {f['state_bytes'] / mib:.2f} MiB per episode; {args.replicas} replicas + Envoy + "
-        f"embedded Redis; {args.episodes} concurrent episodes x {args.acts} writing Acts "
+        f"embedded Redis; {args.episodes} concurrent episodes (one per replica) x {args.acts} writing Acts "
         f"({rate:.2f} Acts/s, p50 {f['act_p50_ms']:.0f} ms, p99 {f['act_p99_ms']:.0f} ms); "
         f"a snapshot every {k} records; load average {load_before:.2f} before"
         f"\n  store bytes/step    {f['store_bytes_per_step'] / mib:6.2f} MiB = {f['store_share']:.3f} x state"
@@ -280,8 +337,14 @@ def run_reference(args: argparse.Namespace, server_args: list[str]) -> dict[str,
         f"the memory write {f['write_ms']:.2f} ms (target <= {t['critical_over_write_max']}: "
         f"{verdict('critical_over_write')})"
         f"\n  failover              {f['failover_s']:7.2f} s  SIGKILL of the owner -> next successful Act, "
-        f"restoring a snapshot + {k - 1} records ({restore_s:.2f} s of it the rebuild; target <= "
-        f"{t['failover_s_max']} s: {verdict('failover_s')})"
+        f"restoring a snapshot + {k - 1} records, median of {len(runs)} (target <= "
+        f"{t['failover_s_max']} s: {verdict('failover_s')}; each: "
+        + ", ".join(f"{r['failover_s']:.2f}" for r in runs)
+        + f"); of it, medians: the killed process gone {median['exit_s']:.2f} s, the rebuild "
+        f"{median['restore_s']:.2f} s, the rest {median['rest_s']:.2f} s (Envoy's retry, the base's "
+        f"read, the Act)"
+        f"\n  killed before its last step was stored (the step repeated): {lost['failover_s']:.2f} s "
+        f"(gone {lost['exit_s']:.2f} s, rebuild {lost['restore_s']:.2f} s, rest {lost['rest_s']:.2f} s)"
     )
     return figures
 
@@ -335,6 +398,9 @@ def main(argv: list[str] | None = None) -> None:
         "--ckpt-root", type=Path, default=Path("out/ckpt"), help="where the reference checkpoint is kept"
     )
     p.add_argument("--json", type=Path, default=None, help="write the figures here (reference)")
+    p.add_argument(
+        "--failovers", type=int, default=3, help="reference: failovers after a stored step (median)"
+    )
     p.add_argument("--digests", action="store_true", help="time the integrity digests at the reference size")
     args = p.parse_args(argv)
     if args.digests:
