@@ -52,6 +52,17 @@ class Replica(Protocol):
 
     def step_answered(self, episode_id: str, step: int) -> None: ...
 
+    def writing(
+        self,
+        episode_id: str,
+        next_step: int,
+        reply: object,
+        writes_enabled: bool,
+        keys: Sequence[torch.Tensor],
+        values: Sequence[torch.Tensor],
+        path: str,
+    ) -> None: ...
+
     def wrote(
         self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
     ) -> None: ...
@@ -75,6 +86,18 @@ class LocalReplica:
         pass
 
     def step_answered(self, episode_id: str, step: int) -> None:
+        pass
+
+    def writing(
+        self,
+        episode_id: str,
+        next_step: int,
+        reply: object,
+        writes_enabled: bool,
+        keys: Sequence[torch.Tensor],
+        values: Sequence[torch.Tensor],
+        path: str,
+    ) -> None:
         pass
 
     def wrote(

@@ -16,6 +16,10 @@ which owns the session store):
   Restore and End, until one of them replaces it). Then backpressure (below).
 * ``step_answered(episode, step)``: an Observe/Act reply is about to be sent; its store is due
   (every ``every``-th step) and the episode's next call waits for it.
+* ``writing(episode, next_step, reply, writes_enabled, keys, values, path)``: an Act's deferred
+  write is about to run; a due step's record is encoded and sent ahead (``SharedStore.stage``) by
+  the stager thread while the write runs, so the store's share of the critical path is the
+  commit (one small script), not the record's 2.25 MiB.
 * ``wrote(episode, keys, values, path)``: the step's memory write landed; its bindings are kept
   for the step's record.
 * ``after_steps(episodes)``: the batch's sessions are released; each due episode's record (or
@@ -152,6 +156,17 @@ class _Step:
     values: Sequence[torch.Tensor] | None = None
 
 
+def _same_step(staged: _Step, step: _Step) -> bool:
+    """Whether a staged record is the committed step's: the same protocol data and write path,
+    and a write that landed (its bindings are the ones ``wrote`` reported, the same tensors)."""
+    return step.keys is not None and (staged.next_step, staged.reply, staged.writes_enabled, staged.path) == (
+        step.next_step,
+        step.reply,
+        step.writes_enabled,
+        step.path,
+    )
+
+
 @dataclass(eq=False)
 class _Job:
     episode_id: str
@@ -165,6 +180,7 @@ class _Job:
     then: Then | None = None
     steps: int = 0  # committed steps this job stores (for the per-step figures)
     started: float = field(default_factory=time.perf_counter)  # when the worker began storing it
+    staged: concurrent.futures.Future[tuple[bytearray, bool]] | None = None  # record: sent ahead
     after: concurrent.futures.Future[None] | None = None  # compaction: the last record it covers
     label: str = "snapshot"  # a base's kind in t2mem_fleet_store_bytes: snapshot, reset
 
@@ -196,6 +212,7 @@ class Replication:
         self._compactor = threading.Thread(
             target=self._compact_loop, name="t2mem-store-compactor", daemon=True
         )
+        self._stager = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="t2mem-store-stager")
         self._writer.start()
         self._compactor.start()
 
@@ -207,6 +224,7 @@ class Replication:
         self._due: set[str] = set()  # answered steps whose store is to be queued
         self._dirty: set[str] = set()  # committed steps not stored (every > 1)
         self._touch: set[str] = set()  # answered steps not due: their keys' TTL is refreshed
+        self._staged: dict[str, tuple[int, _Step, concurrent.futures.Future[tuple[bytearray, bool]]]] = {}
         # shared with the writer and compactor threads (under _lock)
         self._lock = threading.Lock()
         self._pending: dict[str, concurrent.futures.Future[None]] = {}  # episode -> its last store
@@ -239,6 +257,9 @@ class Replication:
         )
         self.compactions = counter("t2mem_fleet_compactions", "Full snapshots stored by the compactor")
         self.replayed = counter("t2mem_fleet_replayed_records", "Write records replayed by restores")
+        self.committed_staged = counter(
+            "t2mem_fleet_staged_records", "Act records sent during their write and committed after it"
+        )
         self.backpressure = counter(
             "t2mem_fleet_backpressure",
             "Calls refused overloaded: the store does not keep up, by reason",
@@ -506,6 +527,42 @@ class Replication:
         with self._lock:
             self._pending[episode_id] = concurrent.futures.Future()
 
+    def writing(
+        self,
+        episode_id: str,
+        next_step: int,
+        reply: object,
+        writes_enabled: bool,
+        keys: Sequence[torch.Tensor],
+        values: Sequence[torch.Tensor],
+        path: str,
+    ) -> None:
+        """An Act's write is about to run, and its step is to be committed with ``reply`` cached:
+        if the step's store is due, its record (bindings ``keys``, ``values``, [1,H,N,d] per layer,
+        left unchanged by the write) goes to the store now, staged, on the stager thread. The
+        record job of the step commits it (``after_steps``) if the step is committed as told."""
+        if not self.logged or episode_id not in self._due or (epoch := self._epochs.get(episode_id)) is None:
+            return
+        cached = reply if isinstance(reply, bytes) else None
+        step = _Step(next_step, cached, writes_enabled, path, keys, values)
+        seq = self._seq.get(episode_id, 0) + 1
+        self._staged[episode_id] = (seq, step, self._stager.submit(self._stage, episode_id, epoch, seq, step))
+
+    def _stage(self, episode_id: str, epoch: int, seq: int, step: _Step) -> tuple[bytearray, bool]:
+        """Stager thread: the record encoded and sent ahead; (its bytes, whether it was staged)."""
+        assert self.replay is not None
+        record = encode_step(
+            self.store.spec, self.replay.writer, step.next_step, step.reply, step.writes_enabled, step.path,
+            step.keys, step.values, key=self._key,
+        )  # fmt: skip
+        try:
+            self.shared.stage(episode_id, epoch, seq, record)
+        except RedisError as exc:  # the commit appends the record itself
+            log.debug("episode %r: record %d not staged: %s", episode_id, seq, exc)
+            return record, False
+        self.store_bytes.labels("record").inc(len(record))
+        return record, True
+
     def wrote(
         self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
     ) -> None:
@@ -574,8 +631,10 @@ class Replication:
         done: concurrent.futures.Future[None],
         bindings: tuple[Sequence[torch.Tensor], Sequence[torch.Tensor], str] | None,
     ) -> None:
-        """The step's record for the writer (encoded there), then a compaction if one is due."""
+        """The step's record for the writer (encoded there, or committed there if staged as this
+        step is: ``writing``), then a compaction if one is due."""
         started = time.perf_counter()
+        staged = self._staged.pop(episode_id, None)
         try:
             with self.store.use(episode_id) as session:
                 reply = session.cached_reply if isinstance(session.cached_reply, bytes) else None
@@ -590,9 +649,10 @@ class Replication:
             step.keys, step.values, step.path = bindings
             nbytes += sum(k.numel() * k.element_size() * 2 for k in step.keys)
         seq = self._seq[episode_id] = self._seq.get(episode_id, 0) + 1
-        self._put(
-            _Job(episode_id, epoch, "record", done, seq, step=step, nbytes=nbytes, steps=1, started=started)
-        )
+        job = _Job(episode_id, epoch, "record", done, seq, step=step, nbytes=nbytes, steps=1, started=started)
+        if staged is not None and staged[0] == seq and _same_step(staged[1], step):
+            job.staged = staged[2]
+        self._put(job)
         if self._log_length(episode_id) >= self.config.snapshot_every:
             self._compact(episode_id)
 
@@ -704,6 +764,8 @@ class Replication:
         elif job.kind == "record":
             assert job.step is not None and self.replay is not None
             s = job.step
+            if job.staged is not None and self._commit_staged(job):
+                return
             if not isinstance(job.base, bytearray):  # encoded once (a retry sends the same bytes)
                 job.base = encode_step(
                     self.store.spec, self.replay.writer, s.next_step, s.reply, s.writes_enabled, s.path,
@@ -720,6 +782,28 @@ class Replication:
             self.store_bytes.labels("record").inc(len(job.base))
         else:
             self._write_base(job)
+
+    def _commit_staged(self, job: _Job) -> bool:
+        """A staged record committed (True); False: it was not staged, ``job.base`` holds its
+        bytes for an append."""
+        assert job.staged is not None and job.step is not None
+        record, staged = job.staged.result()
+        job.base, job.step.keys, job.step.values = record, None, None
+        if not staged:
+            job.staged = None
+            return False
+        started = time.perf_counter()
+        try:
+            committed = self.shared.commit_staged(job.episode_id, job.epoch, job.seq, self.key_ttl)
+        except LogGap as gap:
+            if gap.expected != job.seq + 1:  # else: it is there (an earlier try timed out after it)
+                raise
+            committed = True
+        self.write_seconds.observe(time.perf_counter() - started)
+        job.staged = None  # a retry appends the bytes
+        if committed:
+            self.committed_staged.inc()
+        return committed
 
     def _write_base(self, job: _Job) -> bool:
         if isinstance(job.base, StagedSnapshot):
@@ -775,4 +859,5 @@ class Replication:
         self._compactor.join()
         self._jobs.put(None)
         self._writer.join()
+        self._stager.shutdown()
         return len(dirty)

@@ -13,6 +13,8 @@ Keys, per episode ``E`` (under a prefix, default ``t2mem:``):
                        the TTL's figures: idle_ms, key_ms, marker_ms)
     {prefix}expired:E  the tombstone of an episode that expired idle (its value: the idle TTL in
                        ms); while it lives, a restore answers "expired" instead of restoring
+    {prefix}staged:E:epoch:seq  a record sent ahead of its commit (``stage``; gone after
+                       ``STAGED_MS``); ``commit_staged`` moves it to the log
 
 Sequence. Every record and every base has a sequence number, counted per episode: the base
 stored covers every record up to ``base_seq``, and the log holds records ``base_seq + 1`` to
@@ -61,6 +63,7 @@ from typing import Any
 
 import redis
 
+STAGED_MS = 60_000  # how long a staged record waits for its commit (SharedStore.stage)
 LOG_CHUNK = 4  # records per LRANGE of a restore's log reads (9 MiB at the reference size)
 
 # KEYS: lease, state, expired marker, log. ARGV of the refreshing scripts: key_ms, idle_ms,
@@ -140,6 +143,23 @@ local expected = base_seq() + redis.call('LLEN', KEYS[4]) + 1
 if tonumber(ARGV[2]) ~= expected then return -expected end
 redis.call('RPUSH', KEYS[4], ARGV[3])
 refresh(tonumber(ARGV[4]), ARGV[5], ARGV[6])
+return 1
+"""
+)
+# KEYS: lease, state, expired marker, log, the staged record. ARGV: epoch, seq, key_ms, idle_ms,
+# marker_ms. Returns 0 (lease lost), 1 (appended), 2 (nothing staged: nothing changed), or
+# -expected (out of sequence: nothing changed).
+_COMMIT_STAGED = (
+    _REFRESH
+    + """
+if not current(ARGV[1]) then return 0 end
+local expected = base_seq() + redis.call('LLEN', KEYS[4]) + 1
+if tonumber(ARGV[2]) ~= expected then return -expected end
+local record = redis.call('GET', KEYS[5])
+if not record then return 2 end
+redis.call('RPUSH', KEYS[4], record)
+redis.call('DEL', KEYS[5])
+refresh(tonumber(ARGV[3]), ARGV[4], ARGV[5])
 return 1
 """
 )
@@ -289,6 +309,7 @@ class SharedStore:
         self._acquire = self._redis.register_script(_ACQUIRE)
         self._put_base = self._redis.register_script(_PUT_BASE)
         self._append = self._redis.register_script(_APPEND)
+        self._commit_staged = self._redis.register_script(_COMMIT_STAGED)
         self._touch = self._redis.register_script(_TOUCH)
         self._expire = self._redis.register_script(_EXPIRE)
         self._delete = self._redis.register_script(_DELETE)
@@ -400,6 +421,29 @@ class SharedStore:
             raise LeaseLost(episode_id, epoch)
         if done < 0:
             raise LogGap(episode_id, seq, -done)
+
+    def staged_key(self, episode_id: str, epoch: int, seq: int) -> str:
+        """Where record ``seq`` of lease ``epoch`` waits to be committed (``stage``)."""
+        return f"{self.prefix}staged:{{{episode_id}}}:{epoch}:{seq}"
+
+    def stage(self, episode_id: str, epoch: int, seq: int, record: bytes | bytearray) -> None:
+        """Send record ``seq`` ahead of its commit: it waits under its own key (living
+        ``STAGED_MS``, so one never committed goes) and is not in the log, so a restore never sees
+        it. The record's bytes cross to the store while its step's write still runs; the commit
+        (``commit_staged``) is then one small script."""
+        self._redis.set(self.staged_key(episode_id, epoch, seq), record, px=STAGED_MS)
+
+    def commit_staged(self, episode_id: str, epoch: int, seq: int, ttl: KeyTTL | None = None) -> bool:
+        """Append the staged record ``seq`` to the log, as ``append`` would (``LeaseLost``,
+        ``LogGap``). False: none is staged (it expired, or its stage failed): nothing changed, the
+        caller appends it instead."""
+        keys = [*self.keys(episode_id), self.staged_key(episode_id, epoch, seq)]
+        done = int(self._commit_staged(keys=keys, args=[epoch, seq, *_ttl_args(ttl)]))
+        if done == 0:
+            raise LeaseLost(episode_id, epoch)
+        if done < 0:
+            raise LogGap(episode_id, seq, -done)
+        return done == 1
 
     def expire(self, episode_id: str, epoch: int, ttl: KeyTTL) -> bool:
         """The episode expired idle on its owner: replace its base and log by the tombstone

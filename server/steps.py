@@ -190,6 +190,7 @@ class StepRunner:
         if acted.pending is None:
             return
         written = [i for i, wrote in enumerate(acted.writes) if wrote]
+        self._announce_writes(acted, cached)
         with region("t2mem.write"), _undone_on_error(acted.states, written):
             res = self.policy.commit_write(acted.pending, in_place=True, sync=self._sync)
             refused = self._refuse_out_of_range(acted.states, written)
@@ -207,6 +208,20 @@ class StepRunner:
                 row.session.commit(row.work.request.step, entry)
 
     # -- parts ------------------------------------------------------------------------------------
+
+    def _announce_writes(self, acted: Acted, cached: Sequence[object]) -> None:
+        """Tell the replica of each answered act's write about to run, with the reply its step is
+        to be committed with (its record may travel to the store while the write runs)."""
+        pending = acted.pending
+        if pending is None or not pending.keys:
+            return
+        path = self.policy.write_path(pending.states, pending.keys)
+        for (i, row, _), entry in zip(acted.replies, cached):
+            if acted.writes[i]:
+                self._replica.writing(
+                    row.work.episode_id, row.work.request.step + 1, entry, row.session.writes_enabled,
+                    [k[i : i + 1] for k in pending.keys], [v[i : i + 1] for v in pending.values], path,
+                )  # fmt: skip
 
     def _report_writes(
         self,

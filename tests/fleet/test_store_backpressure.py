@@ -21,6 +21,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import redis
 import torch
 from prometheus_client import CollectorRegistry
 
@@ -139,24 +140,31 @@ class Replica:
         self.replication.store_then(episode_id, lambda _: done.set(), "reset")
         assert done.wait(30)
 
-    def step(self, episode_id: str) -> None:
-        """One Observe as the step runner serves it: a real write (K, V drawn here) in place."""
+    def step(self, episode_id: str, act: bool = False, announced: bytes | None = None) -> None:
+        """One Observe as the step runner serves it: a real write (K, V drawn here) in place.
+        ``act``: an Act's order instead: answered, the write announced (with the reply
+        ``announced``, default the one committed), then written and committed."""
         self.admit(episode_id)
-        self.replication.before_call("observe", episode_id)
+        self.replication.before_call("act" if act else "observe", episode_id)
         with self.store.use(episode_id) as session:
             step, states = session.next_step, session.state
             shape = (1, self.spec.heads, self.policy.cfg.memory.num_tokens, self.spec.head_dim)
             keys = [torch.randn(shape, generator=self.generator) for _ in states]
             values = [torch.randn(shape, generator=self.generator) for _ in states]
             path = self.policy.write_path(states, keys)
+            reply = f"reply {step}".encode()
+            if act:
+                self.replication.step_answered(episode_id, step)
+                self.replication.writing(episode_id, step + 1, announced or reply, True, keys, values, path)
             rho = [m.rho for m in self.policy.interface.memory]
             with torch.no_grad():
                 dispatch.write_in_place(
                     self.policy.write_plan, states, self.policy.init_states(), keys, values, rho,
                     adaptive=True, mask=None,
                 )  # fmt: skip
-            session.commit(step, f"reply {step}".encode())
-        self.replication.step_answered(episode_id, step)
+            session.commit(step, reply)
+        if not act:
+            self.replication.step_answered(episode_id, step)
         self.replication.wrote(episode_id, keys, values, path)
         self.replication.after_steps([episode_id])
 
@@ -233,6 +241,34 @@ def test_snapshots_every_k_records_leave_a_short_log(policy, store_proxy: Proxy)
     assert len(stored.log) < 3 and stored.seq == 9  # the Reset's base and 8 records
     assert replica.metric("t2mem_fleet_store_bytes_total", kind="snapshot") > 0
     replica.assert_stored("compact")
+    replica.close()
+
+
+def test_an_acts_record_sent_during_its_write_is_committed_once_and_rebuilds_the_state(
+    policy, store_proxy: Proxy
+) -> None:
+    """An Act's record is staged while its write runs and committed after it: the log is the
+    served state bit for bit, no staged record is left, and each record's bytes crossed once. A
+    staged record that is not the committed step's (another reply) is not used: the step's own
+    record is appended instead."""
+    replica = Replica(policy, store_proxy.url, "replica-a", snapshot_every=64)
+    replica.reset("staged")
+    for _ in range(4):
+        replica.step("staged", act=True)
+        replica.admit("staged")  # the next call waits for the commit
+        replica.assert_stored("staged")
+    shared = replica.replication.shared
+    raw = redis.Redis.from_url(store_proxy.url)
+    assert replica.metric("t2mem_fleet_staged_records_total") == 4
+    assert raw.keys(shared.prefix + "staged:*") == []
+    stored = shared.read("staged")
+    assert replica.metric("t2mem_fleet_store_bytes_total", kind="record") == sum(map(len, stored.log))
+    replica.step("staged", act=True, announced=b"a reply the step was not committed with")
+    replica.admit("staged")
+    replica.assert_stored("staged")
+    assert len(raw.keys(shared.prefix + "staged:*")) == 1  # left to expire (STAGED_MS)
+    assert replica.metric("t2mem_fleet_staged_records_total") == 4
+    assert shared.read("staged").seq == 6  # the Reset's base and 5 records
     replica.close()
 
 
