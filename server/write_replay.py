@@ -157,16 +157,25 @@ class WriteReplay:
             raise InvalidSnapshot("base", "a snapshot or a reset record", f"a {reset.kind} record")
         return Snapshot(self.fresh(), reset.next_step, reset.reply, reset.writes_enabled, reset.principal)
 
+    def path_here(self, states: Sequence[FastState], keys: Sequence[torch.Tensor]) -> str:
+        """The path a record of the fused kernel replays by here, for these states and bindings:
+        ``fused`` where the kernel runs and takes them, else ``torch``."""
+        with torch.no_grad():  # as a replay runs (the kernel takes no autograd inputs)
+            return "fused" if self.fused_here and cpu_write.supports(states, keys) else "torch"
+
     def measure_ms(self, repeats: int = 3) -> float:
         """Median ms of one replayed write (B = 1, the path B = 1 serves here) on synthetic inputs
         of the model's shapes: what each record costs a restore."""
         init = self._init[torch.device("cpu")]
-        states, keys, values = dispatch.synthetic_inputs(init, self._tokens, 1)
-        path = "fused" if self.fused_here and cpu_write.supports(states, keys) else "torch"
+        first, keys, values = dispatch.synthetic_inputs(init, self._tokens, 1)
+        path = self.path_here(first, keys)
         times = []
         for _ in range(repeats + 1):
+            # the same first write each time: writing the same bindings again and again drives the
+            # state to a fixed point whose tiny gradients (subnormal floats) no real log has
+            states = [s.map(torch.clone) for s in first]
             started = time.perf_counter()
-            states = self.apply(states, keys, values, path)
+            self.apply(states, keys, values, path)
             times.append((time.perf_counter() - started) * 1e3)
         return statistics.median(times[1:])
 

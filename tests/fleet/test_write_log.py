@@ -84,6 +84,18 @@ def test_a_replayed_log_is_the_served_state_bit_for_bit(policy, mode, threads):
         assert torch.equal(rebuilt.states[0].w1[0], w0) == (not WRITES[row])  # a row that wrote moved
 
 
+def test_the_replay_cost_is_measured_on_the_path_records_replay_by(policy):
+    """The startup figure (``measure_ms``) times the fused kernel where it runs, as replays do,
+    not the torch form (its check outside no_grad once said the kernel could not take them)."""
+    replay = WriteReplay(policy)
+    spec = Engine.state_spec(policy)
+    states = replay.fresh()
+    keys = [torch.randn(1, spec.heads, policy.cfg.memory.num_tokens, spec.head_dim) for _ in states]
+    assert torch.is_grad_enabled()
+    assert replay.path_here(states, keys) == ("fused" if cpu_write.available() else "torch")
+    assert replay.measure_ms(repeats=1) > 0
+
+
 def test_across_kernels_a_replay_agrees_to_rounding(policy):
     """Records of fused writes replayed by the torch form (a replica without the kernel): the
     state agrees to FP32 rounding, not necessarily bit for bit (README "Serving a fleet")."""
