@@ -372,24 +372,7 @@ class Replication:
         log's records are read while the ones before them replay (``SharedStore.log_records``)."""
         started = time.perf_counter()
         try:
-            base = self.shared.base(episode_id)
-            if base is None:
-                raise SnapshotMismatch([("base", "a stored snapshot before the write log", None)])
-            if self.replay is not None:
-                records = self.shared.log_records(episode_id, lease)
-                snapshot = self.replay.rebuild(
-                    self.store.spec, base, records, key=self._key, check_reply=self.store.reply_check
-                )
-                self._still_owned(episode_id, lease)
-                self.store.import_decoded(episode_id, snapshot)
-                self.replayed.inc(lease.records)
-            elif lease.records:
-                raise SnapshotMismatch(
-                    [("log", "no write records (this replica replays none)", lease.records)]
-                )
-            else:
-                self._still_owned(episode_id, lease)
-                self.store.import_snapshot(episode_id, base)
+            self._import_stored(episode_id, lease)
         except LeaseLost:
             self._forget(episode_id)
             raise protocol_error(
@@ -411,6 +394,26 @@ class Replication:
             ) from None
         self.replay_seconds.observe(time.perf_counter() - started)
         self.restores.inc()
+
+    def _import_stored(self, episode_id: str, lease: Lease) -> None:
+        """Read the base, replay the log on it, import the result (``SnapshotMismatch`` if
+        refused, ``LeaseLost`` if another replica took the lease meanwhile)."""
+        base = self.shared.base(episode_id)
+        if base is None:
+            raise SnapshotMismatch([("base", "a stored snapshot before the write log", None)])
+        if self.replay is not None:
+            records = self.shared.log_records(episode_id, lease)
+            snapshot = self.replay.rebuild(
+                self.store.spec, base, records, key=self._key, check_reply=self.store.reply_check
+            )
+            self._still_owned(episode_id, lease)
+            self.store.import_decoded(episode_id, snapshot)
+            self.replayed.inc(lease.records)
+        elif lease.records:
+            raise SnapshotMismatch([("log", "no write records (this replica replays none)", lease.records)])
+        else:
+            self._still_owned(episode_id, lease)
+            self.store.import_snapshot(episode_id, base)
 
     def _still_owned(self, episode_id: str, lease: Lease) -> None:
         """``LeaseLost`` unless ``lease`` is still current: what was read is then its own."""
