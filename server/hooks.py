@@ -14,6 +14,8 @@ hook               thread       when
 ``before_call``    worker       before the call touches its episode (lease, restore-on-miss);
                                 may raise (the call fails, the episode unchanged)
 ``step_answered``  worker       an Observe/Act of a new step is about to be answered
+``writing``        worker       an Act's deferred write is about to run (``AnnouncedWrite``: the
+                                step's record may travel to the store while it runs)
 ``wrote``          worker       a step's memory write landed: its bindings K, V (per layer
                                 ``[1,H,N,d]``, not to be modified) and the kernel path it took
 ``after_steps``    worker       the batch's sessions are released (export, queue the stores)
@@ -37,12 +39,27 @@ after its reply was handed to its transport. None of them may block. Implemented
 from __future__ import annotations
 
 from collections.abc import Awaitable, Callable, Iterable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
 
 if TYPE_CHECKING:
     import torch
 
 Then = Callable[[BaseException | None], None]
+
+
+@dataclass(frozen=True)
+class AnnouncedWrite:
+    """An Act's write about to run, and the step it completes: committed as ``next_step - 1`` with
+    ``reply`` cached and the episode's ``writes_enabled``, by kernel ``path``, from the bindings
+    ``keys``, ``values`` (per layer ``[1,H,N,d]``, which the write does not modify)."""
+
+    next_step: int
+    reply: object
+    writes_enabled: bool
+    keys: Sequence[torch.Tensor]
+    values: Sequence[torch.Tensor]
+    path: str
 
 
 class Replica(Protocol):
@@ -52,16 +69,7 @@ class Replica(Protocol):
 
     def step_answered(self, episode_id: str, step: int) -> None: ...
 
-    def writing(
-        self,
-        episode_id: str,
-        next_step: int,
-        reply: object,
-        writes_enabled: bool,
-        keys: Sequence[torch.Tensor],
-        values: Sequence[torch.Tensor],
-        path: str,
-    ) -> None: ...
+    def writing(self, episode_id: str, write: AnnouncedWrite) -> None: ...
 
     def wrote(
         self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
@@ -88,16 +96,7 @@ class LocalReplica:
     def step_answered(self, episode_id: str, step: int) -> None:
         pass
 
-    def writing(
-        self,
-        episode_id: str,
-        next_step: int,
-        reply: object,
-        writes_enabled: bool,
-        keys: Sequence[torch.Tensor],
-        values: Sequence[torch.Tensor],
-        path: str,
-    ) -> None:
+    def writing(self, episode_id: str, write: AnnouncedWrite) -> None:
         pass
 
     def wrote(

@@ -16,10 +16,10 @@ which owns the session store):
   Restore and End, until one of them replaces it). Then backpressure (below).
 * ``step_answered(episode, step)``: an Observe/Act reply is about to be sent; its store is due
   (every ``every``-th step) and the episode's next call waits for it.
-* ``writing(episode, next_step, reply, writes_enabled, keys, values, path)``: an Act's deferred
-  write is about to run; a due step's record is encoded and sent ahead (``SharedStore.stage``) by
-  the stager thread while the write runs, so the store's share of the critical path is the
-  commit (one small script), not the record's 2.25 MiB.
+* ``writing(episode, write)``: an Act's deferred write is about to run (``AnnouncedWrite``); a
+  due step's record is encoded and sent ahead (``SharedStore.stage``) by the stager thread while
+  the write runs, so the store's share of the critical path is the commit (one small script),
+  not the record's 2.25 MiB.
 * ``wrote(episode, keys, values, path)``: the step's memory write landed; its bindings are kept
   for the step's record.
 * ``after_steps(episodes)``: the batch's sessions are released; each due episode's record (or
@@ -85,6 +85,7 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 from redis.exceptions import RedisError
 
 from t2mem_protos.errors import ErrorCode, protocol_error
+from t2mem_server.hooks import AnnouncedWrite
 from t2mem_server.shared_store import KeyTTL, Lease, LeaseLost, LogGap, SharedStore
 from t2mem_sessions import Expired, NotFound, SessionStore, SnapshotMismatch
 from t2mem_sessions.snapshot import StagedSnapshot
@@ -530,24 +531,14 @@ class Replication:
         with self._lock:
             self._pending[episode_id] = concurrent.futures.Future()
 
-    def writing(
-        self,
-        episode_id: str,
-        next_step: int,
-        reply: object,
-        writes_enabled: bool,
-        keys: Sequence[torch.Tensor],
-        values: Sequence[torch.Tensor],
-        path: str,
-    ) -> None:
-        """An Act's write is about to run, and its step is to be committed with ``reply`` cached:
-        if the step's store is due, its record (bindings ``keys``, ``values``, [1,H,N,d] per layer,
-        left unchanged by the write) goes to the store now, staged, on the stager thread. The
-        record job of the step commits it (``after_steps``) if the step is committed as told."""
+    def writing(self, episode_id: str, write: AnnouncedWrite) -> None:
+        """An Act's write is about to run: if its step's store is due, the step's record goes to
+        the store now, staged, on the stager thread. The step's record job commits it
+        (``after_steps``) if the step is committed as announced."""
         if not self.logged or episode_id not in self._due or (epoch := self._epochs.get(episode_id)) is None:
             return
-        cached = reply if isinstance(reply, bytes) else None
-        step = _Step(next_step, cached, writes_enabled, path, keys, values)
+        cached = write.reply if isinstance(write.reply, bytes) else None
+        step = _Step(write.next_step, cached, write.writes_enabled, write.path, write.keys, write.values)
         seq = self._seq.get(episode_id, 0) + 1
         self._staged[episode_id] = (seq, step, self._stager.submit(self._stage, episode_id, epoch, seq, step))
 

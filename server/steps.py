@@ -43,7 +43,7 @@ from t2mem.observation import Observation
 from t2mem.policy import PendingWrite, T2MemPolicy
 from t2mem.timing import StageTimer
 from t2mem_protos.messages import TIMING_FIELDS, ActReply, ObserveReply
-from t2mem_server.hooks import LOCAL, NO_METRICS, EngineMetrics, Replica
+from t2mem_server.hooks import LOCAL, NO_METRICS, AnnouncedWrite, EngineMetrics, Replica
 from t2mem_server.output_checks import actions_error, non_finite_rows, write_error
 from t2mem_server.plan import BatchPlan, Row
 from t2mem_server.profiling import region
@@ -218,10 +218,11 @@ class StepRunner:
         path = self.policy.write_path(pending.states, pending.keys)
         for (i, row, _), entry in zip(acted.replies, cached):
             if acted.writes[i]:
-                self._replica.writing(
-                    row.work.episode_id, row.work.request.step + 1, entry, row.session.writes_enabled,
-                    [k[i : i + 1] for k in pending.keys], [v[i : i + 1] for v in pending.values], path,
-                )  # fmt: skip
+                keys, values = [k[i : i + 1] for k in pending.keys], [v[i : i + 1] for v in pending.values]
+                write = AnnouncedWrite(
+                    row.work.request.step + 1, entry, row.session.writes_enabled, keys, values, path
+                )
+                self._replica.writing(row.work.episode_id, write)
 
     def _report_writes(
         self,

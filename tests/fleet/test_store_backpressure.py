@@ -29,6 +29,7 @@ from t2mem.kernels import dispatch
 from t2mem.testing import tiny_policy
 from t2mem_protos.errors import ErrorCode, Overloaded, StateUnusable, Unavailable
 from t2mem_server.engine import Engine
+from t2mem_server.hooks import AnnouncedWrite
 from t2mem_server.replication import Replication, ReplicationConfig
 from t2mem_server.shared_store import SERVERS, SharedStore, start_embedded
 from t2mem_server.write_replay import WriteReplay
@@ -155,7 +156,8 @@ class Replica:
             reply = f"reply {step}".encode()
             if act:
                 self.replication.step_answered(episode_id, step)
-                self.replication.writing(episode_id, step + 1, announced or reply, True, keys, values, path)
+                write = AnnouncedWrite(step + 1, announced or reply, True, keys, values, path)
+                self.replication.writing(episode_id, write)
             rho = [m.rho for m in self.policy.interface.memory]
             with torch.no_grad():
                 dispatch.write_in_place(
