@@ -30,7 +30,9 @@ and the model runs?), and the per-stage cost of one request measured in this pro
 pack, frame decode, preset mapping, validation, resize, model) with where t2mem runs it.
 
 Targets (printed as medians and ratios, never asserted): at 1 robot t2mem's p50 <= openpi's; at 8
-robots throughput >= 2x and p99 <= 0.5x openpi's. Tables (markdown and JSON) and a plot go under
+robots throughput >= 2x and p99 <= 0.5x openpi's. Both openpi servers say in each reply how long
+they held the request (``server_timing.infer_ms``): the 1-robot line splits the p50 into the time
+inside the server and the rest of the round trip (transport, both sides' codec), for both. Tables (markdown and JSON) and a plot go under
 ``--out`` (default ``out/peers/``). Figures depend on the machine's load: it is printed beside them.
 """
 
@@ -39,6 +41,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import statistics
 import subprocess
 import sys
@@ -178,10 +181,14 @@ def block_order(targets: Sequence[str], round_index: int) -> list[str]:
 
 @dataclass
 class Block:
-    """One block's timed calls: each call's round trip (ms) and the block's wall time (s)."""
+    """One block's timed calls: each call's round trip (ms) and the block's wall time (s); and,
+    for the calls whose reply said it, (round trip, the server's own time) in ms: openpi's
+    ``server_timing.infer_ms``, from receiving the request to the reply ready, on both openpi
+    servers."""
 
     latencies_ms: list[float]
     elapsed_s: float
+    served_ms: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def rate(self) -> float:
@@ -201,6 +208,7 @@ def summarize(blocks: Sequence[Block]) -> dict[str, float]:
     """p50 / p99 over every block's calls; calls/s: the median block's, with the min and max."""
     calls = [x for b in blocks for x in b.latencies_ms]
     rates = [b.rate for b in blocks]
+    served = [pair for b in blocks for pair in b.served_ms]
     return {
         "calls": len(calls),
         "p50_ms": statistics.median(calls) if calls else float("nan"),
@@ -208,6 +216,9 @@ def summarize(blocks: Sequence[Block]) -> dict[str, float]:
         "calls_per_s": statistics.median(rates) if rates else float("nan"),
         "calls_per_s_min": min(rates, default=float("nan")),
         "calls_per_s_max": max(rates, default=float("nan")),
+        # the server's own time and the rest of the round trip (transport, client codec), p50
+        "inside_p50_ms": statistics.median(x for _, x in served) if served else float("nan"),
+        "outside_p50_ms": statistics.median(rtt - x for rtt, x in served) if served else float("nan"),
     }
 
 
@@ -259,7 +270,15 @@ def targets(results: Mapping[str, Mapping[int, Mapping[str, float]]], ours: str,
     mine, theirs = results.get(ours, {}), results.get(base, {})
     if 1 in mine and 1 in theirs:
         r = compare(mine[1], theirs[1])
-        out.append(f"{ours} at 1 robot: p50 {r['p50']:.2f}x {base}'s (target <= 1)")
+        line = f"{ours} at 1 robot: p50 {r['p50']:.2f}x {base}'s (target <= 1)"
+        a, b = mine[1], theirs[1]
+        inside = [x.get("inside_p50_ms", float("nan")) for x in (a, b)]
+        if not any(math.isnan(x) for x in inside):
+            line += (
+                f"; inside the server p50 {a['inside_p50_ms']:.2f} vs {b['inside_p50_ms']:.2f} ms, "
+                f"the rest of the round trip {a['outside_p50_ms']:.2f} vs {b['outside_p50_ms']:.2f} ms"
+            )
+        out.append(line)
     if 8 in mine and 8 in theirs:
         r = compare(mine[8], theirs[8])
         out.append(
@@ -274,7 +293,7 @@ def targets(results: Mapping[str, Mapping[int, Mapping[str, float]]], ours: str,
 
 
 class Robot(Protocol):
-    def act(self) -> None: ...
+    def act(self) -> float | None: ...  # the server's own ms, if its reply says it
 
     def close(self) -> None: ...
 
@@ -289,10 +308,12 @@ class WsRobot:
         self.client = WebsocketClientPolicy(host="127.0.0.1", port=port)
         self.frame = dict(frame)
 
-    def act(self) -> None:
+    def act(self) -> float | None:
         reply = self.client.infer(self.frame)
         if "actions" not in reply:
             raise RuntimeError(f"reply without actions: {sorted(reply)}")
+        timing = reply.get("server_timing")
+        return float(timing["infer_ms"]) if isinstance(timing, dict) and "infer_ms" in timing else None
 
     def close(self) -> None:
         self.client._ws.close()  # openpi_client 0.1.2 has no close(); its connection is _ws
@@ -314,6 +335,7 @@ class GrpcRobot:
         self.request.step = self.step
         self.stub.Act(self.request)
         self.step += 1
+        return None
 
     def close(self) -> None:
         self.stub.End(pb.EndRequest(episode_id=self.episode_id))
@@ -326,6 +348,7 @@ def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmu
     ready = threading.Barrier(robots + 1)
     go = threading.Barrier(robots + 1)
     times: list[list[float]] = [[] for _ in range(robots)]
+    served: list[list[tuple[float, float]]] = [[] for _ in range(robots)]
     ends = [0.0] * robots
     errors: list[BaseException] = []
 
@@ -343,8 +366,11 @@ def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmu
             if bot is not None and not errors:
                 for _ in range(calls):
                     t = time.perf_counter()
-                    bot.act()
-                    times[i].append((time.perf_counter() - t) * 1e3)
+                    inside = bot.act()
+                    rtt = (time.perf_counter() - t) * 1e3
+                    times[i].append(rtt)
+                    if inside is not None:
+                        served[i].append((rtt, inside))
             ends[i] = time.perf_counter()
             if bot is not None:
                 bot.close()
@@ -361,7 +387,7 @@ def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmu
         t.join()
     if errors:
         raise errors[0]
-    return Block([x for ts in times for x in ts], max(ends) - started)
+    return Block([x for ts in times for x in ts], max(ends) - started, [p for ps in served for p in ps])
 
 
 @dataclass

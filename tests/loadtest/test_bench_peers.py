@@ -79,9 +79,11 @@ def test_native_observation_refuses_a_frame_short_of_cameras(policy):
 
 
 def test_summaries_ratios_and_tables():
-    a = bp.Block([10.0, 20.0, 30.0, 40.0], elapsed_s=2.0)  # 2 calls/s
-    b = bp.Block([50.0, 60.0], elapsed_s=0.5)  # 4 calls/s
+    a = bp.Block([10.0, 20.0, 30.0, 40.0], elapsed_s=2.0, served_ms=[(10.0, 9.0), (20.0, 17.0)])  # 2 calls/s
+    b = bp.Block([50.0, 60.0], elapsed_s=0.5, served_ms=[(50.0, 45.0)])  # 4 calls/s
     s = bp.summarize([a, b])
+    assert (s["inside_p50_ms"], s["outside_p50_ms"]) == (17.0, 3.0)
+    assert math.isnan(bp.summarize([bp.Block([5.0], 1.0)])["inside_p50_ms"])  # no server timings
     assert s["calls"] == 6
     assert s["p50_ms"] == 35.0
     assert s["p99_ms"] == 60.0
@@ -112,6 +114,16 @@ def test_summaries_ratios_and_tables():
         "t2mem-openpi at 1 robot: p50 1.00x openpi's (target <= 1)",
         "t2mem-openpi at 8 robots: throughput 3.00x openpi's (target >= 2), p99 0.25x (target <= 0.5)",
     ]
+    timed = {
+        name: {
+            n: {**v, "inside_p50_ms": 9.0 + (name == "openpi"), "outside_p50_ms": 1.0} for n, v in by.items()
+        }
+        for name, by in results.items()
+    }
+    assert bp.targets(timed, "t2mem-openpi", "openpi")[0] == (
+        "t2mem-openpi at 1 robot: p50 1.00x openpi's (target <= 1); inside the server p50 9.00 vs 10.00 ms, "
+        "the rest of the round trip 1.00 vs 1.00 ms"
+    )
 
 
 def test_stage_where_follows_the_off_loop_thresholds():
@@ -124,13 +136,14 @@ def test_stage_where_follows_the_off_loop_thresholds():
 
 
 class _Counting:
-    def __init__(self, fail_on: int | None = None) -> None:
-        self.calls, self.closed, self.fail_on = 0, False, fail_on
+    def __init__(self, fail_on: int | None = None, inside_ms: float | None = None) -> None:
+        self.calls, self.closed, self.fail_on, self.inside_ms = 0, False, fail_on, inside_ms
 
-    def act(self) -> None:
+    def act(self) -> float | None:
         self.calls += 1
         if self.calls == self.fail_on:
             raise RuntimeError("robot failed")
+        return self.inside_ms
 
     def close(self) -> None:
         self.closed = True
@@ -141,6 +154,9 @@ def test_run_block_times_every_robots_calls_after_its_warm_up():
     block = bp.run_block(lambda i: robots[i], 3, calls=4, warmup=2)
     assert len(block.latencies_ms) == 12 and block.elapsed_s > 0
     assert [r.calls for r in robots] == [6, 6, 6] and all(r.closed for r in robots)
+    assert block.served_ms == []  # no robot told the server's time
+    told = bp.run_block(lambda i: _Counting(inside_ms=0.0), 2, calls=3)
+    assert len(told.served_ms) == 6 and all(rtt >= inside == 0.0 for rtt, inside in told.served_ms)
     with pytest.raises(RuntimeError, match="robot failed"):
         bp.run_block(lambda i: _Counting(fail_on=3 if i == 1 else None), 2, calls=4, warmup=1)
 
