@@ -32,8 +32,9 @@ pack, frame decode, preset mapping, validation, resize, model) with where t2mem 
 Targets (printed as medians and ratios, never asserted): at 1 robot t2mem's p50 <= openpi's; at 8
 robots throughput >= 2x and p99 <= 0.5x openpi's. Both openpi servers say in each reply how long
 they held the request (``server_timing.infer_ms``): the 1-robot line splits the p50 into the time
-inside the server and the rest of the round trip (transport, both sides' codec), for both. Tables (markdown and JSON) and a plot go under
-``--out`` (default ``out/peers/``). Figures depend on the machine's load: it is printed beside them.
+inside the server and the rest of the round trip (transport, both sides' codec), for both.
+Tables (markdown and JSON) and a plot go under ``--out`` (default ``out/peers/``). Figures depend
+on the machine's load: it is printed beside them.
 """
 
 from __future__ import annotations
