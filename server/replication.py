@@ -544,11 +544,7 @@ class Replication:
 
     def _stage(self, episode_id: str, epoch: int, seq: int, step: _Step) -> tuple[bytearray, bool]:
         """Stager thread: the record encoded and sent ahead; (its bytes, whether it was staged)."""
-        assert self.replay is not None
-        record = encode_step(
-            self.store.spec, self.replay.writer, step.next_step, step.reply, step.writes_enabled, step.path,
-            step.keys, step.values, key=self._key,
-        )  # fmt: skip
+        record = self._encode(step)
         try:
             self.shared.stage(episode_id, epoch, seq, record)
         except RedisError as exc:  # the commit appends the record itself
@@ -556,6 +552,14 @@ class Replication:
             return record, False
         self.store_bytes.labels("record").inc(len(record))
         return record, True
+
+    def _encode(self, step: _Step) -> bytearray:
+        """The step's write record (its bindings copied and tagged: ``t2mem_sessions.writelog``)."""
+        assert self.replay is not None
+        return encode_step(
+            self.store.spec, self.replay.writer, step.next_step, step.reply, step.writes_enabled, step.path,
+            step.keys, step.values, key=self._key,
+        )  # fmt: skip
 
     def wrote(
         self, episode_id: str, keys: Sequence[torch.Tensor], values: Sequence[torch.Tensor], path: str
@@ -761,10 +765,7 @@ class Replication:
             if job.staged is not None and self._commit_staged(job):
                 return
             if not isinstance(job.base, bytearray):  # encoded once (a retry sends the same bytes)
-                job.base = encode_step(
-                    self.store.spec, self.replay.writer, s.next_step, s.reply, s.writes_enabled, s.path,
-                    s.keys, s.values, key=self._key,
-                )  # fmt: skip
+                job.base = self._encode(s)
                 job.step.keys = job.step.values = None  # the bindings are free to go
             started = time.perf_counter()
             try:
