@@ -210,10 +210,15 @@ def test_replica_killed_mid_episode_loses_nothing(fleet: FleetProcess, single: L
     victim = max(sorted(set(owned.values())), key=lambda name: list(owned.values()).count(name))
     lost = next(ep for ep in ids if owned[ep] == victim)
     member = next(m for m in fleet.info()["replicas"] if m["name"] == victim)
-    os.kill(member["pid"], signal.SIGKILL)
     store = redis.Redis.from_url(fleet.info()["store"])
-    assert store.llen("t2mem:log:{" + lost + "}") == before  # one record per step since the Reset
-    assert store.rpop("t2mem:log:{" + lost + "}")  # call before-1 answered, its record not stored
+    log = "t2mem:log:{" + lost + "}"
+    deadline = time.monotonic() + 30  # a step's record is committed after its reply, by the record job
+    while store.llen(log) < before:
+        assert time.monotonic() < deadline, f"{store.llen(log)} of {before} records stored"
+        time.sleep(0.01)
+    os.kill(member["pid"], signal.SIGKILL)
+    assert store.llen(log) == before  # one record per step since the Reset
+    assert store.rpop(log)  # call before-1 answered, its record not stored
     resume.set()
     for t in threads:
         t.join(180)
