@@ -49,7 +49,8 @@ class LocalServer:
     ) -> LocalServer:
         """Start ``t2mem-serve`` (``python -m t2mem_server.cli``) with ``args`` and wait until it is
         ready. ``python``: the interpreter (default: this one; another checkout's environment
-        serves that checkout's code)."""
+        serves that checkout's code). Unless ``args`` name ``--health-grace-s``, the server stops
+        taking calls as soon as it is stopped (``--health-grace-s 0``: no balancer to tell first)."""
         with tempfile.TemporaryDirectory(prefix="t2mem-serve-") as tmp:
             ready_file = Path(tmp) / "ready.json"
             command = [str(python or sys.executable), "-u", "-m", "t2mem_server.cli"]
@@ -57,6 +58,8 @@ class LocalServer:
             command += ["--ready-file", str(ready_file)]
             if ckpt is not None:
                 command += ["--ckpt", str(ckpt)]
+            if "--health-grace-s" not in args:  # no balancer probes a local server: stop at once
+                command += ["--health-grace-s", "0"]
             command += list(args)
             process = subprocess.Popen(
                 command,

@@ -38,7 +38,7 @@ from t2mem.checkpoint import CheckpointError, load
 from t2mem.graphs import buckets_up_to
 from t2mem.graphs import install as install_denoiser
 from t2mem.policy import T2MemPolicy
-from t2mem.runtime import require_device, resolve_device, tune_allocator
+from t2mem.runtime import freeze_long_lived_objects, require_device, resolve_device, tune_allocator
 from t2mem_server.audit import AuditLog
 from t2mem_server.auth import Authenticator, TokenError, TokenSet, is_loopback
 from t2mem_server.calls import CallRunner
@@ -82,6 +82,7 @@ def run(config: ServerConfig) -> int:
     except StartupError as err:
         print(f"t2mem-serve: {err}", file=sys.stderr)
         return 2
+    freeze_long_lived_objects()  # the modules and the model: no collector pass walks them again
     try:
         return asyncio.run(server.serve())
     finally:
@@ -402,11 +403,13 @@ class Server:
         return info
 
     async def _drain(self, fronts: Frontends) -> None:
-        grace_s = self.config.network.grace_s
+        grace_s, health_grace_s = self.config.network.grace_s, self.config.network.health_grace_s
         print("t2mem-serve: draining: no new calls; finishing in-flight requests and writes", flush=True)
         self.runner.stop_accepting()  # new calls: unavailable; health NOT_SERVING for a grace, then closed
         openpi_stop = [fronts.openpi.stop(grace_s)] if fronts.openpi is not None else []
-        await asyncio.gather(fronts.grpc.stop(grace_s), fronts.http.stop(), *openpi_stop)
+        await asyncio.gather(
+            fronts.grpc.stop(grace_s, health_grace_s), fronts.http.stop(health_grace_s), *openpi_stop
+        )
         await self.engine.drain()
         if self.replication is not None:
             stored = await asyncio.to_thread(self.replication.drain)

@@ -147,6 +147,15 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
     (("--sync-timings",), dict(action="store_true", help="synchronize the device for timings")),
     (("--grace-s",), dict(type=float, default=30.0, help="drain time allowed on SIGTERM")),
     (
+        ("--health-grace-s",),
+        dict(
+            type=float,
+            default=1.0,
+            help="on SIGTERM, seconds gRPC health says NOT_SERVING and /readyz 503 before new calls are "
+            "refused, so a balancer's probe moves traffic away first (0: a server with no balancer)",
+        ),
+    ),
+    (
         ("--fused-write",),
         dict(
             help="serving write: auto (measured at start-up: the faster of the fused CPU kernel and the "
@@ -280,6 +289,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def _check_flags(args: argparse.Namespace) -> None:
+    for flag in ("grace_s", "health_grace_s"):
+        if not getattr(args, flag) >= 0:
+            raise ValueError(f"--{flag.replace('_', '-')}: expected a number >= 0, got {getattr(args, flag):g}")
     if args.store_every < 1:
         raise ValueError(f"--store-every: expected an integer >= 1, got {args.store_every}")
     if args.replay_threads is not None and args.replay_threads < 1:
@@ -404,6 +416,7 @@ def _network(a: argparse.Namespace) -> NetworkConfig:
         max_request_bytes=int(a.max_request_mb * _MIB),
         max_inflight_bytes=int(a.max_inflight_mb * _MIB) if a.max_inflight_mb else None,
         grace_s=a.grace_s,
+        health_grace_s=a.health_grace_s,
         ready_file=a.ready_file,
     )
 

@@ -50,6 +50,7 @@ class NetworkConfig:
     max_request_bytes: int = 16 * _MIB  # Restore: a state more (``Limits.for_state``)
     max_inflight_bytes: int | None = None  # None: a sixteenth of the memory
     grace_s: float = 30.0  # drain time on SIGTERM
+    health_grace_s: float = 1.0  # health / readiness say draining this long before calls are refused
     ready_file: Path | None = None
 
 

@@ -36,7 +36,6 @@ FRONTEND = "grpc"
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["PolicyService"].full_name
 _HEALTH_PREFIX = f"/{health.SERVICE_NAME}/"
 _SLACK_BYTES = 64 << 10  # transport limit above the per-call limits (the handler names the field)
-HEALTH_GRACE_S = 1.0  # health answers NOT_SERVING this long before the server stops taking calls
 
 
 def policy_handlers(runner: CallRunner) -> grpc.GenericRpcHandler:
@@ -134,7 +133,7 @@ class GrpcFrontend:
     health: health.aio.HealthServicer
     port: int
 
-    async def stop(self, grace_s: float, health_grace_s: float = HEALTH_GRACE_S) -> None:
+    async def stop(self, grace_s: float, health_grace_s: float) -> None:
         """Health turns NOT_SERVING and stays answerable for ``health_grace_s`` (so a probe sees the
         drain and a balancer moves traffic away), then new calls are refused and in-flight ones get
         ``grace_s`` to finish."""

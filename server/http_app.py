@@ -38,7 +38,6 @@ from t2mem_server.metadata import server_version
 from t2mem_server.metrics import ServerMetrics
 
 FRONTEND = "http"
-HEALTH_GRACE_S = 1.0  # /readyz answers 503 this long before the server stops taking connections
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 _MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
@@ -262,7 +261,7 @@ class HttpFrontend:
     task: asyncio.Task
     port: int
 
-    async def stop(self, health_grace_s: float = HEALTH_GRACE_S) -> None:
+    async def stop(self, health_grace_s: float) -> None:
         """Keep answering for ``health_grace_s`` (``/readyz`` says 503: the server is draining), then
         stop accepting connections and let in-flight requests finish (up to the graceful timeout)."""
         if health_grace_s > 0:

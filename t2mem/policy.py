@@ -179,6 +179,11 @@ WriteArg = bool | torch.Tensor
 MEMORY_MODES = ("on", "off")
 
 
+def _on_meta(device: torch.device | str | None) -> bool:
+    """Whether ``device`` is the meta device (shapes only, no storage)."""
+    return torch.device(device or "cpu").type == "meta"
+
+
 class T2MemPolicy(nn.Module):
     """SigLIP-shaped ViT + Gemma-shaped VLM + Gemma-shaped action expert + memory interface.
 
@@ -219,7 +224,10 @@ class T2MemPolicy(nn.Module):
         kw = dict(device=device, dtype=dtype)
         v, e = cfg.vlm, cfg.expert
         self.vision = VisionTransformer(cfg.vision, v.width, **kw)
-        self.embed = nn.Embedding(cfg.vocab_size, v.width, **kw)
+        # On the meta device (a checkpoint's skeleton, weights assigned after) the embedding takes
+        # an empty table: its default normal_ init there would import torch._dynamo (~1.3 s).
+        table = torch.empty(cfg.vocab_size, v.width, **kw) if _on_meta(device) else None
+        self.embed = nn.Embedding(cfg.vocab_size, v.width, _weight=table, **kw)
         self.vlm = nn.ModuleList(
             DecoderLayer(
                 v.width, v.mlp_dim, v.num_heads, v.num_kv_heads, v.head_dim, None, cfg.norm_eps, **kw
@@ -250,7 +258,7 @@ class T2MemPolicy(nn.Module):
         # What runs ``act``'s Euler loop: None, this module's ``sample``; else an object with
         # ``sample(ctx, noise)`` and ``max_batch`` (t2mem.graphs: padded buckets, CUDA graphs).
         self.denoiser: Any = None
-        if seed is not None and torch.device(device or "cpu").type != "meta":
+        if seed is not None and not _on_meta(device):
             self.initialize(seed)
 
     # -----------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import gc
 
 import torch
 
@@ -44,6 +45,20 @@ def tune_allocator() -> str:
     trim_note = "off" if ok_trim else "refused"
     _tuned = f"glibc mallopt: mmap threshold 32 MiB {mmap_note}, trim {trim_note}"
     return _tuned
+
+
+def freeze_long_lived_objects() -> int:
+    """Move every object alive now (the imported modules, the loaded model) out of the cyclic
+    garbage collector's reach (``gc.freeze``) and return how many there were.
+
+    Call once a long-running process has built what it keeps: its full collections then walk
+    only what was created since (shorter pauses while it serves), and its exit skips them (about
+    0.6 s at interpreter shutdown with torch and the server's modules loaded). Reference counting
+    still frees a frozen object that loses its last reference.
+    """
+    gc.collect()  # start-up garbage is freed, not frozen
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def build_policy(

@@ -68,6 +68,8 @@ def _start(args: list[str], env: dict[str, str] | None = None) -> ServerProcess:
     assert SERVE.exists(), f"{SERVE} missing: install the project (make setup) to get the t2mem-serve script"
     ready_file = Path(tempfile.mkdtemp(prefix="t2mem-test-")) / "ready.json"
     cmd = [str(SERVE), "--grpc-port", "0", "--http-port", "0", "--threads", "1"]
+    if "--health-grace-s" not in args:  # no balancer: refuse calls at once on SIGTERM (test_drain sets one)
+        cmd += ["--health-grace-s", "0"]
     cmd += ["--ready-file", str(ready_file), *args]
     proc = subprocess.Popen(
         cmd,

@@ -86,6 +86,20 @@ def test_values_no_server_can_start_with_are_refused_by_the_builder(tmp_path):
         cli.server_config(["--token", "has space"])
 
 
+def test_drain_times_below_zero_exit_2_naming_the_flag(capsys):
+    for flag in ("--grace-s", "--health-grace-s"):
+        for value in ("-1", "nan"):
+            with pytest.raises(SystemExit) as stop:
+                cli.server_config([flag, value])
+            assert stop.value.code == 2
+            assert f"{flag}: expected a number >= 0, got {value}" in capsys.readouterr().err
+
+
+def test_the_health_grace_is_one_second_unless_set():
+    assert cli.server_config([]).network.health_grace_s == 1.0  # a balancer's probe sees the drain
+    assert cli.server_config(["--health-grace-s", "0"]).network.health_grace_s == 0.0
+
+
 def _annotations(node: ast.FunctionDef) -> list[str]:
     args = [*node.args.args, *node.args.kwonlyargs]
     return [ast.unparse(a.annotation) for a in args if a.annotation is not None] + (

@@ -23,7 +23,7 @@ def _poll_until_gone(check, timeout_s: float = 20.0) -> list:
 
 
 def test_a_new_grpc_health_probe_sees_not_serving_while_draining(serve):
-    server = serve()
+    server = serve("--health-grace-s", "1")
 
     def probe():
         with grpc.insecure_channel(server.grpc_target) as channel:
@@ -38,7 +38,7 @@ def test_a_new_grpc_health_probe_sees_not_serving_while_draining(serve):
 
 
 def test_readyz_says_503_while_draining_and_calls_are_refused_as_unavailable(serve):
-    server = serve()
+    server = serve("--health-grace-s", "1")
     http = httpx.Client(base_url=server.http_url, timeout=2)
     assert http.get("/readyz").status_code == 200
     server.proc.send_signal(signal.SIGTERM)
