@@ -290,8 +290,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 def _check_flags(args: argparse.Namespace) -> None:
     for flag in ("grace_s", "health_grace_s"):
-        if not getattr(args, flag) >= 0:
-            raise ValueError(f"--{flag.replace('_', '-')}: expected a number >= 0, got {getattr(args, flag):g}")
+        if not (value := getattr(args, flag)) >= 0:
+            raise ValueError(f"--{flag.replace('_', '-')}: expected a number >= 0, got {value:g}")
     if args.store_every < 1:
         raise ValueError(f"--store-every: expected an integer >= 1, got {args.store_every}")
     if args.replay_threads is not None and args.replay_threads < 1:
