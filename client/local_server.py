@@ -49,8 +49,9 @@ class LocalServer:
     ) -> LocalServer:
         """Start ``t2mem-serve`` (``python -m t2mem_server.cli``) with ``args`` and wait until it is
         ready. ``python``: the interpreter (default: this one; another checkout's environment
-        serves that checkout's code). Unless ``args`` name ``--health-grace-s``, the server stops
-        taking calls as soon as it is stopped (``--health-grace-s 0``: no balancer to tell first)."""
+        serves that checkout's code). Unless ``args`` name ``--health-grace-s`` or ``python`` is given,
+        the server stops taking calls as soon as it is stopped (``--health-grace-s 0``: no balancer
+        to tell first)."""
         with tempfile.TemporaryDirectory(prefix="t2mem-serve-") as tmp:
             ready_file = Path(tmp) / "ready.json"
             command = [str(python or sys.executable), "-u", "-m", "t2mem_server.cli"]
@@ -58,8 +59,8 @@ class LocalServer:
             command += ["--ready-file", str(ready_file)]
             if ckpt is not None:
                 command += ["--ckpt", str(ckpt)]
-            if "--health-grace-s" not in args:  # no balancer probes a local server: stop at once
-                command += ["--health-grace-s", "0"]
+            if python is None and "--health-grace-s" not in args:  # no balancer probes it: stop at once
+                command += ["--health-grace-s", "0"]  # (another checkout's server may predate the flag)
             command += list(args)
             process = subprocess.Popen(
                 command,

@@ -14,18 +14,16 @@ names, returning its reply. Metadata is answered at once, on the event loop.
 
 Threads. Front-ends run on the asyncio event loop; the call runner (``t2mem_server.calls``) parses
 a request and ``submit``s it (non-blocking: a full queue raises "overloaded" at once), then
-awaits its reply. One worker thread owns the model and the sessions: it takes batches from the
-``BatchQueue`` and answers each work through ``loop.call_soon_threadsafe``. The loop never waits
-for the model. The session store's lock discipline: the worker makes every store call but two,
-``request_started`` and ``request_finished``, which the loop makes on admission and answer
-(bookkeeping of the requests in flight under the store's lock: no state, no I/O, no waiting).
+awaits its reply. One worker thread, in ``torch.inference_mode``, owns the model and the
+sessions: it takes batches from the ``BatchQueue`` and answers each work through
+``loop.call_soon_threadsafe``; the loop never waits for the model. The worker makes every store
+call but ``request_started`` / ``request_finished``, the loop's bookkeeping of requests in flight.
 
 Batches. Requests of different episodes are batched (never two of one episode: the queue hands
 out the oldest request per episode), up to ``max_batch``, waiting at most ``max_queue_delay_ms``
-after the first (default 0: a lone robot pays nothing); every call of an episode executes in
-arrival order. An Act's write is off its reply's path, and the episode's next request (it waits
-in the queue while the worker is busy) always sees it. A failed request changes nothing in its
-session; requests are validated before any state is touched.
+after the first (default 0: a lone robot pays nothing); an episode's calls execute in arrival
+order. An Act's write is off its reply's path; the episode's next request (queued while the
+worker is busy) always sees it. Requests are validated before any state is touched.
 
 Hooks given at construction (``t2mem_server.hooks``; no-op defaults): a fleet replica's
 write-through (``replica``), metrics, a profiler window (``trace``).
@@ -39,6 +37,8 @@ import threading
 import time
 from contextlib import ExitStack
 from dataclasses import dataclass
+
+import torch
 
 from t2mem.policy import T2MemPolicy
 from t2mem_protos.calls import (
@@ -187,6 +187,7 @@ class Engine:
 
     # -- the worker thread -------------------------------------------------------------------------
 
+    @torch.inference_mode()  # nothing served is differentiated: no autograd bookkeeping
     def _worker(self) -> None:
         delay = self.config.max_queue_delay_ms / 1e3
         self._trace.start()
