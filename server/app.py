@@ -293,6 +293,7 @@ def _announce_engine(engine: Engine, config: ServerConfig) -> None:
     profile = config.profile
     print(
         f"t2mem-serve: batches of up to {ec.max_batch}, max queue delay {ec.max_queue_delay_ms:g} ms, "
+        f"waiting up to {ec.return_wait_ms:g} ms for episodes that send again at once, "
         f"queue bound {ec.max_queue}"
         + (f"; profiling {profile.batches} batches into {profile.directory}" if profile else ""),
         flush=True,

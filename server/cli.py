@@ -105,6 +105,15 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
     ),
     (("--max-batch",), dict(type=int, default=16)),
     (("--max-queue-delay-ms",), dict(type=float, default=0.0)),
+    (
+        ("--return-wait-ms",),
+        dict(
+            type=float,
+            default=20.0,
+            help="a batch waits up to this long for episodes just answered whose requests come back "
+            "within it (robots sending back to back); 0: never",
+        ),
+    ),
     (("--max-queue",), dict(type=int, default=256, help="waiting requests before 'overloaded'")),
     (("--max-request-mb",), dict(type=float, default=16.0, help="request size limit (Restore: a state)")),
     (
@@ -367,6 +376,7 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
         engine=EngineConfig(
             max_batch=a.max_batch,
             max_queue_delay_ms=a.max_queue_delay_ms,
+            return_wait_ms=a.return_wait_ms,
             max_queue=a.max_queue,
             sync_timings=a.sync_timings,
         ),

@@ -21,12 +21,12 @@ call but ``request_started`` / ``request_finished``, the loop's bookkeeping of r
 
 Batches. Requests of different episodes are batched (never two of one episode: the queue hands
 out the oldest request per episode), up to ``max_batch``, waiting at most ``max_queue_delay_ms``
-after the first (default 0: a lone robot pays nothing); an episode's calls execute in arrival
-order. An Act's write is off its reply's path; the episode's next request (queued while the
-worker is busy) always sees it. Requests are validated before any state is touched.
-
-Hooks given at construction (``t2mem_server.hooks``; no-op defaults): a fleet replica's
-write-through (``replica``), metrics, a profiler window (``trace``).
+after the first (default 0: a lone robot pays nothing) and up to ``return_wait_ms`` for episodes
+just answered that send again at once (``BatchQueue``); an episode's calls run in arrival order.
+An Act's write is off its reply's path; the episode's next request (queued while the worker is
+busy) always sees it. Requests are validated before any state is touched. Hooks given at
+construction (``t2mem_server.hooks``; no-op defaults): a fleet replica's write-through
+(``replica``), metrics, a profiler window (``trace``).
 """
 
 from __future__ import annotations
@@ -81,18 +81,17 @@ DEFAULT_EXECUTION = 32  # actions executed per chunk, where the prediction horiz
 class EngineConfig:
     max_batch: int = 16
     max_queue_delay_ms: float = 0.0
+    return_wait_ms: float = 20.0  # a batch waits this long for episodes that send again at once
     max_queue: int = 256  # requests waiting for a batch; more are refused as overloaded
     execution_horizon: int | None = None  # None: half the prediction horizon, at most 32
     write_stride: int = 16
     sync_timings: bool = False  # synchronize the device at stage boundaries (on while profiling)
 
     def __post_init__(self) -> None:
-        if self.max_batch < 1:
-            raise ValueError(f"max_batch: expected >= 1, got {self.max_batch}")
-        if self.max_queue_delay_ms < 0:
-            raise ValueError(f"max_queue_delay_ms: expected >= 0, got {self.max_queue_delay_ms}")
-        if self.max_queue < 1:
-            raise ValueError(f"max_queue: expected >= 1, got {self.max_queue}")
+        bounds = {"max_batch": 1, "max_queue_delay_ms": 0, "return_wait_ms": 0, "max_queue": 1}
+        for name, low in bounds.items():
+            if not getattr(self, name) >= low:
+                raise ValueError(f"{name}: expected >= {low}, got {getattr(self, name)}")
 
 
 class Engine:
@@ -126,7 +125,7 @@ class Engine:
         limits = limits or Limits.for_state(16 << 20, store.spec.nbytes)
         horizons = {"execution_horizon": config.execution_horizon, "write_stride": config.write_stride}
         self.served = metadata_reply(policy, store, limits, **horizons, max_batch=config.max_batch)
-        self._queue: BatchQueue[Work] = BatchQueue(config.max_queue, key=lambda w: w.episode_id)
+        self._queue = BatchQueue[Work](config.max_queue, lambda w: w.episode_id, config.return_wait_ms / 1e3)
         self._thread = threading.Thread(target=self._worker, name="t2mem-engine", daemon=True)
 
     @staticmethod
@@ -229,6 +228,7 @@ class Engine:
             if not isinstance(exc, Exception):
                 raise
         finally:
+            self._queue.answered([w.episode_id for w in steps])  # who may send again at once
             self.replica.after_steps(w.episode_id for w in steps)
 
     def _hold(self, works: list[Work], held: ExitStack) -> dict[str, Session | BaseException]:

@@ -35,12 +35,14 @@ def test_flags_land_in_their_parts(tmp_path):
     config = cli.server_config(
         [
             "--max-batch", "4", "--max-queue-delay-ms", "2.5", "--max-sessions", "3", "--host-mb", "8",
+            "--return-wait-ms", "7",
             "--idle-ttl-s", "30", "--snapshot-key-file", str(key), "--grpc-port", "0",
             "--openpi-port", "0", "--max-request-mb", "2", "--threads", "3", "--fused-write", "off",
             "--store", "redis://127.0.0.1:1/0", "--store-every", "4", "--profile-dir", str(tmp_path),
         ]
     )  # fmt: skip
     assert (config.engine.max_batch, config.engine.max_queue_delay_ms) == (4, 2.5)
+    assert config.engine.return_wait_ms == 7.0 and cli.server_config([]).engine.return_wait_ms == 20.0
     sessions = config.sessions
     assert (sessions.max_sessions, sessions.host_bytes, sessions.idle_ttl_s) == (3, 8 << 20, 30.0)
     assert sessions.snapshot_key == KEY  # read by the builder, surrounding whitespace stripped
@@ -78,6 +80,8 @@ def test_the_config_is_frozen_all_the_way_down():
 def test_values_no_server_can_start_with_are_refused_by_the_builder(tmp_path):
     with pytest.raises(ValueError, match="max_batch: expected >= 1, got 0"):
         cli.server_config(["--max-batch", "0"])
+    with pytest.raises(ValueError, match="return_wait_ms: expected >= 0, got -1.0"):
+        cli.server_config(["--return-wait-ms", "-1"])
     short = tmp_path / "short"
     short.write_bytes(b"short")
     with pytest.raises(ValueError, match="^session budget: snapshot_key_file: expected a key of at least 16"):
