@@ -205,6 +205,7 @@ bench-eval: $(STAMP)
 		--conditions normal no_writes no_exec_writes --out out/eval/bu-easyc
 	$(PYTHON) -m t2mem_evaluation.localization --ckpt $(EVAL_CKPT) --task ButtonUnmask --seeds 0:50 --seeds 100000:50
 	$(PYTHON) -m t2mem_evaluation.localization --ckpt $(EVAL_CKPT) --task VideoUnmask --seeds 0:50 --seeds 100000:50
+	$(PYTHON) -m t2mem_evaluation.button_press --ckpt $(EVAL_CKPT) --seeds 100000:40 --out out/eval/button-press.json
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -1,0 +1,89 @@
+"""The ButtonUnmask press diagnostic on real MuJoCo episodes: the scripted expert presses every
+button with its fingers over the cap; a gripper that stays where it starts never does."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from t2mem_client.sdk import T2MemClient
+from t2mem_client.tasks import make, make_expert
+from t2mem_evaluation.button_press import parse_args, press_attempt, served_policy, summary
+
+SEEDS = (100000, 100001)
+
+
+@pytest.fixture(scope="module")
+def env():
+    e = make("ButtonUnmask", image_size=64)
+    yield e
+    e.close()
+
+
+def test_the_expert_presses_with_its_fingers_over_the_cap(env):
+    rows = [press_attempt(env, lambda obs, info: make_expert(env).act, s, "easy-continuous") for s in SEEDS]
+    for r in rows:
+        assert r["pressed_step"] is not None and 5 < r["pressed_step"] < 40, r
+        assert r["nearest_cm"] < 1.0 and r["lowest_z_cm"] is not None, r
+        assert r["success"], r  # the expert also lifts the right cup
+    s = summary(rows)
+    assert (s["pressed"], s["successes"], s["missed_nearest_cm_median"]) == (2, 2, None)
+
+
+def test_a_gripper_that_stays_home_never_presses(env):
+    def stay(obs, info):
+        home = env.gripper_state().astype(np.float32)
+        home[4] = 1.0  # open
+        return lambda _obs, _info: home.copy()
+
+    rows = [press_attempt(env, stay, s, "easy-continuous") for s in SEEDS]
+    for r in rows:
+        assert r["pressed_step"] is None and r["reason"] == "step limit reached", r
+        assert r["nearest_cm"] > 10.0 and r["lowest_z_cm"] is None, r  # home is far above and away
+    s = summary(rows)
+    assert s["pressed"] == 0 and s["without_press"] == {"step limit reached": 2}
+    assert s["missed_within_cap"] == 0
+
+
+def test_the_served_policy_drives_whole_episodes(env, server):
+    calls = []
+    with T2MemClient(server.address("grpc"), "grpc") as client:
+        client.on_call = calls.append
+        r = press_attempt(env, served_policy(client, noise_seed=0), SEEDS[0], "easy-continuous")
+        client.end()
+    methods = [c.method for c in calls]
+    assert methods[0] == "Reset" and "Act" in methods and methods[-1] == "End", methods
+    assert 1 <= r["steps"] <= env.step_limit and r["nearest_cm"] >= 0
+    assert r["pressed_step"] is None or 1 <= r["pressed_step"] <= r["steps"]
+
+
+def test_arguments_are_checked():
+    args = parse_args(["--ckpt", "x", "--seeds", "100000:3"])
+    assert list(args.seeds) == [100000, 100001, 100002] and args.difficulty == "easy-continuous"
+    with pytest.raises(SystemExit):
+        parse_args(["--ckpt", "x", "--seeds", "3"])
+    with pytest.raises(SystemExit):
+        parse_args(["--ckpt", "x", "--seeds", "0:3", "--difficulty", "impossible"])
+
+
+def test_the_model_cards_press_table_is_its_records():
+    """Each row of the bundled card's press table is ``summary`` of its JSON in ``eval/press/``."""
+    import json
+    from pathlib import Path
+
+    card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
+    text = (card / "README.md").read_text()
+    for name, label in (
+        ("tiny-unmask", "`tiny-unmask` (this card)"),
+        ("p3-both-tasks", "P3 schedule on both tasks"),
+    ):
+        record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
+        s = summary(record["episodes"])
+        assert s == record["summary"]
+        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label}")]
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
+        assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
+        assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
+        missed = s["episodes"] - s["pressed"]
+        assert cells[4] == f"{s['missed_within_cap']} of {missed}", cells
