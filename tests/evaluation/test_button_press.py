@@ -76,6 +76,7 @@ def test_the_model_cards_press_table_is_its_records():
     for name, label in (
         ("tiny-unmask", "`tiny-unmask` (this card)"),
         ("p3-both-tasks", "P3 schedule on both tasks"),
+        ("p3-bu-only", "P3 pilot (ButtonUnmask alone"),
     ):
         record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
         s = summary(record["episodes"])
