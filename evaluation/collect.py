@@ -86,8 +86,12 @@ def collect(
     image_size: int = 64,
     seed_start: int = 0,
     tail_steps: int = 32,
+    expert: dict[str, Any] | None = None,
 ) -> data.Manifest:
-    """Collect (or complete) a dataset; returns its manifest. Prints what it reuses and redoes."""
+    """Collect (or complete) a dataset; returns its manifest. Prints what it reuses and redoes.
+    ``expert``: options of the task's scripted expert (``make_expert``), recorded in each episode's
+    ``meta["expert"]``; an episode made with other options is collected again."""
+    options = dict(expert or {})
     from t2mem_client.tasks import ACTION_FIELDS, CAMERAS, make, make_expert  # the simulator: only here
 
     out.mkdir(parents=True, exist_ok=True)
@@ -100,10 +104,14 @@ def collect(
         manifest, good, problems = data.verify(out)
         if not manifest.same_kind(fresh):
             raise SystemExit(f"t2mem-collect: {out} holds another kind of dataset ({manifest.task})")
-        kept = {e.seed: e for e in good if e.tail_steps == (tail_steps if e.success else 0)}
+        kept = {
+            e.seed: e
+            for e in good
+            if e.tail_steps == (tail_steps if e.success else 0) and e.meta.get("expert", {}) == options
+        }
         if len(kept) < len(good):
             redo = len(good) - len(kept)
-            print(f"t2mem-collect: {redo} episode(s) with another tail length, collecting again")
+            print(f"t2mem-collect: {redo} episode(s) with another tail length or expert, collecting again")
         for p in problems:
             print(f"t2mem-collect: bad episode, collecting it again: {p}", file=sys.stderr)
     seeds = range(seed_start, seed_start + episodes)
@@ -112,10 +120,10 @@ def collect(
         f"t2mem-collect: {task} {difficulty} at {image_size}px -> {out}: "
         f"{len(seeds) - len(todo)} kept, {len(todo)} to collect"
     )
-    expert = make_expert(env)
+    scripted = make_expert(env, **options)
     try:
         for seed in tqdm(todo, desc="episodes", unit="ep"):
-            ep = run_expert(env, expert, seed, difficulty, tail_steps)
+            ep = run_expert(env, scripted, seed, difficulty, tail_steps)
             info = data.write_episode(
                 out,
                 seed,
@@ -125,7 +133,7 @@ def collect(
                 cameras=CAMERAS,
                 success=ep["success"],
                 reason=ep["reason"],
-                meta=task_meta(env),
+                meta={**task_meta(env), **({"expert": options} if options else {})},
                 tail_actions=ep["tail"],
             )
             if not info.success:
@@ -190,6 +198,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--tail-steps", type=int, default=32, help="plan actions recorded past a success (chunk targets)"
     )
+    p.add_argument(
+        "--press-dwell",
+        type=int,
+        help="ButtonUnmask: control steps the expert holds the button down (default: the expert's, 3); "
+        "recorded in each episode's meta",
+    )
     args = p.parse_args(argv)
     if not 0 <= args.crf <= 51:
         p.error("--crf: expected 0..51")
@@ -212,13 +226,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--tail-steps: expected >= 0")
     if args.native is not None and args.format != "lerobot":
         p.error("--native: applies to --format lerobot only")
+    expert: dict[str, Any] = {}
+    if args.press_dwell is not None:
+        if args.task != "ButtonUnmask":
+            p.error(f"--press-dwell: applies to ButtonUnmask only, got --task {args.task}")
+        if args.press_dwell < 1:
+            p.error(f"--press-dwell: expected an integer >= 1, got {args.press_dwell}")
+        expert["press_dwell"] = args.press_dwell
     native = args.out
     if args.format == "lerobot":
         native = args.native or args.out.with_name(args.out.name + "-native")
         if native.resolve() == args.out.resolve():
             p.error("--native: expected another directory than --out")
     collect(
-        args.task, args.difficulty, args.episodes, native, args.image_size, args.seed_start, args.tail_steps
+        args.task,
+        args.difficulty,
+        args.episodes,
+        native,
+        args.image_size,
+        args.seed_start,
+        args.tail_steps,
+        expert,
     )
     if args.format == "lerobot":
         try:

@@ -16,7 +16,7 @@ import numpy as np
 from t2mem_client.tasks import scene
 from t2mem_client.tasks.cups import CONTINUOUS, CupGameTask, LiftCupExpert
 from t2mem_client.tasks.env import RUNNING, Outcome
-from t2mem_client.tasks.expert import Action
+from t2mem_client.tasks.expert import PRESS_DWELL, Action
 from t2mem_client.tasks.scene import SceneSpec
 
 BUTTON_XY = (0.0, -0.14)
@@ -73,6 +73,14 @@ class ButtonUnmask(CupGameTask):
 
 
 class ButtonUnmaskExpert(LiftCupExpert):
+    """Presses the button (holding it ``press_dwell`` control steps), then lifts the cup."""
+
+    def __init__(self, env: CupGameTask, cup: int | None = None, press_dwell: int = PRESS_DWELL) -> None:
+        if isinstance(press_dwell, bool) or not isinstance(press_dwell, int) or press_dwell < 1:
+            raise ValueError(f"press_dwell: expected an integer >= 1, got {press_dwell!r}")
+        super().__init__(env, cup)
+        self.press_dwell = press_dwell
+
     def plan(self) -> Iterator[Action]:
-        yield from self.motion.press_button(self.env.button_xy())
+        yield from self.motion.press_button(self.env.button_xy(), self.press_dwell)
         yield from self.lift_cup()

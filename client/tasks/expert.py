@@ -25,6 +25,7 @@ KNOB_GRASP_HEIGHT = scene.KNOB_CENTER_Z + 0.004
 BUTTON_HOVER_HEIGHT = scene.BUTTON_CAP_TOP_Z - scene.FINGER_TIP_Z + 0.01
 BUTTON_PRESS_HEIGHT = scene.BUTTON_CAP_TOP_Z - scene.FINGER_TIP_Z - 0.016
 GRIP_STEPS = 6
+PRESS_DWELL = 3  # control steps a press holds the cap down
 CRUISE_SPEED = 0.5  # m/s, mean speed of a cosine-eased move
 CONTROL_DT = 1.0 / scene.CONTROL_HZ
 
@@ -95,15 +96,15 @@ class Motion:
         yield from self.move_to(np.array([*xy, BUTTON_HOVER_HEIGHT]), 0.0)
         yield from self.set_grip(CLOSED, 0)
 
-    def push_button(self, xy: np.ndarray, dwell: int = 3) -> Iterator[Action]:
-        """From hover: down onto the cap (past the press depth), hold, and back up."""
+    def push_button(self, xy: np.ndarray, dwell: int = PRESS_DWELL) -> Iterator[Action]:
+        """From hover: down onto the cap (past the press depth), hold ``dwell`` steps, back up."""
         yield from self.move_to(np.array([*xy, BUTTON_PRESS_HEIGHT]), speed=0.3, min_steps=2)
         yield from self.hold(dwell)
         yield from self.move_to(np.array([*xy, BUTTON_HOVER_HEIGHT]), speed=0.3, min_steps=2)
 
-    def press_button(self, xy: np.ndarray) -> Iterator[Action]:
+    def press_button(self, xy: np.ndarray, dwell: int = PRESS_DWELL) -> Iterator[Action]:
         yield from self.hover_over_button(xy)
-        yield from self.push_button(xy)
+        yield from self.push_button(xy, dwell)
 
 
 class ScriptedExpert(ABC):

@@ -77,6 +77,7 @@ def test_the_model_cards_press_table_is_its_records():
         ("tiny-unmask", "`tiny-unmask` (this card)"),
         ("p3-both-tasks", "P3 schedule on both tasks"),
         ("p3-bu-only", "P3 pilot (ButtonUnmask alone"),
+        ("p3-bu-only-dwell8", "the same pilot on expert data whose press is held 8 steps"),
     ):
         record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
         s = summary(record["episodes"])

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
+
 from t2mem.train import data
-from t2mem_evaluation.collect import collect
+from t2mem_client.tasks import make, make_expert
+from t2mem_evaluation.collect import collect, main
 
 
 def test_collect_writes_resumes_and_repairs(tmp_path: Path, capsys):
@@ -38,3 +41,50 @@ def test_collect_redoes_entries_with_another_tail(tmp_path: Path, capsys):
     collect("VideoUnmask", "easy", 1, out, image_size=32, tail_steps=4)
     assert "another tail length" in capsys.readouterr().out
     assert data.load(out).episodes[0].tail_actions.shape == (4, 5)
+
+
+def test_a_longer_press_is_held_recorded_and_not_mixed_on_resume(tmp_path: Path, capsys):
+    out = tmp_path / "bu"
+    collect("ButtonUnmask", "easy-continuous", 1, out, image_size=32, tail_steps=0)
+    plain = data.load(out).episodes[0]
+    assert "expert" not in plain.info.meta  # the default expert: datasets as before
+    collect("ButtonUnmask", "easy-continuous", 1, out, image_size=32, tail_steps=0, expert={"press_dwell": 8})
+    assert "another tail length or expert" in capsys.readouterr().out
+    held = data.load(out).episodes[0]
+    assert held.info.meta["expert"] == {"press_dwell": 8} and held.info.success
+
+    def longest_low_run(actions) -> int:  # steps in a row at the lowest commanded z
+        low = actions[:, 2] <= actions[:, 2].min() + 1e-6
+        best = run = 0
+        for flag in low:
+            run = run + 1 if flag else 0
+            best = max(best, run)
+        return best
+
+    assert longest_low_run(plain.actions) == 4 and longest_low_run(held.actions) == 9  # dwell + 1
+    collect("ButtonUnmask", "easy-continuous", 1, out, image_size=32, tail_steps=0, expert={"press_dwell": 8})
+    assert "1 kept, 0 to collect" in capsys.readouterr().out
+
+
+def test_press_dwell_is_checked(tmp_path: Path):
+    env = make("ButtonUnmask", image_size=32)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="press_dwell: expected an integer >= 1"):
+            make_expert(env, press_dwell=bad)
+    env.close()
+    for argv in (
+        ["--task", "VideoUnmask", "--episodes", "1", "--press-dwell", "8"],
+        [
+            "--task",
+            "ButtonUnmask",
+            "--difficulty",
+            "easy-continuous",
+            "--episodes",
+            "1",
+            "--press-dwell",
+            "0",
+        ],
+    ):
+        with pytest.raises(SystemExit) as stop:
+            main([*argv, "--out", str(tmp_path / "x")])
+        assert stop.value.code == 2
