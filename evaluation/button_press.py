@@ -37,12 +37,13 @@ import numpy as np
 
 from t2mem_client.local_server import LocalServer
 from t2mem_client.sdk import T2MemClient
-from t2mem_client.tasks import TASKS, make
+from t2mem_client.tasks import TASKS, make, scene
 from t2mem_client.tasks.expert import BUTTON_PRESS_HEIGHT
 from t2mem_evaluation.localization import seed_range
 
 TASK = "ButtonUnmask"
-NEAR_M = 0.03  # within this xy distance of the cap's centre the descent counts (cap radius 2.2 cm)
+NEAR_M = 0.03  # within this xy distance of the cap's centre the descent counts
+CAP_RADIUS_CM = round(scene.BUTTON_CAP_RADIUS * 100, 2)  # 2.2, as the records round distances
 Act = Callable[[dict[str, Any], dict[str, Any]], np.ndarray]  # (observation, info) -> action
 Start = Callable[[dict[str, Any], dict[str, Any]], Act]  # the reset's (observation, info) -> act
 
@@ -92,7 +93,7 @@ def summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "after_press": dict(Counter(r["reason"] for r in pressed)),
         "without_press": dict(Counter(r["reason"] for r in missed)),
         "missed_nearest_cm_median": float(np.median([r["nearest_cm"] for r in missed])) if missed else None,
-        "missed_within_cap": sum(r["nearest_cm"] <= 2.2 for r in missed),
+        "missed_within_cap": sum(r["nearest_cm"] <= CAP_RADIUS_CM for r in missed),
         "successes": sum(r["success"] for r in rows),
     }
 
@@ -160,7 +161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{TASK} {args.difficulty} seeds {args.seeds.start}..{args.seeds.stop - 1}: pressed "
         f"{s['pressed']}/{s['episodes']} (steps {s['press_steps']}); after a press {s['after_press']}; "
         f"without {s['without_press']}, nearest approach median {s['missed_nearest_cm_median']} cm "
-        f"({s['missed_within_cap']} within the cap's 2.2 cm); expert press height "
+        f"({s['missed_within_cap']} within the cap's {CAP_RADIUS_CM:g} cm); expert press height "
         f"{BUTTON_PRESS_HEIGHT * 100:.1f} cm; successes {s['successes']}"
     )
     if args.out is not None:

@@ -100,6 +100,8 @@ class BatchQueue(Generic[T]):
     def _returns_due(self, picked: list[T]) -> float | None:
         """When waiting for the expected keys not in ``picked`` ends (monotonic), or None: none.
         A key not back within ``return_wait_s`` of its answer is no longer expected."""
+        if not self._answered:
+            return None
         now, queued, due = time.monotonic(), {self._key(item) for item in picked}, []
         for k, t in list(self._answered.items()):
             if t + self.return_wait_s <= now:

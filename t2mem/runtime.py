@@ -47,9 +47,9 @@ def tune_allocator() -> str:
     return _tuned
 
 
-def freeze_long_lived_objects() -> int:
+def freeze_long_lived_objects() -> None:
     """Move every object alive now (the imported modules, the loaded model) out of the cyclic
-    garbage collector's reach (``gc.freeze``) and return how many there were.
+    garbage collector's reach (``gc.freeze``).
 
     Call once a long-running process has built what it keeps: its full collections then walk
     only what was created since (shorter pauses while it serves), and its exit skips them (about
@@ -58,7 +58,6 @@ def freeze_long_lived_objects() -> int:
     """
     gc.collect()  # start-up garbage is freed, not frozen
     gc.freeze()
-    return gc.get_freeze_count()
 
 
 def build_policy(
