@@ -22,8 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
-from safetensors.torch import save_file
+from safetensors.torch import load_file, save_file
 
 from t2mem import checkpoint
 from t2mem.policy import T2MemPolicy
@@ -113,21 +112,27 @@ def load_into(step_dir: Path, policy: T2MemPolicy) -> Resumed:
     )
 
 
+def read_optimizers(step_dir: Path) -> dict[str, torch.Tensor]:
+    """Every optimizer's saved state in ``step_dir``, read into memory at once: a resumed run creates
+    each phase's optimizer when the phase starts, by when its own saves may have removed
+    ``step_dir`` (only the newest ``KEEP`` are kept)."""
+    return load_file(str(step_dir / OPTIMIZER_FILE), device="cpu")
+
+
 def load_optimizer(
-    step_dir: Path, name: str, optimizer: torch.optim.Optimizer, names: dict[int, str]
+    saved: dict[str, torch.Tensor], name: str, optimizer: torch.optim.Optimizer, names: dict[int, str]
 ) -> None:
-    """Restore one optimizer's per-parameter state saved by ``save`` (absent: left fresh)."""
+    """Restore one optimizer's per-parameter state from ``read_optimizers``' tensors (absent: left
+    fresh); its tensors leave ``saved``."""
     prefix = f"{name}/"
-    with safe_open(str(step_dir / OPTIMIZER_FILE), framework="pt", device="cpu") as f:
-        keys = [k for k in f.keys() if k.startswith(prefix)]
-        if not keys:
-            return
-        for group in optimizer.param_groups:
-            for p in group["params"]:
-                pname = names[id(p)]
-                fields = {k.rsplit("/", 1)[1]: k for k in keys if k.startswith(f"{prefix}{pname}/")}
-                if fields:
-                    optimizer.state[p] = {
-                        key: f.get_tensor(k).to(p.device if key != "step" else "cpu")
-                        for key, k in fields.items()
-                    }
+    keys = [k for k in saved if k.startswith(prefix)]
+    for group in optimizer.param_groups:
+        for p in group["params"]:
+            pname = names[id(p)]
+            fields = {k.rsplit("/", 1)[1]: k for k in keys if k.startswith(f"{prefix}{pname}/")}
+            if fields:
+                optimizer.state[p] = {
+                    key: saved[k].to(p.device if key != "step" else "cpu") for key, k in fields.items()
+                }
+    for k in keys:
+        del saved[k]

@@ -172,7 +172,7 @@ class Trainer:
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         self.optimizer_updates: dict[str, int] = {}
         self._names = {id(p): n for n, p in policy.named_parameters()}
-        self._resume_dir: Path | None = None
+        self._saved_optimizers: dict[str, torch.Tensor] = {}  # a resumed run's, until each phase starts
         self._phase: str | None = None
         self._model: torch.nn.Module = self.objective
         self._window = _Window()
@@ -375,8 +375,7 @@ class Trainer:
             for gs, lr in spec
         ]
         opt = torch.optim.AdamW(param_groups, betas=(0.9, 0.95), eps=1e-8, weight_decay=r.weight_decay)
-        if self._resume_dir is not None:
-            state.load_optimizer(self._resume_dir, phase, opt, self._names)
+        state.load_optimizer(self._saved_optimizers, phase, opt, self._names)
         self.optimizers[phase] = opt
         return opt
 
@@ -397,7 +396,7 @@ class Trainer:
             raise DataMismatchError(step_dir, got.data, self.data_summary())
         self.update = got.update
         self.optimizer_updates = got.optimizer_updates
-        self._resume_dir = step_dir
+        self._saved_optimizers = state.read_optimizers(step_dir)
 
     # -- logging ------------------------------------------------------------------------------
 

@@ -217,6 +217,21 @@ def test_resume_continues_bit_exactly(dataset, tmp_path):
     assert oa.keys() == ob.keys() and all(torch.equal(oa[k], ob[k]) for k in oa)
 
 
+def test_resume_survives_its_own_saves_removing_the_state_it_resumed_from(dataset, tmp_path):
+    """Resumed at update 1 of Stage 1, saving every update: by the memory phase (update 3) the
+    directory it resumed from is gone (only the newest two are kept); the phases' optimizers still
+    get their saved moments, and the run equals the one never stopped."""
+    r = recipe.get_recipe("test", stage1_updates=3, demo_offset=None)
+    straight = make_policy(dataset)
+    Trainer(straight, dataset, r, tmp_path / "a", progress=False, save_every=1).run()
+    Trainer(make_policy(dataset), dataset, r, tmp_path / "b", progress=False, save_every=1).run(until=1)
+    resumed = make_policy(dataset, seed=1)
+    Trainer(resumed, dataset, r, tmp_path / "b", progress=False, save_every=1, resume=True).run()
+    assert not (tmp_path / "b" / "training" / "update-000001").exists()
+    a, b = dict(straight.named_parameters()), dict(resumed.named_parameters())
+    assert all(torch.equal(a[n], b[n]) for n in a)
+
+
 def test_resume_with_more_cycles_equals_the_longer_run(dataset, tmp_path):
     short, longer = recipe.get_recipe("test"), recipe.get_recipe("test", cycles=2)
     straight = make_policy(dataset)
