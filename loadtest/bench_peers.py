@@ -1,6 +1,8 @@
 """t2mem beside the servers robot teams run today: ``make bench-peers`` (``t2mem_loadtest.bench_peers``).
 
-Servers, all of the same checkpoint (default: the bundled one) with the same torch threads:
+Servers, all of the same checkpoint (default: the bundled one) with the same torch threads
+(``--threads`` 1; each server's Acts may run on every usable core where it measures that faster:
+``t2mem_server.act_threads``, the same chooser in both, per batch size):
 
 * ``openpi``: openpi's own ``WebsocketPolicyServer`` (PyPI ``openpi-server`` 0.1.0) serving it
   through ``t2mem_loadtest.openpi_peer.T2MemBasePolicy`` (an openpi ``BasePolicy``: the same
@@ -43,12 +45,13 @@ import argparse
 import dataclasses
 import json
 import math
+import re
 import statistics
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -428,6 +431,7 @@ class Peer:
 
     process: subprocess.Popen
     port: int
+    output: list[str]  # its stdout lines (the Act threads it chose)
 
     @classmethod
     @contextmanager
@@ -435,7 +439,9 @@ class Peer:
         port = free_port()
         command = [sys.executable, "-m", "t2mem_loadtest.openpi_peer", "--ckpt", str(ckpt)]
         command += ["--port", str(port), "--preset", preset, "--threads", str(threads)]
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        output: list[str] = []
+        threading.Thread(target=output.extend, args=(process.stdout,), daemon=True).start()
         try:
             deadline = time.monotonic() + timeout_s
             while not _healthy(f"http://127.0.0.1:{port}/healthz"):
@@ -446,7 +452,7 @@ class Peer:
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"openpi peer not listening on {port} within {timeout_s:g} s")
                 time.sleep(0.1)
-            yield cls(process, port)
+            yield cls(process, port, output)
         finally:
             process.terminate()
             try:
@@ -479,6 +485,31 @@ class Served:
     grpc_target: str
     cameras: tuple[str, ...]
     state_dim: int
+    logs: Mapping[str, Sequence[str]]  # server name -> its output lines so far
+
+    def act_threads(self) -> dict[str, dict[str, int]]:
+        """Per server, the torch threads its Act batches of each size class run on now (rows -> threads)."""
+        return {name: chosen_act_threads(lines) for name, lines in self.logs.items()}
+
+
+CHOICE = re.compile(r"Act batches of (\S+) rows: (\d+) torch threads")
+
+
+def act_threads_line(chosen: Mapping[str, Mapping[str, int]]) -> str:
+    """``{server: {rows: threads}}`` as one line of the report."""
+    return "; ".join(
+        f"{name} " + (", ".join(f"{rows}: {n}" for rows, n in by_rows.items()) or "none chosen")
+        for name, by_rows in chosen.items()
+    )
+
+
+def chosen_act_threads(lines: Iterable[str]) -> dict[str, int]:
+    """The latest choice per size class in a server's output (``t2mem_server.act_threads.Choice``)."""
+    chosen: dict[str, int] = {}
+    for line in list(lines):
+        if match := CHOICE.search(line):
+            chosen[match[1]] = int(match[2])
+    return chosen
 
 
 def _shapes(ckpt: Path) -> tuple[tuple[str, ...], int]:
@@ -492,7 +523,8 @@ def serving(ckpt: Path, preset: str, threads: int) -> Iterator[Served]:
     cameras, state_dim = _shapes(ckpt)
     with Peer.start(ckpt, preset, threads) as peer, t2mem_server(ckpt, preset, threads) as ours:
         assert ours.openpi_port is not None
-        yield Served(peer.port, ours.openpi_port, ours.grpc_address, cameras, state_dim)
+        logs = {PEER: peer.output, "t2mem": ours.output}
+        yield Served(peer.port, ours.openpi_port, ours.grpc_address, cameras, state_dim, logs)
 
 
 def robot_maker(
@@ -740,10 +772,12 @@ def main(argv: list[str] | None = None) -> None:
     lines = [*MODES["writes off"], *MODES["memory on"]]
     with serving(args.ckpt, "libero", cfg.threads) as served:
         results, _ = sweep(served, cfg, "libero", cfg.image, cfg.robots, cfg.calls, lines)
+        act_threads = served.act_threads()
     report: dict[str, Any] = {
         "machine": machine,
         "config": dataclasses.asdict(cfg),
         "checkpoint": str(args.ckpt),
+        "act_threads": act_threads,
     }
     rows = table_rows(results, PEER)
     report["load"] = {
@@ -767,6 +801,8 @@ def main(argv: list[str] | None = None) -> None:
         + "; ".join(
             f"{k}: p50 {v['p50']:.2f}x, calls/s {v['throughput']:.2f}x" for k, v in memory_cost.items()
         ),
+        "- torch threads of the Act batches at the end, measured per batch size (rows: threads): "
+        + act_threads_line(act_threads),
     ]
     plot(
         results, args.out / "peers.png", f"{machine['cpu']}; load average at start {machine['load_at_start']}"

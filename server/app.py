@@ -93,7 +93,7 @@ def build_server(config: ServerConfig) -> Server:
     """Every part of the server, built from ``config`` (the module docstring's order); prints what
     the start-up prints. ``StartupError`` for a part that cannot be built."""
     tokens = _tokens(config.auth)
-    _log_security_events()
+    _log_events()
     signal.signal(signal.SIGHUP, _hup_during_start)  # not fatal while the model loads
     allocator = tune_allocator()
     torch.set_num_threads(config.model.threads)
@@ -281,6 +281,13 @@ def _announce_model(policy: T2MemPolicy, ckpt: Path, device: torch.device, alloc
     )
 
 
+def _act_threads_note(engine: Engine) -> str:
+    options = engine.runner.act_threads.options
+    if len(options) == 1:
+        return f"Act batches on {options[0]} torch threads"
+    return f"Act batches on {' or '.join(map(str, options))} torch threads, measured per batch size"
+
+
 def _announce_engine(engine: Engine, config: ServerConfig) -> None:
     nbytes, budget, ec = engine.served.state_bytes, engine.served.session_budget, config.engine
     ttl = f"{budget.idle_ttl_s:g} s" if budget.idle_ttl_s else "never"
@@ -294,7 +301,8 @@ def _announce_engine(engine: Engine, config: ServerConfig) -> None:
     print(
         f"t2mem-serve: batches of up to {ec.max_batch}, max queue delay {ec.max_queue_delay_ms:g} ms, "
         f"waiting up to {ec.return_wait_ms:g} ms for episodes that send again at once, "
-        f"queue bound {ec.max_queue}"
+        f"queue bound {ec.max_queue}; "
+        + _act_threads_note(engine)
         + (f"; profiling {profile.batches} batches into {profile.directory}" if profile else ""),
         flush=True,
     )
@@ -452,10 +460,10 @@ def write_ready_file(path: Path, info: dict) -> None:
     os.replace(tmp, path)
 
 
-def _log_security_events() -> None:
-    """Refusal (``t2mem.auth``), audit (``t2mem.audit``) and recording (``t2mem.record``) lines to
-    stderr, one per event."""
-    for name in ("t2mem.auth", "t2mem.audit", "t2mem.record"):
+def _log_events() -> None:
+    """Refusal (``t2mem.auth``), audit (``t2mem.audit``), recording (``t2mem.record``) and engine
+    (``t2mem.engine``: the Act threads chosen) lines to stderr, one per event."""
+    for name in ("t2mem.auth", "t2mem.audit", "t2mem.record", "t2mem.engine"):
         logger = logging.getLogger(name)
         if not logger.handlers:
             handler = logging.StreamHandler(sys.stderr)

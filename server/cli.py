@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 from t2mem.kernels.dispatch import ENV_MODE, parse_mode
+from t2mem.runtime import usable_cpus
 from t2mem_server.app import run
 from t2mem_server.auth import BackoffConfig, TokenSource, is_loopback
 from t2mem_server.config import (
@@ -58,11 +59,7 @@ def default_threads() -> int:
     which the front-ends keep (event loop, gRPC and HTTP I/O); at least 1. When inference takes
     every core, its OpenMP workers and the front-end threads contend: measured on a 2-core CPU
     with the bundled tiny checkpoint, an Act took 130 ms (p50) at 2 threads and 52 ms at 1."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        cores = os.cpu_count() or 1
-    return max(1, cores - 1)
+    return max(1, usable_cpus() - 1)
 
 
 # The command line: (names, argparse options) per flag, in --help's order.
@@ -89,6 +86,15 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
     (
         ("--threads",),
         dict(type=int, help="torch intra-op threads (default: every usable core but one, at least 1)"),
+    ),
+    (
+        ("--act-threads",),
+        dict(
+            type=int,
+            help="on a CPU, Act batches may run on up to this many torch threads: per batch size the "
+            "engine measures --threads and this while serving and keeps the faster (default: every "
+            "usable core; --threads' value: no choice)",
+        ),
     ),
     (("--max-sessions",), dict(type=int, default=64, help="episodes in the device slot pool")),
     (("--host-mb",), dict(type=float, default=0.0, help="host-memory tier for idle episodes (0: off)")),
@@ -303,6 +309,9 @@ def _check_flags(args: argparse.Namespace) -> None:
             raise ValueError(f"--{flag.replace('_', '-')}: expected a number >= 0, got {value:g}")
     if args.store_every < 1:
         raise ValueError(f"--store-every: expected an integer >= 1, got {args.store_every}")
+    for flag in ("threads", "act_threads"):
+        if (value := getattr(args, flag)) is not None and value < 1:
+            raise ValueError(f"--{flag.replace('_', '-')}: expected an integer >= 1, got {value}")
     if args.replay_threads is not None and args.replay_threads < 1:
         raise ValueError(f"--replay-threads: expected an integer >= 1, got {args.replay_threads}")
     if args.snapshot_every < 1:
@@ -377,6 +386,7 @@ def server_config(argv: list[str] | None = None) -> ServerConfig:
             max_batch=a.max_batch,
             max_queue_delay_ms=a.max_queue_delay_ms,
             return_wait_ms=a.return_wait_ms,
+            act_threads=a.act_threads or usable_cpus(),
             max_queue=a.max_queue,
             sync_timings=a.sync_timings,
         ),

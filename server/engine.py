@@ -51,7 +51,6 @@ from t2mem_protos.calls import (
     SetWritesRequest,
     SnapshotRequest,
 )
-from t2mem_protos.errors import ErrorCode, protocol_error
 from t2mem_protos.messages import (
     EndReply,
     Metadata,
@@ -62,7 +61,7 @@ from t2mem_protos.messages import (
     SnapshotReply,
 )
 from t2mem_server.batching import BatchQueue, QueueClosed, QueueFull
-from t2mem_server.errors import internal_error, log_internal
+from t2mem_server.errors import internal_error, log_internal, queue_refusal
 from t2mem_server.frontend import Limits
 from t2mem_server.hooks import LOCAL, NO_METRICS, NO_TRACE, BatchTrace, EngineMetrics, Replica
 from t2mem_server.metadata import config_fingerprint, metadata_reply
@@ -82,15 +81,16 @@ class EngineConfig:
     max_batch: int = 16
     max_queue_delay_ms: float = 0.0
     return_wait_ms: float = 20.0  # a batch waits this long for episodes that send again at once
+    act_threads: int | None = None  # Act batches may use up to this many torch threads (on a CPU)
     max_queue: int = 256  # requests waiting for a batch; more are refused as overloaded
     execution_horizon: int | None = None  # None: half the prediction horizon, at most 32
     write_stride: int = 16
     sync_timings: bool = False  # synchronize the device at stage boundaries (on while profiling)
 
     def __post_init__(self) -> None:
-        bounds = {"max_batch": 1, "max_queue_delay_ms": 0, "return_wait_ms": 0, "max_queue": 1}
+        bounds = dict(max_batch=1, max_queue_delay_ms=0, return_wait_ms=0, max_queue=1, act_threads=1)
         for name, low in bounds.items():
-            if not getattr(self, name) >= low:
+            if getattr(self, name) is not None and not getattr(self, name) >= low:
                 raise ValueError(f"{name}: expected >= {low}, got {getattr(self, name)}")
 
 
@@ -121,7 +121,15 @@ class Engine:
         sync = config.sync_timings or trace is not NO_TRACE
         replies = replies or ReplyCache.for_model(policy.cfg)
         batcher = store.batcher(config.max_batch)
-        self.runner = StepRunner(policy, replies, batcher, replica=replica, metrics=metrics, sync=sync)
+        self.runner = StepRunner(
+            policy,
+            replies,
+            batcher,
+            replica=replica,
+            metrics=metrics,
+            sync=sync,
+            act_threads=config.act_threads,
+        )
         limits = limits or Limits.for_state(16 << 20, store.spec.nbytes)
         horizons = {"execution_horizon": config.execution_horizon, "write_stride": config.write_stride}
         self.served = metadata_reply(policy, store, limits, **horizons, max_batch=config.max_batch)
@@ -170,19 +178,8 @@ class Engine:
     def _enqueue(self, work: Work) -> int:
         try:
             return self._queue.put(work)
-        except QueueFull as full:
-            raise protocol_error(
-                ErrorCode.OVERLOADED,
-                f"queue: expected fewer than {full.limit} waiting requests, got {full.depth}; retry later",
-                retry_after_s=1,
-                field="queue",
-                depth=full.depth,
-                limit=full.limit,
-            ) from None
-        except QueueClosed:
-            raise protocol_error(
-                ErrorCode.UNAVAILABLE, "server: shutting down, accepting no new requests"
-            ) from None
+        except (QueueFull, QueueClosed) as refused:
+            raise queue_refusal(refused) from None
 
     # -- the worker thread -------------------------------------------------------------------------
 

@@ -2,8 +2,9 @@
 
 The protocol's codes, exception classes and their gRPC / HTTP statuses live in ``t2mem_protos.errors``;
 the session store's errors are subclasses of them (``t2mem_sessions.errors``) and pass as they are.
-This module maps the rest: the model's observation errors, and anything unexpected (logged once
-per cause with its traceback, reported as ``internal`` without server details).
+This module maps the rest: the model's observation errors, the engine queue's refusals, and
+anything unexpected (logged once per cause with its traceback, reported as ``internal`` without
+server details).
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import logging
 
 from t2mem.observation import ObservationError
 from t2mem_protos.errors import ErrorCode, T2MemError, protocol_error
+from t2mem_server.batching import QueueClosed, QueueFull
 
 log = logging.getLogger("t2mem.server")
 
@@ -27,6 +29,20 @@ def as_protocol_error(exc: BaseException) -> T2MemError:
         return protocol_error(ErrorCode.INVALID_ARGUMENT, str(exc), field="observation")
     log_internal(exc)
     return internal_error(exc)
+
+
+def queue_refusal(refused: QueueFull | QueueClosed) -> T2MemError:
+    """A request the engine's queue did not take: ``overloaded`` (retry in 1 s) or ``unavailable``."""
+    if isinstance(refused, QueueClosed):
+        return protocol_error(ErrorCode.UNAVAILABLE, "server: shutting down, accepting no new requests")
+    return protocol_error(
+        ErrorCode.OVERLOADED,
+        f"queue: expected fewer than {refused.limit} waiting requests, got {refused.depth}; retry later",
+        retry_after_s=1,
+        field="queue",
+        depth=refused.depth,
+        limit=refused.limit,
+    )
 
 
 def internal_error(exc: BaseException) -> T2MemError:

@@ -124,6 +124,8 @@ class EngineMetrics(Protocol):
 
     def observe_stage(self, call: str, stage: str, seconds: float) -> None: ...
 
+    def set_act_threads(self, rows: str, threads: int) -> None: ...
+
 
 class NoMetrics:
     """Records nothing."""
@@ -135,6 +137,9 @@ class NoMetrics:
         pass
 
     def observe_stage(self, call: str, stage: str, seconds: float) -> None:
+        pass
+
+    def set_act_threads(self, rows: str, threads: int) -> None:
         pass
 
 

@@ -5,6 +5,8 @@ t2mem_stage_seconds{call, stage}               per-stage latency (the reply's ti
                                                Act's write when it lands)
 t2mem_queue_depth                              requests waiting for a batch
 t2mem_batch_size                               requests per batch run by the worker
+t2mem_act_threads{rows}                        torch threads the Act batches of a size class run on
+                                               (chosen by measurement, t2mem_server.act_threads)
 t2mem_write_path{min_batch, max_batch, path}   1 per batch-size range of the serving write
                                                (max_batch "" for no limit; path fused|torch)
 t2mem_write_measured_ms{batch, path}           the start-up timings the write was chosen by
@@ -56,6 +58,9 @@ class ServerMetrics:
         self._queue = Gauge("t2mem_queue_depth", "Requests waiting for a batch", registry=self.registry)
         self._batch = Histogram(
             "t2mem_batch_size", "Requests per batch", buckets=BATCH_BUCKETS, registry=self.registry
+        )
+        self._act_threads = Gauge(
+            "t2mem_act_threads", "Torch threads of Act batches", ["rows"], registry=self.registry
         )
         self._auth_failures = Counter(
             "t2mem_auth_failures",
@@ -136,6 +141,9 @@ class ServerMetrics:
 
     def observe_batch(self, size: int) -> None:
         self._batch.observe(size)
+
+    def set_act_threads(self, rows: str, threads: int) -> None:
+        self._act_threads.labels(rows=rows).set(threads)
 
     def render(self) -> tuple[bytes, str]:
         """The exposition text and its content type."""

@@ -29,9 +29,10 @@ Fixed noise: an Act with ``noise_seed`` uses ``seeded_noise(seed, horizon, actio
 
 from __future__ import annotations
 
+import logging
 import os
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 
@@ -43,6 +44,7 @@ from t2mem.observation import Observation
 from t2mem.policy import PendingWrite, T2MemPolicy
 from t2mem.timing import StageTimer
 from t2mem_protos.messages import TIMING_FIELDS, ActReply, ObserveReply
+from t2mem_server.act_threads import ActThreads, Choice
 from t2mem_server.hooks import LOCAL, NO_METRICS, AnnouncedWrite, EngineMetrics, Replica
 from t2mem_server.output_checks import actions_error, non_finite_rows, write_error
 from t2mem_server.plan import BatchPlan, Row
@@ -50,6 +52,8 @@ from t2mem_server.profiling import region
 from t2mem_server.replies import ReplyCache
 from t2mem_sessions import Batcher, StateBatch
 from t2mem_sessions.spec import in_range
+
+log = logging.getLogger("t2mem.engine")
 
 HANDOFF_WAIT_S = 0.002  # an Act's write waits at most this long for the event loop to take its reply
 _STAGES = frozenset(TIMING_FIELDS)
@@ -100,6 +104,7 @@ class StepRunner:
         replica: Replica = LOCAL,
         metrics: EngineMetrics = NO_METRICS,
         sync: bool = False,
+        act_threads: int | None = None,
     ) -> None:
         self.policy = policy
         self.replies = replies
@@ -107,6 +112,8 @@ class StepRunner:
         self._replica = replica
         self._metrics = metrics
         self._sync = sync
+        most = act_threads if policy.device.type == "cpu" else None  # Act threads up to this many
+        self.act_threads = ActThreads(torch.get_num_threads(), most)
         self._generator = torch.Generator(device="cpu").manual_seed(int.from_bytes(os.urandom(8), "little"))
 
     def prepare(self, plan: BatchPlan) -> Batch:
@@ -131,7 +138,7 @@ class StepRunner:
             return Acted()
         writes = [row.work.request.write and self._writes(row) for row, _ in acts]
         mask = torch.tensor(writes, dtype=torch.bool) if any(writes) else False
-        with region("t2mem.act"):
+        with region("t2mem.act"), chosen_threads(self.act_threads, na, self._chosen):
             res = self.policy.act(
                 batch.obs.rows(slice(0, na)),
                 batch.states.rows(0, na),
@@ -241,6 +248,10 @@ class StepRunner:
                 row.work.episode_id, [k[i : i + 1] for k in keys], [v[i : i + 1] for v in values], path
             )
 
+    def _chosen(self, choice: Choice) -> None:
+        self._metrics.set_act_threads(choice.rows, choice.threads)
+        log.info("%s", choice)
+
     def _writes(self, row: Row) -> bool:
         """Whether the row's observation is written: the episode's writes are enabled and the model
         has a memory (with ``memory="off"``, pi0.5, nothing is ever written)."""
@@ -343,6 +354,24 @@ class StepRunner:
             row.session.commit(step, self.replies.pack(work.call, reply))
             self._replica.step_answered(work.episode_id, step)
             work.answer(reply)
+
+
+@contextmanager
+def chosen_threads(chooser: ActThreads, rows: int, chosen: Callable[[Choice], None]) -> Iterator[None]:
+    """Run the body (an Act batch of ``rows``) on the torch threads ``chooser`` picks, timed for it;
+    ``chosen`` gets the size class's new choice when this batch changed it."""
+    threads, before = chooser.choose(rows), torch.get_num_threads()
+    if threads != before:
+        torch.set_num_threads(threads)
+    started = time.perf_counter()
+    try:
+        yield
+    finally:
+        if threads != before:
+            torch.set_num_threads(before)
+    choice = chooser.record(rows, threads, time.perf_counter() - started)
+    if choice is not None:
+        chosen(choice)
 
 
 @contextmanager

@@ -23,7 +23,6 @@ whose model writes differently refuses them, as a snapshot of another config is 
 from __future__ import annotations
 
 import dataclasses
-import os
 import statistics
 import time
 from collections.abc import Iterable, Sequence
@@ -34,6 +33,7 @@ import torch
 from t2mem.kernels import cpu_write, dispatch
 from t2mem.memory import FastState
 from t2mem.policy import T2MemPolicy
+from t2mem.runtime import usable_cpus
 from t2mem_sessions import StateSpec
 from t2mem_sessions.errors import InvalidSnapshot
 from t2mem_sessions.snapshot import ReplyCheck, Snapshot, decode_snapshot
@@ -55,14 +55,6 @@ def writer_digest(init: Sequence[FastState], rho: torch.Tensor, adaptive: bool) 
 def record_mib(spec: StateSpec, tokens: int) -> float:
     """MiB of one step's bindings K and V (every layer): the bulk of a write record."""
     return 2 * spec.layers * spec.heads * tokens * spec.head_dim * spec.itemsize / (1 << 20)
-
-
-def usable_cpus() -> int:
-    """The CPUs this process may run on (its affinity mask where the platform has one)."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # no affinity masks here
-        return os.cpu_count() or 1
 
 
 class WriteReplay:

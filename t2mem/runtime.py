@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import gc
+import os
 
 import torch
 
@@ -45,6 +46,14 @@ def tune_allocator() -> str:
     trim_note = "off" if ok_trim else "refused"
     _tuned = f"glibc mallopt: mmap threshold 32 MiB {mmap_note}, trim {trim_note}"
     return _tuned
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity mask where the platform has one)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # no affinity masks here
+        return os.cpu_count() or 1
 
 
 def freeze_long_lived_objects() -> None:

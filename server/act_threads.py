@@ -1,0 +1,152 @@
+"""How many torch intra-op threads each Act batch runs on, chosen by measurement while serving.
+
+An Act at batch 1 is mostly small kernels and Python: a second OpenMP thread gains little there,
+and costs while the front-end threads want its core. A batch of 8 spends its time in matmuls,
+attention and GELU that split across cores (in one process on a 2-core AMD EPYC Zen 3 with the
+bundled tiny checkpoint, two threads took 0.96x the one-thread time at batch 1, 0.68-1.0x at
+batch 8 from one 8-second window to the next). Which wins depends on the CPU, the model and the
+load, so it is measured where it runs, between ``fewer`` threads (the server's ``--threads``) and
+``more`` (``--act-threads``).
+
+Batches are grouped by size class (1, 2, 3-4, 5-8, 9-16, ... rows). The machine's speed drifts
+(other processes, the load), so a batch of one option is compared with the two batches of the
+other option around it (the class's batches just before and after): its time per row over their
+geometric mean cancels a steady drift. Each such sandwich gives a ratio, ``more``'s time per row
+over ``fewer``'s. A class first alternates the two options (``probes`` ratios), then runs
+``more`` once the median of its latest ``window`` ratios is at most ``gain``, goes back to
+``fewer`` once it is at least 1, and keeps its choice in between; every ``reprobe_every`` batches
+it runs the other option once (one more sandwich). Actions do not depend on the threads.
+
+Plain data, no torch: ``choose(rows)`` says how many threads, ``record(rows, threads, seconds)``
+takes the batch's time and returns the class's new ``Choice`` when it changed (the caller logs
+it and sets the metric). One consumer, the engine's worker thread; not thread-safe.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+from collections import deque
+from dataclasses import dataclass, field
+
+PROBES = 3  # ratios before a class has a choice
+REPROBE_EVERY = 128  # batches of a class between two runs of its other option (under 1% of them)
+GAIN = 0.9  # more threads are chosen at a median ratio of at most this, left at 1 or more
+WINDOW = 7  # the latest ratios of a class that its median is taken over
+
+
+def size_class(rows: int) -> int:
+    """Batches of 1 row are class 0, 2 rows class 1, 3-4 class 2, 5-8 class 3, ..."""
+    if rows < 1:
+        raise ValueError(f"rows: expected >= 1, got {rows}")
+    return (rows - 1).bit_length()
+
+
+def class_label(k: int) -> str:
+    """The rows of size class ``k``: "1", "2", "3-4", "5-8", ..."""
+    low, high = (2 ** (k - 1) + 1, 2**k) if k else (1, 1)
+    return str(high) if low == high else f"{low}-{high}"
+
+
+@dataclass(frozen=True)
+class Choice:
+    """A size class's threads, and the median ratio (``more``'s time per row over ``fewer``'s, from
+    sandwiched batches) it was chosen by."""
+
+    rows: str
+    threads: int
+    fewer: int
+    more: int
+    ratio: float
+
+    def __str__(self) -> str:
+        return (
+            f"Act batches of {self.rows} rows: {self.threads} torch threads ({self.more} threads take "
+            f"{self.ratio:.2f}x the time of {self.fewer}, median of sandwiched batches)"
+        )
+
+
+@dataclass
+class _Class:
+    ratios: deque[float]
+    recent: deque[tuple[int, float]]  # the class's latest 3 batches: (threads, seconds per row)
+    chosen: int | None = None
+    since_probe: int = 0
+
+
+@dataclass
+class ActThreads:
+    """See the module docstring. ``more`` None (or not above ``fewer``): always ``fewer``."""
+
+    fewer: int
+    more: int | None = None
+    probes: int = PROBES
+    reprobe_every: int = REPROBE_EVERY
+    gain: float = GAIN
+    window: int = WINDOW
+    _classes: dict[int, _Class] = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.fewer < 1 or (self.more is not None and self.more < 1):
+            raise ValueError(f"fewer, more: expected thread counts >= 1, got {self.fewer}, {self.more}")
+        if self.probes < 1 or self.window < self.probes or self.reprobe_every < 1 or not 0 < self.gain < 1:
+            raise ValueError(
+                "expected probes >= 1, window >= probes, reprobe_every >= 1, 0 < gain < 1; got "
+                f"{self.probes}, {self.window}, {self.reprobe_every}, {self.gain}"
+            )
+        if self.more is not None and self.more <= self.fewer:
+            self.more = None
+
+    @property
+    def options(self) -> tuple[int, ...]:
+        return (self.fewer,) if self.more is None else (self.fewer, self.more)
+
+    def choose(self, rows: int) -> int:
+        """The threads a batch of ``rows`` runs on."""
+        if self.more is None:
+            return self.fewer
+        c = self._class(rows)
+        if c.chosen is None:  # probing: the other option than the class's last batch
+            return self.more if c.recent and c.recent[-1][0] == self.fewer else self.fewer
+        c.since_probe += 1
+        if c.since_probe < self.reprobe_every:
+            return c.chosen
+        c.since_probe = 0
+        return self.fewer if c.chosen == self.more else self.more
+
+    def record(self, rows: int, threads: int, seconds: float) -> Choice | None:
+        """Take a batch's time; the class's new choice where this changed it, else None."""
+        if self.more is None:
+            return None
+        if threads not in self.options or not seconds >= 0:
+            raise ValueError(f"expected threads in {self.options} and seconds >= 0, got {threads}, {seconds}")
+        c = self._class(rows)
+        c.recent.append((threads, seconds / rows))
+        if len(c.recent) == 3:
+            (before, t0), (middle, t1), (after, t2) = c.recent
+            if before == after != middle and min(t0, t1, t2) > 0:
+                around = math.sqrt(t0 * t2)
+                c.ratios.append(t1 / around if middle == self.more else around / t1)
+        if len(c.ratios) < self.probes:
+            return None
+        ratio = statistics.median(c.ratios)
+        if ratio <= self.gain:
+            best = self.more
+        elif ratio >= 1.0 or c.chosen is None:
+            best = self.fewer
+        else:
+            best = c.chosen
+        if best == c.chosen:
+            return None
+        c.chosen, c.since_probe = best, 0
+        return Choice(class_label(size_class(rows)), best, self.fewer, self.more, ratio)
+
+    def chosen(self) -> dict[str, int]:
+        """Each size class with a choice: its rows' label and threads."""
+        return {class_label(k): c.chosen for k, c in sorted(self._classes.items()) if c.chosen is not None}
+
+    def _class(self, rows: int) -> _Class:
+        k = size_class(rows)
+        if k not in self._classes:
+            self._classes[k] = _Class(deque(maxlen=self.window), deque(maxlen=3))
+        return self._classes[k]
