@@ -1,8 +1,9 @@
 """t2mem beside the servers robot teams run today: ``make bench-peers`` (``t2mem_loadtest.bench_peers``).
 
 Servers, all of the same checkpoint (default: the bundled one) with the same torch threads
-(``--threads`` 1; each server's Acts may run on every usable core where it measures that faster:
-``t2mem_server.act_threads``, the same chooser in both, per batch size):
+(``--threads`` 1; Act batches of 3 rows or more may run on every usable core where the server
+measures that faster: ``t2mem_server.act_threads``, the same chooser in both; openpi's server
+runs one request at a time, so its Acts stay on one thread):
 
 * ``openpi``: openpi's own ``WebsocketPolicyServer`` (PyPI ``openpi-server`` 0.1.0) serving it
   through ``t2mem_loadtest.openpi_peer.T2MemBasePolicy`` (an openpi ``BasePolicy``: the same

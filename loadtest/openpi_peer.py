@@ -14,8 +14,8 @@ against the checkpoint's initial fast state (W0: a fresh episode's memory, never
 server has no episodes to keep it in). t2mem's control keys (``t2mem/write`` ...) are accepted and
 ignored, so both servers can take the same frames, but for ``t2mem/noise_seed``: the same initial
 noise as t2mem's Act with that seed (``t2mem_server.steps.seeded_noise``), so the two servers'
-actions can be compared exactly. Its Acts run on the torch threads t2mem's would: ``--threads``,
-or up to ``--act-threads`` where measured faster (``t2mem_server.act_threads``, batch size 1).
+actions can be compared exactly. Its Acts run on the torch threads t2mem's would at batch 1
+(``t2mem_server.act_threads``: ``--threads``; ``--act-threads`` only for batches of 3 rows or more).
 
     python -m t2mem_loadtest.openpi_peer --ckpt checkpoints/tiny-unmask --port 8000 --preset libero
 """

@@ -6,7 +6,12 @@ attention and GELU that split across cores (in one process on a 2-core AMD EPYC 
 bundled tiny checkpoint, two threads took 0.96x the one-thread time at batch 1, 0.68-1.0x at
 batch 8 from one 8-second window to the next). Which wins depends on the CPU, the model and the
 load, so it is measured where it runs, between ``fewer`` threads (the server's ``--threads``) and
-``more`` (``--act-threads``).
+``more`` (``--act-threads``), for batches of at least ``from_rows`` rows (3). Smaller batches
+always run on ``fewer``: what is measured is the Act's own time, and there the cost of more
+threads falls on the threads around it (the front-ends, the OpenMP workers spinning after it).
+Measured end to end with the threads fixed (bench-peers' gRPC and openpi-port robots back to
+back, same 2-core AMD EPYC): 2 threads gave the p50 of 1 thread x1.19 at 1 robot, x1.05 at 2,
+x0.90 at 4 and x0.80 at 8, while the Act's own time at batch 1 sometimes measured faster.
 
 Batches are grouped by size class (1, 2, 3-4, 5-8, 9-16, ... rows). The machine's speed drifts
 (other processes, the load), so a batch of one option is compared with the two batches of the
@@ -29,6 +34,7 @@ import statistics
 from collections import deque
 from dataclasses import dataclass, field
 
+FROM_ROWS = 3  # smaller batches always run on ``fewer`` threads
 PROBES = 3  # ratios before a class has a choice
 REPROBE_EVERY = 128  # batches of a class between two runs of its other option (under 1% of them)
 GAIN = 0.9  # more threads are chosen at a median ratio of at most this, left at 1 or more
@@ -80,6 +86,7 @@ class ActThreads:
 
     fewer: int
     more: int | None = None
+    from_rows: int = FROM_ROWS
     probes: int = PROBES
     reprobe_every: int = REPROBE_EVERY
     gain: float = GAIN
@@ -89,10 +96,17 @@ class ActThreads:
     def __post_init__(self) -> None:
         if self.fewer < 1 or (self.more is not None and self.more < 1):
             raise ValueError(f"fewer, more: expected thread counts >= 1, got {self.fewer}, {self.more}")
-        if self.probes < 1 or self.window < self.probes or self.reprobe_every < 1 or not 0 < self.gain < 1:
+        if (
+            self.from_rows < 1
+            or self.probes < 1
+            or self.window < self.probes
+            or self.reprobe_every < 1
+            or not 0 < self.gain < 1
+        ):
             raise ValueError(
-                "expected probes >= 1, window >= probes, reprobe_every >= 1, 0 < gain < 1; got "
-                f"{self.probes}, {self.window}, {self.reprobe_every}, {self.gain}"
+                "expected from_rows >= 1, probes >= 1, window >= probes, reprobe_every >= 1, "
+                f"0 < gain < 1; got {self.from_rows}, {self.probes}, {self.window}, "
+                f"{self.reprobe_every}, {self.gain}"
             )
         if self.more is not None and self.more <= self.fewer:
             self.more = None
@@ -103,7 +117,7 @@ class ActThreads:
 
     def choose(self, rows: int) -> int:
         """The threads a batch of ``rows`` runs on."""
-        if self.more is None:
+        if self.more is None or rows < self.from_rows:
             return self.fewer
         c = self._class(rows)
         if c.chosen is None:  # probing: the other option than the class's last batch
@@ -120,6 +134,8 @@ class ActThreads:
             return None
         if threads not in self.options or not seconds >= 0:
             raise ValueError(f"expected threads in {self.options} and seconds >= 0, got {threads}, {seconds}")
+        if rows < self.from_rows:
+            return None
         c = self._class(rows)
         c.recent.append((threads, seconds / rows))
         if len(c.recent) == 3:

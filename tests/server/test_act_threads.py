@@ -7,6 +7,8 @@ while it measures them, then on the one it reports in ``t2mem_act_threads`` and 
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import httpx
 import pytest
 
@@ -53,9 +55,9 @@ def test_sandwiches_cancel_a_drifting_machine():
 
 
 def test_more_threads_need_the_gain_and_a_choice_holds_in_between():
-    assert _run(chooser := ActThreads(1, 2), 1, {1: 0.050, 2: 0.047}, 5) and chooser.chosen() == {"1": 1}
-    assert _run(chooser := ActThreads(1, 2), 1, {1: 0.050, 2: 0.044}, 5) and chooser.chosen() == {"1": 2}
-    assert _run(chooser := ActThreads(1, 2), 1, {1: FAST, 2: SLOW}, 5) and chooser.chosen() == {"1": 1}
+    assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.047}, 5) and chooser.chosen() == {"3-4": 1}
+    assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.044}, 5) and chooser.chosen() == {"3-4": 2}
+    assert _run(chooser := ActThreads(1, 2), 4, {1: FAST, 2: SLOW}, 5) and chooser.chosen() == {"3-4": 1}
     # chosen at a 0.8 ratio; the load moves it to 0.95: 2 threads stay; past 1: back to 1 thread
     chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=2)
     _run(chooser, 8, {1: 0.050, 2: 0.040}, 3)
@@ -68,10 +70,14 @@ def test_more_threads_need_the_gain_and_a_choice_holds_in_between():
 
 def test_size_classes_choose_apart_and_compare_time_per_row():
     chooser = ActThreads(1, 2)
-    _run(chooser, 1, {1: FAST, 2: SLOW}, 5)
+    _run(chooser, 3, {1: FAST, 2: SLOW}, 5)
     _run(chooser, 6, {1: SLOW, 2: FAST}, 5)
-    assert chooser.chosen() == {"1": 1, "5-8": 2}
-    assert chooser.choose(8) == 2 and chooser.choose(1) == 1
+    assert chooser.chosen() == {"3-4": 1, "5-8": 2}
+    assert chooser.choose(8) == 2 and chooser.choose(4) == 1
+    # below from_rows: always the fewer threads, nothing measured
+    assert _run(chooser, 2, {1: SLOW, 2: FAST}, 6) == [1] * 6 and chooser.record(1, 2, 0.1) is None
+    assert "2" not in chooser.chosen() and "1" not in chooser.chosen()
+    assert _run(ActThreads(1, 2, from_rows=1), 1, {1: SLOW, 2: FAST}, 5) == [1, 2, 1, 2, 1]
     # batches of 5 and 8 rows compare by time per row: 2 threads at 5 rows stay the faster
     chooser = ActThreads(1, 2)
     for rows in (8, 5, 8, 5, 8):
@@ -109,6 +115,7 @@ def test_one_option_is_no_choice():
         lambda: ActThreads(0),
         lambda: ActThreads(1, 0),
         lambda: ActThreads(1, 2, probes=0),
+        lambda: ActThreads(1, 2, from_rows=0),
         lambda: ActThreads(1, 2, probes=4, window=3),
         lambda: ActThreads(1, 2, gain=1.0),
         lambda: ActThreads(1, 2, reprobe_every=0),
@@ -123,23 +130,33 @@ def test_bad_arguments_are_refused(make):
         make()
 
 
-def test_a_live_server_measures_both_thread_counts_then_keeps_one(serve, connect, make_obs, metric_value):
-    server = serve("--act-threads", "2")  # the fixture's --threads 1
-    client = connect(server, "grpc")
-    try:
-        client.reset("ep")
-        for step in range(8):  # batches of one row alternate 1 and 2 threads, then the choice
-            client.act("ep", step, make_obs(step), write=True)
-    finally:
-        client.close()
+def test_a_live_server_measures_batches_of_three_or_more_then_keeps_one(
+    serve, connect, make_obs, metric_value
+):
+    """4 robots at once (a batch waits up to 200 ms for more): batches of 4 rows alternate 1 and 2
+    threads, then the server reports its choice; the lone Reset/Act batches of 1 row never choose."""
+    server = serve("--act-threads", "2", "--max-queue-delay-ms", "200")  # the fixture's --threads 1
+
+    def robot(i: int) -> None:
+        client = connect(server, "grpc")
+        try:
+            client.reset(f"ep{i}")
+            for step in range(10):
+                client.act(f"ep{i}", step, make_obs(step), write=True)
+        finally:
+            client.close()
+
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(robot, range(4)))
     text = httpx.get(server.http_url + "/metrics", timeout=30).text
-    assert metric_value(text, 't2mem_act_threads{rows="1"}') in (1.0, 2.0)
-    assert "Act batches of 1 rows:" in server.output and "median of sandwiched batches" in server.output
+    assert metric_value(text, 't2mem_act_threads{rows="3-4"}') in (1.0, 2.0)
+    assert 't2mem_act_threads{rows="1"}' not in text
+    assert "Act batches of 3-4 rows:" in server.output and "median of sandwiched batches" in server.output
     server.terminate()
 
 
-def test_act_threads_equal_to_threads_is_no_choice(serve, connect, make_obs):
-    server = serve("--act-threads", "1")
+def test_a_lone_robot_runs_on_the_servers_threads_without_a_choice(serve, connect, make_obs):
+    server = serve("--act-threads", "2")
     client = connect(server, "grpc")
     try:
         client.reset("ep")
