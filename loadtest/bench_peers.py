@@ -81,11 +81,13 @@ HEALTH_EVERY_S = 0.02
 @dataclass(frozen=True)
 class PeersConfig:
     """One run's sizes. ``calls`` timed calls per block, shared by its robots (each makes at least
-    ``min_calls``); ``rounds`` alternating rounds; images ``(width, height)``."""
+    ``min_calls``: at 8 robots the robots of one batch share one time, so a p99 over
+    8 x 4 x 3 = 96 calls is the run's slowest batch; 12 each make it the third of 288);
+    ``rounds`` alternating rounds; images ``(width, height)``."""
 
     robots: tuple[int, ...] = ROBOTS
     calls: int = 32
-    min_calls: int = 4
+    min_calls: int = 12
     rounds: int = 3
     image: tuple[int, int] = (64, 64)
     threads: int = 1

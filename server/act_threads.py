@@ -22,6 +22,11 @@ over ``fewer``'s. A class first alternates the two options (``probes`` ratios), 
 ``fewer`` once it is at least 1, and keeps its choice in between; every ``reprobe_every`` batches
 it runs the other option once (one more sandwich). Actions do not depend on the threads.
 
+The caller switches with ``torch.set_num_threads`` around the batch (``t2mem_server.steps``).
+That count is process-wide: torch gives each thread its count at the thread's first parallel op,
+so a thread whose first op falls inside a batch on ``more`` threads keeps ``more`` (here only
+the decode threads that resize large images run torch besides the engine's worker).
+
 Plain data, no torch: ``choose(rows)`` says how many threads, ``record(rows, threads, seconds)``
 takes the batch's time and returns the class's new ``Choice`` when it changed (the caller logs
 it and sets the metric). One consumer, the engine's worker thread; not thread-safe.
