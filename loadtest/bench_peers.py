@@ -86,7 +86,7 @@ class PeersConfig:
     ``rounds`` alternating rounds; images ``(width, height)``."""
 
     robots: tuple[int, ...] = ROBOTS
-    calls: int = 32
+    calls: int = 64
     min_calls: int = 12
     rounds: int = 3
     image: tuple[int, int] = (64, 64)
