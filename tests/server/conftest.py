@@ -70,6 +70,8 @@ def _start(args: list[str], env: dict[str, str] | None = None) -> ServerProcess:
     cmd = [str(SERVE), "--grpc-port", "0", "--http-port", "0", "--threads", "1"]
     if "--health-grace-s" not in args:  # no balancer: refuse calls at once on SIGTERM (test_drain sets one)
         cmd += ["--health-grace-s", "0"]
+    if "--act-threads" not in args:  # two test workers share the cores: one thread per server
+        cmd += ["--act-threads", "1"]
     cmd += ["--ready-file", str(ready_file), *args]
     proc = subprocess.Popen(
         cmd,

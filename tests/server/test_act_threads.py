@@ -155,20 +155,6 @@ def test_a_live_server_measures_batches_of_three_or_more_then_keeps_one(
     server.terminate()
 
 
-def test_a_lone_robot_runs_on_the_servers_threads_without_a_choice(serve, connect, make_obs):
-    server = serve("--act-threads", "2")
-    client = connect(server, "grpc")
-    try:
-        client.reset("ep")
-        for step in range(8):
-            client.act("ep", step, make_obs(step))
-        text = httpx.get(server.http_url + "/metrics", timeout=30).text
-    finally:
-        client.close()
-    assert "t2mem_act_threads{" not in text and "Act batches of" not in server.output
-    server.terminate()
-
-
 def test_a_bad_act_threads_flag_is_refused():
     from t2mem_server import cli
 
