@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -74,7 +75,12 @@ def test_rollout_cli_on_a_real_time_clock_with_a_replan_lead(
     assert "real-time at 50 Hz; replan lead auto" in out
     assert "1/1  seed 2:" in out and "\n    late ticks " in out  # the episode's own tick line
     assert "control at 50 Hz, all episodes: late ticks " in out and "act ms between boundaries p50" in out
-    assert "start-up (reset to the first action) ms p50" in out and "  Act (bg) " in out
+    assert "start-up (reset to the first action) ms p50" in out and "\n  Act " in out
+    # the first chunk ahead is requested a lead before step 32 (the execution horizon): an episode
+    # that lasts that long has a background lane (the splice is by time, so where a random model's
+    # episode ends depends on the machine's timing)
+    steps = int(re.search(r"1/1  seed 2: [^\n]*?, (\d+) steps", out)[1])
+    assert ("  Act (bg) " in out) == (steps >= 32), out
 
 
 @pytest.mark.parametrize(
