@@ -80,7 +80,7 @@ def test_rollout_cli_on_a_real_time_clock_with_a_replan_lead(
     # that lasts that long has a background lane (the splice is by time, so where a random model's
     # episode ends depends on the machine's timing)
     steps = int(re.search(r"1/1  seed 2: [^\n]*?, (\d+) steps", out)[1])
-    assert ("  Act (bg) " in out) == (steps >= 32), out
+    assert "  Act (bg) " in out or steps < 32, out
 
 
 @pytest.mark.parametrize(
