@@ -83,12 +83,16 @@ class PeersConfig:
     """One run's sizes. ``calls`` timed calls per block, shared by its robots (each makes at least
     ``min_calls``: at 8 robots the robots of one batch share one time, so a p99 over
     8 x 4 x 3 = 96 calls is the run's slowest batch; 12 each make it the third of 288);
-    ``rounds`` alternating rounds; images ``(width, height)``."""
+    ``rounds`` alternating rounds; ``lone_slices``: at 1 robot each server's block of a round is
+    cut into this many blocks, alternated in turn (one robot's round trips need no ramp, and the
+    speed of a shared machine drifts within the seconds a 64-call block takes); images
+    ``(width, height)``."""
 
     robots: tuple[int, ...] = ROBOTS
     calls: int = 64
     min_calls: int = 12
     rounds: int = 3
+    lone_slices: int = 8
     image: tuple[int, int] = (64, 64)
     threads: int = 1
     droid_sizes: tuple[tuple[int, int], ...] = ((320, 180), (1280, 720))
@@ -105,6 +109,7 @@ VARIANTS = {
         calls=4,
         min_calls=2,
         rounds=1,
+        lone_slices=2,
         droid_sizes=((96, 54),),
         droid_robots=(1,),
         droid_calls=2,
@@ -120,6 +125,28 @@ VARIANTS = {
 def calls_each(robots: int, calls: int, min_calls: int) -> int:
     """Timed calls per robot in a block: ``calls`` shared by ``robots``, at least ``min_calls``."""
     return max(min_calls, -(-calls // robots))
+
+
+def block_sequence(
+    names: Sequence[str], robots: Sequence[int], cfg: PeersConfig, calls: int
+) -> Iterator[tuple[int, int, int, str, int]]:
+    """The run's blocks in order, as (round, robots, slice, server name, timed calls per robot):
+    each round every robot count, each server once per slice, rotated by one each slice and round."""
+    for r in range(cfg.rounds):
+        for n in robots:
+            slices, each = block_plan(n, calls_each(n, calls, cfg.min_calls), cfg.lone_slices)
+            for s in range(slices):
+                for name in block_order(names, r + s):
+                    yield r, n, s, name, each
+
+
+def block_plan(robots: int, calls_per_robot: int, lone_slices: int) -> tuple[int, int]:
+    """(blocks per server in a round, timed calls per robot in each): at 1 robot the round's calls
+    in ``lone_slices`` blocks (as many calls in all, rounded up), else one block."""
+    if robots != 1 or lone_slices <= 1:
+        return 1, calls_per_robot
+    slices = min(lone_slices, calls_per_robot)
+    return slices, -(-calls_per_robot // slices)
 
 
 def _pixels(rng: np.random.Generator, width: int, height: int) -> np.ndarray:
@@ -565,24 +592,22 @@ def sweep(
     blocks: dict[tuple[str, int], list[Block]] = {}
     probes: dict[tuple[str, int], list[float]] = {}
     by_name = {name: (server, write) for name, server, write in lines}
-    for r in range(cfg.rounds):
-        for n in robots:
-            for name in block_order(list(by_name), r):
-                server, write = by_name[name]
+    for r, n, s, name, each in block_sequence(list(by_name), robots, cfg, calls):
+        server, write = by_name[name]
 
-                def frame_of(i: int, write: bool = write) -> dict[str, Any]:
-                    return frame(i, size[0], size[1], served.state_dim, write)
+        def frame_of(i: int, write: bool = write) -> dict[str, Any]:
+            return frame(i, size[0], size[1], served.state_dim, write)
 
-                make = robot_maker(served, server, frame_of, write, f"{name}-{n}-{r}".replace(" ", ""))
-                each = calls_each(n, calls, cfg.min_calls)
-                if health:
-                    port = served.peer_port if server == PEER else served.ws_port
-                    with HealthProbe(f"http://127.0.0.1:{port}/healthz").running() as probe:
-                        block = run_block(make, n, each)
-                    probes.setdefault((name, n), []).extend(probe.samples_ms)
-                else:
-                    block = run_block(make, n, each)
-                blocks.setdefault((name, n), []).append(block)
+        tag = f"{name}-{n}-{r}-{s}".replace(" ", "")
+        make = robot_maker(served, server, frame_of, write, tag)
+        if health:
+            port = served.peer_port if server == PEER else served.ws_port
+            with HealthProbe(f"http://127.0.0.1:{port}/healthz").running() as probe:
+                block = run_block(make, n, each)
+            probes.setdefault((name, n), []).extend(probe.samples_ms)
+        else:
+            block = run_block(make, n, each)
+        blocks.setdefault((name, n), []).append(block)
     out: dict[str, dict[int, dict[str, float]]] = {}
     for (name, n), bs in blocks.items():
         out.setdefault(name, {})[n] = summarize(bs)
@@ -758,6 +783,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--robots", type=int, nargs="+", help="robot counts (default: the variant's)")
     p.add_argument("--rounds", type=int, help="alternating rounds (default: the variant's)")
     p.add_argument("--calls", type=int, help="timed calls per block, shared by its robots")
+    p.add_argument("--lone-slices", type=int, help="blocks a 1-robot block is cut into (1: none)")
     p.add_argument("--no-droid", action="store_true", help="skip the DROID-sized requests")
     p.add_argument("--out", type=Path, default=Path("out/peers"), help="where tables and the plot go")
     args = p.parse_args(argv)
@@ -766,6 +792,7 @@ def main(argv: list[str] | None = None) -> None:
         "robots": tuple(args.robots) if args.robots else None,
         "rounds": args.rounds,
         "calls": args.calls,
+        "lone_slices": args.lone_slices,
     }
     cfg = dataclasses.replace(cfg, **{k: v for k, v in overrides.items() if v is not None})
     args.out.mkdir(parents=True, exist_ok=True)

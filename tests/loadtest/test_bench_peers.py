@@ -49,6 +49,29 @@ def test_block_order_rotates_every_round():
     ]
 
 
+def test_a_lone_robots_block_is_cut_into_slices_of_as_many_calls():
+    assert bp.block_plan(1, 64, 8) == (8, 8)
+    assert bp.block_plan(1, 10, 8) == (8, 2)  # rounded up: at least the block's calls
+    assert bp.block_plan(1, 3, 8) == (3, 1)  # no slice without a call
+    assert bp.block_plan(1, 64, 1) == (1, 64)
+    assert bp.block_plan(4, 16, 8) == (1, 16)  # more robots: one block a round
+
+
+def test_block_sequence_alternates_the_servers_slice_by_slice():
+    cfg = bp.PeersConfig(rounds=2, lone_slices=2, min_calls=1)
+    seq = list(bp.block_sequence(["a", "b"], (1, 4), cfg, calls=8))
+    lone = [(r, s, name, each) for r, n, s, name, each in seq if n == 1]
+    assert lone == [
+        (0, 0, "a", 4), (0, 0, "b", 4), (0, 1, "b", 4), (0, 1, "a", 4),
+        (1, 0, "b", 4), (1, 0, "a", 4), (1, 1, "a", 4), (1, 1, "b", 4),
+    ]  # fmt: skip
+    four = [(r, name, each) for r, n, _, name, each in seq if n == 4]
+    assert four == [(0, "a", 2), (0, "b", 2), (1, "b", 2), (1, "a", 2)]
+    for n, per_robot in ((1, 16), (4, 4)):  # every server as many calls, the rounds' calls in all
+        for name in "ab":
+            assert sum(e for _, m, _, x, e in seq if m == n and x == name) == per_robot
+
+
 @pytest.mark.parametrize("preset", ["libero", "droid"])
 @pytest.mark.parametrize("write", [True, False])
 def test_frames_are_what_t2mems_openpi_port_maps_to_the_grpc_observation(policy, preset, write):
