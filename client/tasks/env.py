@@ -64,6 +64,8 @@ class Outcome:
 
 
 RUNNING = Outcome()
+# The failure of an episode whose physics MuJoCo reset mid-step (``_simulate_control_step``).
+UNSTABLE = "simulation unstable (MuJoCo reset the physics)"
 
 
 def succeeded(reason: str) -> Outcome:
@@ -276,9 +278,9 @@ class MemoryTaskEnv(ABC):
         target = validate_action(action)
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        self._simulate_control_step(target)
+        stable = self._simulate_control_step(target)
         self.steps += 1
-        outcome = self._evaluate()
+        outcome = self._evaluate() if stable else failed(UNSTABLE)
         truncated = not outcome.terminal and self.steps >= self.step_limits[self.difficulty]
         reason = "step limit reached" if truncated else outcome.reason
         self._done = outcome.terminal or truncated
@@ -345,8 +347,12 @@ class MemoryTaskEnv(ABC):
         self.data.ctrl[:2] = scene.FINGER_MAX_OPENING
 
     # ------------------------------------------------------------------ simulation
-    def _simulate_control_step(self, target: np.ndarray) -> None:
-        """Moves the mocap towards ``target`` (speed-limited) over the physics substeps."""
+    def _simulate_control_step(self, target: np.ndarray) -> bool:
+        """Moves the mocap towards ``target`` (speed-limited) over the physics substeps; whether
+        the physics stayed stable: MuJoCo resets its state on a NaN, infinite or huge position,
+        velocity or acceleration (its "simulation is unstable" warning), which sets its clock
+        back, so a control step whose clock did not advance by its substeps was reset."""
+        start_time = self.data.time
         start_pos, start_yaw = self._mocap_pos.copy(), self._mocap_yaw
         delta = target[:3] - start_pos
         distance = float(np.linalg.norm(delta))
@@ -367,6 +373,8 @@ class MemoryTaskEnv(ABC):
         self._mocap_pos = start_pos + delta
         self._mocap_yaw = start_yaw + yaw_delta
         self._update_buttons()
+        expected = start_time + scene.SUBSTEPS * model.opt.timestep
+        return abs(data.time - expected) < model.opt.timestep / 2
 
     def _apply_driven_poses(self) -> None:
         data = self.data

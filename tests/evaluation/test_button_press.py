@@ -78,6 +78,10 @@ def test_the_model_cards_press_table_is_its_records():
         ("p3-both-tasks", "P3 schedule on both tasks"),
         ("p3-bu-only", "P3 pilot (ButtonUnmask alone"),
         ("p3-bu-only-dwell8", "the same pilot on expert data whose press is held 8 steps"),
+        ("p3-both-tasks-dwell8-1400", "dwell-8 step 3, 1,400 updates"),
+        ("p3-both-tasks-dwell8-2000", "dwell-8 step 3, 2,000 updates"),
+        ("p3-both-tasks-dwell8-3200", "dwell-8 step 3, 3,200 updates"),
+        ("p3-both-tasks-dwell8", "dwell-8 step 3, 5,600 updates"),
     ):
         record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
         s = summary(record["episodes"])

@@ -94,6 +94,22 @@ def test_prompts_state_what_to_do(make_env):
     assert env.prompt.endswith(f"on its {env.required_pass}{'rd' if env.required_pass == 3 else 'th'} pass")
 
 
+def test_physics_that_mujoco_resets_mid_step_ends_the_episode_as_a_failure(make_env):
+    """MuJoCo resets an unstable simulation (huge or NaN velocity) inside ``mj_step``; the episode
+    then ends as a failure saying so, instead of going on from the reset state."""
+    env = make_env("ButtonUnmask")
+    env.reset(3, "easy-continuous")
+    hold = env.hold_action()
+    *_, terminated, truncated, info = env.step(hold)
+    assert not (terminated or truncated) and not info["failure"]
+    env.data.qvel[:] = 1e30  # what a blown-up contact leaves
+    *_, terminated, truncated, info = env.step(hold)
+    assert terminated and not truncated and info["failure"] and not info["success"]
+    assert info["reason"].startswith("simulation unstable")
+    with pytest.raises(RuntimeError, match="finished episode"):
+        env.step(hold)
+
+
 def test_actions_are_clipped_to_the_workspace(make_env):
     env = make_env("SwingXtimes")
     env.reset(0, "easy")
