@@ -2,8 +2,8 @@
 
 Servers, all of the same checkpoint (default: the bundled one) with the same torch threads
 (``--threads`` 1; Act batches of 3 rows or more may run on every usable core where the server
-measures that faster: ``t2mem_server.act_threads``, the same chooser in both; openpi's server
-runs one request at a time, so its Acts stay on one thread):
+measures that faster: ``t2mem_server.act_threads``; openpi's server runs one request at a
+time, so its Acts, batches of one row, stay on ``--threads``):
 
 * ``openpi``: openpi's own ``WebsocketPolicyServer`` (PyPI ``openpi-server`` 0.1.0) serving it
   through ``t2mem_loadtest.openpi_peer.T2MemBasePolicy`` (an openpi ``BasePolicy``: the same

@@ -14,8 +14,8 @@ against the checkpoint's initial fast state (W0: a fresh episode's memory, never
 server has no episodes to keep it in). t2mem's control keys (``t2mem/write`` ...) are accepted and
 ignored, so both servers can take the same frames, but for ``t2mem/noise_seed``: the same initial
 noise as t2mem's Act with that seed (``t2mem_server.steps.seeded_noise``), so the two servers'
-actions can be compared exactly. Its Acts run on the torch threads t2mem's would at batch 1
-(``t2mem_server.act_threads``: ``--threads``; ``--act-threads`` only for batches of 3 rows or more).
+actions can be compared exactly. Its Acts run on ``--threads``, as t2mem's batches of one row do
+(``t2mem_server.act_threads``: only batches of 3 rows or more may run on more).
 
     python -m t2mem_loadtest.openpi_peer --ckpt checkpoints/tiny-unmask --port 8000 --preset libero
 """
@@ -34,12 +34,10 @@ from openpi_client.base_policy import BasePolicy
 
 from t2mem.checkpoint import load
 from t2mem.policy import T2MemPolicy
-from t2mem.runtime import usable_cpus
-from t2mem_server.act_threads import ActThreads, Choice
 from t2mem_server.observations import ObservationRules
 from t2mem_server.openpi_presets import PRESETS, CheckpointShapes, ObservationMap
 from t2mem_server.openpi_ws import CONTROL_KEYS
-from t2mem_server.steps import chosen_threads, seeded_noise
+from t2mem_server.steps import seeded_noise
 
 DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"
 
@@ -59,9 +57,8 @@ class T2MemBasePolicy(BasePolicy):
     denoise loop). Not thread-safe (openpi's server calls it from its event loop only).
     """
 
-    def __init__(self, policy: T2MemPolicy, preset: str = "libero", act_threads: int | None = None) -> None:
+    def __init__(self, policy: T2MemPolicy, preset: str = "libero") -> None:
         self.policy = policy
-        self.act_threads = ActThreads(torch.get_num_threads(), act_threads)
         self.mapping = ObservationMap(preset, checkpoint_shapes(policy))
         self.rules = ObservationRules.for_policy(policy)
         self.states = policy.init_states()  # W0, batch 1: never written
@@ -73,8 +70,7 @@ class T2MemBasePolicy(BasePolicy):
         batch = self.policy.prepare_checked([checked], [checked.token_ids])
         seed, cfg = obs.get("t2mem/noise_seed"), self.policy.cfg
         noise = None if seed is None else seeded_noise(int(seed), cfg.horizon, cfg.action_pad_dim)[None]
-        with chosen_threads(self.act_threads, 1, _announce):
-            result = self.policy.act(batch, self.states, noise=noise)
+        result = self.policy.act(batch, self.states, noise=noise)
         actions = result.actions[0].detach().to("cpu", torch.float32).numpy()
         return {"actions": self.mapping.actions(actions, mapped)}
 
@@ -87,10 +83,6 @@ class T2MemBasePolicy(BasePolicy):
             "cameras": self.mapping.camera_keys,
             "action_horizon": cfg.horizon,
         }
-
-
-def _announce(choice: Choice) -> None:
-    print(f"openpi-peer: {choice}", flush=True)
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -138,17 +130,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--preset", choices=sorted(PRESETS), default="libero", help="openpi request keys")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
-    p.add_argument(
-        "--act-threads",
-        type=int,
-        default=None,
-        help="Acts may run on up to this many torch threads, chosen by measurement as t2mem-serve's "
-        "(default: every usable core)",
-    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    act_threads = args.act_threads or usable_cpus()
-    adapter = T2MemBasePolicy(load(args.ckpt), args.preset, act_threads)
+    adapter = T2MemBasePolicy(load(args.ckpt), args.preset)
     warm_up(adapter, _warm_up_frame(adapter))
     print(f"openpi-peer: {adapter.mapping.describe()} on {args.host}:{args.port}", flush=True)
     WebsocketPolicyServer(
