@@ -16,6 +16,8 @@ episode in chronological order, each a ``Step``:
                            == 0`` (where the deployed policy is queried) plus k others drawn at
                            random. Frames that neither write nor carry loss, and writes after the
                            last supervised frame, cannot change the loss and are left out.
+                           Execution frame 0 (the first chunk) carries loss weight
+                           ``first_chunk_weight`` (1: as any other supervised frame).
 
 All sequences of a batch are padded to the same number of steps with inert steps (no write,
 zero loss weight). Everything random is drawn from a generator the caller seeds, so a batch is a
@@ -69,6 +71,7 @@ class Step:
     frame: Frame
     write: bool
     loss: bool  # supervised (execution frames only)
+    weight: float = 1.0  # the frame's loss weight within its sequence (when supervised)
 
 
 @dataclass(frozen=True)
@@ -80,6 +83,7 @@ class Schedule:
     write_stride: int = 16
     execution_horizon: int = 32
     loss_frames: int | None = None  # None: every valid execution frame
+    first_chunk_weight: float = 1.0  # loss weight of execution frame 0 relative to the others
 
 
 def demo_indices(n_frames: int, stride: int, offset: int) -> list[int]:
@@ -110,7 +114,8 @@ def sequence_plan(
     last = max(supervised)  # a write at or after the last supervised read cannot change the loss
     writes = {w for w in writes if w < last}
     for t in sorted(supervised | writes):
-        steps.append(Step(Frame(e, t, False), write=t in writes, loss=t in supervised))
+        weight = schedule.first_chunk_weight if t == 0 else 1.0
+        steps.append(Step(Frame(e, t, False), write=t in writes, loss=t in supervised, weight=weight))
     return steps
 
 
@@ -211,7 +216,7 @@ class StepInputs:
     obs: Observation
     actions: torch.Tensor | None  # [B,H,action_pad_dim] normalized, None if no row is supervised
     valid: torch.Tensor | None  # [B,H,action_pad_dim] bool
-    weight: torch.Tensor  # [B] float, 1 for supervised rows
+    weight: torch.Tensor  # [B] float: the step's loss weight for supervised rows, 0 for the others
     write: torch.Tensor  # [B] bool
     noise: torch.Tensor  # [B,H,action_pad_dim]
     tau: torch.Tensor  # [B]
@@ -233,7 +238,7 @@ def step_inputs(
             for s in steps
         ]
     )
-    weight = torch.tensor([float(s.loss) for s in steps], device=policy.device)
+    weight = torch.tensor([s.weight if s.loss else 0.0 for s in steps], device=policy.device)
     write = torch.tensor([s.write for s in steps], device=policy.device)
     actions = valid = None
     if any(s.loss for s in steps):

@@ -77,3 +77,15 @@ def test_demo_view_frames_pair_a_prefix_frame_with_the_first_chunk(synthetic_dat
     assert valid.sum() == eps[f.episode].steps
     plain = batches.sample_frames(eps, 400, np.random.default_rng(0))
     assert not any(f.demo for f in plain)
+
+
+def test_first_chunk_weight_marks_execution_frame_zero_only(synthetic_data: Path):
+    eps = data.load(synthetic_data).episodes
+    sched = Schedule(demo_stride=4, demo_offset=2, write_stride=4, first_chunk_weight=5.0)
+    plan = batches.sequence_plan(eps, 0, sched, np.random.default_rng(0))
+    weighted = [(s.frame.index, s.frame.demo) for s in plan if s.weight != 1.0]
+    assert weighted == [(0, False)] and plan[[s.frame.demo for s in plan].index(False)].weight == 5.0
+    plain = batches.sequence_plan(
+        eps, 0, Schedule(demo_stride=4, demo_offset=2, write_stride=4), np.random.default_rng(0)
+    )
+    assert [s.frame for s in plain] == [s.frame for s in plan] and all(s.weight == 1.0 for s in plain)

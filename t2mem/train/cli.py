@@ -150,10 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     dist_info, device = init_distributed(args.device)
     try:
-        r = recipe.get_recipe(
-            args.recipe or (args.config if args.config in recipe.names() else "paper"),
-            **recipe.parse_overrides(args.overrides),
-        )
+        overrides = recipe.parse_overrides(args.overrides)
         feature_map = None
         if args.lerobot_map is not None:
             from t2mem.train.lerobot import FeatureMap
@@ -189,6 +186,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             "--model-set out to train with the checkpoint's",
             file=sys.stderr,
         )
+        return 2
+    try:  # the config's own recipe (``--init``'s when it gives the config)
+        r = recipe.get_recipe(
+            args.recipe or (cfg.name if cfg.name in recipe.names() else "paper"), **overrides
+        )
+    except (ValueError, KeyError) as err:
+        print(f"t2mem-train: {err}", file=sys.stderr)
         return 2
     for part in parts:
         misfit = data_misfit(cfg, part.manifest)

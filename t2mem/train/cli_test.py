@@ -5,6 +5,7 @@ takes a LeRobot dataset, ``--lerobot-map`` says which of its features are what (
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -42,6 +43,17 @@ def test_init_applies_under_resume_until_a_state_exists(synthetic_data: Path, tm
     # ... and the policy moved from it (not a fresh random init: that would differ everywhere)
     moved = [k for k in a if not (a[k] == b[k]).all()]
     assert moved and not set(moved) & set(memory)
+
+
+def test_recipe_defaults_to_the_init_checkpoints_config(synthetic_data: Path, tmp_path: Path):
+    """Without --config and --recipe, a run from a tiny checkpoint trains the tiny recipe (not
+    the paper's, whose VLM LoRA and learning rates are for a pretrained reference model)."""
+    first, second = tmp_path / "first", tmp_path / "second"
+    run_cli("--data", str(synthetic_data), "--out", str(first), *BASE)
+    one = ["--set", "stage1_updates=1", "--set", "stage1_batch=4", "--set", "cycles=0"]
+    run_cli("--data", str(synthetic_data), "--out", str(second), "--init", str(first), *one, config=None)
+    info = json.loads((second / "training.json").read_text())
+    assert info["recipe"]["name"] == "tiny" and info["recipe"]["vlm_lora_rank"] == 0
 
 
 def test_init_from_an_imported_pi05_takes_its_config_and_tokenizer(synthetic_data: Path, tmp_path: Path):

@@ -7,7 +7,8 @@
   2. traverse the steps in order; at each, read the memory and, for supervised rows, accumulate
      the masked flow-matching loss of the expert chunk (``T2MemPolicy.loss``);
   3. at scheduled writes, update the rows' states from the same observation (after the read);
-  4. return the mean over rows of each row's mean loss over its supervised frames.
+  4. return the mean over rows of each row's mean loss over its supervised frames, weighted
+     by each step's weight (``Step.weight``: the first chunk's ``first_chunk_weight``).
 
 Backpropagating the result reaches the current reads and, through the state recurrence, every
 earlier write (its K, V, the projections, rho and W0): backpropagation through the sequence.

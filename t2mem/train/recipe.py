@@ -30,6 +30,7 @@ after the fields.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass
 from typing import Any
@@ -79,6 +80,7 @@ class Recipe:
     write_stride: int = 16
     execution_horizon: int = 32
     loss_frames: int | None = None  # None: every valid execution frame
+    first_chunk_weight: float = 1.0  # Stage 2 loss weight of execution frame 0 (the first chunk)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -87,6 +89,10 @@ class Recipe:
         for f in ("stage1_batch", "sequence_batch", "demo_stride", "write_stride", "execution_horizon"):
             if getattr(self, f) < 1:
                 raise ValueError(f"{f}: expected >= 1, got {getattr(self, f)}")
+        if not (self.first_chunk_weight > 0 and math.isfinite(self.first_chunk_weight)):
+            raise ValueError(
+                f"first_chunk_weight: expected a finite number > 0, got {self.first_chunk_weight}"
+            )
         if self.demo_offset is not None and not 0 <= self.demo_offset:
             raise ValueError(f"demo_offset: expected >= 0 or None, got {self.demo_offset}")
         self.lora()  # validates rank and targets

@@ -167,6 +167,7 @@ class Trainer:
             write_stride=recipe.write_stride,
             execution_horizon=recipe.execution_horizon,
             loss_frames=recipe.loss_frames,
+            first_chunk_weight=recipe.first_chunk_weight,
         )
         self.update = 0
         self.optimizers: dict[str, torch.optim.Optimizer] = {}

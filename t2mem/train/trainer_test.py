@@ -275,3 +275,30 @@ def test_probe_compares_memory_with_writes_disabled(dataset, tmp_path):
     assert set(first) == {"probe_memory", "probe_no_writes", "probe_view"}
     assert first["probe_memory"] != first["probe_no_writes"]  # the writes reach the first chunk
     assert trainer.probe() == first  # a fixed batch: the same numbers until the weights change
+
+
+def test_first_chunk_weight_makes_the_loss_a_weighted_mean_over_frames(dataset):
+    """Each row's loss is sum(w_t * l_t) / sum(w_t) over its supervised frames: with weight 3 on
+    frame 0 and 1 on frame 5, that of the per-frame losses measured alone (memory-free, so the
+    frames are independent)."""
+    policy = make_policy(dataset)
+    eps = dataset.episodes
+    c = policy.cfg
+    g = torch.Generator().manual_seed(0)
+    noise = torch.randn(2, c.horizon, c.action_pad_dim, generator=g)
+    tau = torch.full((2,), 0.5)
+    objective = Objective(policy)
+    rows = [
+        [Step(Frame(i, t, False), write=False, loss=True, weight=w) for i in range(2)]
+        for t, w in ((0, 3.0), (5, 1.0))
+    ]
+    with torch.no_grad():
+        alone = [
+            float(objective([batches.step_inputs(policy, eps, r, noise, tau)], memory=False)[0]) for r in rows
+        ]
+        both = float(
+            objective([batches.step_inputs(policy, eps, r, noise, tau) for r in rows], memory=False)[0]
+        )
+    assert alone[0] != pytest.approx(alone[1], rel=1e-3)  # otherwise any weighting would pass
+    assert both == pytest.approx((3.0 * alone[0] + alone[1]) / 4.0, rel=1e-5)
+    assert both != pytest.approx((alone[0] + alone[1]) / 2.0, rel=1e-4)
