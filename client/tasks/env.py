@@ -198,7 +198,7 @@ class MemoryTaskEnv(ABC):
         self._done = True
         self._mocap_pos = np.array(scene.GRIPPER_HOME)
         self._mocap_yaw = 0.0
-        self._driven: dict[int, np.ndarray] = {}
+        self._driven: dict[int, tuple[int, np.ndarray]] = {}  # qpos address -> (dof address, pose)
         self._pressed = np.zeros(0, dtype=bool)
         self._new_presses = np.zeros(0, dtype=bool)
         self.episode_layout: dict[str, Any] = {}  # layout_params() of the current episode
@@ -377,9 +377,13 @@ class MemoryTaskEnv(ABC):
         return abs(data.time - expected) < model.opt.timestep / 2
 
     def _apply_driven_poses(self) -> None:
+        """Driven bodies are kinematic: their pose is set and their velocity held at zero, so
+        that neither gravity nor a contact (the gripper pushing a hovering cup) builds up a
+        velocity that the next substep's contacts turn into a huge force."""
         data = self.data
-        for qpos_adr, pose in self._driven.items():
+        for qpos_adr, (dof_adr, pose) in self._driven.items():
             data.qpos[qpos_adr : qpos_adr + 7] = pose
+            data.qvel[dof_adr : dof_adr + 6] = 0.0
 
     def _update_buttons(self) -> None:
         depths = -self.data.qpos[self.index.button_qpos]
@@ -390,7 +394,7 @@ class MemoryTaskEnv(ABC):
     def drive(self, body: FreeBody, pos: np.ndarray) -> None:
         """Holds ``body`` kinematically at ``pos`` (upright) until :meth:`release`, every substep."""
         pose = np.concatenate([pos, yaw_quat(0.0)])
-        self._driven[body.qpos] = pose
+        self._driven[body.qpos] = (body.dof, pose)
         self.set_free_pose(body, pos)
 
     def release(self, body: FreeBody) -> None:

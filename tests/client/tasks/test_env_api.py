@@ -110,6 +110,31 @@ def test_physics_that_mujoco_resets_mid_step_ends_the_episode_as_a_failure(make_
         env.step(hold)
 
 
+def test_a_gripper_pushing_a_hovering_cup_keeps_the_physics_stable(make_env):
+    """ButtonUnmask's cups hover, driven kinematically, until the press: the gripper knocking one
+    from the side again and again (what a policy that has not pressed does) must neither give
+    the cup a velocity nor blow the physics up (with only their poses set, driven bodies gathered
+    velocity from gravity and contacts, and this push made MuJoCo reset the physics at step 26)."""
+    env = make_env("ButtonUnmask")
+    env.reset(3, "easy-continuous")
+    x, y = env.cup_xy(0)
+    touching = 0
+    for k in range(150):
+        side = 0.08 if (k // 8) % 2 == 0 else 0.0
+        *_, terminated, truncated, info = env.step(np.array([x + side, y, 0.23, 0.0, -1.0]))
+        assert not (terminated or truncated), f"step {k}: {info['reason']}"
+        m, d = env.model, env.data
+        bodies = [
+            (m.body(m.geom_bodyid[c.geom1]).name, m.body(m.geom_bodyid[c.geom2]).name)
+            for c in d.contact[: d.ncon]
+        ]
+        touching += any(
+            "cup0" in pair and any(b.startswith(("gripper", "finger")) for b in pair) for pair in bodies
+        )
+    assert touching > 10  # the push did reach the cup
+    assert np.abs(env.data.qvel).max() < 0.01  # nothing moves fast: the hovering cups none at all
+
+
 def test_actions_are_clipped_to_the_workspace(make_env):
     env = make_env("SwingXtimes")
     env.reset(0, "easy")
