@@ -19,7 +19,8 @@ prompt); gRPC robots send the same observation as ``ActRequest``s (a sync stub p
 block is one server and one N: every robot connects (a new episode), makes one warm-up call, then
 all start together and make their share of ``--calls`` timed calls. Rounds alternate the servers
 block by block (their order rotated each round), so every ratio compares round trips taken under
-the same minutes of the machine's load.
+the same minutes of the machine's load. Before the rounds every server runs one untimed block at
+every robot count (``warm_up_blocks``), so that the rounds time servers past their start-up.
 
 Twice for t2mem: writes off (``t2mem/write: false`` in every frame, ``write=False`` on gRPC: the
 same compute as openpi's server) and memory on (every Act's write lands after its reply, before
@@ -86,7 +87,8 @@ class PeersConfig:
     ``rounds`` alternating rounds; ``lone_slices``: at 1 robot each server's block of a round is
     cut into this many blocks, alternated in turn (one robot's round trips need no ramp, and the
     speed of a shared machine drifts within the seconds a 64-call block takes); images
-    ``(width, height)``."""
+    ``(width, height)``; ``warmup_calls``: per robot in the untimed block of every server and
+    robot count that comes before the rounds (``warm_up_blocks``)."""
 
     robots: tuple[int, ...] = ROBOTS
     calls: int = 64
@@ -99,6 +101,7 @@ class PeersConfig:
     droid_robots: tuple[int, ...] = (1, 4)
     droid_calls: int = 12
     stage_repeats: int = 7
+    warmup_calls: int = 8
 
 
 VARIANTS = {
@@ -114,6 +117,7 @@ VARIANTS = {
         droid_robots=(1,),
         droid_calls=2,
         stage_repeats=1,
+        warmup_calls=1,
     ),
 }
 
@@ -492,6 +496,19 @@ class Peer:
                 process.wait()
 
 
+def warm_up_blocks(
+    names: Sequence[str], robots: Sequence[int], cfg: PeersConfig
+) -> list[tuple[int, str, int]]:
+    """The untimed blocks before the rounds, as (robots, server name, calls per robot): every server
+    at every robot count once. A server's first batches of each size are not its steady state:
+    t2mem's Act-threads chooser runs a size class's first batches on both thread counts
+    (``t2mem_server.act_threads``), and at 8 robots one batch is 8 round trips, so a few of them
+    on the slower count would set a p99 over a few hundred calls."""
+    if cfg.warmup_calls < 1:
+        return []
+    return [(n, name, cfg.warmup_calls) for n in robots for name in names]
+
+
 def _healthy(url: str) -> bool:
     try:
         return httpx.get(url, timeout=1.0).status_code == 200
@@ -592,14 +609,20 @@ def sweep(
     blocks: dict[tuple[str, int], list[Block]] = {}
     probes: dict[tuple[str, int], list[float]] = {}
     by_name = {name: (server, write) for name, server, write in lines}
-    for r, n, s, name, each in block_sequence(list(by_name), robots, cfg, calls):
+
+    def maker(name: str, n: int, tag: str) -> Callable[[int], Robot]:
         server, write = by_name[name]
 
-        def frame_of(i: int, write: bool = write) -> dict[str, Any]:
+        def frame_of(i: int) -> dict[str, Any]:
             return frame(i, size[0], size[1], served.state_dim, write)
 
-        tag = f"{name}-{n}-{r}-{s}".replace(" ", "")
-        make = robot_maker(served, server, frame_of, write, tag)
+        return robot_maker(served, server, frame_of, write, tag.replace(" ", ""))
+
+    for n, name, each in warm_up_blocks(list(by_name), robots, cfg):
+        run_block(maker(name, n, f"{name}-{n}-warm"), n, each)  # untimed
+    for r, n, s, name, each in block_sequence(list(by_name), robots, cfg, calls):
+        server = by_name[name][0]
+        make = maker(name, n, f"{name}-{n}-{r}-{s}")
         if health:
             port = served.peer_port if server == PEER else served.ws_port
             with HealthProbe(f"http://127.0.0.1:{port}/healthz").running() as probe:

@@ -19,8 +19,13 @@ other option around it (the class's batches just before and after): its time per
 geometric mean cancels a steady drift. Each such sandwich gives a ratio, ``more``'s time per row
 over ``fewer``'s. A class first alternates the two options (``probes`` ratios), then runs
 ``more`` once the median of its latest ``window`` ratios is at most ``gain``, goes back to
-``fewer`` once it is at least 1, and keeps its choice in between; every ``reprobe_every`` batches
-it runs the other option once (one more sandwich). Actions do not depend on the threads.
+``fewer`` once it is at least 1, and keeps its choice in between. To follow a changed load it
+runs the other option once (one more sandwich) ``reprobe_every`` batches after a choice, then
+after twice as many each time the choice holds, up to every ``reprobe_max`` batches (back to
+``reprobe_every`` when the choice changes): a re-probe is a batch on the slower option, and at
+8 rows a batch is 8 round trips that share its time, so one in 128 batches would put 0.8% of
+the round trips at the slower option's time, a p99 set by re-probes; at 1024, 0.1%. Actions do
+not depend on the threads.
 
 The caller switches with ``torch.set_num_threads`` around the batch (``t2mem_server.steps``).
 That count is process-wide: torch gives each thread its count at the thread's first parallel op,
@@ -41,7 +46,8 @@ from dataclasses import dataclass, field
 
 FROM_ROWS = 3  # smaller batches always run on ``fewer`` threads
 PROBES = 3  # ratios before a class has a choice
-REPROBE_EVERY = 128  # batches of a class between two runs of its other option (under 1% of them)
+REPROBE_EVERY = 128  # batches of a class from a choice to the first run of its other option
+REPROBE_MAX = 1024  # the interval doubles each time a re-probe leaves the choice, up to this
 GAIN = 0.9  # more threads are chosen at a median ratio of at most this, left at 1 or more
 WINDOW = 7  # the latest ratios of a class that its median is taken over
 
@@ -83,6 +89,7 @@ class _Class:
     recent: deque[tuple[int, float]]  # the class's latest 3 batches: (threads, seconds per row)
     chosen: int | None = None
     since_probe: int = 0
+    interval: int = REPROBE_EVERY  # batches from the last choice or re-probe to the next re-probe
 
 
 @dataclass
@@ -94,6 +101,7 @@ class ActThreads:
     from_rows: int = FROM_ROWS
     probes: int = PROBES
     reprobe_every: int = REPROBE_EVERY
+    reprobe_max: int = REPROBE_MAX
     gain: float = GAIN
     window: int = WINDOW
     _classes: dict[int, _Class] = field(default_factory=dict, init=False, repr=False)
@@ -106,12 +114,13 @@ class ActThreads:
             or self.probes < 1
             or self.window < self.probes
             or self.reprobe_every < 1
+            or self.reprobe_max < self.reprobe_every
             or not 0 < self.gain < 1
         ):
             raise ValueError(
                 "expected from_rows >= 1, probes >= 1, window >= probes, reprobe_every >= 1, "
-                f"0 < gain < 1; got {self.from_rows}, {self.probes}, {self.window}, "
-                f"{self.reprobe_every}, {self.gain}"
+                f"reprobe_max >= reprobe_every, 0 < gain < 1; got {self.from_rows}, {self.probes}, "
+                f"{self.window}, {self.reprobe_every}, {self.reprobe_max}, {self.gain}"
             )
         if self.more is not None and self.more <= self.fewer:
             self.more = None
@@ -128,9 +137,9 @@ class ActThreads:
         if c.chosen is None:  # probing: the other option than the class's last batch
             return self.more if c.recent and c.recent[-1][0] == self.fewer else self.fewer
         c.since_probe += 1
-        if c.since_probe < self.reprobe_every:
+        if c.since_probe < c.interval:
             return c.chosen
-        c.since_probe = 0
+        c.since_probe, c.interval = 0, min(2 * c.interval, self.reprobe_max)
         return self.fewer if c.chosen == self.more else self.more
 
     def record(self, rows: int, threads: int, seconds: float) -> Choice | None:
@@ -159,7 +168,7 @@ class ActThreads:
             best = c.chosen
         if best == c.chosen:
             return None
-        c.chosen, c.since_probe = best, 0
+        c.chosen, c.since_probe, c.interval = best, 0, self.reprobe_every
         return Choice(class_label(size_class(rows)), best, self.fewer, self.more, ratio)
 
     def chosen(self) -> dict[str, int]:
@@ -169,5 +178,5 @@ class ActThreads:
     def _class(self, rows: int) -> _Class:
         k = size_class(rows)
         if k not in self._classes:
-            self._classes[k] = _Class(deque(maxlen=self.window), deque(maxlen=3))
+            self._classes[k] = _Class(deque(maxlen=self.window), deque(maxlen=3), interval=self.reprobe_every)
         return self._classes[k]

@@ -72,6 +72,13 @@ def test_block_sequence_alternates_the_servers_slice_by_slice():
             assert sum(e for _, m, _, x, e in seq if m == n and x == name) == per_robot
 
 
+def test_every_server_warms_up_once_at_every_robot_count_before_the_rounds():
+    cfg = bp.PeersConfig(warmup_calls=8)
+    assert bp.warm_up_blocks(["a", "b"], (1, 8), cfg) == [(1, "a", 8), (1, "b", 8), (8, "a", 8), (8, "b", 8)]
+    assert bp.warm_up_blocks(["a"], (1, 8), bp.PeersConfig(warmup_calls=0)) == []
+    assert bp.VARIANTS["default"].warmup_calls >= 8  # a size class's probing runs within the warm-up
+
+
 @pytest.mark.parametrize("preset", ["libero", "droid"])
 @pytest.mark.parametrize("write", [True, False])
 def test_frames_are_what_t2mems_openpi_port_maps_to_the_grpc_observation(policy, preset, write):

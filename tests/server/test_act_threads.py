@@ -59,7 +59,7 @@ def test_more_threads_need_the_gain_and_a_choice_holds_in_between():
     assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.044}, 5) and chooser.chosen() == {"3-4": 2}
     assert _run(chooser := ActThreads(1, 2), 4, {1: FAST, 2: SLOW}, 5) and chooser.chosen() == {"3-4": 1}
     # chosen at a 0.8 ratio; the load moves it to 0.95: 2 threads stay; past 1: back to 1 thread
-    chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=2)
+    chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=2, reprobe_max=2)
     _run(chooser, 8, {1: 0.050, 2: 0.040}, 3)
     assert chooser.chosen() == {"5-8": 2}
     _run(chooser, 8, {1: 0.050, 2: 0.0475}, 8)
@@ -87,7 +87,7 @@ def test_size_classes_choose_apart_and_compare_time_per_row():
 
 
 def test_a_reprobe_every_n_batches_follows_a_changed_load():
-    chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=4)
+    chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=4, reprobe_max=4)
     _run(chooser, 8, {1: SLOW, 2: FAST}, 3)
     assert chooser.chosen() == {"5-8": 2}
     assert _run(chooser, 8, {1: SLOW, 2: FAST}, 8) == [2, 2, 2, 1, 2, 2, 2, 1]  # one batch in four
@@ -100,6 +100,23 @@ def test_a_reprobe_every_n_batches_follows_a_changed_load():
     assert (choice.rows, choice.threads, choice.fewer, choice.more) == ("5-8", 1, 1, 2)
     assert choice.ratio == pytest.approx(2.0) and "1 torch threads" in str(choice)
     assert _run(chooser, 8, {1: 0.010, 2: FAST}, 3) == [1, 1, 1]
+
+
+def test_reprobes_back_off_while_the_choice_holds_and_restart_when_it_changes():
+    """Re-probes 4, 8, 16, then every 16 batches while two threads stay faster; once one thread is
+    the faster, the new choice re-probes 4 batches later again."""
+    chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=4, reprobe_max=16)
+    _run(chooser, 8, {1: SLOW, 2: FAST}, 3)
+    assert chooser.chosen() == {"5-8": 2}
+    ran = _run(chooser, 8, {1: SLOW, 2: FAST}, 60)
+    assert [i + 1 for i, t in enumerate(ran) if t == 1] == [4, 12, 28, 44, 60]
+    assert chooser.chosen() == {"5-8": 2}
+    # one thread is now the faster: the re-probe 16 batches on, its sandwich's closing batch
+    # brings the choice, then re-probes 4 and 8 batches after it
+    ran = _run(chooser, 8, {1: 0.010, 2: FAST}, 30)
+    assert chooser.chosen() == {"5-8": 1}
+    assert [i + 1 for i, t in enumerate(ran) if t == 1][:1] == [16] and ran[16] == 2
+    assert [i + 1 for i, t in enumerate(ran[17:], 17) if t == 2] == [21, 29]
 
 
 def test_one_option_is_no_choice():
@@ -119,6 +136,7 @@ def test_one_option_is_no_choice():
         lambda: ActThreads(1, 2, probes=4, window=3),
         lambda: ActThreads(1, 2, gain=1.0),
         lambda: ActThreads(1, 2, reprobe_every=0),
+        lambda: ActThreads(1, 2, reprobe_every=8, reprobe_max=4),
         lambda: ActThreads(1, 2).record(1, 3, 0.1),
         lambda: ActThreads(1, 2).record(1, 1, float("nan")),
         lambda: size_class(0),
