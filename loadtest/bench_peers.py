@@ -17,7 +17,8 @@ most a robot can ask). Robots of the openpi port are the real ``openpi_client`` 
 ``WebsocketClientPolicy`` sending LIBERO frames (two ``--image`` uint8 cameras, a float64 state, a
 prompt); gRPC robots send the same observation as ``ActRequest``s (a sync stub per robot). A
 block is one server and one N: every robot connects (a new episode), makes one warm-up call, then
-all start together and make their share of ``--calls`` timed calls. Rounds alternate the servers
+all start together, make one untimed call (the herd of the start, ``run_block``) and their share
+of ``--calls`` timed calls. Rounds alternate the servers
 block by block (their order rotated each round), so every ratio compares round trips taken under
 the same minutes of the machine's load. Before the rounds every server runs one untimed block at
 every robot count (``warm_up_blocks``), so that the rounds time servers past their start-up.
@@ -380,14 +381,22 @@ class GrpcRobot:
         self.channel.close()
 
 
-def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmup: int = 1) -> Block:
-    """``robots`` threads, each ``make_robot(i)``: ``warmup`` calls, then (all together) ``calls``
-    timed calls back to back. A robot's failure is raised here after every thread has stopped."""
+def run_block(
+    make_robot: Callable[[int], Robot], robots: int, calls: int, warmup: int = 1, settle: int = 1
+) -> Block:
+    """``robots`` threads, each ``make_robot(i)``: ``warmup`` calls, then, all released together,
+    ``settle`` untimed calls and ``calls`` timed calls back to back. The settle calls take the
+    herd of the release: robots that start at the same instant reach a batching server one by
+    one, its first batch goes with whoever is there and the rest wait for it (4 blocks of 8 gRPC
+    robots x 36 calls on t2mem-serve, bundled checkpoint, 2-core AMD EPYC Zen 4: 22 of the 23
+    slowest round trips, the slowest 2%, were a robot's first after the release); that is a
+    start-up, not the steady load a block times. The block's wall time is the robots' mean span
+    of timed calls. A robot's failure is raised here after every thread has stopped."""
     ready = threading.Barrier(robots + 1)
     go = threading.Barrier(robots + 1)
     times: list[list[float]] = [[] for _ in range(robots)]
     served: list[list[tuple[float, float]]] = [[] for _ in range(robots)]
-    ends = [0.0] * robots
+    spans = [0.0] * robots
     errors: list[BaseException] = []
 
     def robot(i: int) -> None:
@@ -402,6 +411,9 @@ def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmu
         go.wait()
         try:
             if bot is not None and not errors:
+                for _ in range(settle):
+                    bot.act()
+                start = time.perf_counter()
                 for _ in range(calls):
                     t = time.perf_counter()
                     inside = bot.act()
@@ -409,7 +421,7 @@ def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmu
                     times[i].append(rtt)
                     if inside is not None:
                         served[i].append((rtt, inside))
-            ends[i] = time.perf_counter()
+                spans[i] = time.perf_counter() - start
             if bot is not None:
                 bot.close()
         except BaseException as exc:
@@ -419,13 +431,12 @@ def run_block(make_robot: Callable[[int], Robot], robots: int, calls: int, warmu
     for t in threads:
         t.start()
     ready.wait()
-    started = time.perf_counter()
     go.wait()
     for t in threads:
         t.join()
     if errors:
         raise errors[0]
-    return Block([x for ts in times for x in ts], max(ends) - started, [p for ps in served for p in ps])
+    return Block([x for ts in times for x in ts], statistics.fmean(spans), [p for ps in served for p in ps])
 
 
 @dataclass

@@ -22,9 +22,13 @@ over ``fewer``'s. A class first alternates the two options (``probes`` ratios), 
 ``fewer`` once it is at least 1, and keeps its choice in between. To follow a changed load it
 runs the other option once (one more sandwich) ``reprobe_every`` batches after a choice, then
 after twice as many each time the choice holds, up to every ``reprobe_max`` batches (back to
-``reprobe_every`` when the choice changes): a re-probe is a batch on the slower option, and at
-8 rows a batch is 8 round trips that share its time, so one in 128 batches would put 0.8% of
-the round trips at the slower option's time, a p99 set by re-probes; at 1024, 0.1%. Actions do
+``reprobe_every`` when the choice changes). A re-probe is a batch on the slower option, and a
+batch of 8 rows is 8 round trips that share its time, and delays the batch after it: with 8
+gRPC robots on the bundled checkpoint (2-core AMD EPYC Zen 4), the re-probe batch computed in
+170 ms against a median of 104, and its 8 round trips and the next batch's, queued behind it,
+were the slowest 2% of 1,152 calls (p99 1.56x the p50). One re-probe in 128 batches would put
+0.8% of the round trips there, a p99 set by re-probes; from 512 on, 0.2% or less, and a choice
+still follows a changed load within about a minute at 8 robots (9 batches a second). Actions do
 not depend on the threads.
 
 The caller switches with ``torch.set_num_threads`` around the batch (``t2mem_server.steps``).
@@ -46,8 +50,8 @@ from dataclasses import dataclass, field
 
 FROM_ROWS = 3  # smaller batches always run on ``fewer`` threads
 PROBES = 3  # ratios before a class has a choice
-REPROBE_EVERY = 128  # batches of a class from a choice to the first run of its other option
-REPROBE_MAX = 1024  # the interval doubles each time a re-probe leaves the choice, up to this
+REPROBE_EVERY = 512  # batches of a class from a choice to the first run of its other option
+REPROBE_MAX = 4096  # the interval doubles each time a re-probe leaves the choice, up to this
 GAIN = 0.9  # more threads are chosen at a median ratio of at most this, left at 1 or more
 WINDOW = 7  # the latest ratios of a class that its median is taken over
 

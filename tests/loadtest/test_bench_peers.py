@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import numpy as np
 import pytest
@@ -166,10 +167,14 @@ def test_stage_where_follows_the_off_loop_thresholds():
 
 
 class _Counting:
-    def __init__(self, fail_on: int | None = None, inside_ms: float | None = None) -> None:
+    def __init__(
+        self, fail_on: int | None = None, inside_ms: float | None = None, delay_s: float = 0.0
+    ) -> None:
         self.calls, self.closed, self.fail_on, self.inside_ms = 0, False, fail_on, inside_ms
+        self.delay_s = delay_s
 
     def act(self) -> float | None:
+        time.sleep(self.delay_s)
         self.calls += 1
         if self.calls == self.fail_on:
             raise RuntimeError("robot failed")
@@ -180,10 +185,12 @@ class _Counting:
 
 
 def test_run_block_times_every_robots_calls_after_its_warm_up():
-    robots = [_Counting() for _ in range(3)]
+    robots = [_Counting(delay_s=0.005) for _ in range(3)]
     block = bp.run_block(lambda i: robots[i], 3, calls=4, warmup=2)
     assert len(block.latencies_ms) == 12 and block.elapsed_s > 0
-    assert [r.calls for r in robots] == [6, 6, 6] and all(r.closed for r in robots)
+    assert [r.calls for r in robots] == [7, 7, 7] and all(r.closed for r in robots)  # + 1 settle call
+    assert block.elapsed_s < sum(block.latencies_ms) / 1e3  # a robot's span, not the three's sum
+    assert len(bp.run_block(lambda i: _Counting(), 2, calls=3, settle=0).latencies_ms) == 6
     assert block.served_ms == []  # no robot told the server's time
     told = bp.run_block(lambda i: _Counting(inside_ms=0.0), 2, calls=3)
     assert len(told.served_ms) == 6 and all(rtt >= inside == 0.0 for rtt, inside in told.served_ms)
