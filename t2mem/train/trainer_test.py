@@ -170,13 +170,16 @@ def test_a_few_updates_lower_the_loss(dataset, tmp_path):
     assert loss() < 0.5 * first
 
 
-def test_gradients_reach_w0_and_rho_through_writes(dataset):
+def two_rows(dataset) -> tuple[T2MemPolicy, list, torch.Tensor, torch.Tensor]:
+    """A perturbed policy, the episodes, and fixed noise and flow times for 2 rows."""
     policy = make_policy(dataset)
-    eps = dataset.episodes
     c = policy.cfg
-    g = torch.Generator().manual_seed(0)
-    noise = torch.randn(2, c.horizon, c.action_pad_dim, generator=g)
-    tau = torch.full((2,), 0.5)
+    noise = torch.randn(2, c.horizon, c.action_pad_dim, generator=torch.Generator().manual_seed(0))
+    return policy, dataset.episodes, noise, torch.full((2,), 0.5)
+
+
+def test_gradients_reach_w0_and_rho_through_writes(dataset):
+    policy, eps, noise, tau = two_rows(dataset)
     demo = [Step(Frame(i, 2, True), write=True, loss=False) for i in range(2)]
     act = [Step(Frame(i, 0, False), write=False, loss=True) for i in range(2)]
 
@@ -281,12 +284,7 @@ def test_first_chunk_weight_makes_the_loss_a_weighted_mean_over_frames(dataset):
     """Each row's loss is sum(w_t * l_t) / sum(w_t) over its supervised frames: with weight 3 on
     frame 0 and 1 on frame 5, that of the per-frame losses measured alone (memory-free, so the
     frames are independent)."""
-    policy = make_policy(dataset)
-    eps = dataset.episodes
-    c = policy.cfg
-    g = torch.Generator().manual_seed(0)
-    noise = torch.randn(2, c.horizon, c.action_pad_dim, generator=g)
-    tau = torch.full((2,), 0.5)
+    policy, eps, noise, tau = two_rows(dataset)
     objective = Objective(policy)
     rows = [
         [Step(Frame(i, t, False), write=False, loss=True, weight=w) for i in range(2)]
