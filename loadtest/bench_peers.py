@@ -545,28 +545,33 @@ class Served:
     state_dim: int
     logs: Mapping[str, Sequence[str]]  # server name -> its output lines so far
 
-    def act_threads(self) -> dict[str, dict[str, int]]:
-        """Per server, the torch threads its Act batches of each size class run on now (rows -> threads)."""
+    def act_threads(self) -> dict[str, dict[str, list[int]]]:
+        """Per server, the torch threads its Act batches of each size class were chosen to run on,
+        in the order chosen (rows -> threads, first to last)."""
         return {name: chosen_act_threads(lines) for name, lines in self.logs.items()}
 
 
 CHOICE = re.compile(r"Act batches of (\S+) rows: (\d+) torch threads")
 
 
-def act_threads_line(chosen: Mapping[str, Mapping[str, int]]) -> str:
-    """``{server: {rows: threads}}`` as one line of the report."""
+def act_threads_line(chosen: Mapping[str, Mapping[str, Sequence[int]]]) -> str:
+    """``{server: {rows: [threads, ...]}}`` as one line of the report: "5-8: 1 then 2"."""
     return "; ".join(
-        f"{name} " + (", ".join(f"{rows}: {n}" for rows, n in by_rows.items()) or "none chosen")
+        f"{name} "
+        + (
+            ", ".join(f"{rows}: " + " then ".join(map(str, n)) for rows, n in by_rows.items())
+            or "none chosen"
+        )
         for name, by_rows in chosen.items()
     )
 
 
-def chosen_act_threads(lines: Iterable[str]) -> dict[str, int]:
-    """The latest choice per size class in a server's output (``t2mem_server.act_threads.Choice``)."""
-    chosen: dict[str, int] = {}
+def chosen_act_threads(lines: Iterable[str]) -> dict[str, list[int]]:
+    """Each size class's choices in a server's output, in order (``t2mem_server.act_threads.Choice``)."""
+    chosen: dict[str, list[int]] = {}
     for line in list(lines):
         if match := CHOICE.search(line):
-            chosen[match[1]] = int(match[2])
+            chosen.setdefault(match[1], []).append(int(match[2]))
     return chosen
 
 
@@ -865,7 +870,7 @@ def main(argv: list[str] | None = None) -> None:
         + "; ".join(
             f"{k}: p50 {v['p50']:.2f}x, calls/s {v['throughput']:.2f}x" for k, v in memory_cost.items()
         ),
-        "- torch threads of the Act batches at the end, measured per batch size (rows: threads): "
+        "- torch threads of the Act batches, each size class's choices in order (rows: threads): "
         + act_threads_line(act_threads),
     ]
     plot(

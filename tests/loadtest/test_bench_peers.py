@@ -73,6 +73,23 @@ def test_block_sequence_alternates_the_servers_slice_by_slice():
             assert sum(e for _, m, _, x, e in seq if m == n and x == name) == per_robot
 
 
+def test_the_report_lists_each_size_class_choices_in_order():
+    from t2mem_server.act_threads import Choice
+
+    lines = [
+        "t2mem-serve: ready",
+        f"t2mem-serve: t2mem.engine: {Choice('5-8', 1, 1, 2, 0.95)}",
+        f"t2mem-serve: t2mem.engine: {Choice('3-4', 2, 1, 2, 0.8)}",
+        f"t2mem-serve: t2mem.engine: {Choice('5-8', 2, 1, 2, 0.6)}",
+    ]
+    chosen = bp.chosen_act_threads(lines)
+    assert chosen == {"5-8": [1, 2], "3-4": [2]}
+    assert (
+        bp.act_threads_line({"t2mem": chosen, "openpi": {}})
+        == "t2mem 5-8: 1 then 2, 3-4: 2; openpi none chosen"
+    )
+
+
 def test_every_server_warms_up_once_at_every_robot_count_before_the_rounds():
     cfg = bp.PeersConfig(warmup_calls=8)
     assert bp.warm_up_blocks(["a", "b"], (1, 8), cfg) == [(1, "a", 8), (1, "b", 8), (8, "a", 8), (8, "b", 8)]
