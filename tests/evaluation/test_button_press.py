@@ -82,6 +82,15 @@ def test_the_model_cards_press_table_is_its_records():
         ("p3-both-tasks-dwell8-2000", "dwell-8 step 3, 2,000 updates"),
         ("p3-both-tasks-dwell8-3200", "dwell-8 step 3, 3,200 updates"),
         ("p3-both-tasks-dwell8", "dwell-8 step 3, 5,600 updates"),
+        ("d8-2000-stage1-gates", "1 cycle (2,000 updates), its fusion gates put back to Stage 1's"),
+        ("d8-2000-stage1-memory", "1 cycle, its memory side (memory + gates groups) put back"),
+        ("d8-policy-lr-2e-4-2000", "policy lr 2e-4 (4x), 1 cycle"),
+        ("d8-first-chunk-w4-2000", "first-chunk weight 4, 1 cycle"),
+        ("d8-first-chunk-w4-2000-stage1-memory", "weight 4 after 1 cycle, its memory side put back"),
+        ("d8-first-chunk-w4-2600", "first-chunk weight 4, 2 cycles"),
+        ("d8-first-chunk-w4-3200", "first-chunk weight 4, 3 cycles"),
+        ("d8-first-chunk-w4-4400", "first-chunk weight 4, 5 cycles"),
+        ("d8-first-chunk-w4", "first-chunk weight 4, 7 cycles"),
     ):
         record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
         s = summary(record["episodes"])
