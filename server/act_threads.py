@@ -25,8 +25,8 @@ after twice as many each time the choice holds, up to every ``reprobe_max`` batc
 ``reprobe_every`` when the choice changes). A re-probe is a batch on the slower option, and a
 batch of 8 rows is 8 round trips that share its time, and delays the batch after it: with 8
 gRPC robots on the bundled checkpoint (2-core AMD EPYC Zen 4), the re-probe batch computed in
-170 ms against a median of 104, and its 8 round trips and the next batch's, queued behind it,
-were the slowest 2% of 1,152 calls (p99 1.56x the p50). One re-probe in 128 batches would put
+170 ms against a median of 104, and its round trips and the next batch's, queued behind it,
+were the slowest 12 of 1,152 calls (p99 1.56x the p50). One re-probe in 128 batches would put
 0.8% of the round trips there, a p99 set by re-probes; from 512 on, 0.2% or less, and a choice
 still follows a changed load within about a minute at 8 robots (9 batches a second). Actions do
 not depend on the threads.
