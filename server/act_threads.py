@@ -17,19 +17,23 @@ Batches are grouped by size class (1, 2, 3-4, 5-8, 9-16, ... rows). The machine'
 (other processes, the load), so a batch of one option is compared with the two batches of the
 other option around it (the class's batches just before and after): its time per row over their
 geometric mean cancels a steady drift. Each such sandwich gives a ratio, ``more``'s time per row
-over ``fewer``'s. A class first alternates the two options (``probes`` ratios), then runs
-``more`` once the median of its latest ``window`` ratios is at most ``gain``, goes back to
-``fewer`` once it is at least 1, and keeps its choice in between. To follow a changed load it
-runs the other option once (one more sandwich) ``reprobe_every`` batches after a choice, then
-after twice as many each time the choice holds, up to every ``reprobe_max`` batches (back to
-``reprobe_every`` when the choice changes). A re-probe is a batch on the slower option, and a
-batch of 8 rows is 8 round trips that share its time, and delays the batch after it: with 8
-gRPC robots on the bundled checkpoint (2-core AMD EPYC Zen 4), the re-probe batch computed in
-170 ms against a median of 104, and its round trips and the next batch's, queued behind it,
-were the slowest 12 of 1,152 calls (p99 1.56x the p50). One re-probe in 128 batches would put
-0.8% of the round trips there, a p99 set by re-probes; from 512 on, 0.2% or less, and a choice
-still follows a changed load within about a minute at 8 robots (9 batches a second). Actions do
-not depend on the threads.
+over ``fewer``'s. A class first alternates the two options (``probes`` ratios, 7: a first choice
+that one noisy sandwich cannot make, at the cost of ``probes + 2`` batches, half on the slower
+option), then runs ``more`` once the median of its latest ``window`` ratios is at most ``gain``,
+goes back to ``fewer`` once it is at least 1, and keeps its choice in between. To follow a changed
+load it runs the other option once (one more sandwich) ``reprobe_every`` batches after a choice.
+A re-probe whose ratio agrees with the choice doubles the interval to the next, up to
+``reprobe_max`` batches; one whose ratio points the other way (at least 1 against ``more``, at
+most ``gain`` against ``fewer``) brings the next re-probe ``reprobe_every`` batches on, as does a
+change of choice. A re-probe is a batch on the slower option, and a batch of 8 rows is 8 round
+trips that share its time, and delays the batch after it: with 8 gRPC robots on the bundled
+checkpoint (2-core AMD EPYC Zen 4), the re-probe batch computed in 170 ms against a median of
+104, and its round trips and the next batch's, queued behind it, were the slowest 12 of 1,152
+calls (p99 1.56x the p50). One re-probe in 128 batches would put 0.8% of the round trips there, a
+p99 set by re-probes; from 512 on, 0.2% or less. A changed load turns the choice once the median
+of the window does: with a full window of 7 ratios, 4 re-probes that point the other way, 512
+batches apart, about 4 minutes at 8 robots (9 batches a second). Actions do not depend on the
+threads.
 
 The caller switches with ``torch.set_num_threads`` around the batch (``t2mem_server.steps``).
 That count is process-wide: torch gives each thread its count at the thread's first parallel op,
@@ -49,9 +53,9 @@ from collections import deque
 from dataclasses import dataclass, field
 
 FROM_ROWS = 3  # smaller batches always run on ``fewer`` threads
-PROBES = 3  # ratios before a class has a choice
+PROBES = 7  # ratios before a class has a choice
 REPROBE_EVERY = 512  # batches of a class from a choice to the first run of its other option
-REPROBE_MAX = 4096  # the interval doubles each time a re-probe leaves the choice, up to this
+REPROBE_MAX = 4096  # the interval doubles each time a re-probe agrees with the choice, up to this
 GAIN = 0.9  # more threads are chosen at a median ratio of at most this, left at 1 or more
 WINDOW = 7  # the latest ratios of a class that its median is taken over
 
@@ -94,6 +98,7 @@ class _Class:
     chosen: int | None = None
     since_probe: int = 0
     interval: int = REPROBE_EVERY  # batches from the last choice or re-probe to the next re-probe
+    reprobing: bool = False  # a re-probe ran and its sandwich has not closed yet
 
 
 @dataclass
@@ -143,7 +148,7 @@ class ActThreads:
         c.since_probe += 1
         if c.since_probe < c.interval:
             return c.chosen
-        c.since_probe, c.interval = 0, min(2 * c.interval, self.reprobe_max)
+        c.since_probe, c.reprobing = 0, True
         return self.fewer if c.chosen == self.more else self.more
 
     def record(self, rows: int, threads: int, seconds: float) -> Choice | None:
@@ -161,6 +166,8 @@ class ActThreads:
             if before == after != middle and min(t0, t1, t2) > 0:
                 around = math.sqrt(t0 * t2)
                 c.ratios.append(t1 / around if middle == self.more else around / t1)
+                if c.reprobing and middle != c.chosen:  # the re-probe's sandwich closed
+                    c.interval, c.reprobing = self._next_interval(c, c.ratios[-1]), False
         if len(c.ratios) < self.probes:
             return None
         ratio = statistics.median(c.ratios)
@@ -172,8 +179,14 @@ class ActThreads:
             best = c.chosen
         if best == c.chosen:
             return None
-        c.chosen, c.since_probe, c.interval = best, 0, self.reprobe_every
+        c.chosen, c.since_probe, c.interval, c.reprobing = best, 0, self.reprobe_every, False
         return Choice(class_label(size_class(rows)), best, self.fewer, self.more, ratio)
+
+    def _next_interval(self, c: _Class, ratio: float) -> int:
+        """Batches to the next re-probe after one that measured ``ratio``: back to
+        ``reprobe_every`` where it points away from the choice, else twice the last interval."""
+        away = ratio >= 1.0 if c.chosen == self.more else ratio <= self.gain
+        return self.reprobe_every if away else min(2 * c.interval, self.reprobe_max)
 
     def chosen(self) -> dict[str, int]:
         """Each size class with a choice: its rows' label and threads."""

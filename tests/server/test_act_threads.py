@@ -42,6 +42,26 @@ def test_the_options_alternate_until_enough_ratios_then_the_faster_runs():
     assert _run(chooser, 8, {1: SLOW, 2: FAST}, 10) == [2] * 10
 
 
+def test_the_first_choice_takes_seven_sandwiches_so_one_noisy_batch_cannot_make_it():
+    """By default a class alternates for 9 batches (7 sandwiches) before choosing: a single batch
+    on two threads slowed 3x (a neighbour's burst) among 8 where two threads are faster leaves
+    the choice at two threads; with 3 probes it made the class choose one thread."""
+
+    def first_choice(probes: int) -> tuple[list[int], dict[str, int]]:
+        chooser, ran, two = ActThreads(1, 2, probes=probes) if probes else ActThreads(1, 2), [], 0
+        while not chooser.chosen():
+            threads = chooser.choose(8)
+            ran.append(threads)
+            two += threads == 2
+            slow = 3.0 if threads == 2 and two == 1 else 1.0
+            chooser.record(8, threads, 8 * slow * (SLOW if threads == 1 else FAST))
+        return ran, chooser.chosen()
+
+    ran, chosen = first_choice(0)
+    assert ran == [1, 2] * 4 + [1] and chosen == {"5-8": 2}
+    assert first_choice(3) == ([1, 2, 1, 2, 1], {"5-8": 1})
+
+
 def test_sandwiches_cancel_a_drifting_machine():
     """Every batch 1.5x slower than the one before: whichever option runs later looks slower by its
     own timings; against the geometric mean of the batches around it, the true 2/3 shows."""
@@ -55,9 +75,10 @@ def test_sandwiches_cancel_a_drifting_machine():
 
 
 def test_more_threads_need_the_gain_and_a_choice_holds_in_between():
-    assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.047}, 5) and chooser.chosen() == {"3-4": 1}
-    assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.044}, 5) and chooser.chosen() == {"3-4": 2}
-    assert _run(chooser := ActThreads(1, 2), 4, {1: FAST, 2: SLOW}, 5) and chooser.chosen() == {"3-4": 1}
+    n = ActThreads(1, 2).probes + 2  # batches to the first choice
+    assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.047}, n) and chooser.chosen() == {"3-4": 1}
+    assert _run(chooser := ActThreads(1, 2), 4, {1: 0.050, 2: 0.044}, n) and chooser.chosen() == {"3-4": 2}
+    assert _run(chooser := ActThreads(1, 2), 4, {1: FAST, 2: SLOW}, n) and chooser.chosen() == {"3-4": 1}
     # chosen at a 0.8 ratio; the load moves it to 0.95: 2 threads stay; past 1: back to 1 thread
     chooser = ActThreads(1, 2, probes=1, window=1, reprobe_every=2, reprobe_max=2)
     _run(chooser, 8, {1: 0.050, 2: 0.040}, 3)
@@ -69,7 +90,7 @@ def test_more_threads_need_the_gain_and_a_choice_holds_in_between():
 
 
 def test_size_classes_choose_apart_and_compare_time_per_row():
-    chooser = ActThreads(1, 2)
+    chooser = ActThreads(1, 2, probes=3)
     _run(chooser, 3, {1: FAST, 2: SLOW}, 5)
     _run(chooser, 6, {1: SLOW, 2: FAST}, 5)
     assert chooser.chosen() == {"3-4": 1, "5-8": 2}
@@ -77,9 +98,9 @@ def test_size_classes_choose_apart_and_compare_time_per_row():
     # below from_rows: always the fewer threads, nothing measured
     assert _run(chooser, 2, {1: SLOW, 2: FAST}, 6) == [1] * 6 and chooser.record(1, 2, 0.1) is None
     assert "2" not in chooser.chosen() and "1" not in chooser.chosen()
-    assert _run(ActThreads(1, 2, from_rows=1), 1, {1: SLOW, 2: FAST}, 5) == [1, 2, 1, 2, 1]
+    assert _run(ActThreads(1, 2, probes=3, from_rows=1), 1, {1: SLOW, 2: FAST}, 5) == [1, 2, 1, 2, 1]
     # batches of 5 and 8 rows compare by time per row: 2 threads at 5 rows stay the faster
-    chooser = ActThreads(1, 2)
+    chooser = ActThreads(1, 2, probes=3)
     for rows in (8, 5, 8, 5, 8):
         threads = chooser.choose(rows)
         chooser.record(rows, threads, rows * (SLOW if threads == 1 else FAST))
@@ -117,6 +138,19 @@ def test_reprobes_back_off_while_the_choice_holds_and_restart_when_it_changes():
     assert chooser.chosen() == {"5-8": 1}
     assert [i + 1 for i, t in enumerate(ran) if t == 1][:1] == [16] and ran[16] == 2
     assert [i + 1 for i, t in enumerate(ran[17:], 17) if t == 2] == [21, 29]
+
+
+def test_a_reprobe_that_points_away_brings_the_next_one_soon():
+    """Re-probes back off to every 16 batches while they agree; once one thread is the faster, the
+    first re-probe that sees it (16 batches on) brings the next 4 batches on, and that one's
+    ratio turns the median of the 3-ratio window: the choice follows after 20 batches, not 32."""
+    chooser = ActThreads(1, 2, probes=1, window=3, reprobe_every=4, reprobe_max=16)
+    _run(chooser, 8, {1: SLOW, 2: FAST}, 3)
+    _run(chooser, 8, {1: SLOW, 2: FAST}, 44)  # re-probes at 4, 12, 28, 44: the interval is 16
+    assert chooser.chosen() == {"5-8": 2} and chooser._classes[3].interval == 16
+    ran = _run(chooser, 8, {1: 0.010, 2: FAST}, 22)
+    assert [i + 1 for i, t in enumerate(ran[:21]) if t == 1] == [16, 20]
+    assert chooser.chosen() == {"5-8": 1} and ran[21] == 1
 
 
 def test_one_option_is_no_choice():
@@ -159,7 +193,7 @@ def test_a_live_server_measures_batches_of_three_or_more_then_keeps_one(
         client = connect(server, "grpc")
         try:
             client.reset(f"ep{i}")
-            for step in range(10):
+            for step in range(24):  # the default probes take 9 batches of 3-4 rows
                 client.act(f"ep{i}", step, make_obs(step), write=True)
         finally:
             client.close()
