@@ -16,7 +16,20 @@ SDK's ``act`` loop and write schedule, as ``t2mem-eval``'s ``normal``) and recor
   press (None: it never came that close), against the expert's press height, and
   ``opening_cm``, the fingers' opening there (the expert presses with them closed; open, they
   pass on either side of the cap);
-* ``reason``: the episode's outcome, as ``t2mem-eval`` reports it.
+* ``reason``: the episode's outcome, as ``t2mem-eval`` reports it;
+
+and, for what follows a press (None where the cups never settled):
+
+* ``ready_step``: the step at which the cups had settled and the cap lit up;
+* ``waiting_nearest_cup_cm``: the closest the TCP came in xy to any cup between the press and
+  then (the expert waits above the button: near a cup is a grasp tried while the cups are held);
+* ``target_nearest_cm`` / ``other_nearest_cm``: the closest in xy to the prompted cup / to any
+  other cup, from then on (the knob is 2.4 cm wide);
+* ``target_lowest_z_cm`` and ``target_opening_cm``: the lowest TCP height within 2 cm of the
+  prompted cup's centre from then on, and the fingers' opening there (the expert grasps the knob
+  at ``KNOB_GRASP_HEIGHT``, closed on it);
+* ``target_raised_cm``: how far the prompted cup rose above where it settled (success needs
+  15 cm, grasped).
 
 The summary gives the fraction pressed, the outcome after a press, and ``nearest_cm`` of the
 episodes that never pressed: near the radius means the gripper went to the button but not onto
@@ -38,11 +51,12 @@ import numpy as np
 from t2mem_client.local_server import LocalServer
 from t2mem_client.sdk import T2MemClient
 from t2mem_client.tasks import TASKS, make, scene
-from t2mem_client.tasks.expert import BUTTON_PRESS_HEIGHT
+from t2mem_client.tasks.expert import BUTTON_PRESS_HEIGHT, KNOB_GRASP_HEIGHT
 from t2mem_evaluation.localization import seed_range
 
 TASK = "ButtonUnmask"
 NEAR_M = 0.03  # within this xy distance of the cap's centre the descent counts
+NEAR_CUP_M = 0.02  # within this xy distance of a cup's centre its grasp counts
 CAP_RADIUS_CM = round(scene.BUTTON_CAP_RADIUS * 100, 2)  # 2.2, as the records round distances
 Act = Callable[[dict[str, Any], dict[str, Any]], np.ndarray]  # (observation, info) -> action
 Start = Callable[[dict[str, Any], dict[str, Any]], Act]  # the reset's (observation, info) -> act
@@ -56,17 +70,20 @@ def press_attempt(env: Any, start: Start, seed: int, difficulty: str) -> dict[st
     act = start(obs, info)
     button = np.asarray(env.button_xy(), dtype=np.float64)
     pressed, nearest, lowest, opening, steps = None, float("inf"), float("inf"), None, 0
+    after = _AfterPress(env)
     while True:
         obs, _, terminated, truncated, info = env.step(act(obs, info))
         steps += 1
+        tcp = env.gripper_state()
         if pressed is None:
-            tcp = env.gripper_state()
             distance = float(np.linalg.norm(tcp[:2] - button))
             nearest = min(nearest, distance)
             if distance <= NEAR_M and tcp[2] < lowest:
                 lowest, opening = float(tcp[2]), float(tcp[4])
             if env.button_press_started():
                 pressed = steps
+        else:
+            after.see(tcp, steps)
         if terminated or truncated:
             break
     return {
@@ -78,6 +95,74 @@ def press_attempt(env: Any, start: Start, seed: int, difficulty: str) -> dict[st
         "reason": str(info["reason"]),
         "success": bool(info["success"]),
         "steps": steps,
+        **after.figures(),
+    }
+
+
+class _AfterPress:
+    """The TCP and the prompted cup from the press on: the wait for the cups, then the lift."""
+
+    def __init__(self, env: Any) -> None:
+        self.env = env
+        self.ready_step: int | None = None
+        self.waiting = self.target = self.other = self.low = float("inf")
+        self.opening: float | None = None
+        self.settled_z = self.raised = 0.0
+
+    def see(self, tcp: np.ndarray, step: int) -> None:
+        env, cups = self.env, range(len(self.env.colors))
+        distances = [float(np.linalg.norm(tcp[:2] - env.cup_xy(c))) for c in cups]
+        if not env.cups_settled:
+            self.waiting = min(self.waiting, *distances)
+            return
+        target = env.target_cup
+        if self.ready_step is None:
+            self.ready_step, self.settled_z = step, env.cup_lift(target)
+        self.target = min(self.target, distances[target])
+        self.other = min([self.other, *(d for c, d in enumerate(distances) if c != target)])
+        if distances[target] <= NEAR_CUP_M and tcp[2] < self.low:
+            self.low, self.opening = float(tcp[2]), float(tcp[4])
+        self.raised = max(self.raised, env.cup_lift(target) - self.settled_z)
+
+    def figures(self) -> dict[str, Any]:
+        def cm(metres: float) -> float | None:
+            return None if metres == float("inf") else round(metres * 100, 2)
+
+        ready = self.ready_step is not None
+        return {
+            "ready_step": self.ready_step,
+            "waiting_nearest_cup_cm": cm(self.waiting),
+            "target_nearest_cm": cm(self.target),
+            "other_nearest_cm": cm(self.other),
+            "target_lowest_z_cm": cm(self.low),
+            "target_opening_cm": cm(self.opening) if self.opening is not None else None,
+            "target_raised_cm": round(self.raised * 100, 2) if ready else None,
+        }
+
+
+def lift_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """What the episodes whose cups settled did next: how many came within 2 cm of the prompted
+    cup (and of another first or only), went down to the knob there (within 2 cm above the grasp
+    height), and raised the cup by 1 cm or more; medians of the nearest approaches."""
+    ready = [r for r in rows if r.get("ready_step") is not None]
+    near = [r for r in ready if r["target_nearest_cm"] <= NEAR_CUP_M * 100]
+    low = [r for r in near if r["target_lowest_z_cm"] <= (KNOB_GRASP_HEIGHT + 0.02) * 100]
+
+    def median(key: str, of: Sequence[dict[str, Any]]) -> float | None:
+        return float(np.median([r[key] for r in of])) if of else None
+
+    return {
+        "settled": len(ready),
+        "ready_steps": sorted(r["ready_step"] for r in ready),
+        "near_target": len(near),
+        "near_other_only": sum(
+            r["target_nearest_cm"] > NEAR_CUP_M * 100 >= r["other_nearest_cm"] for r in ready
+        ),
+        "down_at_target": len(low),
+        "raised_target": sum(r["target_raised_cm"] >= 1.0 for r in ready),
+        "target_nearest_cm_median": median("target_nearest_cm", ready),
+        "waiting_nearest_cup_cm_median": median("waiting_nearest_cup_cm", ready),
+        "knob_grasp_height_cm": round(KNOB_GRASP_HEIGHT * 100, 2),
     }
 
 
@@ -156,7 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     finally:
         if server is not None:
             server.stop()
-    s = summary(rows)
+    s, lift = summary(rows), lift_summary(rows)
     print(
         f"{TASK} {args.difficulty} seeds {args.seeds.start}..{args.seeds.stop - 1}: pressed "
         f"{s['pressed']}/{s['episodes']} (steps {s['press_steps']}); after a press {s['after_press']}; "
@@ -164,9 +249,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"({s['missed_within_cap']} within the cap's {CAP_RADIUS_CM:g} cm); expert press height "
         f"{BUTTON_PRESS_HEIGHT * 100:.1f} cm; successes {s['successes']}"
     )
+    print(
+        f"after the press: the cups settled in {lift['settled']} (steps {lift['ready_steps']}); of "
+        f"those, {lift['near_target']} came within {NEAR_CUP_M * 100:g} cm of the prompted cup "
+        f"(median nearest {lift['target_nearest_cm_median']} cm), {lift['near_other_only']} only of "
+        f"another, {lift['down_at_target']} went down to its knob, {lift['raised_target']} raised it "
+        f"1 cm or more; while the cups were held the TCP came within a median "
+        f"{lift['waiting_nearest_cup_cm_median']} cm of a cup"
+    )
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text(json.dumps({"ckpt": str(args.ckpt), "summary": s, "episodes": rows}, indent=1))
+        record = {"ckpt": str(args.ckpt), "summary": s, "after_press": lift, "episodes": rows}
+        args.out.write_text(json.dumps(record, indent=1))
     return 0
 
 

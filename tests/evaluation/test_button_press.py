@@ -8,7 +8,8 @@ import pytest
 
 from t2mem_client.sdk import T2MemClient
 from t2mem_client.tasks import make, make_expert
-from t2mem_evaluation.button_press import parse_args, press_attempt, served_policy, summary
+from t2mem_client.tasks.button_unmask import ButtonUnmaskExpert
+from t2mem_evaluation.button_press import lift_summary, parse_args, press_attempt, served_policy, summary
 
 SEEDS = (100000, 100001)
 
@@ -28,6 +29,28 @@ def test_the_expert_presses_with_its_fingers_over_the_cap(env):
         assert r["success"], r  # the expert also lifts the right cup
     s = summary(rows)
     assert (s["pressed"], s["successes"], s["missed_nearest_cm_median"]) == (2, 2, None)
+    for r in rows:  # it waits above the button, then goes down onto the knob and lifts the cup
+        assert r["ready_step"] - r["pressed_step"] >= 56 and r["waiting_nearest_cup_cm"] > 5.0, r
+        assert r["target_nearest_cm"] < 0.5 and r["other_nearest_cm"] > 5.0, r
+        assert r["target_lowest_z_cm"] < 10.0 and r["target_raised_cm"] >= 10.0, r
+    lift = lift_summary(rows)
+    assert (lift["settled"], lift["near_target"], lift["near_other_only"]) == (2, 2, 0)
+    assert (lift["down_at_target"], lift["raised_target"]) == (2, 2)
+
+
+def test_an_expert_scripted_to_another_cup_is_seen_there(env):
+    """The after-press figures tell the prompted cup from the one the gripper went to."""
+
+    def wrong(obs, info):
+        return ButtonUnmaskExpert(env, cup=(env.target_cup + 1) % len(env.colors)).act
+
+    rows = [press_attempt(env, wrong, s, "easy-continuous") for s in SEEDS]
+    for r in rows:
+        assert r["reason"].startswith("lifted wrong cup") and r["target_raised_cm"] < 1.0, r
+        assert r["other_nearest_cm"] < 0.5 and r["target_nearest_cm"] > 5.0, r
+    lift = lift_summary(rows)
+    assert (lift["settled"], lift["near_target"], lift["near_other_only"]) == (2, 0, 2)
+    assert lift["raised_target"] == 0
 
 
 def test_a_gripper_that_stays_home_never_presses(env):
@@ -43,6 +66,8 @@ def test_a_gripper_that_stays_home_never_presses(env):
     s = summary(rows)
     assert s["pressed"] == 0 and s["without_press"] == {"step limit reached": 2}
     assert s["missed_within_cap"] == 0
+    assert all(r["ready_step"] is None and r["target_raised_cm"] is None for r in rows)
+    assert lift_summary(rows)["settled"] == 0
 
 
 def test_the_served_policy_drives_whole_episodes(env, server):
