@@ -228,15 +228,24 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", type=seed_range, required=True, help="FIRST:COUNT")
     p.add_argument("--noise-seed", type=int, default=0)
     p.add_argument("--server", help="host:port of a running server with this checkpoint")
+    p.add_argument(
+        "--execution-horizon",
+        type=int,
+        help="actions the SDK executes per chunk (default: the server's); the write stride stays its own",
+    )
     p.add_argument("--out", type=Path, help="write every episode's figures and the summary as JSON")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    if args.execution_horizon is not None and args.execution_horizon < 1:
+        p.error(f"--execution-horizon: expected >= 1, got {args.execution_horizon}")
+    return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     server = None if args.server else LocalServer.start(args.ckpt, ["--threads", "1"])
     try:
-        with T2MemClient(args.server or server.address("grpc"), "grpc") as client:
+        address = args.server or server.address("grpc")
+        with T2MemClient(address, "grpc", execution_horizon=args.execution_horizon) as client:
             rows = measure(client, args.difficulty, list(args.seeds), args.noise_seed)
     finally:
         if server is not None:
@@ -260,6 +269,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         record = {"ckpt": str(args.ckpt), "summary": s, "after_press": lift, "episodes": rows}
+        if args.execution_horizon is not None:
+            record["execution_horizon"] = args.execution_horizon
         args.out.write_text(json.dumps(record, indent=1))
     return 0
 

@@ -89,6 +89,10 @@ def test_arguments_are_checked():
         parse_args(["--ckpt", "x", "--seeds", "3"])
     with pytest.raises(SystemExit):
         parse_args(["--ckpt", "x", "--seeds", "0:3", "--difficulty", "impossible"])
+    assert parse_args(["--ckpt", "x", "--seeds", "0:3", "--execution-horizon", "16"]).execution_horizon == 16
+    assert parse_args(["--ckpt", "x", "--seeds", "0:3"]).execution_horizon is None
+    with pytest.raises(SystemExit):
+        parse_args(["--ckpt", "x", "--seeds", "0:3", "--execution-horizon", "0"])
 
 
 def test_the_model_cards_press_table_is_its_records():
@@ -127,3 +131,19 @@ def test_the_model_cards_press_table_is_its_records():
         assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
         missed = s["episodes"] - s["pressed"]
         assert cells[4] == f"{s['missed_within_cap']} of {missed}", cells
+
+
+def test_the_command_records_the_lift_and_the_execution_horizon(server, random_ckpt, tmp_path, capsys):
+    """One episode through ``main`` on a running server, the SDK executing 16 actions a chunk: the
+    record holds the summary, the after-press figures and the horizon it ran with."""
+    import json
+
+    from t2mem_evaluation.button_press import main
+
+    out = tmp_path / "press.json"
+    argv = ["--ckpt", str(random_ckpt), "--server", server.address("grpc"), "--seeds", "100000:1"]
+    assert main([*argv, "--execution-horizon", "16", "--out", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["execution_horizon"] == 16 and record["summary"]["episodes"] == 1
+    assert record["after_press"] == lift_summary(record["episodes"])
+    assert "after the press: the cups settled in" in capsys.readouterr().out
