@@ -68,7 +68,7 @@ from t2mem_client.local_server import LocalServer
 from t2mem_client.transports import GRPC_OPTIONS
 from t2mem_loadtest.bench_train import cpu_name
 from t2mem_loadtest.openpi_peer import DEFAULT_CKPT, free_port
-from t2mem_loadtest.stats import format_load, load_average
+from t2mem_loadtest.stats import format_load, load_average, median_ms
 from t2mem_protos import t2mem_pb2 as pb
 from t2mem_protos import t2mem_pb2_grpc as pb_grpc
 from t2mem_protos import wire
@@ -692,7 +692,7 @@ def stage_costs(
             "frame_mib": len(raw) / 2**20,
         }
         for name, fn in stages.items():
-            row[name] = _median_ms(fn, repeats)
+            row[name] = median_ms(fn, repeats)
         rows.append(row)
     return rows
 
@@ -739,16 +739,6 @@ def stage_where(frame_bytes: int) -> dict[str, str]:
         "model inputs": "engine thread",
         "model": "engine thread",
     }
-
-
-def _median_ms(fn: Callable[[], Any], repeats: int) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t) * 1e3)
-    return statistics.median(times)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,6 +27,7 @@ import threading
 import time
 from collections import Counter, defaultdict
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -77,14 +78,10 @@ def run_blocks(target: str, robots: int, calls: int, blocks: int, ckpt: Path) ->
             requests.append(request)
         release, lock = threading.Barrier(robots), threading.Lock()
         args = [(stubs[i], requests[i], block, i, calls, release, lock, out) for i in range(robots)]
-        errors: list[BaseException] = []
-        threads = [threading.Thread(target=_guarded, args=(a, errors)) for a in args]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join()
-        if errors:
-            raise errors[0]
+        with ThreadPoolExecutor(robots) as pool:
+            done = [pool.submit(_guarded, a) for a in args]
+        for future in done:
+            future.result()  # a robot's failure, once every robot has stopped
         for stub, request, channel in zip(stubs, requests, channels):
             stub.End(pb.EndRequest(episode_id=request.episode_id))
             channel.close()
@@ -118,14 +115,13 @@ def _robot(
                 out.append(Call(block, robot, c, rtt, tm.queue_ms, compute, tm.total_ms))
 
 
-def _guarded(args: tuple, errors: list[BaseException]) -> None:
-    """``_robot(*args)``, its failure kept in ``errors`` (raised once every robot has stopped) and
-    the release broken so that no other robot waits for this one."""
+def _guarded(args: tuple) -> None:
+    """``_robot(*args)``; where it fails, the release is broken so that no other robot waits for it."""
     try:
         _robot(*args)
-    except BaseException as exc:
+    except BaseException:
         args[5].abort()  # the release barrier
-        errors.append(exc)
+        raise
 
 
 def batches(calls: Sequence[Call]) -> list[tuple[int, float]]:

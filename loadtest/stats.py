@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Sequence
+import statistics
+import time
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -65,3 +67,14 @@ def format_load(load: list[float] | None) -> str:
     if load is None:
         return "n/a"
     return f"{load[0]:.2f} / {load[1]:.2f} / {load[2]:.2f} (1 / 5 / 15 min, {os.cpu_count()} CPUs)"
+
+
+def median_ms(call: Callable[[], object], repeats: int) -> float:
+    """The median wall time of ``repeats`` calls of ``call`` after one untimed call, in ms."""
+    call()
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        call()
+        times.append((time.perf_counter() - t) * 1e3)
+    return statistics.median(times)
