@@ -8,7 +8,7 @@ PEERS     := $(VENV)/.openpi-server
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-peers bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet bench-capacity clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-peers bench-threads bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet bench-capacity clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -85,6 +85,11 @@ bench-server: $(STAMP)
 # gRPC, 1 to 16 robots, writes off and memory on, then DROID-sized requests; out/peers/.
 bench-peers: $(STAMP) $(PEERS)
 	$(PYTHON) -m t2mem_loadtest.bench_peers $(ARGS)
+
+# What a second torch thread buys one Act batch here, now: 8 rows on 1 and 2 threads in
+# alternating rounds, a 512 matmul beside each (loadtest/thread_scaling.py).
+bench-threads: $(STAMP)
+	$(PYTHON) -m t2mem_loadtest.thread_scaling $(ARGS)
 
 # A fleet (embedded Redis, 2 replicas, Envoy) vs one server direct: Act throughput and p50/p99,
 # the write-through cost per write beside the write, and the time from a replica's death to its
