@@ -388,8 +388,9 @@ def run_block(
     ``settle`` untimed calls and ``calls`` timed calls back to back. The settle calls take the
     herd of the release: robots that start at the same instant reach a batching server one by
     one, its first batch goes with whoever is there and the rest wait for it (4 blocks of 8 gRPC
-    robots x 36 calls on t2mem-serve, bundled checkpoint, 2-core AMD EPYC Zen 4: 22 of the 23
-    slowest round trips, the slowest 2%, were a robot's first after the release); that is a
+    robots x 36 calls on t2mem-serve, bundled checkpoint, 2-core AMD EPYC Zen 4, the load of
+    ``t2mem_loadtest.call_tail``: 22 and, on a later version, 15 of the 23 slowest round trips,
+    the slowest 2%, were a robot's first after the release); that is a
     start-up, not the steady load a block times. The block's wall time is the robots' mean span
     of timed calls. A robot's failure is raised here after every thread has stopped."""
     ready = threading.Barrier(robots + 1)

@@ -27,7 +27,8 @@ A re-probe whose ratio agrees with the choice doubles the interval to the next, 
 most ``gain`` against ``fewer``) brings the next re-probe ``reprobe_every`` batches on, as does a
 change of choice. A re-probe is a batch on the slower option, and a batch of 8 rows is 8 round
 trips that share its time, and delays the batch after it: with 8 gRPC robots on the bundled
-checkpoint (2-core AMD EPYC Zen 4), the re-probe batch computed in 170 ms against a median of
+checkpoint (2-core AMD EPYC Zen 4; the load of ``t2mem_loadtest.call_tail``, when re-probes came
+every 128 batches), the re-probe batch computed in 170 ms against a median of
 104, and its round trips and the next batch's, queued behind it, were the slowest 12 of 1,152
 calls (p99 1.56x the p50). One re-probe in 128 batches would put 0.8% of the round trips there, a
 p99 set by re-probes; from 512 on, 0.2% or less. A changed load turns the choice once the median
