@@ -68,6 +68,18 @@ RUNNING = Outcome()
 UNSTABLE = "simulation unstable (MuJoCo reset the physics)"
 
 
+_BAD_VALUE_WARNINGS = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+class PhysicsUnstable(RuntimeError):
+    """MuJoCo reset the physics while ``reset`` recorded an episode's demonstration prefix: the
+    prefix would show the reset state, so no episode is started."""
+
+
 def succeeded(reason: str) -> Outcome:
     return Outcome(success=True, reason=reason)
 
@@ -347,12 +359,18 @@ class MemoryTaskEnv(ABC):
         self.data.ctrl[:2] = scene.FINGER_MAX_OPENING
 
     # ------------------------------------------------------------------ simulation
+    def _demo_control_step(self, target: np.ndarray, frame: int) -> None:
+        """``_simulate_control_step`` while ``reset`` records prefix frame ``frame``; raises
+        ``PhysicsUnstable`` where MuJoCo reset the physics."""
+        if not self._simulate_control_step(target):
+            raise PhysicsUnstable(f"{self.name}: {UNSTABLE} while recording prefix frame {frame}")
+
     def _simulate_control_step(self, target: np.ndarray) -> bool:
         """Moves the mocap towards ``target`` (speed-limited) over the physics substeps; whether
         the physics stayed stable: MuJoCo resets its state on a NaN, infinite or huge position,
         velocity or acceleration (its "simulation is unstable" warning), which sets its clock
         back, so a control step whose clock did not advance by its substeps was reset."""
-        start_time = self.data.time
+        start_time, resets = self.data.time, self._physics_resets()
         start_pos, start_yaw = self._mocap_pos.copy(), self._mocap_yaw
         delta = target[:3] - start_pos
         distance = float(np.linalg.norm(delta))
@@ -374,7 +392,13 @@ class MemoryTaskEnv(ABC):
         self._mocap_yaw = start_yaw + yaw_delta
         self._update_buttons()
         expected = start_time + scene.SUBSTEPS * model.opt.timestep
-        return abs(data.time - expected) < model.opt.timestep / 2
+        return abs(data.time - expected) < model.opt.timestep / 2 and self._physics_resets() == resets
+
+    def _physics_resets(self) -> int:
+        """How many times MuJoCo has reset this episode's physics for a NaN, infinite or huge
+        position, velocity or acceleration (its warning counters, which survive the reset)."""
+        warnings = self.data.warning
+        return sum(int(warnings[int(w)].number) for w in _BAD_VALUE_WARNINGS)
 
     def _apply_driven_poses(self) -> None:
         """Driven bodies are kinematic: their pose is set and their velocity held at zero, so

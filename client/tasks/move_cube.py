@@ -128,7 +128,7 @@ class MoveCube(MemoryTaskEnv):
         tail = DEMO_TAIL_FRAMES
         self.demo_succeeded = False
         while len(frames) < DEMO_MAX_FRAMES and tail > 0:
-            self._simulate_control_step(demonstrator.act(frames[-1], {}))
+            self._demo_control_step(demonstrator.act(frames[-1], {}), len(frames))
             frames.append(self._observe())
             self.demo_succeeded |= self._evaluate().success
             if self.demo_succeeded:

@@ -40,7 +40,7 @@ class VideoUnmask(CupGameTask):
         frames = [self._observe()]
         hold = self.hold_action()
         for _ in range(PREFIX_FRAMES[self.difficulty] - 1):
-            self._simulate_control_step(hold)
+            self._demo_control_step(hold, len(frames))
             frames.append(self._observe())
         return frames
 

@@ -135,6 +135,34 @@ def test_a_gripper_pushing_a_hovering_cup_keeps_the_physics_stable(make_env):
     assert np.abs(env.data.qvel).max() < 0.01  # nothing moves fast: the hovering cups none at all
 
 
+def test_physics_reset_while_recording_the_prefix_starts_no_episode():
+    """A cube flung at 1e12 m/s as the episode is laid out makes MuJoCo reset the physics (a bad
+    velocity) in the prefix's first control step: ``reset`` raises instead of returning a prefix
+    of the reset state, and the env starts the next episode as usual. (Before, such a reset went
+    unnoticed: the prefix went on from MuJoCo's default poses.)"""
+    from t2mem_client.tasks.env import PhysicsUnstable
+    from t2mem_client.tasks.video_unmask import VideoUnmask
+
+    class Flung(VideoUnmask):
+        fling = True
+
+        def _begin_episode(self, rng: np.random.Generator) -> None:
+            super()._begin_episode(rng)
+            if self.fling:
+                self.data.qvel[self.index.cubes[0].dof] = 1e12
+
+    env = Flung(image_size=64)
+    try:
+        with pytest.raises(PhysicsUnstable, match="while recording prefix frame 1"):
+            env.reset(0, "easy")
+        env.fling = False
+        obs, info = env.reset(0, "easy")
+        assert len(info["demo"]) > 1 and not info["failure"]
+        assert np.abs(env.data.qvel).max() < 1.0
+    finally:
+        env.close()
+
+
 def test_actions_are_clipped_to_the_workspace(make_env):
     env = make_env("SwingXtimes")
     env.reset(0, "easy")
