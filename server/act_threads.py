@@ -32,8 +32,9 @@ every 128 batches), the re-probe batch computed in 170 ms against a median of
 104, and its round trips and the next batch's, queued behind it, were the slowest 12 of 1,152
 calls (p99 1.56x the p50). One re-probe in 128 batches would put 0.8% of the round trips there, a
 p99 set by re-probes; from 512 on, 0.2% or less. A changed load turns the choice once the median
-of the window does: with a full window of 7 ratios, 4 re-probes that point the other way, 512
-batches apart, about 4 minutes at 8 robots (9 batches a second). Actions do not depend on the
+of the window does: with a full window of 7 ratios, 4 re-probes that point the other way, the
+first up to ``reprobe_max`` batches after the last re-probe, the next 3 512 batches apart: at 8
+robots (9 batches a second) between about 4 and 10 minutes. Actions do not depend on the
 threads.
 
 The caller switches with ``torch.set_num_threads`` around the batch (``t2mem_server.steps``).

@@ -12,6 +12,7 @@ from t2mem_client.tasks.button_unmask import ButtonUnmaskExpert
 from t2mem_evaluation.button_press import lift_summary, parse_args, press_attempt, served_policy, summary
 
 SEEDS = (100000, 100001)
+LIFT_SECTION = "## After the press: where the lift fails"  # the card's section of the lift table
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +102,7 @@ def test_the_model_cards_press_table_is_its_records():
     from pathlib import Path
 
     card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
-    text = (card / "README.md").read_text()
+    text = (card / "README.md").read_text().split(LIFT_SECTION)[0]  # the press rows come before it
     for name, label in (
         ("tiny-unmask", "`tiny-unmask` (this card)"),
         ("p3-both-tasks", "P3 schedule on both tasks"),
@@ -147,3 +148,40 @@ def test_the_command_records_the_lift_and_the_execution_horizon(server, random_c
     assert record["execution_horizon"] == 16 and record["summary"]["episodes"] == 1
     assert record["after_press"] == lift_summary(record["episodes"])
     assert "after the press: the cups settled in" in capsys.readouterr().out
+
+
+def test_the_model_cards_lift_table_is_its_records():
+    """Each row of the card's after-press table is ``summary`` and ``lift_summary`` of its JSON in
+    ``eval/lift/``."""
+    import json
+    from pathlib import Path
+
+    card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
+    text = (card / "README.md").read_text().split(LIFT_SECTION)[1].split("\n## ")[0]
+    rows = {
+        "tiny-unmask": "`tiny-unmask` (this card)",
+        "d8-1400": "dwell-8 step 3, 1,400 updates (its Stage 1)",
+        "d8-first-chunk-w4": "first-chunk weight 4, 7 cycles",
+        "d8-first-chunk-w4-h16": "the same, the SDK executing 16 actions a chunk",
+        "d8-first-chunk-w4-stage1-memory": "weight 4, 7 cycles, its memory side put back to Stage 1's",
+        "d8-w4-bu3-loss2-6200": "pilot (below), 1 cycle",
+        "d8-w4-bu3-loss2-6800": "pilot (below), 2 cycles",
+        "d8-w4-bu3-loss2-7400": "pilot (below), 3 cycles",
+        "d8-w4-bu3-loss2-8000": "pilot (below), 4 cycles",
+    }
+    for name, label in rows.items():
+        record = json.loads((card / "eval" / "lift" / f"{name}.json").read_text())
+        s, lift = summary(record["episodes"]), lift_summary(record["episodes"])
+        assert (s, lift) == (record["summary"], record["after_press"]), name
+        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
+        cells = [c.strip() for c in row.strip("|").split("|")][1:]
+        over = (
+            "—"
+            if lift["near_lowest_z_cm_median"] is None
+            else f"{lift['near_lowest_z_cm_median']:.1f} cm, {lift['near_opening_cm_median']:.2f} cm"
+        )
+        expected = [f"{s['pressed']}/{s['episodes']}"] + [
+            str(lift[k])
+            for k in ("settled", "near_target", "near_other_only", "down_at_target", "raised_target")
+        ]
+        assert cells == [*expected, over], (name, cells)
