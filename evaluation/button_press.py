@@ -142,10 +142,11 @@ class _AfterPress:
 
 def lift_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """What the episodes whose cups settled did next: how many came within 2 cm of the prompted
-    cup (and of another first or only), went down to the knob there (within 2 cm above the grasp
-    height), and raised the cup by 1 cm or more; medians of the nearest approaches."""
+    cup (and how many only of another), went down to the knob there (within 2 cm above the grasp
+    height), and raised the cup by 1 cm or more; medians of the nearest approaches, and of the
+    lowest point and the fingers' opening there of those that came within 2 cm."""
     ready = [r for r in rows if r.get("ready_step") is not None]
-    near = [r for r in ready if r["target_nearest_cm"] <= NEAR_CUP_M * 100]
+    near = [r for r in ready if r["target_lowest_z_cm"] is not None]  # came within NEAR_CUP_M
     low = [r for r in near if r["target_lowest_z_cm"] <= (KNOB_GRASP_HEIGHT + 0.02) * 100]
 
     def median(key: str, of: Sequence[dict[str, Any]]) -> float | None:
@@ -156,11 +157,13 @@ def lift_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "ready_steps": sorted(r["ready_step"] for r in ready),
         "near_target": len(near),
         "near_other_only": sum(
-            r["target_nearest_cm"] > NEAR_CUP_M * 100 >= r["other_nearest_cm"] for r in ready
+            r["target_lowest_z_cm"] is None and r["other_nearest_cm"] <= NEAR_CUP_M * 100 for r in ready
         ),
         "down_at_target": len(low),
         "raised_target": sum(r["target_raised_cm"] >= 1.0 for r in ready),
         "target_nearest_cm_median": median("target_nearest_cm", ready),
+        "near_lowest_z_cm_median": median("target_lowest_z_cm", near),
+        "near_opening_cm_median": median("target_opening_cm", near),
         "waiting_nearest_cup_cm_median": median("waiting_nearest_cup_cm", ready),
         "knob_grasp_height_cm": round(KNOB_GRASP_HEIGHT * 100, 2),
     }
