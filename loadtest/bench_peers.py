@@ -371,10 +371,15 @@ class GrpcRobot:
         self.step = 0
 
     def act(self) -> None:
-        self.request.step = self.step
-        self.stub.Act(self.request)
-        self.step += 1
+        self.act_reply()
         return None
+
+    def act_reply(self) -> pb.ActReply:
+        """The next step's Act, its reply (``timings``: the server's own split of the call)."""
+        self.request.step = self.step
+        reply = self.stub.Act(self.request)
+        self.step += 1
+        return reply
 
     def close(self) -> None:
         self.stub.End(pb.EndRequest(episode_id=self.episode_id))
@@ -528,10 +533,14 @@ def _healthy(url: str) -> bool:
         return False
 
 
+def t2mem_flags(preset: str, threads: int) -> list[str]:
+    """``t2mem-serve``'s flags in this benchmark: the openpi port on, batching up to 16."""
+    return ["--openpi-port", "0", "--openpi-preset", preset, "--threads", str(threads), "--max-batch", "16"]
+
+
 @contextmanager
 def t2mem_server(ckpt: Path, preset: str, threads: int) -> Iterator[LocalServer]:
-    flags = ["--openpi-port", "0", "--openpi-preset", preset, "--threads", str(threads), "--max-batch", "16"]
-    with LocalServer.start(ckpt, flags, timeout_s=300.0) as server:
+    with LocalServer.start(ckpt, t2mem_flags(preset, threads), timeout_s=300.0) as server:
         yield server
 
 

@@ -31,18 +31,19 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
-import grpc
-
 from t2mem_client.local_server import LocalServer
-from t2mem_client.transports import GRPC_OPTIONS
-from t2mem_loadtest.bench_peers import _shapes, libero_frame, native_observation, nearest_rank
+from t2mem_loadtest.bench_peers import (
+    GrpcRobot,
+    _shapes,
+    libero_frame,
+    native_observation,
+    nearest_rank,
+    t2mem_flags,
+)
 from t2mem_loadtest.bench_train import cpu_name
 from t2mem_loadtest.openpi_peer import DEFAULT_CKPT
-from t2mem_protos import t2mem_pb2 as pb
-from t2mem_protos import t2mem_pb2_grpc as pb_grpc
-from t2mem_protos import wire
 
-SERVER_FLAGS = ("--openpi-port", "0", "--openpi-preset", "libero", "--threads", "1", "--max-batch", "16")
+SERVER_FLAGS = tuple(t2mem_flags("libero", 1))  # as make bench-peers starts t2mem-serve
 SLOWEST = 0.02  # the share of calls whose indices are listed
 
 
@@ -64,33 +65,29 @@ def run_blocks(target: str, robots: int, calls: int, blocks: int, ckpt: Path) ->
     cameras, state_dim = _shapes(ckpt)
     out: list[Call] = []
     for block in range(blocks + 1):
-        channels, stubs, requests = [], [], []
-        for i in range(robots):
-            channel = grpc.insecure_channel(target, options=list(GRPC_OPTIONS))
-            stub = pb_grpc.PolicyServiceStub(channel)
-            episode = f"tail-{block}-{i}"
-            stub.Reset(pb.ResetRequest(episode_id=episode))
-            request = pb.ActRequest(episode_id=episode, write=False)
-            frame = libero_frame(i, 64, 64, state_dim, False)
-            wire.observation_to_proto(native_observation(frame, cameras), request.observation)
-            channels.append(channel)
-            stubs.append(stub)
-            requests.append(request)
+        bots = [
+            GrpcRobot(
+                target,
+                native_observation(libero_frame(i, 64, 64, state_dim, False), cameras),
+                f"tail-{block}-{i}",
+                write=False,
+            )
+            for i in range(robots)
+        ]
         release, lock = threading.Barrier(robots), threading.Lock()
-        args = [(stubs[i], requests[i], block, i, calls, release, lock, out) for i in range(robots)]
         with ThreadPoolExecutor(robots) as pool:
-            done = [pool.submit(_guarded, a) for a in args]
+            done = [
+                pool.submit(_guarded, bot, block, i, calls, release, lock, out) for i, bot in enumerate(bots)
+            ]
         for future in done:
             future.result()  # a robot's failure, once every robot has stopped
-        for stub, request, channel in zip(stubs, requests, channels):
-            stub.End(pb.EndRequest(episode_id=request.episode_id))
-            channel.close()
+        for bot in bots:
+            bot.close()
     return out
 
 
 def _robot(
-    stub: pb_grpc.PolicyServiceStub,
-    request: pb.ActRequest,
+    bot: GrpcRobot,
     block: int,
     robot: int,
     calls: int,
@@ -100,13 +97,11 @@ def _robot(
 ) -> None:
     """One robot's block: its episode's first Act, the release, then ``calls`` timed Acts (kept
     in ``out`` unless this is the warm-up block 0)."""
-    request.step = 0
-    stub.Act(request)
+    bot.act()
     release.wait()
     for c in range(calls):
-        request.step = c + 1
         t = time.perf_counter()
-        reply = stub.Act(request)
+        reply = bot.act_reply()
         rtt = (time.perf_counter() - t) * 1e3
         tm = reply.timings
         compute = tm.prefix_ms + tm.interface_ms + tm.denoise_ms
@@ -115,12 +110,12 @@ def _robot(
                 out.append(Call(block, robot, c, rtt, tm.queue_ms, compute, tm.total_ms))
 
 
-def _guarded(args: tuple) -> None:
-    """``_robot(*args)``; where it fails, the release is broken so that no other robot waits for it."""
+def _guarded(bot: GrpcRobot, block: int, robot: int, calls: int, release: threading.Barrier, *rest) -> None:
+    """``_robot``; where it fails, the release is broken so that no other robot waits for it."""
     try:
-        _robot(*args)
+        _robot(bot, block, robot, calls, release, *rest)
     except BaseException:
-        args[5].abort()  # the release barrier
+        release.abort()
         raise
 
 
