@@ -301,9 +301,12 @@ class T2MemClient:
         """The action for this control step: float32 ``[action_dim]`` (runs the episode protocol).
 
         Blocks at a chunk boundary for the Act (and for a midpoint write still in flight) unless
-        ``replan_lead`` is set; a scheduled midpoint write is queued, not waited for.
+        ``replan_lead`` is set; a scheduled midpoint write is queued, not waited for. ``obs`` is
+        checked on every tick (``InvalidArgument`` naming the field), also on one served from the
+        chunk without a call: a robot loop learns of a bad camera or a NaN state at once.
         """
         self._settle(wait=False)
+        obs = self._obs(obs)  # every tick, sent or not: bad input is refused at once, whatever the tick
         now = time.perf_counter()
         if self._last_tick is not None:
             self._tick_intervals.append(now - self._last_tick)

@@ -194,6 +194,26 @@ def test_a_background_write_refused_by_the_server_surfaces_on_the_next_call(
     assert client.pending == 0  # bad input is refused at once, in the foreground: nothing queued
 
 
+def test_a_bad_observation_on_a_tick_served_from_the_chunk_is_refused_and_changes_nothing(
+    make_client: MakeClient, transport: str, observations: list[dict[str, Any]]
+) -> None:
+    client = make_client(transport)
+    client.reset(prompt=PROMPT, noise_seed=5)
+    client.act(observations[0])  # t = 0: the chunk's Act
+    client.act(observations[1])  # t = 1: from the chunk, no call
+    before = (client.t, client.next_step, client.pending)
+    nan_state = {**observations[2], "state": np.full_like(observations[2]["state"], np.nan)}
+    one_camera = {**observations[2], "images": {"front": observations[2]["images"]["front"]}}
+    for bad, field in ((nan_state, "observation.state"), (one_camera, "observation.images")):
+        with pytest.raises(InvalidArgument, match=field):
+            client.act(bad)  # t = 2 sends nothing, yet the observation is checked
+        assert (client.t, client.next_step, client.pending) == before
+    reference = make_client(transport)
+    reference.reset(prompt=PROMPT, noise_seed=5)
+    expected = [reference.act(observations[i]) for i in range(3)]
+    np.testing.assert_array_equal(client.act(observations[2]), expected[2])  # the tick goes on
+
+
 def test_an_episode_ended_elsewhere_surfaces_as_not_found(
     make_client: MakeClient, transport: str, observations: list[dict[str, Any]]
 ) -> None:
