@@ -562,6 +562,17 @@ class Served:
 
 
 CHOICE = re.compile(r"Act batches of (\S+) rows: (\d+) torch threads")
+DENOISE_LOOP = re.compile(r"denoise loop: (.*)$")
+
+
+def denoise_loops(logs: Mapping[str, Iterable[str]]) -> dict[str, str]:
+    """Per server, the denoise loop its start-up line names (both load the same loop: auto)."""
+    out = {}
+    for name, lines in logs.items():
+        for line in list(lines):
+            if match := DENOISE_LOOP.search(line):
+                out[name] = match[1].split("; warm-up")[0]
+    return out
 
 
 def act_threads_line(chosen: Mapping[str, Mapping[str, Sequence[int]]]) -> str:
@@ -842,11 +853,13 @@ def main(argv: list[str] | None = None) -> None:
     with serving(args.ckpt, "libero", cfg.threads) as served:
         results, _ = sweep(served, cfg, "libero", cfg.image, cfg.robots, cfg.calls, lines)
         act_threads = served.act_threads()
+        loops = denoise_loops(served.logs)
     report: dict[str, Any] = {
         "machine": machine,
         "config": dataclasses.asdict(cfg),
         "checkpoint": str(args.ckpt),
         "act_threads": act_threads,
+        "denoise_loops": loops,
     }
     rows = table_rows(results, PEER)
     report["load"] = {
@@ -872,6 +885,7 @@ def main(argv: list[str] | None = None) -> None:
         ),
         "- torch threads of the Act batches, each size class's choices in order (rows: threads): "
         + act_threads_line(act_threads),
+        "- denoise loops: " + "; ".join(f"{name} {loop}" for name, loop in loops.items()),
     ]
     plot(
         results, args.out / "peers.png", f"{machine['cpu']}; load average at start {machine['load_at_start']}"

@@ -15,7 +15,9 @@ server has no episodes to keep it in). t2mem's control keys (``t2mem/write`` ...
 ignored, so both servers can take the same frames, but for ``t2mem/noise_seed``: the same initial
 noise as t2mem's Act with that seed (``t2mem_server.steps.seeded_noise``), so the two servers'
 actions can be compared exactly. Its Acts run on ``--threads``, as t2mem's batches of one row do
-(``t2mem_server.act_threads``: only batches of 3 rows or more may run on more).
+(``t2mem_server.act_threads``: only batches of 3 rows or more may run on more), through the denoise
+loop ``t2mem-serve`` installs by default (``--denoise-graphs auto``: on a CPU the traced loop of
+``t2mem.traced`` where it is not slower at start-up; a batch of one row is never split).
 
     python -m t2mem_loadtest.openpi_peer --ckpt checkpoints/tiny-unmask --port 8000 --preset libero
 """
@@ -33,7 +35,9 @@ import torch
 from openpi_client.base_policy import BasePolicy
 
 from t2mem.checkpoint import load
+from t2mem.graphs import INSTALL_MODES
 from t2mem.policy import T2MemPolicy
+from t2mem_server.app import install_denoise_loop
 from t2mem_server.observations import ObservationRules
 from t2mem_server.openpi_presets import PRESETS, CheckpointShapes, ObservationMap
 from t2mem_server.openpi_ws import CONTROL_KEYS
@@ -130,9 +134,18 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--preset", choices=sorted(PRESETS), default="libero", help="openpi request keys")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument(
+        "--denoise-graphs",
+        choices=INSTALL_MODES,
+        default="auto",
+        help="the denoise loop (t2mem-serve's flag)",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    adapter = T2MemBasePolicy(load(args.ckpt), args.preset)
+    policy = load(args.ckpt)
+    loop = install_denoise_loop(policy, args.denoise_graphs, max_batch=1, workers=args.threads)
+    print(f"openpi-peer: denoise loop: {loop}", flush=True)
+    adapter = T2MemBasePolicy(policy, args.preset)
     warm_up(adapter, _warm_up_frame(adapter))
     print(f"openpi-peer: {adapter.mapping.describe()} on {args.host}:{args.port}", flush=True)
     WebsocketPolicyServer(

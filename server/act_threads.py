@@ -35,12 +35,17 @@ p99 set by re-probes; from 512 on, 0.2% or less. A changed load turns the choice
 of the window does: with a full window of 7 ratios, 4 re-probes that point the other way, the
 first up to ``reprobe_max`` batches after the last re-probe, the next 3 512 batches apart: at 8
 robots (9 batches a second) between about 4 and 10 minutes. Actions do not depend on the
-threads.
+threads, up to the traced denoise loop's split (below).
 
 The caller switches with ``torch.set_num_threads`` around the batch (``t2mem_server.steps``).
 That count is process-wide: torch gives each thread its count at the thread's first parallel op,
 so a thread whose first op falls inside a batch on ``more`` threads keeps ``more`` (here only
-the decode threads that resize large images run torch besides the engine's worker).
+the decode threads that resize large images run torch besides the engine's worker, and the traced
+loop's workers, which set their own). With the traced denoise loop (``t2mem.traced``, the CPU
+default) a batch on ``more`` threads also has its denoise rows split across ``more`` worker
+threads of one thread each, so what is measured and chosen between is 1 thread against that
+split: each row computed as a batch of its slice's size would compute it (FP32 matmuls may block
+differently at another batch size, within 2e-5; bit for bit on the AMD EPYC above).
 
 Plain data, no torch: ``choose(rows)`` says how many threads, ``record(rows, threads, seconds)``
 takes the batch's time and returns the class's new ``Choice`` when it changed (the caller logs

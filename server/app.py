@@ -244,20 +244,28 @@ def _prepare_policy(policy: T2MemPolicy, config: ServerConfig, metrics: ServerMe
     print(f"t2mem-serve: memory writes: {policy.write_kernel()}", flush=True)
     metrics.set_write_plan(policy.write_plan.as_dict())
     print(
-        f"t2mem-serve: denoise loop: {install_denoise_loop(policy, config.model.denoise_graphs, max_batch)}",
+        "t2mem-serve: denoise loop: "
+        + install_denoise_loop(policy, config.model.denoise_graphs, max_batch, _most_act_threads(config)),
         flush=True,
     )
 
 
-def install_denoise_loop(policy: T2MemPolicy, mode: str, max_batch: int) -> str:
+def _most_act_threads(config: ServerConfig) -> int:
+    """The most torch threads an Act batch may run on (``--threads``, or ``--act-threads`` above it)."""
+    return max(config.model.threads, config.engine.act_threads or 0)
+
+
+def install_denoise_loop(policy: T2MemPolicy, mode: str, max_batch: int, workers: int | None = None) -> str:
     """``--denoise-graphs``: set the policy's denoise loop and warm its buckets up (capturing
-    the CUDA graphs) before the server is ready; returns what the start-up prints."""
-    graphs = install_denoiser(policy, mode, buckets_up_to(max_batch))
+    the CUDA graphs) before the server is ready; returns what the start-up prints. ``workers``:
+    the traced loop splits a batch over up to this many threads (the Act's most threads)."""
+    graphs = install_denoiser(policy, mode, buckets_up_to(max_batch), workers=workers)
     if graphs is None:
-        why = " (CUDA graphs need a CUDA device; no warm-up)" if mode == "auto" else ""
+        why = " (auto: the traced loop failed its check or was slower; see the log)" if mode == "auto" else ""
         return f"eager, unpadded{why}"
     warm = graphs.last_warm_up_ms
-    return f"{graphs.summary()}; warm-up ms per bucket: " + ", ".join(
+    per = "rows" if graphs.mode == "traced" else "bucket"
+    return f"{graphs.summary()}; warm-up ms per {per}: " + ", ".join(
         f"{b}: {ms:.1f}" for b, ms in warm.items()
     )
 

@@ -181,11 +181,13 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
     (
         ("--denoise-graphs",),
         dict(
-            choices=("auto", "graph", "eager", "off"),
+            choices=("auto", "graph", "eager", "traced", "off"),
             default="auto",
             help="the denoise loop: graph (one CUDA graph per batch bucket 1, 2, 4, ... --max-batch, "
-            "captured at start-up; CUDA only), eager (the same padded buckets, no graphs), off "
-            "(unpadded); auto: graph on CUDA, off elsewhere",
+            "captured at start-up; CUDA only), eager (the same padded buckets, no graphs), traced "
+            "(CPU: one TorchScript trace, a batch's rows split across the Act's threads), off "
+            "(unpadded eager); auto: graph on CUDA, on a CPU traced where it matches the eager loop "
+            "bit for bit and is not slower at start-up, else off",
         ),
     ),
     (

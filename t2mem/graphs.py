@@ -45,12 +45,16 @@ import logging
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from t2mem.policy import DenoiseContext, T2MemPolicy
 from t2mem.timing import synchronize
+
+if TYPE_CHECKING:
+    from t2mem.traced import TracedDenoiser
 
 BUCKETS = (1, 2, 4, 8, 16)
 MODES = ("eager", "graph")
@@ -254,15 +258,59 @@ def synthetic_context(policy: T2MemPolicy, seed: int = 0) -> tuple[DenoiseContex
     return ctx, noise
 
 
-def install(policy: T2MemPolicy, mode: str, buckets: Sequence[int] = BUCKETS) -> DenoiseGraphs | None:
-    """Set ``policy.denoiser`` for ``mode`` "off" (None: the unpadded eager loop), "eager" or
-    "graph", and warm it up; returns it. "auto": "graph" on CUDA, "off" elsewhere."""
+INSTALL_MODES = ("auto", "graph", "eager", "traced", "off")
+
+
+def install(
+    policy: T2MemPolicy, mode: str, buckets: Sequence[int] = BUCKETS, workers: int | None = None
+) -> DenoiseGraphs | TracedDenoiser | None:
+    """Set ``policy.denoiser`` for ``mode`` and warm it up; returns it (None for "off": the
+    unpadded eager loop). "graph" / "eager": ``DenoiseGraphs`` at ``buckets``; "traced" (CPU):
+    ``t2mem.traced.TracedDenoiser`` split over up to ``workers`` threads, checked bit for bit
+    against the eager loop first (``TraceMismatch``). "auto": "graph" on CUDA; on a CPU "traced"
+    where its check passes and it is not slower than the eager loop at 1 row (measured here, 3
+    alternated runs each), else "off" (``auto_choice`` says which and why)."""
+    from t2mem.traced import TracedDenoiser  # (it builds on this module's helpers)
+
+    if mode not in INSTALL_MODES:
+        raise GraphModeError(f"mode: expected one of {list(INSTALL_MODES)}, got {mode!r}")
+    if mode == "auto" and policy.device.type == "cuda":
+        mode = "graph"
     if mode == "auto":
-        mode = "graph" if policy.device.type == "cuda" else "off"
-    if mode == "off":
+        policy.denoiser = None
+        traced = _traced_if_faster(policy, workers)
+        if traced is None:
+            return None
+        mode, denoiser = "traced", traced
+    elif mode == "traced":
+        denoiser = TracedDenoiser(policy, workers)
+        denoiser.check()
+    elif mode == "off":
         policy.denoiser = None
         return None
-    graphs = DenoiseGraphs(policy, buckets, mode)
-    graphs.warm_up()
-    policy.denoiser = graphs
-    return graphs
+    else:
+        denoiser = DenoiseGraphs(policy, buckets, mode)
+    denoiser.warm_up()
+    policy.denoiser = denoiser
+    return denoiser
+
+
+def _traced_if_faster(policy: T2MemPolicy, workers: int | None) -> TracedDenoiser | None:
+    """ "auto" on a CPU: the traced loop where it matches the eager loop and is not slower (the
+    measurement is logged and kept as the denoiser's ``chosen_because``)."""
+    from t2mem.traced import TracedDenoiser
+
+    try:
+        traced = TracedDenoiser(policy, workers)
+        traced.check()
+    except (RuntimeError, ValueError) as err:  # a model the trace does not fit: the eager loop
+        log.warning("denoise loop: eager, unpadded (the traced loop failed its check: %s)", err)
+        return None
+    faster, traced_ms, eager_ms = traced.faster_than_eager()
+    measured = f"at 1 row traced {traced_ms:.1f} ms, eager {eager_ms:.1f} ms"
+    if not faster:
+        log.warning("denoise loop: eager, unpadded (the traced loop was slower: %s)", measured)
+        traced.close()
+        return None
+    traced.chosen_because = measured
+    return traced

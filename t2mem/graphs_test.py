@@ -122,7 +122,12 @@ def test_act_through_the_denoiser_equals_plain_act(policy):
         graphs.install(policy, "off")
     assert policy.denoiser is None
     torch.testing.assert_close(bucketed, plain, atol=ATOL, rtol=1e-5)
-    assert graphs.install(policy, "auto") is None  # auto on a CPU: the unpadded loop
+    # auto on a CPU: the traced loop or the unpadded eager one, never padded buckets
+    try:
+        auto = graphs.install(policy, "auto")
+        assert auto is None or auto.mode == "traced"
+    finally:
+        graphs.install(policy, "off")
 
 
 def test_warm_up_runs_every_bucket(policy):

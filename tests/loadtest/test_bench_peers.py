@@ -90,6 +90,24 @@ def test_the_report_lists_each_size_class_choices_in_order():
     )
 
 
+def test_the_report_names_each_servers_denoise_loop():
+    logs = {
+        "openpi": [
+            "openpi-peer: denoise loop: traced (one TorchScript trace, any batch size; rows split over "
+            "up to 1 threads; chosen by auto: at 1 row traced 26.0 ms, eager 35.0 ms); "
+            "warm-up ms per rows: 1: 30.1"
+        ],
+        "t2mem": [
+            "t2mem-serve: ready",
+            "t2mem-serve: denoise loop: eager, unpadded (auto: the traced loop failed "
+            "its check or was slower; see the log)",
+        ],
+    }
+    loops = bp.denoise_loops(logs)
+    assert loops["openpi"].startswith("traced (") and loops["openpi"].endswith("eager 35.0 ms)")
+    assert loops["t2mem"].startswith("eager, unpadded")
+
+
 def test_every_server_warms_up_once_at_every_robot_count_before_the_rounds():
     cfg = bp.PeersConfig(warmup_calls=8)
     assert bp.warm_up_blocks(["a", "b"], (1, 8), cfg) == [(1, "a", 8), (1, "b", 8), (8, "a", 8), (8, "b", 8)]

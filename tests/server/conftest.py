@@ -62,6 +62,17 @@ class ServerProcess:
     def output(self) -> str:
         return "".join(self.lines)
 
+    def output_when(self, ready: Callable[[str], bool], timeout_s: float = 10.0) -> str:
+        """The output once ``ready(output)`` holds: lines reach it through a reader thread, after
+        the reply that caused them (an audit line is written as the call returns). Raises past
+        ``timeout_s`` with the output so far."""
+        deadline = time.monotonic() + timeout_s
+        while not ready(out := self.output):
+            if time.monotonic() > deadline:
+                raise AssertionError(f"no such output in {timeout_s:g} s:\n{out[-3000:]}")
+            time.sleep(0.02)
+        return out
+
 
 def _start(args: list[str], env: dict[str, str] | None = None) -> ServerProcess:
     """Start t2mem-serve and wait for its ``--ready-file`` (the machine-readable bound addresses)."""

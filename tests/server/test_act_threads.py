@@ -203,7 +203,8 @@ def test_a_live_server_measures_batches_of_three_or_more_then_keeps_one(
     text = httpx.get(server.http_url + "/metrics", timeout=30).text
     assert metric_value(text, 't2mem_act_threads{rows="3-4"}') in (1.0, 2.0)
     assert 't2mem_act_threads{rows="1"}' not in text
-    assert "Act batches of 3-4 rows:" in server.output and "median of sandwiched batches" in server.output
+    out = server.output_when(lambda out: "Act batches of 3-4 rows:" in out)  # logged after the replies
+    assert "median of sandwiched batches" in out
     server.terminate()
 
 

@@ -1,8 +1,9 @@
 """``t2mem-serve --denoise-graphs``: the denoise loop's buckets, warmed up before ``ready``.
 
-On a CPU: ``auto`` leaves the unpadded loop (a log line says why, no warm-up), ``eager`` pads to
-the buckets and warms each up, ``graph`` is refused before the model loads. The CUDA capture
-itself needs a CUDA device (``loadtest/gpu_check.py``).
+On a CPU: ``auto`` takes the traced loop where it is not slower than the eager one, else the
+unpadded loop (a log line says why), ``traced`` warms 1 row and the widest split up, ``eager``
+pads to the buckets and warms each up, ``graph`` is refused before the model loads. The CUDA
+capture itself needs a CUDA device (``loadtest/gpu_check.py``).
 """
 
 from __future__ import annotations
@@ -32,11 +33,26 @@ def test_eager_warms_every_bucket_up_to_max_batch():
     assert list(policy.denoiser.last_warm_up_ms) == [1, 2, 4]
 
 
-def test_auto_on_a_cpu_keeps_the_unpadded_loop():
+def test_auto_on_a_cpu_takes_the_traced_loop_or_says_why_not():
     policy = tiny_policy(0)
-    line = app.install_denoise_loop(policy, "auto", max_batch=16)
-    assert policy.denoiser is None
-    assert line == "eager, unpadded (CUDA graphs need a CUDA device; no warm-up)"
+    line = app.install_denoise_loop(policy, "auto", max_batch=16, workers=2)
+    if policy.denoiser is None:  # the start-up measurement found the trace slower here
+        assert line == "eager, unpadded (auto: the traced loop failed its check or was slower; see the log)"
+    else:
+        assert policy.denoiser.mode == "traced" and policy.denoiser.workers == 2
+        assert line.startswith(
+            "traced (one TorchScript trace, any batch size; rows split over up to 2 threads; "
+            "chosen by auto: at 1 row traced "
+        )
+        assert "; warm-up ms per rows: 1: " in line and ", 2: " in line
+
+
+def test_traced_warms_one_row_and_the_widest_split():
+    policy = tiny_policy(0)
+    line = app.install_denoise_loop(policy, "traced", max_batch=16, workers=2)
+    assert policy.denoiser.mode == "traced" and list(policy.denoiser.last_warm_up_ms) == [1, 2]
+    assert line.startswith("traced (one TorchScript trace, any batch size; rows split over up to 2 threads)")
+    assert policy.denoiser.last_split == (1, 1)  # the warm-up's 2 rows ran on the 2 workers
 
 
 @pytest.mark.slow  # a t2mem-serve process

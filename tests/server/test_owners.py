@@ -112,7 +112,11 @@ def test_the_admin_token_acts_on_every_episode_and_its_audit_lines_say_so(client
     assert "no episode 'migrated'" in str(err.value)
     alice.end("migrated")
     admin.end(ep)
-    lines = [line for line in server.output.splitlines() if "t2mem.audit" in line and '"audited"' in line]
+
+    def audited(out: str) -> list[str]:
+        return [line for line in out.splitlines() if "t2mem.audit" in line and '"audited"' in line]
+
+    lines = audited(server.output_when(lambda out: len(audited(out)) >= 3))
     calls = [(re.search(r"call=(\w+)", line)[1], re.search(r"identity=(\S+)", line)[1],
               " admin=true" in line) for line in lines]  # fmt: skip
     assert calls == [
