@@ -9,11 +9,13 @@ a batch's rows split across worker threads that compute at the same time.
 Why. The 10 Euler steps of the action expert are most of an Act, and each is some hundred small
 kernels: in eager mode Python dispatches every one of them holding the GIL, so two Python threads
 computing two halves of a batch wait on each other. A trace runs the whole loop in C++ and
-releases the GIL for it. Measured on a 2-core AMD EPYC (Zen 4, AVX-512) with the bundled tiny
-checkpoint: the loop at 1 row 36 ms eager vs 26 ms traced; at 8 rows on one thread 173 vs 156 ms;
-two threads each denoising 4 of 8 rows, 114 ms eager vs 82 ms traced (one trace of 4 rows alone:
-84 ms, so the halves ran fully in parallel), against 133-195 ms for the 8 rows on 2 OpenMP
-threads (``scripts`` of the benchmark: ``make bench-threads``).
+releases the GIL for it, so the halves run at once, one per core, where two OpenMP threads on
+the eager loop share every small kernel with a fork and a join. ``make bench-threads`` (an Act
+of 8 rows of the bundled checkpoint, rounds alternated) on a 2-core AMD EPYC (family 25 model 17,
+AVX-512), three runs within an hour: on 2 threads the traced Act took 0.89x, 1.00x and 0.74x the
+eager one's time (213.9 / 240.2, 194.5 / 194.0, 159.9 / 215.0 ms), on 1 thread 0.93x, 0.96x and
+0.93x; what a second thread buys at all changes from minute to minute on that VM (the 512 matmul
+beside it: 2 / 1 0.87, 0.79, 0.89), and the split gains most when the second core is there.
 
 Rows split. A call of B rows splits into ``slices = min(torch.get_num_threads(), B, workers)``
 contiguous slices (the calling thread's torch thread count is the Act's, chosen by the engine's
