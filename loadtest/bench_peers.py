@@ -7,7 +7,8 @@ time, so its Acts, batches of one row, stay on ``--threads``):
 
 * ``openpi``: openpi's own ``WebsocketPolicyServer`` (PyPI ``openpi-server`` 0.1.0) serving it
   through ``t2mem_loadtest.openpi_peer.T2MemBasePolicy`` (an openpi ``BasePolicy``: the same
-  preset mapping, validation, resize and Act as t2mem's, W0 as the memory, nothing written);
+  preset mapping, validation, resize and Act as t2mem's, W0 as the memory, nothing written, and
+  the denoise loop ``t2mem-serve`` installs by default: the report names both servers' loops);
 * ``t2mem-openpi``: ``t2mem-serve --openpi-port`` (the same preset), batching on (``--max-batch 16``);
 * ``t2mem-grpc``: the same ``t2mem-serve`` process, its gRPC front-end, the same pixels and state.
 
