@@ -9,6 +9,8 @@ row changes nothing in the real rows; what it costs is compute on rows nobody re
     graphs.sample(ctx, noise)               -> x at tau = 0, [B,H,action_pad_dim] FP32
     graphs.warm_up()                        -> ms per bucket (captures every bucket in "graph")
     policy.denoiser = graphs                T2MemPolicy.act then denoises through it
+    install(policy, mode)                   sets and warms one up: these, the traced CPU loop of
+                                            ``t2mem.traced``, or none (the unpadded eager loop)
 
 Inputs (``t2mem.policy.DenoiseContext``): per layer KV buffers [B,K,P+N+S,D] (the prefix KV and
 the interface KV, computed once per observation and reused by every Euler step, then S slots
@@ -269,7 +271,8 @@ def install(
     ``t2mem.traced.TracedDenoiser`` split over up to ``workers`` threads, checked bit for bit
     against the eager loop first (``TraceMismatch``). "auto": "graph" on CUDA; on a CPU "traced"
     where its check passes and it is not slower than the eager loop at 1 row (measured here, 3
-    alternated runs each), else "off" (``auto_choice`` says which and why)."""
+    alternated runs each), else "off" (a log line says why; the traced denoiser's
+    ``chosen_because`` keeps the measurement)."""
     from t2mem.traced import TracedDenoiser  # (it builds on this module's helpers)
 
     if mode not in INSTALL_MODES:
