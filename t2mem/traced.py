@@ -45,7 +45,6 @@ new ``TracedDenoiser`` after ``cast_weights``).
 from __future__ import annotations
 
 import concurrent.futures
-import os
 import statistics
 import time
 import warnings
@@ -54,6 +53,7 @@ import torch
 
 from t2mem.graphs import pad_context, pad_rows, synthetic_context
 from t2mem.policy import DenoiseContext, T2MemPolicy
+from t2mem.runtime import usable_cpus
 
 
 class TraceMismatch(RuntimeError):
@@ -127,7 +127,7 @@ class TracedDenoiser:
         if policy.device.type != "cpu":
             raise ValueError(f"policy: expected a CPU policy for the traced loop, got {policy.device}")
         self.policy = policy
-        self.workers = max(1, workers if workers is not None else len(os.sched_getaffinity(0)))
+        self.workers = max(1, workers if workers is not None else usable_cpus())
         self.last_warm_up_ms: dict[int, float] = {}
         self.last_split: tuple[int, ...] = ()  # rows per slice of the last call (one: not split)
         self.chosen_because = ""  # "auto": the measurement that chose it (``t2mem.graphs.install``)

@@ -84,7 +84,7 @@ def test_a_split_batch_runs_on_worker_threads_and_gives_the_rows_of_the_whole(po
     torch.testing.assert_close(got, want, atol=ATOL, rtol=0)
 
 
-def test_the_split_follows_the_callers_threads_and_the_workers():
+def test_split_rows_gives_contiguous_slices_the_first_ones_longer():
     assert split_rows(8, 2) == [slice(0, 4), slice(4, 8)]
     assert split_rows(5, 2) == [slice(0, 3), slice(3, 5)]
     assert split_rows(3, 3) == [slice(0, 1), slice(1, 2), slice(2, 3)]
