@@ -204,6 +204,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         help="ButtonUnmask: control steps the expert holds the button down (default: the expert's, 3); "
         "recorded in each episode's meta",
     )
+    p.add_argument(
+        "--wait-over-cup",
+        action="store_true",
+        help="ButtonUnmask: the expert waits above the chosen cup (fingers open) once the cups cover "
+        "the cubes, instead of above the button; recorded in each episode's meta",
+    )
     args = p.parse_args(argv)
     if not 0 <= args.crf <= 51:
         p.error("--crf: expected 0..51")
@@ -233,6 +239,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.press_dwell < 1:
             p.error(f"--press-dwell: expected an integer >= 1, got {args.press_dwell}")
         expert["press_dwell"] = args.press_dwell
+    if args.wait_over_cup:
+        if args.task != "ButtonUnmask":
+            p.error(f"--wait-over-cup: applies to ButtonUnmask only, got --task {args.task}")
+        expert["wait_over_cup"] = True
     native = args.out
     if args.format == "lerobot":
         native = args.native or args.out.with_name(args.out.name + "-native")

@@ -16,12 +16,13 @@ import numpy as np
 from t2mem_client.tasks import scene
 from t2mem_client.tasks.cups import CONTINUOUS, CupGameTask, LiftCupExpert
 from t2mem_client.tasks.env import RUNNING, Outcome
-from t2mem_client.tasks.expert import PRESS_DWELL, Action
+from t2mem_client.tasks.expert import KNOB_GRASP_HEIGHT, OPEN, PRESS_DWELL, SAFE_HEIGHT, Action
 from t2mem_client.tasks.scene import SceneSpec
 
 BUTTON_XY = (0.0, -0.14)
 CONTINUOUS_BUTTON_X = (-0.08, 0.08)  # continuous difficulties: button x (m), uniform
 CONTINUOUS_BUTTON_Y = (-0.17, -0.12)  # ... and y (m), clear of the cups (row y >= -0.045)
+COVERED_PAUSE_STEPS = 8  # ButtonUnmaskExpert(wait_over_cup=True): still steps after the covering
 READY_HOLD_STEPS = 40  # continuous difficulties: still, covered steps before the cups are released
 RGBA_READY = (0.1, 0.8, 0.25, 1.0)  # the lit button cap: the cups may be lifted
 
@@ -73,14 +74,37 @@ class ButtonUnmask(CupGameTask):
 
 
 class ButtonUnmaskExpert(LiftCupExpert):
-    """Presses the button (holding it ``press_dwell`` control steps), then lifts the cup."""
+    """Presses the button (holding it ``press_dwell`` control steps), then lifts the cup.
 
-    def __init__(self, env: CupGameTask, cup: int | None = None, press_dwell: int = PRESS_DWELL) -> None:
+    By default it waits above the button until the cups are released. With ``wait_over_cup`` it
+    waits there only until the cups have covered the cubes and ``COVERED_PAUSE_STEPS`` more, then
+    moves above the chosen cup's knob with the fingers open and waits there for the release. The
+    cup is still chosen after the colours are hidden: the move starts after step 32, the first
+    replanning point of the SDK's default horizon (at steps 36-38 on seeds 0-19 and
+    100000-100029). The grasp that follows the release is a straight descent.
+    """
+
+    def __init__(
+        self,
+        env: CupGameTask,
+        cup: int | None = None,
+        press_dwell: int = PRESS_DWELL,
+        wait_over_cup: bool = False,
+    ) -> None:
         if isinstance(press_dwell, bool) or not isinstance(press_dwell, int) or press_dwell < 1:
             raise ValueError(f"press_dwell: expected an integer >= 1, got {press_dwell!r}")
+        if not isinstance(wait_over_cup, bool):
+            raise ValueError(f"wait_over_cup: expected true or false, got {wait_over_cup!r}")
         super().__init__(env, cup)
         self.press_dwell = press_dwell
+        self.wait_over_cup = wait_over_cup
 
     def plan(self) -> Iterator[Action]:
         yield from self.motion.press_button(self.env.button_xy(), self.press_dwell)
+        if self.wait_over_cup:
+            yield from self.motion.wait_until(lambda: self.env.cups_covered, max_steps=self.env.step_limit)
+            yield from self.motion.hold(COVERED_PAUSE_STEPS)
+            xy = self.env.cup_xy(self.chosen_cup())
+            yield from self.motion.set_grip(OPEN, 0)
+            yield from self.motion.move_to(np.array([*xy, SAFE_HEIGHT + KNOB_GRASP_HEIGHT]))
         yield from self.lift_cup()

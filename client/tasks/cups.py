@@ -234,6 +234,13 @@ class CupGameTask(MemoryTaskEnv):
             self.cups_settled = True
 
     @property
+    def cups_covered(self) -> bool:
+        """Whether the cups have come down over the cubes (the colours are hidden from here on)."""
+        return self.cups_settled or (
+            self._shuffle is not None and self._shuffle_step >= self._shuffle.covered_step
+        )
+
+    @property
     def prompt_color(self) -> str:
         return self.colors[self.target_cup]
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from t2mem.train import data
@@ -88,3 +89,47 @@ def test_press_dwell_is_checked(tmp_path: Path):
         with pytest.raises(SystemExit) as stop:
             main([*argv, "--out", str(tmp_path / "x")])
         assert stop.value.code == 2
+
+
+def test_an_expert_waiting_over_the_cup_chooses_it_after_the_covering_and_is_recorded(tmp_path: Path):
+    """``--wait-over-cup``: the expert leaves the button only once the cups have covered the cubes
+    (and its pause after), then hovers over the prompted cup's knob with the fingers open until the
+    release, and still lifts it; the option is recorded and checked."""
+    from t2mem_client.tasks.button_unmask import COVERED_PAUSE_STEPS
+    from t2mem_client.tasks.expert import KNOB_GRASP_HEIGHT, OPEN, SAFE_HEIGHT
+
+    env = make("ButtonUnmask", image_size=32, render=False)
+    for seed in (0, 100001):
+        obs, info = env.reset(seed=seed, difficulty="easy-continuous")
+        expert = make_expert(env, press_dwell=8, wait_over_cup=True)
+        button_xy = env.button_xy()
+        covered_at = moved_at = released_at = None
+        hover = []
+        for step in range(env.step_limit):
+            action = expert.act(obs, info)
+            if covered_at is not None and moved_at is None and np.linalg.norm(action[:2] - button_xy) > 1e-6:
+                moved_at = step
+            if moved_at is not None and released_at is None:
+                hover.append(action)
+            obs, _, terminated, truncated, info = env.step(action)
+            if covered_at is None and env.cups_covered:
+                covered_at = step
+            if released_at is None and env.cups_settled:
+                released_at = step
+            if terminated or truncated:
+                break
+        assert info["success"], (seed, info)
+        assert moved_at >= covered_at + COVERED_PAUSE_STEPS >= 32, (seed, covered_at, moved_at)
+        last = hover[-1]  # the commanded pose when the cups are released: over the prompted cup
+        assert np.linalg.norm(last[:2] - env.cup_xy(env.target_cup)) < 0.01
+        assert last[2] == pytest.approx(SAFE_HEIGHT + KNOB_GRASP_HEIGHT) and last[4] == OPEN
+    with pytest.raises(ValueError, match="wait_over_cup: expected true or false"):
+        make_expert(env, wait_over_cup="yes")
+    env.close()
+    out = tmp_path / "bu"
+    waiting = {"wait_over_cup": True}
+    collect("ButtonUnmask", "easy-continuous", 1, out, image_size=32, tail_steps=0, expert=waiting)
+    assert data.load(out).episodes[0].info.meta["expert"] == {"wait_over_cup": True}
+    with pytest.raises(SystemExit) as stop:
+        main(["--task", "VideoUnmask", "--episodes", "1", "--wait-over-cup", "--out", str(tmp_path / "x")])
+    assert stop.value.code == 2
