@@ -6,7 +6,9 @@
 The server is started with ``--grpc-port 0 --http-port 0 --ready-file F``; ``start`` returns once
 the server has written ``F`` (JSON: its pid and bound addresses, written when it is ready). Its
 output is kept (the last lines) for error messages. ``stop`` sends
-SIGTERM (the server drains) and waits; a server that does not exit is killed.
+SIGTERM (the server drains) and waits; a server that does not exit is killed. A server of this
+environment is also told this process's pid (``--parent-pid``): if this process exits without
+stopping it (killed, crashed), the server drains and exits by itself within a second.
 """
 
 from __future__ import annotations
@@ -51,7 +53,8 @@ class LocalServer:
         ready. ``python``: the interpreter (default: this one; another checkout's environment
         serves that checkout's code). Unless ``args`` name ``--health-grace-s`` or ``python`` is given,
         the server stops taking calls as soon as it is stopped (``--health-grace-s 0``: no balancer
-        to tell first)."""
+        to tell first); unless ``python`` is given, it exits once this process has
+        (``--parent-pid``)."""
         with tempfile.TemporaryDirectory(prefix="t2mem-serve-") as tmp:
             ready_file = Path(tmp) / "ready.json"
             command = [str(python or sys.executable), "-u", "-m", "t2mem_server.cli"]
@@ -61,6 +64,8 @@ class LocalServer:
                 command += ["--ckpt", str(ckpt)]
             if python is None and "--health-grace-s" not in args:  # no balancer probes it: stop at once
                 command += ["--health-grace-s", "0"]  # (another checkout's server may predate the flag)
+            if python is None:  # it drains and exits once this process has, stopped or not
+                command += ["--parent-pid", str(os.getpid())]
             command += list(args)
             process = subprocess.Popen(
                 command,

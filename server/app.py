@@ -22,6 +22,7 @@ serve until SIGTERM / SIGINT, drain, exit status (2: a server that cannot start)
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import os
@@ -344,6 +345,8 @@ class Server:
     async def serve(self) -> int:
         """Serve until SIGTERM / SIGINT, then drain (module docstring of ``t2mem_server.cli``)."""
         stop = _take_signals(self.auth)
+        parent = self.config.network.parent_pid
+        watch = asyncio.create_task(_stop_when_orphaned(parent, stop)) if parent is not None else None
         for line in security_lines(self.config.network.host, self.auth):
             out = sys.stderr if line.startswith("WARNING") else sys.stdout
             print(f"t2mem-serve: {line}", file=out, flush=True)
@@ -354,6 +357,8 @@ class Server:
         self._announce(fronts)
         print("t2mem-serve: ready", flush=True)
         await stop.wait()
+        if watch is not None:
+            watch.cancel()
         await self._drain(fronts)
         return 0
 
@@ -496,6 +501,17 @@ def _take_signals(auth: Authenticator | None) -> asyncio.Event:
 
 
 _HUP_PENDING = threading.Event()
+_PARENT_POLL_S = 0.5
+
+
+async def _stop_when_orphaned(parent_pid: int, stop: asyncio.Event) -> None:
+    """Set ``stop`` (the drain SIGTERM starts) once ``parent_pid`` is no longer this process's
+    parent: it exited and the process was handed to another (``--parent-pid``)."""
+    while os.getppid() == parent_pid:
+        await asyncio.sleep(_PARENT_POLL_S)
+    stop.set()
+    with contextlib.suppress(OSError):  # the parent may have held the other end of stdout
+        print(f"t2mem-serve: parent process {parent_pid} exited; draining", flush=True)
 
 
 def _hup_during_start(signum: int, frame: object) -> None:

@@ -205,6 +205,14 @@ FLAGS: tuple[tuple[tuple[str, ...], dict[str, Any]], ...] = (
         ),
     ),
     (
+        ("--parent-pid",),
+        dict(
+            type=int,
+            help="drain and exit once this process, the server's parent, has exited (a launcher's "
+            "crash leaves no server behind; t2mem_client.local_server passes it)",
+        ),
+    ),
+    (
         ("--store",),
         dict(
             help="a fleet replica: write every episode through to this shared store (redis://HOST:PORT/DB, "
@@ -327,6 +335,10 @@ def _check_flags(args: argparse.Namespace) -> None:
         args.fused_write = parse_mode(os.environ.get(ENV_MODE), f"${ENV_MODE}")
     if (args.tls_cert is None) != (args.tls_key is None):
         raise ValueError("--tls-cert and --tls-key go together")
+    if args.parent_pid is not None and args.parent_pid != os.getppid():
+        raise ValueError(
+            f"--parent-pid: expected this process's parent ({os.getppid()}), got {args.parent_pid}"
+        )
     if args.token is not None and args.token_file is not None:
         raise ValueError("--token and --token-file: expected one of them, got both")
 
@@ -440,6 +452,7 @@ def _network(a: argparse.Namespace) -> NetworkConfig:
         grace_s=a.grace_s,
         health_grace_s=a.health_grace_s,
         ready_file=a.ready_file,
+        parent_pid=a.parent_pid,
     )
 
 

@@ -52,6 +52,7 @@ class NetworkConfig:
     grace_s: float = 30.0  # drain time on SIGTERM
     health_grace_s: float = 1.0  # health / readiness say draining this long before calls are refused
     ready_file: Path | None = None
+    parent_pid: int | None = None  # drain and exit once this parent process has exited
 
 
 @dataclass(frozen=True)

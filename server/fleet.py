@@ -139,6 +139,7 @@ class Fleet:
         command = [sys.executable, "-m", "t2mem_server.cli", "--host", self.host]
         command += ["--grpc-port", str(member.grpc_port), "--http-port", str(member.http_port)]
         command += ["--ready-file", str(ready), "--store", str(self.store_url), "--replica-id", member.name]
+        command += ["--parent-pid", str(os.getpid())]  # a replica outlives no fleet process
         if self.ckpt is not None:
             command += ["--ckpt", str(self.ckpt)]
         log = open(self.workdir / f"{member.name}.log", "ab")  # noqa: SIM115 (the child keeps it)
