@@ -13,6 +13,7 @@ from t2mem_evaluation.button_press import lift_summary, parse_args, press_attemp
 
 SEEDS = (100000, 100001)
 LIFT_SECTION = "## After the press: where the lift fails"  # the card's section of the lift table
+WAIT_OVER_CUP_SECTION = "## Waiting over the cup"  # the card's section of the --wait-over-cup run
 
 
 @pytest.fixture(scope="module")
@@ -132,6 +133,30 @@ def test_the_model_cards_press_table_is_its_records():
         assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
         missed = s["episodes"] - s["pressed"]
         assert cells[4] == f"{s['missed_within_cap']} of {missed}", cells
+
+
+def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
+    """Each row of the card's table of the run on ``--wait-over-cup`` data is ``summary`` of its
+    JSON in ``eval/press/`` (``woc-<updates>.json``)."""
+    import json
+    from pathlib import Path
+
+    card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
+    text = (card / "README.md").read_text().split(WAIT_OVER_CUP_SECTION)[1].split("\n## ")[0]
+    rows = [line for line in text.splitlines() if line.startswith("| woc ")]
+    assert len(rows) == 5
+    for row in rows:
+        cells = [c.strip() for c in row.strip("|").split("|")]
+        updates = cells[0].split()[1].replace(",", "")
+        record = json.loads((card / "eval" / "press" / f"woc-{updates}.json").read_text())
+        s = summary(record["episodes"])
+        assert s == record["summary"]
+        steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
+        assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
+        assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
+        assert cells[4] == f"{s['missed_within_cap']} of {s['episodes'] - s['pressed']}", cells
+        outcomes = s["after_press"]
+        assert f"{outcomes.get('step limit reached', 0)} out of steps" in cells[2], cells
 
 
 def test_the_command_records_the_lift_and_the_execution_horizon(server, random_ckpt, tmp_path, capsys):
