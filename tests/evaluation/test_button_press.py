@@ -136,27 +136,33 @@ def test_the_model_cards_press_table_is_its_records():
 
 
 def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
-    """Each row of the card's table of the run on ``--wait-over-cup`` data is ``summary`` of its
-    JSON in ``eval/press/`` (``woc-<updates>.json``)."""
+    """Each row of the card's table of the runs on ``--wait-over-cup`` data is ``summary`` of its
+    JSON in ``eval/press/``."""
     import json
     from pathlib import Path
 
     card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
     text = (card / "README.md").read_text().split(WAIT_OVER_CUP_SECTION)[1].split("\n## ")[0]
-    rows = [line for line in text.splitlines() if line.startswith("| woc ")]
-    assert len(rows) == 5
-    for row in rows:
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        updates = cells[0].split()[1].replace(",", "")
-        record = json.loads((card / "eval" / "press" / f"woc-{updates}.json").read_text())
+    rows = {
+        "woc-1400": "woc 1,400 updates (its Stage 1)",
+        "woc-2000": "woc 2,000 updates (1 cycle)",
+        "woc-2000-gate-lr-1e-3": "woc 1,400 updates + 1 cycle at gate lr 1e-3",
+        "woc-3200": "woc 3,200 updates (3 cycles)",
+        "woc-4400": "woc 4,400 updates (5 cycles)",
+        "woc-5600": "woc 5,600 updates (7 cycles, the whole step)",
+    }
+    assert len([line for line in text.splitlines() if line.startswith("| woc ")]) == len(rows)
+    for name, label in rows.items():
+        record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
         s = summary(record["episodes"])
         assert s == record["summary"]
+        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
+        cells = [c.strip() for c in row.strip("|").split("|")]
         steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
         assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
         assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
         assert cells[4] == f"{s['missed_within_cap']} of {s['episodes'] - s['pressed']}", cells
-        outcomes = s["after_press"]
-        assert f"{outcomes.get('step limit reached', 0)} out of steps" in cells[2], cells
+        assert f"{s['after_press'].get('step limit reached', 0)} out of steps" in cells[2], cells
 
 
 def test_the_command_records_the_lift_and_the_execution_horizon(server, random_ckpt, tmp_path, capsys):
