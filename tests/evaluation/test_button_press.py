@@ -147,6 +147,7 @@ def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
         "woc-1400": "woc 1,400 updates (its Stage 1)",
         "woc-2000": "woc 2,000 updates (1 cycle)",
         "woc-2000-gate-lr-1e-3": "woc 1,400 updates + 1 cycle at gate lr 1e-3",
+        "woc-2000-memory-lr-3e-5": "woc 1,400 updates + 1 cycle at memory lr 3e-5",
         "woc-3200": "woc 3,200 updates (3 cycles)",
         "woc-4400": "woc 4,400 updates (5 cycles)",
         "woc-5600": "woc 5,600 updates (7 cycles, the whole step)",
