@@ -3,6 +3,9 @@ button with its fingers over the cap; a gripper that stays where it starts never
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -97,80 +100,70 @@ def test_arguments_are_checked():
         parse_args(["--ckpt", "x", "--seeds", "0:3", "--execution-horizon", "0"])
 
 
-def test_the_model_cards_press_table_is_its_records():
-    """Each row of the bundled card's press table is ``summary`` of its JSON in ``eval/press/``."""
-    import json
-    from pathlib import Path
+CARD = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
 
-    card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
-    text = (card / "README.md").read_text().split(LIFT_SECTION)[0]  # the press rows come before it
-    for name, label in (
-        ("tiny-unmask", "`tiny-unmask` (this card)"),
-        ("p3-both-tasks", "P3 schedule on both tasks"),
-        ("p3-bu-only", "P3 pilot (ButtonUnmask alone"),
-        ("p3-bu-only-dwell8", "the same pilot on expert data whose press is held 8 steps"),
-        ("p3-both-tasks-dwell8-1400", "dwell-8 step 3, 1,400 updates"),
-        ("p3-both-tasks-dwell8-2000", "dwell-8 step 3, 2,000 updates"),
-        ("p3-both-tasks-dwell8-3200", "dwell-8 step 3, 3,200 updates"),
-        ("p3-both-tasks-dwell8", "dwell-8 step 3, 5,600 updates"),
-        ("d8-2000-stage1-gates", "1 cycle (2,000 updates), its fusion gates put back to Stage 1's"),
-        ("d8-2000-stage1-memory", "1 cycle, its memory side (memory + gates groups) put back"),
-        ("d8-policy-lr-2e-4-2000", "policy lr 2e-4 (4x), 1 cycle"),
-        ("d8-first-chunk-w4-2000", "first-chunk weight 4, 1 cycle"),
-        ("d8-first-chunk-w4-2000-stage1-memory", "weight 4 after 1 cycle, its memory side put back"),
-        ("d8-first-chunk-w4-2600", "first-chunk weight 4, 2 cycles"),
-        ("d8-first-chunk-w4-3200", "first-chunk weight 4, 3 cycles"),
-        ("d8-first-chunk-w4-4400", "first-chunk weight 4, 5 cycles"),
-        ("d8-first-chunk-w4", "first-chunk weight 4, 7 cycles"),
-    ):
-        record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
+
+def _check_press_rows(text: str, rows: dict[str, str]) -> None:
+    """Each ``label``'s row of the press table in ``text`` is ``summary`` of ``eval/press/<name>.json``:
+    pressed (steps), the nearest approach of those that never pressed, and how many were within the cap."""
+    for name, label in rows.items():
+        record = json.loads((CARD / "eval" / "press" / f"{name}.json").read_text())
         s = summary(record["episodes"])
         assert s == record["summary"]
         (row,) = [line for line in text.splitlines() if line.startswith(f"| {label}")]
         cells = [c.strip() for c in row.strip("|").split("|")]
         steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
         assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
+        assert f"{s['after_press'].get('step limit reached', 0)} out of steps" in cells[2], cells
         assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
-        missed = s["episodes"] - s["pressed"]
-        assert cells[4] == f"{s['missed_within_cap']} of {missed}", cells
+        assert cells[4] == f"{s['missed_within_cap']} of {s['episodes'] - s['pressed']}", cells
+
+
+def test_the_model_cards_press_table_is_its_records():
+    """Each row of the bundled card's press table is ``summary`` of its JSON in ``eval/press/``."""
+    text = (CARD / "README.md").read_text().split(LIFT_SECTION)[0]  # the press rows come before it
+    rows = {
+        "tiny-unmask": "`tiny-unmask` (this card)",
+        "p3-both-tasks": "P3 schedule on both tasks",
+        "p3-bu-only": "P3 pilot (ButtonUnmask alone",
+        "p3-bu-only-dwell8": "the same pilot on expert data whose press is held 8 steps",
+        "p3-both-tasks-dwell8-1400": "dwell-8 step 3, 1,400 updates",
+        "p3-both-tasks-dwell8-2000": "dwell-8 step 3, 2,000 updates",
+        "p3-both-tasks-dwell8-3200": "dwell-8 step 3, 3,200 updates",
+        "p3-both-tasks-dwell8": "dwell-8 step 3, 5,600 updates",
+        "d8-2000-stage1-gates": "1 cycle (2,000 updates), its fusion gates put back to Stage 1's",
+        "d8-2000-stage1-memory": "1 cycle, its memory side (memory + gates groups) put back",
+        "d8-policy-lr-2e-4-2000": "policy lr 2e-4 (4x), 1 cycle",
+        "d8-first-chunk-w4-2000": "first-chunk weight 4, 1 cycle",
+        "d8-first-chunk-w4-2000-stage1-memory": "weight 4 after 1 cycle, its memory side put back",
+        "d8-first-chunk-w4-2600": "first-chunk weight 4, 2 cycles",
+        "d8-first-chunk-w4-3200": "first-chunk weight 4, 3 cycles",
+        "d8-first-chunk-w4-4400": "first-chunk weight 4, 5 cycles",
+        "d8-first-chunk-w4": "first-chunk weight 4, 7 cycles",
+    }
+    _check_press_rows(text, rows)
 
 
 def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
     """Each row of the card's table of the runs on ``--wait-over-cup`` data is ``summary`` of its
     JSON in ``eval/press/``."""
-    import json
-    from pathlib import Path
-
-    card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
-    text = (card / "README.md").read_text().split(WAIT_OVER_CUP_SECTION)[1].split("\n## ")[0]
+    text = (CARD / "README.md").read_text().split(WAIT_OVER_CUP_SECTION)[1].split("\n## ")[0]
     rows = {
-        "woc-1400": "woc 1,400 updates (its Stage 1)",
-        "woc-2000": "woc 2,000 updates (1 cycle)",
-        "woc-2000-gate-lr-1e-3": "woc 1,400 updates + 1 cycle at gate lr 1e-3",
-        "woc-2000-memory-lr-3e-5": "woc 1,400 updates + 1 cycle at memory lr 3e-5",
-        "woc-3200": "woc 3,200 updates (3 cycles)",
-        "woc-4400": "woc 4,400 updates (5 cycles)",
-        "woc-5600": "woc 5,600 updates (7 cycles, the whole step)",
+        "woc-1400": "woc 1,400 updates (its Stage 1) |",
+        "woc-2000": "woc 2,000 updates (1 cycle) |",
+        "woc-2000-gate-lr-1e-3": "woc 1,400 updates + 1 cycle at gate lr 1e-3 |",
+        "woc-2000-memory-lr-3e-5": "woc 1,400 updates + 1 cycle at memory lr 3e-5 |",
+        "woc-3200": "woc 3,200 updates (3 cycles) |",
+        "woc-4400": "woc 4,400 updates (5 cycles) |",
+        "woc-5600": "woc 5,600 updates (7 cycles, the whole step) |",
     }
     assert len([line for line in text.splitlines() if line.startswith("| woc ")]) == len(rows)
-    for name, label in rows.items():
-        record = json.loads((card / "eval" / "press" / f"{name}.json").read_text())
-        s = summary(record["episodes"])
-        assert s == record["summary"]
-        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
-        cells = [c.strip() for c in row.strip("|").split("|")]
-        steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
-        assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
-        assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
-        assert cells[4] == f"{s['missed_within_cap']} of {s['episodes'] - s['pressed']}", cells
-        assert f"{s['after_press'].get('step limit reached', 0)} out of steps" in cells[2], cells
+    _check_press_rows(text, rows)
 
 
 def test_the_command_records_the_lift_and_the_execution_horizon(server, random_ckpt, tmp_path, capsys):
     """One episode through ``main`` on a running server, the SDK executing 16 actions a chunk: the
     record holds the summary, the after-press figures and the horizon it ran with."""
-    import json
-
     from t2mem_evaluation.button_press import main
 
     out = tmp_path / "press.json"
@@ -185,10 +178,7 @@ def test_the_command_records_the_lift_and_the_execution_horizon(server, random_c
 def test_the_model_cards_lift_table_is_its_records():
     """Each row of the card's after-press table is ``summary`` and ``lift_summary`` of its JSON in
     ``eval/lift/``."""
-    import json
-    from pathlib import Path
-
-    card = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
+    card = CARD
     text = (card / "README.md").read_text().split(LIFT_SECTION)[1].split("\n## ")[0]
     rows = {
         "tiny-unmask": "`tiny-unmask` (this card)",
