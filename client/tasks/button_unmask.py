@@ -80,8 +80,9 @@ class ButtonUnmaskExpert(LiftCupExpert):
     waits there only until the cups have covered the cubes and ``COVERED_PAUSE_STEPS`` more, then
     moves above the chosen cup's knob with the fingers open and waits there for the release. The
     cup is still chosen after the colours are hidden: the move starts after step 32, the first
-    replanning point of the SDK's default horizon (at steps 36-38 on seeds 0-19 and
-    100000-100029). The grasp that follows the release is a straight descent.
+    replanning point of the SDK's default horizon, and until then its actions are the default
+    expert's (``tests/evaluation/test_collect.py`` checks both on seeds 0-19 and 100000-100029).
+    The grasp that follows the release is a straight descent.
     """
 
     def __init__(

@@ -178,8 +178,7 @@ def test_the_command_records_the_lift_and_the_execution_horizon(server, random_c
 def test_the_model_cards_lift_table_is_its_records():
     """Each row of the card's after-press table is ``summary`` and ``lift_summary`` of its JSON in
     ``eval/lift/``."""
-    card = CARD
-    text = (card / "README.md").read_text().split(LIFT_SECTION)[1].split("\n## ")[0]
+    text = (CARD / "README.md").read_text().split(LIFT_SECTION)[1].split("\n## ")[0]
     rows = {
         "tiny-unmask": "`tiny-unmask` (this card)",
         "d8-1400": "dwell-8 step 3, 1,400 updates (its Stage 1)",
@@ -192,7 +191,7 @@ def test_the_model_cards_lift_table_is_its_records():
         "d8-w4-bu3-loss2-8000": "pilot (below), 4 cycles",
     }
     for name, label in rows.items():
-        record = json.loads((card / "eval" / "lift" / f"{name}.json").read_text())
+        record = json.loads((CARD / "eval" / "lift" / f"{name}.json").read_text())
         s, lift = summary(record["episodes"]), lift_summary(record["episodes"])
         assert (s, lift) == (record["summary"], record["after_press"]), name
         (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]

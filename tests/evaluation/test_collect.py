@@ -133,3 +133,28 @@ def test_an_expert_waiting_over_the_cup_chooses_it_after_the_covering_and_is_rec
     with pytest.raises(SystemExit) as stop:
         main(["--task", "VideoUnmask", "--episodes", "1", "--wait-over-cup", "--out", str(tmp_path / "x")])
     assert stop.value.code == 2
+
+
+def test_the_waiting_expert_lifts_on_every_checked_layout_and_acts_as_the_default_until_it_leaves():
+    """On seeds 0-19 (trained) and 100000-100029 (evaluated) the ``wait_over_cup`` expert succeeds,
+    leaves the button after step 32 (the first replanning point of the SDK's default horizon), and
+    commands exactly the default expert's actions until then."""
+    env = make("ButtonUnmask", image_size=32, render=False)
+    for seed in [*range(20), *range(100000, 100030)]:
+        runs = {}
+        for waiting in (False, True):
+            obs, info = env.reset(seed=seed, difficulty="easy-continuous")
+            expert = make_expert(env, press_dwell=8, wait_over_cup=waiting)
+            actions = []
+            for _ in range(env.step_limit):
+                actions.append(expert.act(obs, info))
+                obs, _, terminated, truncated, info = env.step(actions[-1])
+                if terminated or truncated:
+                    break
+            assert info["success"], (seed, waiting, info)
+            runs[waiting] = np.array(actions)
+        differ = np.flatnonzero(
+            np.any(runs[True][: len(runs[False])] != runs[False][: len(runs[True])], axis=1)
+        )
+        assert differ.size and differ[0] > 32, (seed, differ[:1])
+    env.close()
