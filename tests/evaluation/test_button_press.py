@@ -112,9 +112,12 @@ def _check_press_rows(text: str, rows: dict[str, str]) -> None:
         assert s == record["summary"]
         (row,) = [line for line in text.splitlines() if line.startswith(f"| {label}")]
         cells = [c.strip() for c in row.strip("|").split("|")]
-        steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
-        assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
-        assert f"{s['after_press'].get('step limit reached', 0)} out of steps" in cells[2], cells
+        if s["pressed"]:
+            steps = f"steps {s['press_steps'][0]}–{s['press_steps'][-1]}"
+            assert cells[1] == f"{s['pressed']}/{s['episodes']} ({steps})", cells
+            assert f"{s['after_press'].get('step limit reached', 0)} out of steps" in cells[2], cells
+        else:  # nothing follows a press
+            assert cells[1] == f"0/{s['episodes']}" and cells[2] == "", cells
         assert cells[3] == f"{s['missed_nearest_cm_median']:.2f} cm", cells
         assert cells[4] == f"{s['missed_within_cap']} of {s['episodes'] - s['pressed']}", cells
 
@@ -156,6 +159,10 @@ def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
         "woc-3200": "woc 3,200 updates (3 cycles) |",
         "woc-4400": "woc 4,400 updates (5 cycles) |",
         "woc-5600": "woc 5,600 updates (7 cycles, the whole step) |",
+        "woc-joint": "woc 1,400 updates + 600 joint updates (no alternation) |",
+        "woc-short-cycles": "woc 1,400 updates + 6 short cycles (50 memory + 50 policy updates each) |",
+        "woc-policy-first": "woc 1,400 updates + 300 policy updates (a policy phase first) |",
+        "woc-policy-first-memory": "woc 1,400 updates + 300 policy updates, then 300 memory updates |",
     }
     assert len([line for line in text.splitlines() if line.startswith("| woc ")]) == len(rows)
     _check_press_rows(text, rows)
