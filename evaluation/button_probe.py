@@ -47,7 +47,7 @@ import torch
 from t2mem import checkpoint
 from t2mem.policy import T2MemPolicy
 from t2mem.train.batches import Frame, observation_dict
-from t2mem.train.data import Episode, load_any
+from t2mem.train.data import DataError, Episode, load_any
 
 FIT, CHOOSE = 0.70, 0.15  # the splits' shares, in episode order; the rest is the test split
 STRENGTHS = tuple(10.0**e for e in range(-2, 7))  # the ridge strengths tried
@@ -196,8 +196,16 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
-    policy = checkpoint.load(args.ckpt)
-    dataset = load_any(args.data)
+    try:
+        policy = checkpoint.load(args.ckpt)
+    except (OSError, ValueError, checkpoint.CheckpointError) as e:
+        print(f"--ckpt {args.ckpt}: {e}", file=sys.stderr)
+        return 2
+    try:
+        dataset = load_any(args.data)
+    except (OSError, DataError) as e:
+        print(f"--data {args.data}: {e}", file=sys.stderr)
+        return 2
     episodes = dataset.episodes
     missing = sorted({c for ep in episodes for c in policy.cfg.cameras if c not in ep.images})
     if missing:

@@ -171,3 +171,10 @@ def test_the_model_cards_probe_tables_are_its_records():
             f"{s['pressed']}/{s['episodes']}",
         ]
         assert _row(chunk_text, label) == expected, label
+
+
+def test_a_missing_checkpoint_or_dataset_is_refused(buttons, random_ckpt, tmp_path, capsys):
+    assert bp.main(["--ckpt", str(tmp_path / "none"), "--data", str(buttons)]) == 2
+    assert "--ckpt" in capsys.readouterr().err
+    assert bp.main(["--ckpt", str(random_ckpt), "--data", str(tmp_path / "none")]) == 2
+    assert "--data" in capsys.readouterr().err
