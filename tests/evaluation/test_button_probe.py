@@ -154,6 +154,10 @@ def test_the_model_cards_probe_tables_are_its_records():
             "woc 1,400 + 600 Stage 1 updates, both tasks, lr 1e-3, half the views any execution frame",
         ),
         "woc-s1-dv05-c1": ("woc-s1-dv05-c1", "the same + 1 cycle (300 memory + 300 policy updates)"),
+        "woc-bu1e3-c1-bu3": (
+            "woc-bu1e3-c1-bu3",
+            "the lr 1e-3 pilot + 1 cycle (300 memory + 300 policy updates), ButtonUnmask in 3 of 4 rows",
+        ),
     }
     assert len([line for line in text.splitlines() if line.startswith("| ")]) == 1 + len(
         probes
