@@ -158,6 +158,7 @@ def test_the_model_cards_probe_tables_are_its_records():
             "woc-bu1e3-c1-bu3",
             "the lr 1e-3 pilot + 1 cycle (300 memory + 300 policy updates), ButtonUnmask in 3 of 4 rows",
         ),
+        "woc-bu1e3-c2-bu3": ("woc-bu1e3-c2-bu3", "the same after 2 cycles"),
     }
     assert len([line for line in text.splitlines() if line.startswith("| ")]) == 1 + len(
         probes
