@@ -92,22 +92,21 @@ def ridge(x: np.ndarray, y: np.ndarray, fit: slice, choose: slice, test: slice) 
     Features are standardized and ``y`` centred with the fit split's statistics (a feature
     constant there becomes 0); the strength in ``STRENGTHS`` with the least RMSE on the choose
     split is kept and its RMSE on the test split reported (``rmse``, in y's units: the root mean
-    squared Euclidean error), beside ``blind``: the test RMSE of the fit split's mean. Solved in the dual form
-    (E_fit x E_fit) when F > E_fit. FP64. Cost: O(E_fit^2 F) per strength.
+    squared Euclidean error), beside ``blind``: the test RMSE of the fit split's mean. Solved in
+    the dual form (E_fit x E_fit) when F > E_fit. FP64. Cost: O(E_fit^2 F) per strength.
     """
     x = np.asarray(x, np.float64)
     mu, sd = x[fit].mean(0), x[fit].std(0)
-    z = np.where(sd > 1e-12, (x - mu) / np.where(sd > 1e-12, sd, 1.0), 0.0)
+    varies = sd > 1e-12
+    z = (x - mu) / np.where(varies, sd, 1.0) * varies  # a constant feature becomes 0
     y_mean = y[fit].mean(0)
     a, b = z[fit], y[fit] - y_mean
-    gram = a @ a.T if a.shape[1] > a.shape[0] else a.T @ a
+    dual = a.shape[1] > a.shape[0]
+    gram = a @ a.T if dual else a.T @ a
     best: tuple[float, float, np.ndarray] | None = None
     for lam in STRENGTHS:
         reg = lam * np.eye(gram.shape[0])
-        if a.shape[1] > a.shape[0]:
-            w = a.T @ np.linalg.solve(gram + reg, b)  # [F, T]
-        else:
-            w = np.linalg.solve(gram + reg, a.T @ b)
+        w = a.T @ np.linalg.solve(gram + reg, b) if dual else np.linalg.solve(gram + reg, a.T @ b)  # [F, T]
         err = _rmse(z[choose] @ w + y_mean, y[choose])
         if best is None or err < best[0]:
             best = (err, lam, w)

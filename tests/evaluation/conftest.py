@@ -1,12 +1,15 @@
-"""Fixtures of the evaluation tests: a random ``tiny`` checkpoint and a live ``t2mem-serve`` on it."""
+"""Fixtures of the evaluation tests: a random ``tiny`` checkpoint, a live ``t2mem-serve`` on it, and
+the bundled checkpoint's model card with its records."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -30,3 +33,30 @@ def server(random_ckpt: Path) -> Iterator[LocalServer]:
         yield s
     finally:
         assert s.stop() == 0, "\n".join(s.output)
+
+
+class ModelCard:
+    """The bundled checkpoint's model card (``README.md``) and the records beside it (``eval/``)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.text = (root / "README.md").read_text()
+
+    def record(self, *parts: str) -> Any:
+        """The JSON at ``eval/<parts...>``."""
+        return json.loads(self.root.joinpath("eval", *parts).read_text())
+
+    def section(self, heading: str) -> str:
+        """The text after ``heading`` up to the next ``## `` heading."""
+        return self.text.split(heading)[1].split("\n## ")[0]
+
+    @staticmethod
+    def cells(text: str, label: str) -> list[str]:
+        """The cells after the label of the one table row of ``text`` that starts ``| label |``."""
+        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
+        return [c.strip() for c in row.strip("|").split("|")][1:]
+
+
+@pytest.fixture(scope="session")
+def model_card() -> ModelCard:
+    return ModelCard(Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask")

@@ -4,7 +4,6 @@ button with its fingers over the cap; a gripper that stays where it starts never
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -100,14 +99,11 @@ def test_arguments_are_checked():
         parse_args(["--ckpt", "x", "--seeds", "0:3", "--execution-horizon", "0"])
 
 
-CARD = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
-
-
-def _check_press_rows(text: str, rows: dict[str, str]) -> None:
+def _check_press_rows(model_card, text: str, rows: dict[str, str]) -> None:
     """Each ``label``'s row of the press table in ``text`` is ``summary`` of ``eval/press/<name>.json``:
     pressed (steps), the nearest approach of those that never pressed, and how many were within the cap."""
     for name, label in rows.items():
-        record = json.loads((CARD / "eval" / "press" / f"{name}.json").read_text())
+        record = model_card.record("press", f"{name}.json")
         s = summary(record["episodes"])
         assert s == record["summary"]
         (row,) = [line for line in text.splitlines() if line.startswith(f"| {label}")]
@@ -122,9 +118,9 @@ def _check_press_rows(text: str, rows: dict[str, str]) -> None:
         assert cells[4] == f"{s['missed_within_cap']} of {s['episodes'] - s['pressed']}", cells
 
 
-def test_the_model_cards_press_table_is_its_records():
+def test_the_model_cards_press_table_is_its_records(model_card):
     """Each row of the bundled card's press table is ``summary`` of its JSON in ``eval/press/``."""
-    text = (CARD / "README.md").read_text().split(LIFT_SECTION)[0]  # the press rows come before it
+    text = model_card.text.split(LIFT_SECTION)[0]  # the press rows come before it
     rows = {
         "tiny-unmask": "`tiny-unmask` (this card)",
         "p3-both-tasks": "P3 schedule on both tasks",
@@ -144,13 +140,13 @@ def test_the_model_cards_press_table_is_its_records():
         "d8-first-chunk-w4-4400": "first-chunk weight 4, 5 cycles",
         "d8-first-chunk-w4": "first-chunk weight 4, 7 cycles",
     }
-    _check_press_rows(text, rows)
+    _check_press_rows(model_card, text, rows)
 
 
-def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
+def test_the_model_cards_waiting_over_the_cup_table_is_its_records(model_card):
     """Each row of the card's table of the runs on ``--wait-over-cup`` data is ``summary`` of its
     JSON in ``eval/press/``."""
-    text = (CARD / "README.md").read_text().split(WAIT_OVER_CUP_SECTION)[1].split("\n## ")[0]
+    text = model_card.section(WAIT_OVER_CUP_SECTION)
     rows = {
         "woc-1400": "woc 1,400 updates (its Stage 1) |",
         "woc-2000": "woc 2,000 updates (1 cycle) |",
@@ -165,7 +161,7 @@ def test_the_model_cards_waiting_over_the_cup_table_is_its_records():
         "woc-policy-first-memory": "woc 1,400 updates + 300 policy updates, then 300 memory updates |",
     }
     assert len([line for line in text.splitlines() if line.startswith("| woc ")]) == len(rows)
-    _check_press_rows(text, rows)
+    _check_press_rows(model_card, text, rows)
 
 
 def test_the_command_records_the_lift_and_the_execution_horizon(server, random_ckpt, tmp_path, capsys):
@@ -182,10 +178,10 @@ def test_the_command_records_the_lift_and_the_execution_horizon(server, random_c
     assert "after the press: the cups settled in" in capsys.readouterr().out
 
 
-def test_the_model_cards_lift_table_is_its_records():
+def test_the_model_cards_lift_table_is_its_records(model_card):
     """Each row of the card's after-press table is ``summary`` and ``lift_summary`` of its JSON in
     ``eval/lift/``."""
-    text = (CARD / "README.md").read_text().split(LIFT_SECTION)[1].split("\n## ")[0]
+    text = model_card.section(LIFT_SECTION)
     rows = {
         "tiny-unmask": "`tiny-unmask` (this card)",
         "d8-1400": "dwell-8 step 3, 1,400 updates (its Stage 1)",
@@ -198,11 +194,10 @@ def test_the_model_cards_lift_table_is_its_records():
         "d8-w4-bu3-loss2-8000": "pilot (below), 4 cycles",
     }
     for name, label in rows.items():
-        record = json.loads((CARD / "eval" / "lift" / f"{name}.json").read_text())
+        record = model_card.record("lift", f"{name}.json")
         s, lift = summary(record["episodes"]), lift_summary(record["episodes"])
         assert (s, lift) == (record["summary"], record["after_press"]), name
-        (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
-        cells = [c.strip() for c in row.strip("|").split("|")][1:]
+        cells = model_card.cells(text, label)
         over = (
             "—"
             if lift["near_lowest_z_cm_median"] is None

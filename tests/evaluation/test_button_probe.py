@@ -90,26 +90,20 @@ def test_a_dataset_without_a_button_is_refused(random_ckpt, tmp_path, capsys):
     assert "episode seed 0" in err and "meta.layout.button" in err
 
 
-CARD = Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask"
 PROBE_SECTION = "## The button's place is in the prefix"  # the card's section of the probe tables
 CHUNK_TABLE = "And what the first chunk does with it"  # where its second table begins
-
-
-def _row(text: str, label: str) -> list[str]:
-    (row,) = [line for line in text.splitlines() if line.startswith(f"| {label} |")]
-    return [c.strip() for c in row.strip("|").split("|")][1:]
 
 
 def _span(values: list[float]) -> str:
     return f"{min(values):.2f}–{max(values):.2f} cm"
 
 
-def test_the_model_cards_probe_tables_are_its_records():
+def test_the_model_cards_probe_tables_are_its_records(model_card):
     """Each row of the card's probe table is its JSON in ``eval/probe/``, and each row of the
     first-chunk table its localization JSON (``eval/localization/step0/``) and press JSON."""
     from t2mem_evaluation.button_press import summary
 
-    section = (CARD / "README.md").read_text().split(PROBE_SECTION)[1].split("\n## ")[0]
+    section = model_card.section(PROBE_SECTION)
     text, chunk_text = section.split(CHUNK_TABLE)  # the probe table, then the first-chunk table
     probes = {
         "tiny-unmask": "`tiny-unmask` (this card)",
@@ -117,7 +111,7 @@ def test_the_model_cards_probe_tables_are_its_records():
         "woc-5600": "woc 5,600 updates (7 cycles)",
     }
     for name, label in probes.items():
-        record = json.loads((CARD / "eval" / "probe" / f"{name}.json").read_text())
+        record = model_card.record("probe", f"{name}.json")
         assert record["trained_on"] == 0
         r = {row["features"]: row for row in record["rows"]}
         layers = range(4)
@@ -131,7 +125,7 @@ def test_the_model_cards_probe_tables_are_its_records():
             _span(wrist),
             f"{r['pixels front']['blind_cm']:.2f} cm",
         ]
-        assert _row(text, label) == expected, label
+        assert model_card.cells(text, label) == expected, label
     chunks = {
         "tiny-unmask": ("tiny-unmask", "`tiny-unmask` (this card)"),
         "woc-1400": ("woc-1400", "woc 1,400 updates (its Stage 1, both tasks)"),
@@ -165,17 +159,15 @@ def test_the_model_cards_probe_tables_are_its_records():
     )  # the header and the rows
     assert len([line for line in chunk_text.splitlines() if line.startswith("| ")]) == 1 + len(chunks)
     for loc, (press, label) in chunks.items():
-        (group,) = json.loads((CARD / "eval" / "localization" / "step0" / f"{loc}.json").read_text())[
-            "groups"
-        ]
+        (group,) = model_card.record("localization", "step0", f"{loc}.json")["groups"]
         assert group["trained_on"] == 0 and group["seeds"] == [100000, 100039, 40]
-        s = summary(json.loads((CARD / "eval" / "press" / f"{press}.json").read_text())["episodes"])
+        s = summary(model_card.record("press", f"{press}.json")["episodes"])
         expected = [
             f"{group['end_cm']:.1f} cm",
             f"{group['end_follow']:.2f}",
             f"{s['pressed']}/{s['episodes']}",
         ]
-        assert _row(chunk_text, label) == expected, label
+        assert model_card.cells(chunk_text, label) == expected, label
 
 
 def test_a_missing_checkpoint_or_dataset_is_refused(buttons, random_ckpt, tmp_path, capsys):
