@@ -34,8 +34,6 @@ features outnumber episodes); seconds for 600 episodes of ``tiny``.
 from __future__ import annotations
 
 import argparse
-import json
-import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -44,19 +42,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from t2mem import checkpoint
 from t2mem.policy import T2MemPolicy
 from t2mem.train.batches import Frame, observation_dict
-from t2mem.train.data import DataError, Episode, load_any
+from t2mem.train.data import Episode
+from t2mem_evaluation.linear_probe import ProbeError, ridge, run_probe, splits, write_record
 
-FIT, CHOOSE = 0.70, 0.15  # the splits' shares, in episode order; the rest is the test split
-STRENGTHS = tuple(10.0**e for e in range(-2, 7))  # the ridge strengths tried
 PIXEL_CELLS = 16  # the pixel features: the image averaged to PIXEL_CELLS x PIXEL_CELLS
 BATCH = 64  # frames per prefix pass
-
-
-class ProbeError(ValueError):
-    """The data cannot be probed (which episode or field, and what was expected)."""
 
 
 def button_xy(episodes: Sequence[Episode]) -> np.ndarray:
@@ -75,49 +67,6 @@ def button_xy(episodes: Sequence[Episode]) -> np.ndarray:
     if not np.isfinite(xy).all():
         raise ProbeError("meta.layout.button: expected finite numbers")
     return xy
-
-
-def splits(n: int) -> tuple[slice, slice, slice]:
-    """Fit, choose and test slices over ``n`` episodes in order (each at least one episode)."""
-    fit = max(1, int(round(n * FIT)))
-    choose = max(1, int(round(n * CHOOSE)))
-    if fit + choose >= n:
-        raise ProbeError(f"--data: expected at least 3 episodes for the three splits, got {n}")
-    return slice(0, fit), slice(fit, fit + choose), slice(fit + choose, n)
-
-
-def ridge(x: np.ndarray, y: np.ndarray, fit: slice, choose: slice, test: slice) -> dict[str, float]:
-    """Ridge regression of ``y`` [E, T] on features ``x`` [E, F].
-
-    Features are standardized and ``y`` centred with the fit split's statistics (a feature
-    constant there becomes 0); the strength in ``STRENGTHS`` with the least RMSE on the choose
-    split is kept and its RMSE on the test split reported (``rmse``, in y's units: the root mean
-    squared Euclidean error), beside ``blind``: the test RMSE of the fit split's mean. Solved in
-    the dual form (E_fit x E_fit) when F > E_fit. FP64. Cost: O(E_fit^2 F) per strength.
-    """
-    x = np.asarray(x, np.float64)
-    mu, sd = x[fit].mean(0), x[fit].std(0)
-    varies = sd > 1e-12
-    z = (x - mu) / np.where(varies, sd, 1.0) * varies  # a constant feature becomes 0
-    y_mean = y[fit].mean(0)
-    a, b = z[fit], y[fit] - y_mean
-    dual = a.shape[1] > a.shape[0]
-    gram = a @ a.T if dual else a.T @ a
-    best: tuple[float, float, np.ndarray] | None = None
-    for lam in STRENGTHS:
-        reg = lam * np.eye(gram.shape[0])
-        w = a.T @ np.linalg.solve(gram + reg, b) if dual else np.linalg.solve(gram + reg, a.T @ b)  # [F, T]
-        err = _rmse(z[choose] @ w + y_mean, y[choose])
-        if best is None or err < best[0]:
-            best = (err, lam, w)
-    assert best is not None
-    _, lam, w = best
-    rmse = _rmse(z[test] @ w + y_mean, y[test])
-    return {"rmse": rmse, "blind": _rmse(np.broadcast_to(y_mean, y[test].shape), y[test]), "strength": lam}
-
-
-def _rmse(pred: np.ndarray, y: np.ndarray) -> float:
-    return float(math.sqrt(((pred - y) ** 2).sum(1).mean()))
 
 
 def pixel_features(images: np.ndarray) -> np.ndarray:
@@ -196,46 +145,23 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     try:
-        policy = checkpoint.load(args.ckpt)
-    except (OSError, ValueError, checkpoint.CheckpointError) as e:
-        print(f"--ckpt {args.ckpt}: {e}", file=sys.stderr)
-        return 2
-    try:
-        dataset = load_any(args.data)
-    except (OSError, DataError) as e:
-        print(f"--data {args.data}: {e}", file=sys.stderr)
-        return 2
-    episodes = dataset.episodes
-    missing = sorted({c for ep in episodes for c in policy.cfg.cameras if c not in ep.images})
-    if missing:
-        print(f"--data {args.data}: expected the checkpoint's cameras, missing {missing}", file=sys.stderr)
-        return 2
-    try:
-        result = probe(policy, episodes)
+        result, dataset = run_probe(args.ckpt, args.data, probe)
     except ProbeError as e:
-        print(f"--data {args.data}: {e}", file=sys.stderr)
+        print(e, file=sys.stderr)
         return 2
-    from t2mem_evaluation.cli import held_out
-
-    seeds = [ep.info.seed for ep in episodes]
-    held = held_out(args.ckpt, dataset.manifest.task, dataset.manifest.difficulty, seeds)
-    result["trained_on"] = len(held["trained_on"])  # of the probe's episodes, by the training records
     e = result["episodes"]
     print(
         f"{args.ckpt}: button xy from the step-0 frame of {sum(e.values())} episodes of {args.data} "
         f"(ridge fit on {e['fit']}, strength chosen on {e['choose']}, RMSE on the last {e['test']}, "
-        f"seeds {result['test_seeds'][0]}..{result['test_seeds'][1]}; {result['trained_on']}/{len(seeds)} "
-        f"episodes' seeds trained on)"
+        f"seeds {result['test_seeds'][0]}..{result['test_seeds'][1]}; {result['trained_on']}/"
+        f"{len(dataset.episodes)} episodes' seeds trained on)"
     )
     for r in result["rows"]:
         print(
             f"  {r['features']:<20} {r['dims']:>5} dims: {r['rmse_cm']:6.2f} cm "
             f"(image-blind {r['blind_cm']:.2f} cm)"
         )
-    if args.out is not None:
-        args.out.write_text(
-            json.dumps({"ckpt": str(args.ckpt), "data": str(args.data), **result}, indent=1) + "\n"
-        )
+    write_record(args.out, args.ckpt, args.data, result)
     return 0
 
 

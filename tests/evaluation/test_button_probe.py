@@ -153,6 +153,14 @@ def test_the_model_cards_probe_tables_are_its_records(model_card):
             "the lr 1e-3 pilot + 1 cycle (300 memory + 300 policy updates), ButtonUnmask in 3 of 4 rows",
         ),
         "woc-bu1e3-c2-bu3": ("woc-bu1e3-c2-bu3", "the same after 2 cycles"),
+        "frozen-s1": (
+            "frozen-s1",
+            "`tiny-unmask` + 600 Stage 1 updates, the VLM frozen, ButtonUnmask in 3 of 4 rows, lr 1e-3",
+        ),
+        "frozen-s1-1500": (
+            "frozen-s1-1500",
+            "`tiny-unmask` + 1,500 such updates, ButtonUnmask in 19 of 20 rows",
+        ),
     }
     assert len([line for line in text.splitlines() if line.startswith("| ")]) == 1 + len(
         probes
