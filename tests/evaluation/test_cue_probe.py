@@ -218,12 +218,16 @@ def test_the_model_cards_frozen_vlm_table_is_its_diagnostics_and_evaluations(mod
         assert model_card.cells(table, label) == expected, label
 
 
-def test_the_model_cards_frozen_vlm_protocol_figures_are_the_record(model_card):
-    record = model_card.record("pilots", "frozen-c4", "vu-easyc-150x3", "eval.json")
+@pytest.mark.parametrize(
+    "task, ablation, ablated",
+    [("vu", "no_writes", "with writes disabled"), ("bu", "no_exec_writes", "with execution writes disabled")],
+)
+def test_the_model_cards_frozen_vlm_protocol_figures_are_the_record(model_card, task, ablation, ablated):
+    record = model_card.record("pilots", "frozen-c4", f"{task}-easyc-150x3", "eval.json")
     assert record["meta"]["episodes"] == 150 and record["meta"]["sample_seeds"] == 3
     assert record["meta"]["held_out"]["trained_on"] == []
     section = " ".join(model_card.section("## Where the cue is lost").split())
-    for cond, label in (("normal", "with its memory"), ("no_writes", "with writes disabled")):
+    for cond, label in (("normal", "with its memory"), (ablation, ablated)):
         s = record["summary"][cond]
         lo, hi = s["ci95"]
         figure = f"{s['successes']}/{s['episodes']} = {100 * s['rate']:.1f}%"
