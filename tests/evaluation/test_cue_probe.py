@@ -218,12 +218,15 @@ def test_the_model_cards_frozen_vlm_table_is_its_diagnostics_and_evaluations(mod
         assert model_card.cells(table, label) == expected, label
 
 
+@pytest.mark.parametrize("cycles", [4, 6])
 @pytest.mark.parametrize(
     "task, ablation, ablated",
     [("vu", "no_writes", "with writes disabled"), ("bu", "no_exec_writes", "with execution writes disabled")],
 )
-def test_the_model_cards_frozen_vlm_protocol_figures_are_the_record(model_card, task, ablation, ablated):
-    record = model_card.record("pilots", "frozen-c4", f"{task}-easyc-150x3", "eval.json")
+def test_the_model_cards_frozen_vlm_protocol_figures_are_the_record(
+    model_card, task, ablation, ablated, cycles
+):
+    record = model_card.record("pilots", f"frozen-c{cycles}", f"{task}-easyc-150x3", "eval.json")
     assert record["meta"]["episodes"] == 150 and record["meta"]["sample_seeds"] == 3
     assert record["meta"]["held_out"]["trained_on"] == []
     section = " ".join(model_card.section("## Where the cue is lost").split())
