@@ -252,6 +252,7 @@ def test_the_model_cards_shorter_step_3_table_is_its_diagnostics_and_evaluations
         ),
         'the "Waiting over the cup" run\'s Stage 1 (1,400 updates)': ("w14-s1", "w14-c6", ""),
         "that run after 3 cycles (3,200 updates)": ("w32-s1", "w32-c6", "-150x1"),
+        "`tiny-unmask`'s step 3 cut at 4 cycles (800 + 4 cycles)": ("s3c4-s1", "s3c4-c6", "-150x1"),
     }
     assert len([line for line in table.splitlines() if line.startswith("| ")]) == len(rows)
     for label, (press, pilot, protocol) in rows.items():
@@ -267,6 +268,18 @@ def test_the_model_cards_shorter_step_3_table_is_its_diagnostics_and_evaluations
     for folder, cond, label in (
         ("w32-c6/vu-easyc-150x1", "normal", "with memory"),
         ("w32-c6/vu-easyc-150x1", "no_writes", "with writes disabled"),
+        ("s3c4-c4/vu-easyc-150x1", "normal", "with memory"),
+        ("s3c4-c4/vu-easyc-150x1", "no_writes", "with writes disabled"),
+        ("s3c4-c4/bu-easyc-150x1", "normal", "with memory"),
+        ("s3c4-c4/bu-easyc-150x1", "no_exec_writes", "without execution writes"),
+        ("s3c4-c6/vu-easyc-150x1", "normal", "with memory"),
+        ("s3c4-c6/vu-easyc-150x1", "no_writes", "with writes disabled"),
+        ("s3c4-c6/bu-easyc-150x1", "normal", "with memory"),
+        ("s3c4-c6/bu-easyc-150x1", "no_exec_writes", "without execution writes"),
+        ("s3c4-c6/vu-easyc-150x3", "normal", "with memory"),
+        ("s3c4-c6/vu-easyc-150x3", "no_writes", "with writes disabled"),
+        ("s3c4-c6/bu-easyc-150x3", "normal", "with memory"),
+        ("s3c4-c6/bu-easyc-150x3", "no_exec_writes", "without execution writes"),
     ):
         s = model_card.record("pilots", *folder.split("/"), "eval.json")["summary"][cond]
         assert f"{s['successes']}/{s['episodes']} = {100 * s['rate']:.1f}% {label}" in figures, folder
