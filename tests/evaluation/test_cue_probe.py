@@ -240,10 +240,14 @@ def test_the_model_cards_frozen_vlm_protocol_figures_are_the_record(
 
 
 def test_the_model_cards_shorter_step_3_table_is_its_diagnostics_and_evaluations(model_card):
-    """The frozen-VLM step from three step-3 checkpoints: the press after its Stage 1 and the
+    """The frozen-VLM step from four step-3 checkpoints: the press after its Stage 1 and the
     evaluations' seeds 100000-100049 at sampling seed 0, each from its committed record."""
     section = model_card.section("## A shorter step 3 under the frozen-VLM step")
     table = section.split("| frozen-VLM step from |")[1].split("\n\n")[0]
+    ablations = {
+        "vu": ("no_writes", "with writes disabled"),
+        "bu": ("no_exec_writes", "without execution writes"),
+    }
     rows = {
         "`tiny-unmask` (step 3: 800 + 8 cycles of 300 + 300 updates)": (
             "frozen-s1-1500",
@@ -258,28 +262,23 @@ def test_the_model_cards_shorter_step_3_table_is_its_diagnostics_and_evaluations
     for label, (press, pilot, protocol) in rows.items():
         summary = model_card.record("press", f"{press}.json")["summary"]
         expected = [f"{summary['pressed']}/{summary['episodes']}"]
-        for task, ablation in (("vu", "no_writes"), ("bu", "no_exec_writes")):
+        for task, (ablation, _) in ablations.items():
             folder = f"pilots/{pilot}/{task}-easyc{protocol}"
             assert model_card.record(*folder.split("/"), "eval.json")["meta"]["held_out"]["trained_on"] == []
             normal = _successes(model_card, folder, "normal", 100050)
             expected.append(f"{normal} / {_successes(model_card, folder, ablation, 100050)}")
         assert model_card.cells(table, label) == expected, label
     figures = " ".join(section.split())
-    for folder, cond, label in (
-        ("w32-c6/vu-easyc-150x1", "normal", "with memory"),
-        ("w32-c6/vu-easyc-150x1", "no_writes", "with writes disabled"),
-        ("s3c4-c4/vu-easyc-150x1", "normal", "with memory"),
-        ("s3c4-c4/vu-easyc-150x1", "no_writes", "with writes disabled"),
-        ("s3c4-c4/bu-easyc-150x1", "normal", "with memory"),
-        ("s3c4-c4/bu-easyc-150x1", "no_exec_writes", "without execution writes"),
-        ("s3c4-c6/vu-easyc-150x1", "normal", "with memory"),
-        ("s3c4-c6/vu-easyc-150x1", "no_writes", "with writes disabled"),
-        ("s3c4-c6/bu-easyc-150x1", "normal", "with memory"),
-        ("s3c4-c6/bu-easyc-150x1", "no_exec_writes", "without execution writes"),
-        ("s3c4-c6/vu-easyc-150x3", "normal", "with memory"),
-        ("s3c4-c6/vu-easyc-150x3", "no_writes", "with writes disabled"),
-        ("s3c4-c6/bu-easyc-150x3", "normal", "with memory"),
-        ("s3c4-c6/bu-easyc-150x3", "no_exec_writes", "without execution writes"),
+    for folder in (
+        "w32-c6/vu-easyc-150x1",
+        "s3c4-c4/vu-easyc-150x1",
+        "s3c4-c4/bu-easyc-150x1",
+        "s3c4-c6/vu-easyc-150x1",
+        "s3c4-c6/bu-easyc-150x1",
+        "s3c4-c6/vu-easyc-150x3",
+        "s3c4-c6/bu-easyc-150x3",
     ):
-        s = model_card.record("pilots", *folder.split("/"), "eval.json")["summary"][cond]
-        assert f"{s['successes']}/{s['episodes']} = {100 * s['rate']:.1f}% {label}" in figures, folder
+        summary = model_card.record("pilots", *folder.split("/"), "eval.json")["summary"]
+        for cond, label in (("normal", "with memory"), ablations[folder.split("/")[1][:2]]):
+            s = summary[cond]
+            assert f"{s['successes']}/{s['episodes']} = {100 * s['rate']:.1f}% {label}" in figures, folder
