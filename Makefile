@@ -8,7 +8,7 @@ PEERS     := $(VENV)/.openpi-server
 export MUJOCO_GL ?= egl
 export OMP_NUM_THREADS ?= 2
 
-.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-peers bench-threads bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-multi bench-eval bench-train bench-fleet bench-capacity clean
+.PHONY: setup demo test test-fast lint protos bench-memory bench-policy bench-tasks bench-sessions bench-server bench-peers bench-threads bench-profile bench-load gpu-check gpu-bundle gpu-check-bundled gpu-bundle-proof train-tiny train-tiny-unmask train-multi bench-eval bench-train bench-fleet bench-capacity clean
 
 $(STAMP): pyproject.toml
 	test -x $(PYTHON) || $(PY) -m venv $(VENV)
@@ -30,11 +30,12 @@ $(PEERS): | $(STAMP)
 
 setup: $(STAMP) $(PEERS)
 
-# A local t2mem-serve on the bundled checkpoint (free ports) per line: 6 episodes of each memory
+# A local t2mem-serve on the bundled checkpoint (free ports) per line: 40 episodes of each memory
 # task on layouts never trained on (easy-continuous, seeds 100000..; training used seeds 0..1499 of
 # easy-continuous and 0..119 of easy, which has other layouts), with memory and then with every
-# memory write disabled, each writing its first episode as a GIF under out/.
-DEMO_ROLLOUT := $(BIN)/t2mem-rollout --difficulty easy-continuous --episodes 6 --seed 100000
+# memory write disabled, each writing its first episode as a GIF under out/. Each chunk's initial
+# noise is fixed (--noise-seed), so a run plays the same episodes as the last on the same CPU.
+DEMO_ROLLOUT := $(BIN)/t2mem-rollout --difficulty easy-continuous --episodes 40 --seed 100000 --noise-seed 0
 demo: $(STAMP)
 	$(DEMO_ROLLOUT) --task VideoUnmask --video out/demo-videounmask.gif
 	$(DEMO_ROLLOUT) --task VideoUnmask --disable-writes --video out/demo-videounmask-no-writes.gif
@@ -143,19 +144,34 @@ protos: $(STAMP)
 	cp build/protos/t2mem_protos/t2mem_pb2.py build/protos/t2mem_protos/t2mem_pb2_grpc.py \
 		build/protos/t2mem_protos/t2mem_pb2.pyi protos/
 
-# The bundled checkpoint (checkpoints/tiny-unmask/README.md): three steps on 2 processes
-# (DistributedDataParallel, gloo), each resumable, about 2 h 55 min on a 2-core CPU in all.
+# The bundled checkpoint (checkpoints/tiny-unmask-frozen-vlm/README.md): four steps on 2 processes
+# (DistributedDataParallel, gloo), each resumable.
 # 1. The tiny recipe (t2mem/train/recipe.py) on VideoUnmask easy episodes recorded without a tail.
 # 2. 400 policy (2B) updates on the same episodes with the expert's plan recorded 32 steps past the
-#    success (t2mem/train/data.py). Steps 1 and 2 are the earlier VideoUnmask-only checkpoint.
-# 3. From step 2's weights: Stage 1 again and 8 alternating cycles on VideoUnmask and ButtonUnmask
-#    easy-continuous (TINY_EPISODES each, seeds 0..; continuous layouts, so t2mem-eval's seeds
-#    100000.. never share one; tail 32), rows drawn half from each task, union norm stats.
+#    success (t2mem/train/data.py). Steps 1 and 2 are checkpoints/tiny-videounmask.
+# train-tiny-unmask: steps 3 and 4 from TINY_INIT (step 2's weights), alone:
+#   make train-tiny-unmask TINY_INIT=checkpoints/tiny-videounmask
+# Its three collections run at once (easy-continuous, TINY_EPISODES each, seeds 0..; continuous
+# layouts, so t2mem-eval's seeds 100000.. never share one; tail 32): VideoUnmask, ButtonUnmask, and
+# ButtonUnmask with the expert holding the press 8 steps and waiting over the cup (TINY_PRESS).
+# 3. Stage 1 again (800 updates) and TINY_CYCLES alternating cycles (300 + 300) on VideoUnmask and
+#    ButtonUnmask, rows drawn half from each task, norm stats of the union, the VLM trained.
+# 4. The VLM and vision encoder frozen (TINY_FROZEN; every first-chunk view of Stage 1 a step-0
+#    frame): Stage 1 at lr 1e-3 with 19 of 20 rows from TINY_PRESS, then FROZEN_CYCLES cycles with
+#    3 of 4 rows from it and the first chunk's loss weighted 4.
 TRAIN_OUT ?= out/runs/tiny-videounmask
 TINY_OUT ?= out/runs/tiny-unmask
+TINY_INIT ?= $(TRAIN_OUT)-tail
+TINY_DATA ?= out/data
 TINY_EPISODES ?= 1500
+TINY_CYCLES ?= 4
+FROZEN_CYCLES ?= 4
 TRAIN_RUN := $(BIN)/torchrun --standalone --nproc_per_node 2 -m t2mem.train.cli --config tiny --threads 1
 TINY_COLLECT := $(BIN)/t2mem-collect --difficulty easy-continuous --episodes $(TINY_EPISODES) --tail-steps 32
+TINY_VU := $(TINY_DATA)/vu-easyc-64-tail
+TINY_BU := $(TINY_DATA)/bu-easyc-64-tail
+TINY_PRESS := $(TINY_DATA)/bu-easyc-64-tail-d8-woc
+TINY_FROZEN := --set train_vlm=false --set stage1_demo_view=1.0 --set stage1_first_without_prefix=true
 train-tiny: $(STAMP)
 	$(BIN)/t2mem-collect --task VideoUnmask --difficulty easy --episodes 120 --tail-steps 0 --out out/data/vu-easy-64
 	$(TRAIN_RUN) --data out/data/vu-easy-64 --out $(TRAIN_OUT) --probe-every 50 --save-every 200 --resume
@@ -163,10 +179,20 @@ train-tiny: $(STAMP)
 	$(TRAIN_RUN) --data out/data/vu-easy-64-tail --out $(TRAIN_OUT)-tail --init $(TRAIN_OUT) --resume \
 		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
 		--probe-every 100 --save-every 100
-	$(TINY_COLLECT) --task VideoUnmask --out out/data/vu-easyc-64-tail
-	$(TINY_COLLECT) --task ButtonUnmask --out out/data/bu-easyc-64-tail
-	$(TRAIN_RUN) --data out/data/vu-easyc-64-tail:1 --data out/data/bu-easyc-64-tail:1 --out $(TINY_OUT) \
-		--init $(TRAIN_OUT)-tail --resume --set stage1_updates=800 --set cycles=8 --probe-every 200 --save-every 200
+	$(MAKE) --no-print-directory train-tiny-unmask TINY_INIT=$(TRAIN_OUT)-tail
+
+train-tiny-unmask: $(STAMP)
+	$(TINY_COLLECT) --task VideoUnmask --out $(TINY_VU) & vu=$$!; \
+	$(TINY_COLLECT) --task ButtonUnmask --out $(TINY_BU) & bu=$$!; \
+	ok=0; $(TINY_COLLECT) --task ButtonUnmask --press-dwell 8 --wait-over-cup --out $(TINY_PRESS) || ok=1; \
+	wait $$vu || ok=1; wait $$bu || ok=1; exit $$ok
+	$(TRAIN_RUN) --data $(TINY_VU):1 --data $(TINY_BU):1 --out $(TINY_OUT)-both --init $(TINY_INIT) \
+		--resume --set stage1_updates=800 --set cycles=$(TINY_CYCLES) --save-every 200
+	$(TRAIN_RUN) --data $(TINY_VU):1 --data $(TINY_PRESS):19 --out $(TINY_OUT)-press --init $(TINY_OUT)-both \
+		--resume --set stage1_updates=1500 --set cycles=0 --set stage1_lr=1e-3 $(TINY_FROZEN) --save-every 300
+	$(TRAIN_RUN) --data $(TINY_VU):1 --data $(TINY_PRESS):3 --out $(TINY_OUT) --init $(TINY_OUT)-press \
+		--resume --set stage1_updates=0 --set cycles=$(FROZEN_CYCLES) $(TINY_FROZEN) --set first_chunk_weight=4 \
+		--save-every 200
 	$(PYTHON) -m t2mem_evaluation.report --run $(TINY_OUT)
 
 # One checkpoint for two tasks (t2mem/train/README.md, "Several datasets"): VideoUnmask and
@@ -195,21 +221,18 @@ train-multi: $(STAMP)
 		--set stage1_updates=0 --set cycles=1 --set memory_updates=0 --set policy_updates=400 \
 		--probe-every 100 --save-every 100 $(MULTI_SET)
 
-# The bundled checkpoint's model card (checkpoints/tiny-unmask/README.md): the memory interventions,
-# 150 episodes of layouts never trained on x 3 sampling seeds per condition, through a local
-# t2mem-serve and the SDK (tables and figures under out/eval/), then the first-chunk localization
-# diagnostic on trained and untrained seeds. About 32 min on 2 cores.
-EVAL_CKPT ?= checkpoints/tiny-unmask
+# The bundled checkpoint's model card (checkpoints/tiny-unmask-frozen-vlm/README.md): 150 episodes of
+# layouts never trained on x 3 sampling seeds per condition, through a local t2mem-serve and the
+# SDK (tables and figures under out/eval/), both tasks at once; the cup each lifted; then the press
+# diagnostic of ButtonUnmask. The predecessor's card (checkpoints/tiny-unmask) gives its own.
+EVAL_CKPT ?= checkpoints/tiny-unmask-frozen-vlm
 EVAL_RUN := $(BIN)/t2mem-eval --ckpt $(EVAL_CKPT) --episodes 150 --seeds 3
 bench-eval: $(STAMP)
-	$(EVAL_RUN) --task VideoUnmask --difficulty easy-continuous \
-		--conditions normal no_writes conflict empty no_exec_writes --out out/eval/vu-easyc
-	$(EVAL_RUN) --task VideoUnmask --difficulty medium-continuous \
-		--conditions normal no_writes conflict --retention-episodes 0 --out out/eval/vu-mediumc
-	$(EVAL_RUN) --task ButtonUnmask --difficulty easy-continuous \
-		--conditions normal no_writes no_exec_writes --out out/eval/bu-easyc
-	$(PYTHON) -m t2mem_evaluation.localization --ckpt $(EVAL_CKPT) --task ButtonUnmask --seeds 0:50 --seeds 100000:50
-	$(PYTHON) -m t2mem_evaluation.localization --ckpt $(EVAL_CKPT) --task VideoUnmask --seeds 0:50 --seeds 100000:50
+	$(EVAL_RUN) --task VideoUnmask --difficulty easy-continuous --conditions normal no_writes conflict \
+		--out out/eval/vu-easyc & vu=$$!; \
+	ok=0; $(EVAL_RUN) --task ButtonUnmask --difficulty easy-continuous --conditions normal no_exec_writes \
+		--out out/eval/bu-easyc || ok=1; wait $$vu || ok=1; exit $$ok
+	$(PYTHON) -m t2mem_evaluation.cup_choice out/eval/vu-easyc out/eval/bu-easyc --out out/eval/cup_choice.json
 	$(PYTHON) -m t2mem_evaluation.button_press --ckpt $(EVAL_CKPT) --seeds 100000:40 --out out/eval/button-press.json
 
 clean:

@@ -19,7 +19,7 @@ actions can be compared exactly. Its Acts run on ``--threads``, as t2mem's batch
 loop ``t2mem-serve`` installs by default (``--denoise-graphs auto``: on a CPU the traced loop of
 ``t2mem.traced`` where it is not slower at start-up; a batch of one row is never split).
 
-    python -m t2mem_loadtest.openpi_peer --ckpt checkpoints/tiny-unmask --port 8000 --preset libero
+    python -m t2mem_loadtest.openpi_peer --ckpt checkpoints/tiny-unmask-frozen-vlm --port 8000 --preset libero
 """
 
 from __future__ import annotations
@@ -38,12 +38,11 @@ from t2mem.checkpoint import load
 from t2mem.graphs import INSTALL_MODES
 from t2mem.policy import T2MemPolicy
 from t2mem_server.app import install_denoise_loop
+from t2mem_server.cli import DEFAULT_CKPT
 from t2mem_server.observations import ObservationRules
 from t2mem_server.openpi_presets import PRESETS, CheckpointShapes, ObservationMap
 from t2mem_server.openpi_ws import CONTROL_KEYS
 from t2mem_server.steps import seeded_noise
-
-DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"
 
 
 def checkpoint_shapes(policy: T2MemPolicy) -> CheckpointShapes:

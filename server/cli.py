@@ -48,7 +48,7 @@ from t2mem_server.replication import SNAPSHOT_EVERY, ReplicationConfig
 from t2mem_sessions import SessionError, StoreConfig
 from t2mem_sessions.budget import read_snapshot_key
 
-DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"
+DEFAULT_CKPT = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask-frozen-vlm"  # bundled
 TOKEN_ENV = "T2MEM_TOKEN"
 TOKEN_FILE_ENV = "T2MEM_TOKEN_FILE"
 _MIB = 1 << 20

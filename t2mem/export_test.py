@@ -16,7 +16,7 @@ from t2mem.export import main
 from t2mem.policy import T2MemPolicy
 from t2mem.testing import perturb, torch_threads
 
-BUNDLED = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"
+TRAINED = Path(__file__).resolve().parents[1] / "checkpoints" / "tiny-unmask"  # a version-2 document
 # FP32 merge: W + s B A is one rounding per weight; the actions after 10 Euler steps through
 # 4 VLM and 4 expert layers differ by rounding only.
 ATOL = 1e-5
@@ -97,18 +97,18 @@ def test_export_errors(tmp_path):
 
 
 def test_version_1_checkpoints_still_load(tmp_path):
-    """Version 1 (before LoRA and tokenizer files): the bundled model written as version 1 loads
+    """Version 1 (before LoRA and tokenizer files): a trained model written as version 1 loads
     with LoRA off and acts like the version-2 document."""
-    doc = json.loads((BUNDLED / "config.json").read_text())
+    doc = json.loads((TRAINED / "config.json").read_text())
     assert doc["version"] in checkpoint.READABLE_VERSIONS
     v1 = tmp_path / "v1"
-    shutil.copytree(BUNDLED, v1, ignore=shutil.ignore_patterns("eval", "*.png"))
+    shutil.copytree(TRAINED, v1, ignore=shutil.ignore_patterns("eval", "*.png"))
     doc["version"] = 1
     doc["config"].pop("vlm_lora", None)
     (v1 / "config.json").write_text(json.dumps(doc))
     policy = checkpoint.load(v1)
     assert policy.cfg.vlm_lora == LoRAConfig() and policy.cfg.tokenizer == "bytes"
-    reference = checkpoint.load(BUNDLED)
+    reference = checkpoint.load(TRAINED)
     for (name, a), (_, b) in zip(policy.state_dict().items(), reference.state_dict().items()):
         assert torch.equal(a, b), name
     # a version-1 document cannot claim the version-2 features

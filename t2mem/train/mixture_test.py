@@ -249,9 +249,10 @@ def test_cli_trains_on_two_tasks_and_lists_both(synthetic_data, synthetic_button
     assert mixture.trained_seeds(second) == seeds
 
 
-def test_trained_seeds_of_the_bundled_checkpoint():
-    """Its last step's record lists both datasets and, through ``init``, the first steps' one
-    dataset (a record from before several datasets: the seed range of that dataset)."""
+def test_trained_seeds_of_a_three_step_checkpoint():
+    """``checkpoints/tiny-unmask``: its last step's record lists both datasets and, through
+    ``init``, the first steps' one dataset (a record from before several datasets: the seed range
+    of that dataset)."""
     root = Path(__file__).parents[2] / "checkpoints" / "tiny-unmask"
     info = json.loads((root / TRAINING_INFO).read_text())
     assert mixture.trained_seeds(info) == {

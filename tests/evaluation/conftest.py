@@ -1,5 +1,5 @@
 """Fixtures of the evaluation tests: a random ``tiny`` checkpoint, a live ``t2mem-serve`` on it, and
-the bundled checkpoint's model card with its records."""
+the model cards of the bundled checkpoint and of its predecessor, with their records."""
 
 from __future__ import annotations
 
@@ -59,4 +59,13 @@ class ModelCard:
 
 @pytest.fixture(scope="session")
 def model_card() -> ModelCard:
+    """``checkpoints/tiny-unmask``'s card: the predecessor of the bundled checkpoint, with the ablations."""
     return ModelCard(Path(__file__).resolve().parents[2] / "checkpoints" / "tiny-unmask")
+
+
+@pytest.fixture(scope="session")
+def bundled_card() -> ModelCard:
+    """The card of the checkpoint ``t2mem-serve`` serves by default."""
+    from t2mem_server.cli import DEFAULT_CKPT
+
+    return ModelCard(DEFAULT_CKPT)
