@@ -19,13 +19,14 @@ from t2mem_server.cli import DEFAULT_CKPT
 ROOT = Path(__file__).resolve().parents[2]
 CARD_PATH = DEFAULT_CKPT.relative_to(ROOT).as_posix()
 
-# The evaluation table: row label -> (record folder, condition, the issue's target or None).
+# The evaluation table: row label -> (record folder, condition, the issue's target: at least or
+# at most a success rate, or None).
 TABLE = {
-    "VideoUnmask, with memory": ("vu-easyc", "normal", ">= 70%"),
-    "VideoUnmask, writes disabled": ("vu-easyc", "no_writes", "<= 45%"),
+    "VideoUnmask, with memory": ("vu-easyc", "normal", ("≥", 70)),
+    "VideoUnmask, writes disabled": ("vu-easyc", "no_writes", ("≤", 45)),
     "VideoUnmask, conflicting memory": ("vu-easyc", "conflict", None),
-    "ButtonUnmask, with memory": ("bu-easyc", "normal", ">= 60%"),
-    "ButtonUnmask, execution writes disabled": ("bu-easyc", "no_exec_writes", "<= 35%"),
+    "ButtonUnmask, with memory": ("bu-easyc", "normal", ("≥", 60)),
+    "ButtonUnmask, execution writes disabled": ("bu-easyc", "no_exec_writes", ("≤", 35)),
 }
 
 
@@ -37,9 +38,13 @@ def summary(card, folder: str, condition: str) -> dict[str, Any]:
     return card.record(folder, "eval.json")["summary"][condition]
 
 
-def met(rate: float, target: str) -> bool:
-    bound = float(target[3:-1]) / 100
-    return rate >= bound if target.startswith(">=") else rate <= bound
+def verdict(k: int, n: int, target: tuple[str, int] | None) -> str:
+    """The table's target cell: "—" without a target, else the target and met / **not met**."""
+    if target is None:
+        return "—"
+    sign, percent_bound = target
+    met = 100 * k >= percent_bound * n if sign == "≥" else 100 * k <= percent_bound * n
+    return f"{sign} {percent_bound}%: {'met' if met else '**not met**'}"
 
 
 def test_the_bundled_checkpoint_is_this_cards(bundled_card):
@@ -54,11 +59,10 @@ def test_each_evaluation_row_is_its_record(bundled_card):
         k, n = s["successes"], s["episodes"]
         assert n == 450 and s["ci95"] == pytest.approx(wilson(k, n))
         lo, hi = wilson(k, n)
-        verdict = "—" if target is None else f"{target}: {'met' if met(k / n, target) else '**not met**'}"
         assert bundled_card.cells(bundled_card.text, label) == [
             f"{k}/{n} = {percent(k, n)}",
             f"{100 * lo:.1f}–{100 * hi:.1f}%",
-            verdict.replace(">=", "≥").replace("<=", "≤"),
+            verdict(k, n, target),
         ], label
 
 

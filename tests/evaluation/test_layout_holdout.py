@@ -32,7 +32,9 @@ def recipe() -> list[dict[str, Any]]:
         if not line.startswith("t2mem-collect "):
             continue
         words = shlex.split(line)[1:]
-        args = dict(zip(words[::2], words[1::2]))
+        # options with a value; a flag (no value: the next word is an option) has none
+        pairs = zip(words, [*words[1:], "--"])
+        args = {w: v for w, v in pairs if w.startswith("--") and not v.startswith("--")}
         start = int(args.get("--seed-start", 0))
         seeds = range(start, start + int(args["--episodes"]))
         out.append({"task": args["--task"], "difficulty": args["--difficulty"], "seeds": seeds})
